@@ -1,0 +1,1 @@
+"""Pure-Python core of Scan to CAD. Nothing in this package imports bpy."""
