@@ -1,0 +1,189 @@
+"""THE preprocessing shared by training and inference (numpy only).
+
+A levelled cloud (z up) is centred (x, y by the bounding-box centre, z by its
+minimum, so the floor is at z = 0), optionally turned about Z into a canonical
+yaw (PCA of the horizontal coordinates, deterministic sign), measured into the
+7-value size vector G_r = (X_max, X_min, diagonal) in metres, scaled
+isotropically into a G^3 grid and voxelised into C channels.
+
+Whatever the network sees in training is produced by this module, and the
+settings used are stored in the model metadata, so Blender sees the same.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from .errors import ScanToCADError
+
+#: Default settings; stored verbatim in every model's metadata JSON.
+DEFAULT_SETTINGS: dict = {
+    "grid": 24,            # G: voxels per side (24: 5x faster to train than 32 on CPU)
+    "canonical_yaw": True,  # rotate about Z so the major horizontal axis is +X
+    "channels": ["occupancy", "density", "height"],
+    "min_points": 16,
+}
+
+CHANNELS = ("occupancy", "density", "height")
+
+
+@dataclass
+class Prepared:
+    """One preprocessed cloud.
+
+    voxels: (C, G, G, G) float32, axes (channel, x, y, z).
+    size: (7,) float32, G_r = (X_max (3), X_min (3), bbox diagonal) in metres,
+        computed after centring and canonical rotation, before scaling.
+    center: (3,) float64, the offset subtracted from the input points.
+    rotation: (3, 3) float64, canonical = (points - center) @ rotation.T.
+    scale: float, metres per unit grid side (the largest extent).
+    """
+    voxels: np.ndarray
+    size: np.ndarray
+    center: np.ndarray
+    rotation: np.ndarray
+    scale: float
+
+
+def resolve_settings(settings: Mapping | None = None) -> dict:
+    """Defaults overlaid with `settings`; unknown keys or channels are an error."""
+    out = dict(DEFAULT_SETTINGS)
+    if settings:
+        unknown = set(settings) - set(DEFAULT_SETTINGS)
+        if unknown:
+            raise ScanToCADError(f"Unknown preprocessing setting(s): {sorted(unknown)}")
+        out.update(settings)
+    out["channels"] = list(out["channels"])
+    bad = [c for c in out["channels"] if c not in CHANNELS]
+    if bad or not out["channels"]:
+        raise ScanToCADError(f"Preprocessing channels must be among {CHANNELS}, got {out['channels']}")
+    if int(out["grid"]) < 4:
+        raise ScanToCADError("Preprocessing grid must be at least 4")
+    out["grid"] = int(out["grid"])
+    return out
+
+
+def canonical_rotation(xy: np.ndarray) -> np.ndarray:
+    """Rotation about Z (3, 3) that turns the major horizontal axis of `xy` (N, 2) onto +X.
+
+    Sign rule (deterministic, independent of the input yaw): the 180-degree
+    ambiguity of the eigenvector is resolved by making the third moment (skew)
+    along the new X non-negative; if X carries no skew, along the new Y; if
+    neither does (symmetric shapes), by the input direction. Always a proper
+    rotation (Y = Z x X), never a reflection."""
+    c = xy - xy.mean(axis=0)
+    cov = c.T @ c / max(len(c), 1)
+    _, evecs = np.linalg.eigh(cov)
+    major = evecs[:, 1]
+    minor = np.array([-major[1], major[0]])
+    for axis in (major, minor):
+        proj = c @ axis
+        skew = float(np.mean(proj ** 3)) / (float(np.mean(np.abs(proj))) ** 3 + 1e-12)
+        if abs(skew) > 1e-2:
+            if skew < 0:
+                major, minor = -major, -minor
+            break
+    else:
+        if major[0] < 0 or (major[0] == 0 and major[1] < 0):
+            major, minor = -major, -minor
+    rot = np.eye(3)
+    rot[0, :2] = major
+    rot[1, :2] = minor
+    return rot
+
+
+def _valid_points(points: np.ndarray, s: dict) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ScanToCADError(f"A point cloud must be an (N, 3) array, got shape {pts.shape}")
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        pts = pts[finite]
+    if len(pts) < int(s["min_points"]):
+        raise ScanToCADError(f"A cluster has {len(pts)} valid points; at least {s['min_points']} are needed")
+    return pts
+
+
+def _canonicalise(pts: np.ndarray, s: dict):
+    """(N, 3) float64 -> local (N, 3), center (3,), rotation (3, 3), size (7,) float32, extent."""
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    center = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    local = pts - center
+    if s["canonical_yaw"]:
+        rot = canonical_rotation(local[:, :2])
+        local = local @ rot.T
+        lo2, hi2 = local.min(axis=0), local.max(axis=0)
+        # Re-centre the footprint in the rotated frame so the grid is filled symmetrically.
+        shift = np.array([(lo2[0] + hi2[0]) / 2, (lo2[1] + hi2[1]) / 2, 0.0])
+        local -= shift
+        center = center + rot.T @ shift
+    else:
+        rot = np.eye(3)
+    xmin, xmax = local.min(axis=0), local.max(axis=0)
+    diag = float(np.linalg.norm(xmax - xmin))
+    size = np.concatenate([xmax, xmin, [diag]]).astype(np.float32)
+    extent = float(max((xmax - xmin).max(), 1e-6))
+    return local, center, rot, size, extent
+
+
+def preprocess_points(points: np.ndarray, n_points: int, settings: Mapping | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The point-based baseline's input: the same centring, rotation and scaling
+    as `preprocess`, resampled to `n_points` -> ((n_points, 3) float32 in units of
+    the largest extent, size (7,) float32). The resampling is deterministic
+    (fixed seed), with repetition when the cloud is smaller."""
+    s = resolve_settings(settings)
+    pts = _valid_points(points, s)
+    local, _, _, size, extent = _canonicalise(pts, s)
+    rng = np.random.default_rng(0)
+    idx = rng.permutation(len(local))[:n_points] if len(local) >= n_points else \
+        rng.integers(0, len(local), n_points)
+    return (local[idx] / extent).astype(np.float32), size
+
+
+def preprocess(points: np.ndarray, settings: Mapping | None = None) -> Prepared:
+    """Centre, orient, measure, scale and voxelise one levelled cloud.
+
+    points: (N, 3) float, metres, z up. Non-finite rows are ignored; the input
+    array is never modified. Raises ScanToCADError if fewer than
+    `min_points` finite points remain."""
+    s = resolve_settings(settings)
+    pts = _valid_points(points, s)
+    local, center, rot, size, extent = _canonicalise(pts, s)
+    g = s["grid"]
+    # Grid unit cube: x, y in [-0.5, 0.5] * extent, z in [0, 1] * extent.
+    u = local / extent
+    u[:, :2] += 0.5
+    idx = np.floor(u * g).astype(np.int64)
+    np.clip(idx, 0, g - 1, out=idx)
+    flat = (idx[:, 0] * g + idx[:, 1]) * g + idx[:, 2]
+    counts = np.bincount(flat, minlength=g ** 3).astype(np.float32)
+    chans = []
+    occupied = counts > 0
+    for name in s["channels"]:
+        if name == "occupancy":
+            chans.append(occupied.astype(np.float32))
+        elif name == "density":
+            # Count relative to the mean count of occupied voxels, squashed to [0, 1).
+            mean = counts[occupied].mean()
+            rel = counts / mean
+            chans.append((rel / (1.0 + rel)).astype(np.float32))
+        elif name == "height":
+            # Mean offset of the points within their voxel along z, in [0, 1].
+            frac = (u[:, 2] * g - idx[:, 2]).clip(0.0, 1.0)
+            sums = np.bincount(flat, weights=frac, minlength=g ** 3)
+            chans.append(np.where(occupied, sums / np.maximum(counts, 1), 0.0).astype(np.float32))
+    voxels = np.stack(chans).reshape(len(chans), g, g, g)
+    return Prepared(voxels=voxels, size=size, center=center, rotation=rot, scale=extent)
+
+
+def preprocess_batch(clouds: Sequence[np.ndarray], settings: Mapping | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Preprocess several clouds -> voxels (B, C, G, G, G) float32, size (B, 7) float32."""
+    if len(clouds) == 0:
+        raise ScanToCADError("No point clouds to preprocess")
+    preps = [preprocess(c, settings) for c in clouds]
+    return (np.stack([p.voxels for p in preps]).astype(np.float32, copy=False),
+            np.stack([p.size for p in preps]).astype(np.float32, copy=False))

@@ -1,0 +1,238 @@
+"""Train SMA-Net or the PointNet-style baseline.
+
+    python -m training.train --data DIR --val DIR --model smanet|pointnet \\
+        --which furniture|robot --out runs/NAME --epochs E --time-budget-min M \\
+        --batch B --threads 2 [--resume]
+
+Adam 1e-3, x0.7 every max(1, E/10) epochs (the paper's 20-of-200 schedule,
+scaled), on-the-fly augmentation (flip, rotation about Z, jitter), validation
+on the as-scanned clouds of --val. Checkpoints runs/NAME/last.pt every epoch
+and every --checkpoint-min minutes, best.pt by the validation score
+(1 - accuracy) + Erm; --resume continues from last.pt. Log: runs/NAME/train.log.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+from scan_to_cad.addon.preprocess import resolve_settings
+
+from .baseline import PointNetBaseline
+from .data import Layout, augment_for, layout_for, load_dataset, make_inputs
+from .metrics import compute_metrics
+from .model import SMANet, multitask_loss
+
+
+def build_model(config: dict) -> torch.nn.Module:
+    """Model from a checkpoint's config (kind, layout, hyper-parameters)."""
+    layout = layout_for(config["which"])
+    if layout.names != config["classes"]:
+        raise SystemExit(f"registry classes {layout.names} differ from the checkpoint's {config['classes']}")
+    hp = config["hparams"]
+    if config["kind"] == "smanet":
+        in_ch = len(config["preprocess"]["channels"])
+        return SMANet(in_ch, len(layout.classes), layout.group_slices(), layout.p_total,
+                      width=hp["width"], tokens=hp["tokens"], token_dim=hp["token_dim"])
+    return PointNetBaseline(len(layout.classes), layout.group_slices(), layout.p_total)
+
+
+class Logger:
+    def __init__(self, path: str):
+        self.path = path
+
+    def __call__(self, msg: str) -> None:
+        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}"
+        print(line, flush=True)
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(line + "\n")
+
+
+def predict(model: torch.nn.Module, inputs: tuple[np.ndarray, np.ndarray], batch: int = 64):
+    """Batched no-grad forward -> logits (M, n), params (M, P_total) numpy."""
+    model.eval()
+    logits, params = [], []
+    with torch.no_grad():
+        for i in range(0, len(inputs[0]), batch):
+            lo, pa = model(torch.from_numpy(inputs[0][i:i + batch]), torch.from_numpy(inputs[1][i:i + batch]))
+            logits.append(lo.numpy())
+            params.append(pa.numpy())
+    return np.concatenate(logits), np.concatenate(params)
+
+
+def save_checkpoint(path: str, state: dict) -> None:
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="training data set directory (mixed virtual/as-scanned)")
+    ap.add_argument("--val", required=True, help="validation data set directory (as-scanned clouds used)")
+    ap.add_argument("--model", choices=("smanet", "pointnet"), default="smanet")
+    ap.add_argument("--which", choices=("furniture", "robot"), default="furniture")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--epochs", type=int, default=None, help="default 20; with --resume, extends the run")
+    ap.add_argument("--time-budget-min", type=float, default=75.0,
+                    help="stop gracefully after this much training time (total over resumes)")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--checkpoint-min", type=float, default=10.0)
+    ap.add_argument("--limit", type=int, default=None, help="use at most this many training samples")
+    ap.add_argument("--val-limit", type=int, default=2000)
+    ap.add_argument("--grid", type=int, default=None, help="voxel grid G (default: preprocess default)")
+    ap.add_argument("--no-canonical-yaw", action="store_true")
+    ap.add_argument("--width", type=int, default=8)
+    ap.add_argument("--n-points", type=int, default=1024, help="points per cloud for the baseline")
+    ap.add_argument("--reg-weight", type=float, default=1.0, help="lambda_g for every group")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    os.makedirs(args.out, exist_ok=True)
+    log = Logger(os.path.join(args.out, "train.log"))
+    last_path = os.path.join(args.out, "last.pt")
+    best_path = os.path.join(args.out, "best.pt")
+
+    ckpt = None
+    if args.resume:
+        if not os.path.exists(last_path):
+            log(f"--resume given but {last_path} does not exist")
+            return 2
+        ckpt = torch.load(last_path, map_location="cpu", weights_only=False)
+        config = ckpt["config"]
+        if args.epochs:
+            config["epochs"] = args.epochs
+        log(f"resuming from {last_path} at epoch {ckpt['epoch']} ({ckpt['elapsed_s'] / 60:.1f} min done)")
+    else:
+        pre = {}
+        if args.grid:
+            pre["grid"] = args.grid
+        if args.no_canonical_yaw or args.which == "robot":
+            # The robot's A1 is a rotation about Z: a canonical yaw would erase it.
+            pre["canonical_yaw"] = False
+        layout = layout_for(args.which)
+        config = {"kind": args.model, "which": args.which, "classes": layout.names,
+                  "param_slices": {n: list(s) for n, s in zip(layout.names, layout.slices)},
+                  "groups": layout.groups, "preprocess": resolve_settings(pre),
+                  "hparams": {"width": args.width, "tokens": 8, "token_dim": 32, "n_points": args.n_points},
+                  "epochs": args.epochs or 20, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+                  "reg_weight": args.reg_weight, "time_budget_min": args.time_budget_min,
+                  "data": os.path.abspath(args.data), "val": os.path.abspath(args.val),
+                  "augment": augment_for(args.which).__dict__}
+    layout = layout_for(config["which"])
+    settings = config["preprocess"]
+    kind = config["kind"]
+    n_points = config["hparams"]["n_points"]
+    torch.manual_seed(config["seed"])
+    model = build_model(config)
+    opt = torch.optim.Adam(model.parameters(), lr=config["lr"])
+    step = max(1, round(config["epochs"] / 10))
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=step, gamma=0.7)
+    start_epoch, best_score, elapsed0, history = 0, math.inf, 0.0, []
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        start_epoch, best_score = ckpt["epoch"], ckpt["best_score"]
+        elapsed0, history = ckpt["elapsed_s"], ckpt["history"]
+
+    t_load = time.perf_counter()
+    train = load_dataset(args.data, layout, limit=args.limit)
+    val = load_dataset(args.val, layout, only_scanned=True, limit=args.val_limit)
+    val_inputs = make_inputs(val.points, kind, settings, n_points)
+    config["data_manifest_settings"] = train.manifest.get("settings", {})
+    log(f"{kind}/{config['which']}: {len(train.points)} training samples "
+        f"({train.as_scanned.mean() * 100:.0f}% as-scanned), {len(val.points)} as-scanned validation; "
+        f"{sum(p.numel() for p in model.parameters())} weights; loaded in {time.perf_counter() - t_load:.1f} s")
+
+    aug = augment_for(config["which"])
+    group_of_class = torch.tensor(layout.group_of_class)
+    lambdas = [config["reg_weight"]] * len(layout.groups)
+    epochs, budget_s = config["epochs"], args.time_budget_min * 60
+    t0 = time.perf_counter()
+    last_ckpt_t = t0
+
+    def state(epoch: int) -> dict:
+        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "epoch": epoch, "best_score": best_score, "elapsed_s": elapsed0 + time.perf_counter() - t0,
+                "history": history, "config": config}
+
+    out_of_time = False
+    for epoch in range(start_epoch, epochs):
+        rng = np.random.default_rng([config["seed"], epoch])
+        order = rng.permutation(len(train.points))
+        model.train()
+        t_ep = time.perf_counter()
+        sums: dict[str, float] = {}
+        nb = 0
+        for i in range(0, len(order) - args.batch + 1 if len(order) >= args.batch else 1, args.batch):
+            idx = order[i:i + args.batch]
+            clouds = [aug(train.points[j], rng) for j in idx]
+            x, s = make_inputs(clouds, kind, settings, n_points)
+            logits, params = model(torch.from_numpy(x), torch.from_numpy(s))
+            loss, parts = multitask_loss(logits, params, torch.from_numpy(train.cls[idx]),
+                                         torch.from_numpy(train.target[idx]), torch.from_numpy(train.mask[idx]),
+                                         group_of_class, len(layout.groups), lambdas)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            nb += 1
+            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + v
+            now = time.perf_counter()
+            if elapsed0 + now - t0 >= budget_s:
+                out_of_time = True
+                break
+            if now - last_ckpt_t >= args.checkpoint_min * 60:
+                save_checkpoint(last_path, state(epoch))  # resumes at the start of this epoch
+                last_ckpt_t = now
+        sched.step()
+        logits, params = predict(model, val_inputs)
+        m = compute_metrics(val.cls, logits, params, val.raw, layout)
+        score = (1.0 - m["accuracy"]) + m["Erm"]
+        ep_s = time.perf_counter() - t_ep
+        elapsed = elapsed0 + time.perf_counter() - t0
+        done = epoch + 1 - start_epoch
+        eta = min((epochs - epoch - 1) * (time.perf_counter() - t0) / done, max(budget_s - elapsed, 0))
+        rec = {"epoch": epoch + 1, **{k: v / max(nb, 1) for k, v in sums.items()}, "val_acc": m["accuracy"],
+               "val_Erm": m["Erm"], "val_Eam": m["Eam"], "lr": opt.param_groups[0]["lr"],
+               "epoch_s": ep_s, "elapsed_min": elapsed / 60}
+        history.append(rec)
+        improved = score < best_score
+        if improved:
+            best_score = score
+        st = state(epoch + 1)
+        save_checkpoint(last_path, st)
+        last_ckpt_t = time.perf_counter()
+        if improved:
+            st["val_metrics"] = m
+            save_checkpoint(best_path, st)
+        parts_txt = " ".join(f"{k} {v / max(nb, 1):.4f}" for k, v in sums.items() if k != "loss")
+        log(f"epoch {epoch + 1}/{epochs} loss {rec.get('loss', float('nan')):.4f} ({parts_txt}) "
+            f"val_acc {m['accuracy']:.4f} val_Erm {m['Erm']:.4f} val_Eam {m['Eam']:.2f} lr {rec['lr']:.2e} "
+            f"epoch {ep_s:.0f} s elapsed {elapsed / 60:.1f} min ETA {eta / 60:.1f} min{' *best' if improved else ''}")
+        if out_of_time:
+            log(f"time budget of {args.time_budget_min} min reached; stopped after epoch {epoch + 1} (partial)")
+            break
+    with open(os.path.join(args.out, "history.json"), "w", encoding="utf-8") as fh:
+        json.dump(history, fh, indent=1)
+    log(f"done; best score {best_score:.4f}; checkpoints in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
