@@ -1,0 +1,250 @@
+"""Placing and refining a template mesh on its cluster of scan points (no bpy).
+
+Frames: the *levelled* frame has the floor at z = 0 and z up; template space
+is the same up to a pose (yaw about z + translation in x, y), because
+templates stand on z = 0 and objects stand on the floor. A pose is
+``(yaw_rad, tx, ty)``; ``pose_matrix`` turns it into the 4x4 template ->
+levelled transform.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import open3d as o3d
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+
+from .errors import Cancelled, ScanToCADError
+
+Evaluate = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def pose_matrix(yaw: float, tx: float, ty: float, tz: float = 0.0) -> np.ndarray:
+    """(4, 4) float64 template -> levelled transform: rotation `yaw` (rad) about z, then translation."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[:3, 3] = (tx, ty, tz)
+    return m
+
+
+def to_template(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+    """points (N, 3) levelled -> (N, 3) template space, for pose (yaw, tx, ty)."""
+    yaw, tx, ty = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    x = points[:, 0] - tx
+    y = points[:, 1] - ty
+    return np.column_stack((c * x + s * y, -s * x + c * y, points[:, 2]))
+
+
+def check_mesh(V: np.ndarray, F: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validate an evaluated template mesh: V (n, 3) finite, F (m, 3) indices into V."""
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise ScanToCADError(f"The template {what} evaluated to an empty or malformed mesh")
+    if not np.isfinite(V).all() or F.min() < 0 or F.max() >= len(V):
+        raise ScanToCADError(f"The template {what} evaluated to an invalid mesh (NaN or bad faces)")
+    return V, F.astype(np.int32, copy=False)
+
+
+def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted surface samples of a triangle mesh.
+
+    With a fixed seed and a fixed topology the samples move continuously with
+    the vertices, which keeps the refinement's objective smooth.
+    V: (n, 3), F: (m, 3). Returns points (n, 3) float64 and unit normals (n, 3).
+    """
+    rng = np.random.default_rng(seed)
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    cross = np.cross(b - a, c - a)
+    area = np.linalg.norm(cross, axis=1)
+    total = area.sum()
+    if total <= 0:
+        raise ScanToCADError("The template mesh has no surface area")
+    cdf = np.cumsum(area) / total
+    tri = np.minimum(np.searchsorted(cdf, rng.random(n)), len(F) - 1)
+    r1 = np.sqrt(rng.random(n))
+    r2 = rng.random(n)
+    w0, w1, w2 = 1 - r1, r1 * (1 - r2), r1 * r2
+    pts = w0[:, None] * a[tri] + w1[:, None] * b[tri] + w2[:, None] * c[tri]
+    nrm = cross[tri] / np.maximum(area[tri], 1e-300)[:, None]
+    return pts, nrm
+
+
+class MeshDistance:
+    """Unsigned point-to-mesh distances through open3d's RaycastingScene."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray):
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, dtype=np.float32)),
+                                 o3d.core.Tensor(np.ascontiguousarray(F, dtype=np.uint32)))
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """points (N, 3) in the mesh's frame -> (N,) float64 distances (m)."""
+        if len(points) == 0:
+            return np.zeros(0)
+        q = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+        return self.scene.compute_distance(q).numpy().astype(np.float64)
+
+
+@dataclass
+class Placement:
+    """Result of the rigid alignment: pose (yaw rad, tx, ty) template -> levelled."""
+    yaw: float
+    tx: float
+    ty: float
+    rmse: float      # RMS distance of the inlier points (m)
+    fitness: float   # fraction of cluster points within the inlier distance
+    score: float     # mean truncated distance (m), lower is better
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return (self.yaw, self.tx, self.ty)
+
+
+def fit_quality(d: np.ndarray, inlier_distance: float, truncate: float) -> tuple[float, float, float]:
+    """(rmse over inliers, fitness, mean truncated distance) of distances d (N,)."""
+    inl = d < inlier_distance
+    fitness = float(inl.mean()) if len(d) else 0.0
+    rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
+    return rmse, fitness, float(np.mean(np.minimum(d, truncate)))
+
+
+def yaw_starts(n_starts: int, yaw_symmetry: int) -> np.ndarray:
+    """Start yaws (rad) spread over one symmetry period (0 = round: a quarter turn)."""
+    period = 2 * math.pi / yaw_symmetry if yaw_symmetry > 0 else math.pi / 2
+    n = max(2, int(math.ceil(n_starts * period / (2 * math.pi))))
+    return np.arange(n) * period / n
+
+
+def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry: int = 1,
+                 n_starts: int = 8, coarse_distance: float = 0.15, fine_distance: float = 0.04,
+                 inlier_distance: float = 0.03, n_samples: int = 4000, seed: int = 0,
+                 cancel: Callable[[], bool] | None = None) -> Placement:
+    """Align a template mesh to its cluster by point-to-plane ICP from several yaw starts.
+
+    cluster: (N, 3) levelled points of one object; V, F: template mesh (template space).
+    The ICP result is projected back onto yaw + (x, y) translation (objects
+    stand on the floor) and scored by true point-to-mesh distances; the best
+    start wins. Returns a Placement.
+    """
+    samples, normals = sample_surface(V, F, n_samples, seed)
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
+    target.normals = o3d.utility.Vector3dVector(normals)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cluster))
+    dist = MeshDistance(V, F)
+    centre = 0.5 * (cluster[:, :2].min(0) + cluster[:, :2].max(0))
+    est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    best: Placement | None = None
+    for yaw0 in yaw_starts(n_starts, yaw_symmetry):
+        if cancel is not None and cancel():
+            raise Cancelled()
+        init = np.linalg.inv(pose_matrix(yaw0, centre[0], centre[1]))  # levelled -> template
+        T = init
+        for max_d, iters in ((coarse_distance, 20), (fine_distance, 30)):
+            reg = o3d.pipelines.registration.registration_icp(
+                source, target, max_d, T, est,
+                o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iters))
+            T = reg.transformation
+        M = np.linalg.inv(T)  # template -> levelled
+        yaw = math.atan2(M[1, 0], M[0, 0])
+        pose = (yaw, float(M[0, 3]), float(M[1, 3]))
+        d = dist(to_template(cluster, pose))
+        rmse, fitness, score = fit_quality(d, inlier_distance, 2 * coarse_distance)
+        if best is None or score < best.score:
+            best = Placement(yaw % (2 * math.pi), pose[1], pose[2], rmse, fitness, score)
+    assert best is not None
+    return best
+
+
+@dataclass
+class RefineResult:
+    params: np.ndarray        # (k,) raw units, inside the registry ranges
+    pose: tuple[float, float, float]
+    mean_before: float        # mean point-to-mesh distance of the cluster points (m)
+    mean_after: float
+    n_evaluations: int
+    improved: bool
+
+
+class _BudgetSpent(Exception):
+    pass
+
+
+def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np.ndarray,
+               evaluate: Evaluate, params0: np.ndarray, pose0: tuple[float, float, float],
+               max_evaluations: int = 150, n_points: int = 1500, n_mesh_samples: int = 800,
+               robust_scale: float = 0.02, coverage_weight: float = 0.3, coverage_cap: float = 0.05,
+               prior_weight: float = 0.05, seed: int = 0,
+               cancel: Callable[[], bool] | None = None) -> RefineResult:
+    """Adjust template parameters and pose to minimise the point-to-mesh distance.
+
+    Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
+    the cluster points to the mesh, plus `coverage_weight` x distances of mesh
+    surface samples to the cluster (capped at `coverage_cap` so unseen parts
+    cost a constant, which stops the model from shrinking into the points),
+    plus a weak pull towards the network's values (unobservable parameters stay
+    where the network put them). Parameters stay inside [lows, highs].
+    cluster: (N, 3) levelled points. Returns the better of start and result.
+    """
+    rng = np.random.default_rng(seed)
+    pts = cluster if len(cluster) <= n_points else cluster[rng.choice(len(cluster), n_points, replace=False)]
+    tree = cKDTree(cluster)
+    span = np.maximum(highs - lows, 1e-9)
+    u0 = np.clip((params0 - lows) / span, 0.0, 1.0)
+    # Pose unknowns scaled so that one unit is 10 degrees / 0.1 m.
+    pose_scale = np.array([math.radians(10.0), 0.1, 0.1])
+    x0 = np.concatenate([u0, np.asarray(pose0, dtype=np.float64) / pose_scale])
+    k = len(u0)
+    lo = np.concatenate([np.zeros(k), np.full(3, -np.inf)])
+    hi = np.concatenate([np.ones(k), np.full(3, np.inf)])
+    state = {"n": 0, "best": None, "best_cost": np.inf}
+
+    def unpack(x):
+        params = lows + np.clip(x[:k], 0, 1) * span
+        pose = tuple(float(v) for v in x[k:] * pose_scale)
+        return params, pose
+
+    def residuals(x):
+        if cancel is not None and cancel():
+            raise Cancelled()
+        if state["n"] >= max_evaluations:
+            raise _BudgetSpent()
+        state["n"] += 1
+        params, pose = unpack(x)
+        V, F = check_mesh(*evaluate(class_name, params), class_name)
+        d_scan = MeshDistance(V, F)(to_template(pts, pose))
+        samples, _ = sample_surface(V, F, n_mesh_samples, seed)
+        lev = pose_matrix(*pose)
+        d_mesh, _ = tree.query(samples @ lev[:3, :3].T + lev[:3, 3], k=1)
+        d_mesh = np.minimum(d_mesh, coverage_cap)
+        r = np.concatenate([d_scan / math.sqrt(len(pts)),
+                            d_mesh * math.sqrt(coverage_weight / len(d_mesh)),
+                            (x[:k] - u0) * math.sqrt(prior_weight) * robust_scale])
+        cost = float(np.sum(robust_scale ** 2 * 2 * (np.sqrt(1 + (r * math.sqrt(len(pts)) / robust_scale) ** 2) - 1)))
+        if cost < state["best_cost"]:
+            state["best_cost"], state["best"] = cost, x.copy()
+        return r
+
+    def mean_dev(params, pose):
+        V, F = check_mesh(*evaluate(class_name, params), class_name)
+        return float(MeshDistance(V, F)(to_template(cluster, pose)).mean())
+
+    before = mean_dev(lows + u0 * span, tuple(pose0))
+    try:
+        least_squares(residuals, x0, bounds=(lo, hi), method="trf", loss="soft_l1",
+                      f_scale=robust_scale / math.sqrt(len(pts)), diff_step=0.02,
+                      x_scale=1.0, max_nfev=max_evaluations)
+    except _BudgetSpent:
+        pass
+    x_best = state["best"] if state["best"] is not None else x0
+    params, pose = unpack(x_best)
+    after = mean_dev(params, pose)
+    n = state["n"] + 2
+    if after < before:
+        return RefineResult(params, (pose[0] % (2 * math.pi), pose[1], pose[2]), before, after, n, True)
+    return RefineResult(lows + u0 * span, tuple(pose0), before, before, n, False)

@@ -1,0 +1,615 @@
+"""The reconstruction pipeline: scan points in, fitted parametric templates out (no bpy).
+
+``reconstruct(points, models, evaluate, settings)`` runs, in order:
+preprocess (voxel grid + statistical outliers) -> up direction and floor
+(RANSAC planes) -> removal of floor, walls and other large planes -> DBSCAN
+clusters -> one batched identification per model -> ICP placement from
+several yaw starts -> optional parameter + pose refinement -> per-point
+deviations for every input point of each fitted cluster.
+
+Frames: *scan* = the input points' own frame; *levelled* = ``R @ p + t``,
+floor at z = 0, z up. Matrices reported map template space to the scan frame.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import open3d as o3d
+from scipy import ndimage
+
+from .errors import Cancelled, ScanToCADError
+from .fitting import (Evaluate, MeshDistance, check_mesh, fit_quality, place_by_icp, pose_matrix,
+                      refine_fit, to_template)
+from .registry import Registry, load_registry
+
+Progress = Callable[[float, str], None]
+Cancel = Callable[[], bool]
+
+# Likely up directions of the frames scans come in.
+_UP_PRIORS = {"+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0), "+y": (0.0, 1.0, 0.0),
+              "-y": (0.0, -1.0, 0.0), "+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0)}
+
+
+@dataclass
+class ReconstructSettings:
+    """Everything the pipeline can be told. Distances in metres."""
+    voxel_size: float = 0.02            # processing grid (the user's points are never changed)
+    outlier_neighbors: int = 16         # statistical outlier removal
+    outlier_std_ratio: float = 2.5
+    up_axis: str = "auto"               # "auto" or one of +z -z +y -y +x -x
+    plane_voxel_size: float = 0.05      # coarser grid for RANSAC
+    plane_distance: float = 0.025       # RANSAC inlier distance
+    max_planes: int = 10
+    min_plane_fraction: float = 0.02    # stop RANSAC when a plane holds less of the cloud
+    floor_band: float = 0.03            # points below this height count as floor
+    cluster_eps: float = 0.06           # DBSCAN neighbourhood (m)
+    cluster_min_points: int = 8         # DBSCAN core-point neighbours
+    min_cluster_points: int = 60        # processing points; fewer = clutter
+    min_extent: float = 0.15            # largest side of a cluster's box, below = too small
+    max_extent: float = 2.5             # above = too large to be furniture (walls, rooms)
+    max_height: float = 2.0
+    floor_contact: float = 0.15         # a cluster whose lowest point is higher is flagged
+    confidence_threshold: float = 0.5
+    model: str = "auto"                 # "auto" = every given model, best confidence wins
+    max_points_per_cluster: int = 4096  # points handed to the network per cluster
+    icp_yaw_starts: int = 8
+    icp_inlier_distance: float = 0.03
+    refine: bool = True
+    refine_evaluations: int = 150
+    seed: int = 0
+
+    def validate(self) -> None:
+        for name in ("voxel_size", "plane_voxel_size", "plane_distance", "cluster_eps",
+                     "min_extent", "max_extent", "max_height", "icp_inlier_distance"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ScanToCADError(f"Setting {name} must be a positive number, got {v!r}")
+        if self.up_axis != "auto" and self.up_axis not in _UP_PRIORS:
+            raise ScanToCADError(f"Setting up_axis must be 'auto' or one of {list(_UP_PRIORS)}")
+        if not 0.0 <= self.confidence_threshold <= 1.0:
+            raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
+        if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
+            raise ScanToCADError("cluster_min_points and icp_yaw_starts must be at least 1")
+
+
+@dataclass
+class Cluster:
+    """A group of scan points that could be an object (identified or not)."""
+    center: np.ndarray          # (3,) bounding-box centre, scan frame
+    center_levelled: np.ndarray  # (3,) levelled frame
+    size: np.ndarray            # (3,) bounding-box extents in the levelled frame (m)
+    n_points: int               # input points in the cluster
+    point_indices: np.ndarray   # (n,) int64 into the input points
+    touches_floor: bool
+    best_class: str | None = None
+    best_confidence: float = 0.0
+    model: str | None = None
+
+    def to_report_dict(self) -> dict:
+        return {"center": _r(self.center), "size": _r(self.size), "n_points": int(self.n_points),
+                "touches_floor": bool(self.touches_floor), "best_guess": self.best_class,
+                "confidence": round(float(self.best_confidence), 4)}
+
+
+@dataclass
+class FittedObject:
+    class_name: str
+    group: str
+    confidence: float
+    params: dict[str, float]      # registry names, m / deg
+    matrix: np.ndarray            # (4, 4) template -> scan frame
+    position: np.ndarray          # (3,) template origin in the scan frame
+    yaw_deg: float                # about the levelled up axis
+    rmse: float
+    fitness: float
+    mean_dev: float
+    max_dev: float
+    std_dev: float
+    mean_dev_before_refine: float
+    refined: bool
+    n_points: int
+    point_indices: np.ndarray     # (n,) int64 into the input points
+    deviations: np.ndarray        # (n,) float32 unsigned distance to the fitted mesh (m)
+    network_params: dict[str, float] = field(default_factory=dict)
+    model: str = ""
+    touches_floor: bool = True
+
+    def to_report_dict(self) -> dict:
+        return {"class": self.class_name, "group": self.group, "model": self.model,
+                "confidence": round(float(self.confidence), 4),
+                "parameters": {k: round(v, 5) for k, v in self.params.items()},
+                "network_parameters": {k: round(v, 5) for k, v in self.network_params.items()},
+                "position": _r(self.position), "yaw_deg": round(float(self.yaw_deg), 3),
+                "rmse": round(float(self.rmse), 5), "fitness": round(float(self.fitness), 4),
+                "mean_deviation": round(float(self.mean_dev), 5),
+                "max_deviation": round(float(self.max_dev), 5),
+                "std_deviation": round(float(self.std_dev), 5),
+                "mean_deviation_before_refine": round(float(self.mean_dev_before_refine), 5),
+                "refined": bool(self.refined), "n_points": int(self.n_points),
+                "touches_floor": bool(self.touches_floor)}
+
+
+@dataclass
+class ReconstructResult:
+    objects: list[FittedObject]
+    unidentified: list[Cluster]
+    timings: dict[str, float]
+    up_rotation: np.ndarray       # (3, 3) scan -> levelled rotation R
+    up_translation: np.ndarray    # (3,) levelled = R @ p + t
+    floor_height: float           # floor offset along the up axis in the scan frame
+    floor_found: bool
+    n_points: int
+    settings: ReconstructSettings
+    messages: list[str] = field(default_factory=list)
+    dropped: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def up(self) -> np.ndarray:
+        """(4, 4) scan -> levelled transform."""
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = self.up_rotation, self.up_translation
+        return m
+
+    def point_deviations(self) -> np.ndarray:
+        """(N,) float32 deviation of every input point; NaN where no object was fitted."""
+        out = np.full(self.n_points, np.nan, dtype=np.float32)
+        for obj in self.objects:
+            out[obj.point_indices] = obj.deviations
+        return out
+
+    def point_labels(self) -> np.ndarray:
+        """(N,) int32: i for points of objects[i], -2 - j for unidentified[j], -1 otherwise."""
+        out = np.full(self.n_points, -1, dtype=np.int32)
+        for i, obj in enumerate(self.objects):
+            out[obj.point_indices] = i
+        for j, c in enumerate(self.unidentified):
+            out[c.point_indices] = -2 - j
+        return out
+
+    def to_report_dict(self) -> dict:
+        return {"n_points": int(self.n_points),
+                "floor_found": bool(self.floor_found),
+                "floor_height": round(float(self.floor_height), 5),
+                "up_rotation": np.round(self.up_rotation, 6).tolist(),
+                "objects": [o.to_report_dict() for o in self.objects],
+                "unidentified": [c.to_report_dict() for c in self.unidentified],
+                "dropped_clusters": dict(self.dropped),
+                "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+                "messages": list(self.messages),
+                "settings": asdict(self.settings)}
+
+
+def _r(v) -> list[float]:
+    return [round(float(x), 5) for x in np.asarray(v).reshape(-1)]
+
+
+class _Stages:
+    """Progress, cancel and per-stage timing in one place."""
+
+    def __init__(self, progress: Progress | None, cancel: Cancel | None):
+        self.progress, self.cancel_cb = progress, cancel
+        self.timings: dict[str, float] = {}
+        self._t0 = self._t = time.perf_counter()
+
+    def check(self) -> None:
+        if self.cancel_cb is not None and self.cancel_cb():
+            raise Cancelled()
+
+    def report(self, fraction: float, text: str) -> None:
+        self.check()
+        if self.progress is not None:
+            self.progress(min(max(fraction, 0.0), 1.0), text)
+
+    def done(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = self.timings.get(stage, 0.0) + now - self._t
+        self._t = now
+
+    def total(self) -> None:
+        self.timings["total"] = time.perf_counter() - self._t0
+
+
+# ---------------------------------------------------------------- preprocess
+def validate_points(points) -> tuple[np.ndarray, np.ndarray]:
+    """points (N, 3) -> (finite points (n, 3) float64 copy, their indices (n,) int64)."""
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ScanToCADError(f"The scan points are not numbers: {exc}") from exc
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ScanToCADError(f"The scan points must be an (N, 3) array, got shape {pts.shape}")
+    finite = np.isfinite(pts).all(axis=1)
+    idx = np.nonzero(finite)[0]
+    if len(idx) < 100:
+        raise ScanToCADError(f"The scan has {len(idx)} valid points; at least 100 are needed to "
+                             "reconstruct anything")
+    return pts[idx], idx
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean point per occupied voxel.
+
+    points (n, 3) -> (centres (m, 3), inverse (n,) int64: voxel of each input point)."""
+    keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+    dims = keys.max(axis=0) + 1
+    if np.prod(dims.astype(np.float64)) > 2 ** 62:
+        raise ScanToCADError("The scan is too large for the processing voxel size; increase it")
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    centres = np.empty((len(counts), 3))
+    for c in range(3):
+        centres[:, c] = np.bincount(inverse, weights=points[:, c], minlength=len(counts)) / counts
+    return centres, inverse
+
+
+def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+
+
+# ---------------------------------------------------------------- floor
+@dataclass
+class Plane:
+    normal: np.ndarray  # (3,) unit
+    offset: float       # plane: normal . p + offset = 0
+    n_inliers: int
+
+
+def find_planes(points: np.ndarray, settings: ReconstructSettings) -> list[Plane]:
+    """Iterative RANSAC planes on a coarse copy of points (m, 3), largest first."""
+    cloud = _pcd(points).voxel_down_sample(settings.plane_voxel_size)
+    n_total = len(cloud.points)
+    o3d.utility.random.seed(int(settings.seed))
+    planes: list[Plane] = []
+    rest = cloud
+    for _ in range(settings.max_planes):
+        if len(rest.points) < max(50, settings.min_plane_fraction * n_total):
+            break
+        model, idx = rest.segment_plane(settings.plane_distance, 3, 300)
+        if len(idx) < settings.min_plane_fraction * n_total:
+            break
+        n = np.asarray(model[:3], dtype=np.float64)
+        norm = np.linalg.norm(n)
+        planes.append(Plane(n / norm, float(model[3]) / norm, len(idx)))
+        rest = rest.select_by_index(idx, invert=True)
+    return planes
+
+
+def up_prior(points: np.ndarray) -> np.ndarray:
+    """The likely up direction of a scan from its frame: a depth camera's own frame
+    (every point in a cone ahead of the origin) has y down (OpenCV, +z forward)
+    or y up (OpenGL, -z forward); anything else is taken as z-up."""
+    r = np.linalg.norm(points, axis=1)
+    r = np.maximum(r, 1e-9)
+    for sign, up in ((1.0, "-y"), (-1.0, "+y")):
+        ahead = sign * points[:, 2] / r
+        if np.mean(ahead > math.cos(math.radians(65))) > 0.99:
+            return np.array(_UP_PRIORS[up])
+    return np.array(_UP_PRIORS["+z"])
+
+
+def choose_floor(points: np.ndarray, planes: Sequence[Plane], prior: np.ndarray,
+                 max_tilt_deg: float = 50.0, max_below: float = 0.05,
+                 margin: float = 0.05) -> tuple[np.ndarray, float] | None:
+    """The floor among the planes: normal within max_tilt_deg of the prior up, oriented
+    towards the bulk of the scan, with (almost) nothing below it; the largest such.
+
+    points (m, 3). Returns (up (3,), offset) with up . p + offset = height above floor,
+    or None when no plane qualifies."""
+    best = None
+    for pl in planes:
+        n, d = pl.normal, pl.offset
+        h = points @ n + d
+        if np.mean(h < 0) > 0.5:
+            n, d, h = -n, -d, -h
+        if n @ prior < math.cos(math.radians(max_tilt_deg)):
+            continue
+        if np.mean(h < -margin) > max_below:
+            continue
+        if best is None or pl.n_inliers > best[2]:
+            best = (n, d, pl.n_inliers)
+    return None if best is None else (best[0], best[1])
+
+
+def refit_plane(points: np.ndarray, up: np.ndarray, offset: float, band: float) -> tuple[np.ndarray, float]:
+    """Least-squares refit of the floor from the points (m, 3) within `band` of it."""
+    h = points @ up + offset
+    sel = points[np.abs(h) < band]
+    if len(sel) < 10:
+        return up, offset
+    c = sel.mean(axis=0)
+    _, _, vt = np.linalg.svd(sel - c, full_matrices=False)
+    n = vt[2]
+    if n @ up < 0:
+        n = -n
+    if n @ up < math.cos(math.radians(10)):
+        return up, offset
+    return n, float(-n @ c)
+
+
+def rotation_to_z(up: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation taking unit vector `up` to +z (smallest rotation)."""
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(up, z)
+    s, c = np.linalg.norm(v), float(up @ z)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = v / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+def level_scan(points: np.ndarray, settings: ReconstructSettings) -> tuple[np.ndarray, np.ndarray, float, bool, list[Plane]]:
+    """Find the floor of points (m, 3).
+
+    Returns (R (3, 3), t (3,), floor_height, found, planes in the scan frame):
+    levelled = R @ p + t has the floor at z = 0 and z up."""
+    planes = find_planes(points, settings)
+    prior = np.array(_UP_PRIORS[settings.up_axis]) if settings.up_axis != "auto" else up_prior(points)
+    floor = choose_floor(points, planes, prior)
+    found = floor is not None
+    if found:
+        up, offset = refit_plane(points, floor[0], floor[1], settings.plane_distance)
+    else:
+        # No floor plane: stand the scan on its lowest points along the prior up.
+        up = prior
+        offset = -float(np.percentile(points @ up, 0.5))
+    R = rotation_to_z(up)
+    t = np.array([0.0, 0.0, offset])
+    return R, t, -offset, found, planes
+
+
+def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray, t: np.ndarray,
+                    settings: ReconstructSettings) -> np.ndarray:
+    """(m,) bool: points of walls, ceilings and other planes too large for furniture.
+
+    Each plane's inliers are split into connected pieces on a 2D grid in the
+    plane; only pieces larger than furniture (max_extent) or, for vertical
+    planes, taller than max_height are structural, so a table top stays."""
+    mask = np.zeros(len(levelled), dtype=bool)
+    cell = max(2 * settings.plane_voxel_size, 0.08)
+    for pl in planes:
+        n = R @ pl.normal
+        d = pl.offset - n @ t
+        h = levelled @ n + d
+        inl = np.nonzero(np.abs(h) < settings.plane_distance)[0]
+        if len(inl) < 10:
+            continue
+        # Orthonormal basis of the plane.
+        a = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        e1 = np.cross(n, a)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        uv = np.column_stack((levelled[inl] @ e1, levelled[inl] @ e2))
+        ij = np.floor((uv - uv.min(0)) / cell).astype(np.int64)
+        grid = np.zeros(ij.max(0) + 1, dtype=bool)
+        grid[ij[:, 0], ij[:, 1]] = True
+        lab, n_lab = ndimage.label(grid, structure=np.ones((3, 3)))
+        point_lab = lab[ij[:, 0], ij[:, 1]]
+        vertical = abs(n[2]) < 0.3
+        for obj, sl in enumerate(ndimage.find_objects(lab), start=1):
+            if sl is None:
+                continue
+            ext = max(sl[0].stop - sl[0].start, sl[1].stop - sl[1].start) * cell
+            sel = inl[point_lab == obj]
+            z = levelled[sel, 2]
+            tall = vertical and (z.max() - z.min()) > settings.max_height
+            if ext > settings.max_extent or tall:
+                mask[sel] = True
+    return mask
+
+
+# ---------------------------------------------------------------- clusters
+def cluster_points(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
+    """DBSCAN labels (m,) int32 of levelled points (m, 3); -1 = noise."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int32)
+    labels = np.asarray(_pcd(points).cluster_dbscan(settings.cluster_eps, settings.cluster_min_points))
+    return labels.astype(np.int32)
+
+
+def _group_indices(labels: np.ndarray) -> dict[int, np.ndarray]:
+    """{label: indices} for labels >= 0, vectorised grouping."""
+    order = np.argsort(labels, kind="stable")
+    sl = labels[order]
+    start = np.searchsorted(sl, 0)
+    order, sl = order[start:], sl[start:]
+    if len(sl) == 0:
+        return {}
+    cuts = np.nonzero(np.diff(sl))[0] + 1
+    return {int(sl[g[0]]): g_idx for g, g_idx in
+            zip(np.split(np.arange(len(sl)), cuts), np.split(order, cuts))}
+
+
+# ---------------------------------------------------------------- models
+def _model_items(models, selected: str) -> list[tuple[str, Any]]:
+    if models is None:
+        raise ScanToCADError("No identification model was given")
+    if isinstance(models, Mapping):
+        items = list(models.items())
+    elif hasattr(models, "predict"):
+        items = [(getattr(models, "name", "model"), models)]
+    else:
+        items = [(getattr(m, "name", f"model{i}"), m) for i, m in enumerate(models)]
+    if not items:
+        raise ScanToCADError("No identification model was given")
+    if selected != "auto":
+        items = [(n, m) for n, m in items if n == selected]
+        if not items:
+            raise ScanToCADError(f"The model '{selected}' is not loaded")
+    return items
+
+
+def identify(clouds: list[np.ndarray], models, selected: str) -> list[tuple[Any, str]]:
+    """Best prediction per cloud over the models (one batched predict call per model)."""
+    best: list[tuple[Any, str] | None] = [None] * len(clouds)
+    for name, model in _model_items(models, selected):
+        preds = model.predict(clouds)
+        if len(preds) != len(clouds):
+            raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(clouds)} clusters")
+        for i, p in enumerate(preds):
+            if best[i] is None or float(p.confidence) > float(best[i][0].confidence):
+                best[i] = (p, name)
+    return best  # type: ignore[return-value]
+
+
+# ---------------------------------------------------------------- pipeline
+def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
+                settings: ReconstructSettings | None = None,
+                progress: Progress | None = None, cancel: Cancel | None = None,
+                registry: Registry | None = None) -> ReconstructResult:
+    """Reconstruct a scanned scene into fitted parametric templates.
+
+    points: (N, 3) scan points in any frame (never modified; NaN rows ignored).
+    models: a Model, a list of them or {name: Model}; each has
+        ``predict(list of (n, 3) levelled clouds) -> list of Prediction``
+        (class_name, confidence, params (k,) raw units).
+    evaluate: ``evaluate(class_name, params (k,)) -> (V (n, 3), F (m, 3))`` in template space.
+    Raises ScanToCADError for unusable input (too few points, bad settings) and
+    Cancelled when `cancel()` returns True. A scene where nothing is found gives
+    an empty result with a message.
+    """
+    settings = settings or ReconstructSettings()
+    settings.validate()
+    registry = registry or load_registry()
+    st = _Stages(progress, cancel)
+    messages: list[str] = []
+    st.report(0.0, "Preprocessing the scan")
+    n_input = int(np.asarray(points).shape[0]) if np.ndim(points) == 2 else 0
+    pts, valid_idx = validate_points(points)
+    if len(valid_idx) < n_input:
+        messages.append(f"{n_input - len(valid_idx)} points with NaN/inf coordinates were ignored")
+    vox, inverse = voxel_downsample(pts, settings.voxel_size)
+    keep = np.zeros(len(vox), dtype=bool)
+    if len(vox) > settings.outlier_neighbors + 1:
+        _, ok = _pcd(vox).remove_statistical_outlier(settings.outlier_neighbors, settings.outlier_std_ratio)
+        keep[np.asarray(ok, dtype=np.int64)] = True
+    else:
+        keep[:] = True
+    st.done("preprocess")
+
+    st.report(0.1, "Finding the floor")
+    R, t, floor_height, floor_found, planes = level_scan(vox[keep], settings)
+    if not floor_found:
+        messages.append("No floor plane was found; the scan was stood on its lowest points")
+    lev = vox @ R.T + t
+    st.done("floor")
+
+    st.report(0.2, "Removing floor and walls")
+    candidate = keep & (lev[:, 2] > settings.floor_band)
+    structural = np.zeros(len(vox), dtype=bool)
+    cand_idx = np.nonzero(candidate)[0]
+    structural[cand_idx] = structural_mask(lev[cand_idx], planes, R, t, settings)
+    candidate &= ~structural
+    st.done("planes")
+
+    st.report(0.3, "Clustering")
+    cand_idx = np.nonzero(candidate)[0]
+    labels = cluster_points(lev[cand_idx], settings)
+    voxel_label = np.full(len(vox), -1, dtype=np.int64)
+    dropped = {"too_few_points": 0, "too_small": 0, "too_large": 0}
+    accepted: list[np.ndarray] = []  # processing voxel indices per kept cluster
+    for lab, members in _group_indices(labels).items():
+        vidx = cand_idx[members]
+        p = lev[vidx]
+        size = p.max(0) - p.min(0)
+        if len(vidx) < settings.min_cluster_points:
+            dropped["too_few_points"] += 1
+            continue
+        if size.max() < settings.min_extent:
+            dropped["too_small"] += 1
+            continue
+        if size[:2].max() > settings.max_extent or size[2] > settings.max_height:
+            dropped["too_large"] += 1
+            continue
+        voxel_label[vidx] = len(accepted)
+        accepted.append(vidx)
+    point_cluster = voxel_label[inverse]  # (n_valid,)
+    groups = _group_indices(point_cluster)
+    Rt_inv = R.T
+    built: list[tuple[Cluster, np.ndarray, np.ndarray]] = []  # (cluster, voxels, rows of pts)
+    for ci, vidx in enumerate(accepted):
+        local = groups.get(ci, np.zeros(0, dtype=np.int64))
+        p_lev = pts[local] @ R.T + t
+        lo, hi = p_lev.min(0), p_lev.max(0)
+        c_lev = 0.5 * (lo + hi)
+        c = Cluster(center=Rt_inv @ (c_lev - t), center_levelled=c_lev, size=hi - lo,
+                    n_points=len(local), point_indices=valid_idx[local],
+                    touches_floor=bool(lo[2] < settings.floor_contact))
+        built.append((c, vidx, local))
+        if not c.touches_floor:
+            messages.append(f"A cluster at {np.round(c.center, 2).tolist()} does not touch the floor")
+    st.done("cluster")
+    if not built:
+        messages.append("No object-sized clusters were found in the scan")
+        st.total()
+        return ReconstructResult([], [], st.timings, R, t, floor_height, floor_found, n_input,
+                                 settings, messages, dropped)
+
+    st.report(0.4, f"Identifying {len(built)} clusters")
+    rng = np.random.default_rng(settings.seed)
+    clouds = []
+    for _, _, local in built:
+        idx = local
+        if len(idx) > settings.max_points_per_cluster:
+            idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
+        clouds.append(pts[idx] @ R.T + t)
+    predictions = identify(clouds, models, settings.model)
+    st.done("identify")
+
+    objects: list[FittedObject] = []
+    unidentified: list[Cluster] = []
+    L_inv = np.eye(4)
+    L_inv[:3, :3], L_inv[:3, 3] = R.T, -R.T @ t
+    todo = []
+    for (c, vidx, local), (pred, model_name) in zip(built, predictions):
+        c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
+        if c.best_confidence < settings.confidence_threshold or c.best_class not in registry.by_name:
+            unidentified.append(c)
+        else:
+            todo.append((c, vidx, local, pred))
+    for k, (c, vidx, local, pred) in enumerate(todo):
+        frac = 0.5 + 0.45 * k / len(todo)
+        st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
+        tc = registry.get(c.best_class)
+        params0 = tc.clip(np.asarray(pred.params, dtype=np.float64))
+        V, F = check_mesh(*evaluate(tc.name, params0), tc.name)
+        proc = lev[vidx]
+        place = place_by_icp(proc, V, F, tc.yaw_symmetry, settings.icp_yaw_starts,
+                             inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
+                             cancel=st.check)
+        st.done("place")
+        p_lev = pts[local] @ R.T + t
+        d_before = MeshDistance(V, F)(to_template(p_lev, place.pose))
+        params, pose, V_fit, F_fit, d_fit, refined = params0, place.pose, V, F, d_before, False
+        if settings.refine:
+            ref = refine_fit(proc, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
+                             max_evaluations=settings.refine_evaluations, seed=settings.seed,
+                             cancel=st.check)
+            if ref.improved:
+                V2, F2 = check_mesh(*evaluate(tc.name, ref.params), tc.name)
+                d2 = MeshDistance(V2, F2)(to_template(p_lev, ref.pose))
+                if d2.mean() < d_before.mean():
+                    params, pose, V_fit, F_fit, d_fit, refined = ref.params, ref.pose, V2, F2, d2, True
+            st.done("refine")
+        rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
+        M = L_inv @ pose_matrix(*pose)
+        objects.append(FittedObject(
+            class_name=tc.name, group=tc.group, confidence=c.best_confidence,
+            params=tc.as_dict(params), matrix=M, position=M[:3, 3].copy(),
+            yaw_deg=math.degrees(pose[0]) % 360.0, rmse=rmse, fitness=fitness,
+            mean_dev=float(d_fit.mean()), max_dev=float(d_fit.max()), std_dev=float(d_fit.std()),
+            mean_dev_before_refine=float(d_before.mean()), refined=refined,
+            n_points=c.n_points, point_indices=c.point_indices, deviations=d_fit.astype(np.float32),
+            network_params=tc.as_dict(params0), model=c.model or "", touches_floor=c.touches_floor))
+        st.done("deviations")
+    if not objects:
+        messages.append("Clusters were found but none was identified above the confidence threshold")
+    st.report(1.0, f"Done: {len(objects)} objects, {len(unidentified)} unidentified")
+    st.total()
+    return ReconstructResult(objects, unidentified, st.timings, R, t, floor_height, floor_found,
+                             n_input, settings, messages, dropped)

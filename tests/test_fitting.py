@@ -1,0 +1,154 @@
+"""Tests of addon/fitting.py and addon/colormap.py, plus the stand-in templates
+(real open3d box meshes) shared with test_reconstruct_core.py."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from scan_to_cad.addon.colormap import deviation_colors
+from scan_to_cad.addon.errors import ScanToCADError
+from scan_to_cad.addon.fitting import (MeshDistance, place_by_icp, pose_matrix, refine_fit,
+                                       sample_surface, to_template, yaw_starts)
+from scan_to_cad.addon.registry import load_registry
+
+
+# ---------------------------------------------------------------- stand-in templates
+def _box(x0, x1, y0, y1, z0, z1) -> o3d.geometry.TriangleMesh:
+    m = o3d.geometry.TriangleMesh.create_box(x1 - x0, y1 - y0, z1 - z0)
+    m.translate((x0, y0, z0))
+    return m
+
+
+def _mesh(parts) -> tuple[np.ndarray, np.ndarray]:
+    out = o3d.geometry.TriangleMesh()
+    for p in parts:
+        out += p
+    return np.asarray(out.vertices, dtype=np.float64), np.asarray(out.triangles, dtype=np.int32)
+
+
+def standin_evaluate(class_name: str, params) -> tuple[np.ndarray, np.ndarray]:
+    """Box-built stand-ins for two registry classes, in template space (z = 0 floor,
+    footprint centred on the origin, chair front towards -Y). Every parameter
+    moves the geometry as its name says."""
+    tc = load_registry().get(class_name)
+    p = tc.as_dict(params)
+    if class_name == "Table_3":
+        top, half, h, leg = p["upLength"] / 2, p["downLength"] / 2, p["legHigh"], p["legDia"]
+        parts = [_box(-top, top, -top, top, h - 0.03, h)]
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                cx, cy = sx * (half - leg / 2), sy * (half - leg / 2)
+                parts.append(_box(cx - leg / 2, cx + leg / 2, cy - leg / 2, cy + leg / 2, 0, h - 0.03))
+        return _mesh(parts)
+    if class_name == "Chair_2":
+        w, l, hb, hf, rail = p["width"] / 2, p["seat_length"] / 2, p["backlegs_high"], \
+            p["frontLegs_high"], p["sideRails_length"] / 2
+        g = 0.04
+        parts = [_box(-w, w, -l, l, hf - 0.03, hf),
+                 _box(-w, -w + g, -l, -l + g, 0, hf - 0.03), _box(w - g, w, -l, -l + g, 0, hf - 0.03),
+                 _box(-w, -w + g, l - g, l, 0, hb), _box(w - g, w, l - g, l, 0, hb),
+                 _box(-w + g, w - g, l - 0.02, l, hf + 0.2, hb),
+                 _box(-w, -w + g, -rail, rail, 0.15, 0.19), _box(w - g, w, -rail, rail, 0.15, 0.19)]
+        return _mesh(parts)
+    raise ScanToCADError(f"no stand-in for {class_name}")
+
+
+def scan_mesh(V, F, pose, n_per_m2=6000, noise=0.002, seed=0) -> np.ndarray:
+    """Surface samples of a mesh placed by pose (yaw, tx, ty) with Gaussian noise: (n, 3)."""
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    pts, _ = sample_surface(V, F, int(area * n_per_m2), seed)
+    M = pose_matrix(*pose)
+    pts = pts @ M[:3, :3].T + M[:3, 3]
+    return pts + np.random.default_rng(seed).normal(0, noise, pts.shape)
+
+
+def yaw_error_deg(a_rad: float, b_rad: float, symmetry: int) -> float:
+    period = 2 * math.pi / symmetry if symmetry > 0 else 2 * math.pi
+    d = (a_rad - b_rad) % period
+    return math.degrees(min(d, period - d))
+
+
+CHAIR = {"sideRails_length": 0.33, "seat_length": 0.44, "width": 0.46, "backlegs_high": 0.9,
+         "frontLegs_high": 0.46}
+
+
+# ---------------------------------------------------------------- tests
+def test_sample_surface_is_deterministic_and_on_the_mesh():
+    V, F = standin_evaluate("Chair_2", CHAIR)
+    p1, n1 = sample_surface(V, F, 2000, seed=3)
+    p2, _ = sample_surface(V, F, 2000, seed=3)
+    p3, _ = sample_surface(V, F, 2000, seed=4)
+    assert np.array_equal(p1, p2) and not np.array_equal(p1, p3)
+    assert np.allclose(np.linalg.norm(n1, axis=1), 1.0)
+    assert MeshDistance(V, F)(p1).max() < 1e-4  # float32 scene
+
+
+def test_mesh_distance_of_a_unit_box():
+    V, F = _mesh([_box(0, 1, 0, 1, 0, 1)])
+    d = MeshDistance(V, F)(np.array([[0.5, 0.5, 2.0], [0.5, 0.5, 0.5], [1.0, 1.0, 1.0], [2, 2, 1]]))
+    assert np.allclose(d, [1.0, 0.5, 0.0, math.sqrt(2)], atol=1e-5)
+
+
+def test_pose_round_trip():
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    pose = (0.7, 1.5, -2.0)
+    M = pose_matrix(*pose)
+    lev = pts @ M[:3, :3].T + M[:3, 3]
+    assert np.allclose(to_template(lev, pose), pts)
+
+
+def test_yaw_starts_follow_symmetry():
+    assert len(yaw_starts(8, 1)) == 8
+    assert len(yaw_starts(8, 4)) == 2 and yaw_starts(8, 4).max() < math.pi / 2
+
+
+@pytest.mark.parametrize("true_yaw", [0.3, 2.2, 4.0])
+def test_icp_recovers_yaw_and_position_of_a_chair(true_yaw):
+    V, F = standin_evaluate("Chair_2", CHAIR)
+    pose = (true_yaw, 1.2, -0.4)
+    cloud = scan_mesh(V, F, pose, seed=1)
+    cloud = cloud[cloud[:, 1] - cloud[:, 1].mean() < 0.15]  # partial: one side missing
+    pl = place_by_icp(cloud, V, F, yaw_symmetry=1, n_starts=8)
+    assert yaw_error_deg(pl.yaw, true_yaw, 1) < 3.0
+    assert np.hypot(pl.tx - 1.2, pl.ty + 0.4) < 0.02
+    assert pl.fitness > 0.95 and pl.rmse < 0.01
+
+
+def test_refine_reduces_deviation_and_stays_in_range():
+    tc = load_registry().get("Table_3")
+    true = np.array([0.9, 0.5, 0.72, 0.08])
+    V, F = standin_evaluate("Table_3", true)
+    pose = (0.2, 0.5, 0.3)
+    cloud = scan_mesh(V, F, pose, n_per_m2=3000, seed=2)
+    start = np.array([0.8, 0.56, 0.68, 0.06])
+    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start,
+                     (0.23, 0.53, 0.28), max_evaluations=150)
+    assert ref.improved and ref.mean_after < 0.5 * ref.mean_before
+    assert ref.n_evaluations <= 152
+    assert np.all(ref.params >= tc.lows) and np.all(ref.params <= tc.highs)
+    # Observable parameters move towards the truth.
+    assert np.abs(ref.params - true)[[0, 2]].max() < np.abs(start - true)[[0, 2]].max()
+
+
+def test_refine_keeps_a_perfect_start():
+    tc = load_registry().get("Table_3")
+    true = np.array([0.9, 0.5, 0.72, 0.08])
+    V, F = standin_evaluate("Table_3", true)
+    cloud = scan_mesh(V, F, (0.0, 0.0, 0.0), n_per_m2=2000, noise=0.0, seed=2)
+    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, true, (0.0, 0.0, 0.0),
+                     max_evaluations=40)
+    assert ref.mean_after <= ref.mean_before < 1e-4
+
+
+def test_deviation_colors_ramp():
+    c = deviation_colors(np.array([0.0, 0.05, 0.1, 1.0, np.nan]), vmax=0.1)
+    assert c.dtype == np.float32 and c.shape == (5, 3)
+    assert np.allclose(c[0], [0, 0, 1]) and np.allclose(c[2], [1, 0, 0]) and np.allclose(c[3], [1, 0, 0])
+    assert np.allclose(c[1], [0, 1, 0])
+    assert np.allclose(c[4], [0.5, 0.5, 0.5])
+    with pytest.raises(ScanToCADError):
+        deviation_colors(np.zeros(3), 0.0)
