@@ -68,19 +68,35 @@ class SpatialAttention(nn.Module):
         return f * m
 
 
+class SelfAttention(nn.Module):
+    """Multi-head self-attention written out (exports to plain ONNX ops; the fused
+    nn.MultiheadAttention fast path does not). x (B, L, D) -> (B, L, D)."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads, self.hd = heads, dim // heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, l, d = x.shape
+        q, k, v = self.qkv(x).reshape(b, l, 3, self.heads, self.hd).permute(2, 0, 3, 1, 4)
+        att = torch.softmax(q @ k.transpose(-2, -1) * self.hd ** -0.5, dim=-1)
+        return self.proj((att @ v).transpose(1, 2).reshape(b, l, d))
+
+
 class TransformerBlock(nn.Module):
     """Pre-norm block: x + MHSA(LN(x)); x + FFN(LN(x)), FFN hidden = 4 x dim."""
 
     def __init__(self, dim: int, heads: int):
         super().__init__()
         self.ln1 = nn.LayerNorm(dim)
-        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.attn = SelfAttention(dim, heads)
         self.ln2 = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.ln1(x)
-        x = x + self.attn(h, h, h, need_weights=False)[0]
+        x = x + self.attn(self.ln1(x))
         return x + self.ffn(self.ln2(x))
 
 

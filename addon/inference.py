@@ -1,0 +1,163 @@
+"""onnxruntime wrapper for the shipped models, with the metadata check (numpy + onnxruntime only).
+
+A model is `onnx/<name>.onnx` plus `onnx/<name>.json` (docs/DESIGN.md "Models").
+`load_model` refuses a model whose metadata does not match the registry the
+add-on runs with, so a parameter is never read into the wrong slot.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .errors import ScanToCADError
+from .preprocess import preprocess_batch, preprocess_points, resolve_settings
+from .registry import PACKAGE_ROOT, Registry, TemplateClass, load_registry
+
+ONNX_DIR = os.path.join(PACKAGE_ROOT, "onnx")
+
+
+@dataclass
+class Prediction:
+    """One cluster's result. params: (k,) float64 raw units (m / deg), clipped to the ranges."""
+    class_name: str
+    group: str
+    confidence: float
+    probabilities: np.ndarray
+    params: np.ndarray
+    params_dict: dict
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def resolve_model_path(name_or_path: str) -> str:
+    """"furniture" / "robot" -> <package>/onnx/<name>.onnx; a path is returned as is."""
+    if os.sep in name_or_path or name_or_path.endswith(".onnx"):
+        return os.path.abspath(name_or_path)
+    return os.path.join(ONNX_DIR, f"{name_or_path}.onnx")
+
+
+def check_metadata(meta: dict, registry: Registry, source: str) -> list[TemplateClass]:
+    """Raise ScanToCADError unless `meta` describes exactly the registry's classes,
+    parameter order and ranges; returns those classes in model order."""
+    try:
+        classes = list(meta["classes"])
+        slices = meta["param_slices"]
+        names = meta["param_names"]
+        fingerprint = meta["registry_fingerprint"]
+    except (KeyError, TypeError) as exc:
+        raise ScanToCADError(f"Model metadata {source} is incomplete (missing {exc}); re-export the model") from None
+    unknown = [c for c in classes if c not in registry.by_name]
+    if unknown:
+        raise ScanToCADError(f"Model {source} was trained on classes {unknown} that the template "
+                             f"registry does not have; it does not match this add-on version")
+    out = [registry.by_name[c] for c in classes]
+    start = 0
+    for c in out:
+        if list(names.get(c.name, [])) != c.param_names:
+            raise ScanToCADError(f"Model {source}: {c.name} parameters {names.get(c.name)} differ from the "
+                                 f"registry's {c.param_names}; the model must be retrained or re-exported")
+        if list(slices.get(c.name, [])) != [start, start + len(c.params)]:
+            raise ScanToCADError(f"Model {source}: the parameter layout of {c.name} is inconsistent")
+        start += len(c.params)
+    if fingerprint != registry.fingerprint(classes):
+        raise ScanToCADError(f"Model {source} was trained with a different template registry (parameter "
+                             f"ranges or classes changed); it does not match this add-on version")
+    return out
+
+
+class Model:
+    """A loaded model. `predict` runs ONE batched onnxruntime call for all clouds."""
+
+    def __init__(self, path: str, meta: dict, classes: list[TemplateClass], session):
+        self.path, self.meta, self.classes, self.session = path, meta, classes, session
+        self.settings = resolve_settings(meta.get("preprocess"))
+        self.input = meta.get("input", "voxels")
+        self.n_points = int(meta.get("n_points", 1024))
+        self.slices = [tuple(meta["param_slices"][c.name]) for c in classes]
+        self.lows = np.concatenate([c.lows for c in classes])
+        self.highs = np.concatenate([c.highs for c in classes])
+
+    @property
+    def class_names(self) -> list[str]:
+        return [c.name for c in self.classes]
+
+    def inputs(self, clouds: Sequence[np.ndarray]) -> dict:
+        """The network inputs for these clouds (preprocessing only)."""
+        if self.input == "points":
+            outs = [preprocess_points(c, self.n_points, self.settings) for c in clouds]
+            return {"points": np.stack([o[0] for o in outs]), "size": np.stack([o[1] for o in outs])}
+        voxels, size = preprocess_batch(clouds, self.settings)
+        return {"voxels": voxels, "size": size}
+
+    def run(self, feeds: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Raw outputs: logits (B, n_classes), params (B, P_total) normalised."""
+        try:
+            logits, params = self.session.run(["logits", "params"], feeds)
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ScanToCADError(f"The model {self.path} failed to run: {exc}") from exc
+        return logits, params
+
+    def predict(self, clouds: Sequence[np.ndarray]) -> list[Prediction]:
+        """clouds: list of (N_i, 3) levelled point arrays in metres -> one Prediction each."""
+        if len(clouds) == 0:
+            return []
+        logits, params = self.run(self.inputs(clouds))
+        probs = _softmax(logits.astype(np.float64))
+        raw = self.lows + np.clip(params.astype(np.float64), 0.0, 1.0) * (self.highs - self.lows)
+        out = []
+        for b in range(len(clouds)):
+            ci = int(probs[b].argmax())
+            c = self.classes[ci]
+            a, e = self.slices[ci]
+            vec = np.clip(raw[b, a:e], c.lows, c.highs)
+            out.append(Prediction(c.name, c.group, float(probs[b, ci]), probs[b].copy(), vec,
+                                  c.as_dict(vec)))
+        return out
+
+
+def load_model(name_or_path: str, registry: Registry | None = None, threads: int = 2) -> Model:
+    """Load a model by name ("furniture", "robot") or .onnx path and check its
+    metadata (<same path>.json) against the registry. Raises ScanToCADError for a
+    missing, corrupt or mismatched model."""
+    import onnxruntime as ort
+
+    path = resolve_model_path(name_or_path)
+    meta_path = os.path.splitext(path)[0] + ".json"
+    if not os.path.isfile(path):
+        raise ScanToCADError(f"Model file not found: {path}")
+    try:
+        with open(meta_path, encoding="utf-8") as fh:
+            meta = json.load(fh)
+    except FileNotFoundError:
+        raise ScanToCADError(f"Model metadata not found: {meta_path} (it must sit beside the .onnx file)") from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ScanToCADError(f"Model metadata {meta_path} is unreadable: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ScanToCADError(f"Model metadata {meta_path} is not a JSON object")
+    classes = check_metadata(meta, registry or load_registry(), meta_path)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    try:
+        session = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime's own error types (InvalidProtobuf, Fail, ...)
+        raise ScanToCADError(f"Model file {path} is corrupt or not an ONNX model: {exc}") from exc
+    names_in = [i.name for i in session.get_inputs()]
+    names_out = [o.name for o in session.get_outputs()]
+    expected_in = ["points" if meta.get("input") == "points" else "voxels", "size"]
+    if names_in != expected_in or names_out != ["logits", "params"]:
+        raise ScanToCADError(f"Model {path} has inputs {names_in} / outputs {names_out}; expected "
+                             f"{expected_in} / ['logits', 'params']")
+    p_total = sum(len(c.params) for c in classes)
+    out_shapes = {o.name: o.shape for o in session.get_outputs()}
+    if out_shapes["logits"][-1] != len(classes) or out_shapes["params"][-1] != p_total:
+        raise ScanToCADError(f"Model {path} outputs {out_shapes} do not match its metadata "
+                             f"({len(classes)} classes, {p_total} parameters)")
+    return Model(path, meta, classes, session)
