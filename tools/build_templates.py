@@ -161,12 +161,13 @@ def table_2(g: Graph, p, M):
     t = 0.04
     parts = [g.box((UL, UW, t), (0, 0, LH + t / 2), M["wood"])]
     leg_len = LH - 0.10
+    beam = g.fn("MAXIMUM", 0.07, LDia + 0.01)  # feet and cleats are never thinner than the legs
     for sx in (-1, 1):
         x = sx * DL / 2
         parts += [
-            g.box((0.07, DW, 0.05), (x, 0, 0.025), M["wood"]),            # foot
-            g.box((0.07, DW * 0.9, 0.05), (x, 0, LH - 0.025), M["wood"]),  # cleat under the top
-            g.box((0.05, LD, 0.06), (x, 0, 0.30), M["wood"]),             # mid rail
+            g.box((beam, DW, 0.05), (x, 0, 0.025), M["wood"]),            # foot
+            g.box((beam, DW * 0.9, 0.05), (x, 0, LH - 0.025), M["wood"]),  # cleat under the top
+            g.box((LDia * 0.8, LD, 0.06), (x, 0, 0.30), M["wood"]),       # mid rail
         ]
         for sy in (-1, 1):
             parts.append(g.box((LDia, LDia, leg_len), (x, sy * LD / 2, 0.05 + leg_len / 2), M["wood"]))
@@ -266,7 +267,8 @@ def robot(g: Graph, p, M):
     link1 = g.join([
         g.cylinder(0.07, 0.2, (0, 0, 0), M["metal"], rotation=(0.0, math.pi / 2, 0.0)),
         g.box((0.09, 0.09, L1), (0, 0, L1 / 2), M["robot"]),
-        g.transform(link2, (0, 0, L1), (-A3, 0.0, 0.0)),
+        # the elbow bends back up (+A3) so no angle combination reaches below the floor
+        g.transform(link2, (0, 0, L1), (A3, 0.0, 0.0)),
     ])
     turret = g.join([
         g.cylinder(0.13, 0.25, (0, 0, 0.175), M["robot"], vertices=32),
