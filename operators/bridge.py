@@ -156,7 +156,8 @@ def _scan_material(name: str, mean_color) -> bpy.types.Material:
     so points are readable in a scene without lights). Workbench does not read
     the attribute from geometry-node points, so its colour is the scan's mean."""
     mat = bpy.data.materials.new(f"S2C_Scan_{name}")
-    mat.use_nodes = True
+    if mat.node_tree is None:  # Blender 5.0 gives new materials a node tree already
+        mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
     attr = nodes.new("ShaderNodeAttribute")

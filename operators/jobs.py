@@ -49,11 +49,14 @@ def import_scan(
         bridge.set_point_attribute(obj, "s2c_normal", scan.normals)
     if scan.intensity is not None:
         bridge.set_point_attribute(obj, "s2c_intensity", scan.intensity)
-    if context.view_layer is not None and obj.name in context.view_layer.objects:
-        for other in context.view_layer.objects.selected:
-            other.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
+    view_layer = context.view_layer
+    if view_layer is not None:
+        view_layer.update()  # so the new object is part of the view layer
+        for other in view_layer.objects.selected:
+            other.select_set(False, view_layer=view_layer)
+        if view_layer.objects.get(obj.name) is not None:
+            obj.select_set(True, view_layer=view_layer)
+            view_layer.objects.active = obj
     if progress is not None:
         progress(1.0, f"Imported {scan.n_points} points"
                       + (f" ({scan.n_invalid} invalid dropped)" if scan.n_invalid else ""))
