@@ -75,6 +75,22 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple
     return pts, nrm
 
 
+def triangle_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(m,) areas of the triangles F (m, 3) of vertices V (n, 3)."""
+    return 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+
+
+def surface_recipe(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted choice of n sample sites: triangle ids (n,) and barycentric weights (n, 3)."""
+    rng = np.random.default_rng(seed)
+    area = triangle_areas(V, F)
+    if area.sum() <= 0:
+        raise ScanToCADError("The template mesh has no surface area")
+    tri = np.minimum(np.searchsorted(np.cumsum(area) / area.sum(), rng.random(n)), len(F) - 1)
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    return tri, np.column_stack((1 - r1, r1 * (1 - r2), r1 * r2))
+
+
 class MeshDistance:
     """Unsigned point-to-mesh distances through open3d's RaycastingScene."""
 
@@ -123,15 +139,18 @@ def yaw_starts(n_starts: int, yaw_symmetry: int) -> np.ndarray:
 
 def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry: int = 1,
                  n_starts: int = 8, coarse_distance: float = 0.15, fine_distance: float = 0.04,
-                 inlier_distance: float = 0.03, n_samples: int = 4000, seed: int = 0,
-                 cancel: Callable[[], bool] | None = None) -> Placement:
+                 inlier_distance: float = 0.03, n_samples: int = 4000, max_points: int = 1500,
+                 seed: int = 0, cancel: Callable[[], bool] | None = None) -> Placement:
     """Align a template mesh to its cluster by point-to-plane ICP from several yaw starts.
 
     cluster: (N, 3) levelled points of one object; V, F: template mesh (template space).
     The ICP result is projected back onto yaw + (x, y) translation (objects
     stand on the floor) and scored by true point-to-mesh distances; the best
-    start wins. Returns a Placement.
+    start wins (ICP runs on at most max_points of the cluster). Returns a Placement.
     """
+    if len(cluster) > max_points:
+        rng = np.random.default_rng(seed)
+        cluster = cluster[rng.choice(len(cluster), max_points, replace=False)]
     samples, normals = sample_surface(V, F, n_samples, seed)
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(samples))
     target.normals = o3d.utility.Vector3dVector(normals)
@@ -139,24 +158,31 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
     dist = MeshDistance(V, F)
     centre = 0.5 * (cluster[:, :2].min(0) + cluster[:, :2].max(0))
     est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
-    best: Placement | None = None
+    crit = o3d.pipelines.registration.ICPConvergenceCriteria
+
+    def run(T, max_d, iters):
+        T = o3d.pipelines.registration.registration_icp(source, target, max_d, T, est,
+                                                        crit(max_iteration=iters)).transformation
+        M = np.linalg.inv(T)  # template -> levelled
+        pose = (math.atan2(M[1, 0], M[0, 0]), float(M[0, 3]), float(M[1, 3]))
+        d = dist(to_template(cluster, pose))
+        # Re-derive the levelled -> template transform from the projected pose.
+        return np.linalg.inv(pose_matrix(*pose)), pose, fit_quality(d, inlier_distance, 2 * coarse_distance)
+
+    coarse = []
     for yaw0 in yaw_starts(n_starts, yaw_symmetry):
         if cancel is not None and cancel():
             raise Cancelled()
         init = np.linalg.inv(pose_matrix(yaw0, centre[0], centre[1]))  # levelled -> template
-        T = init
-        for max_d, iters in ((coarse_distance, 20), (fine_distance, 30)):
-            reg = o3d.pipelines.registration.registration_icp(
-                source, target, max_d, T, est,
-                o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iters))
-            T = reg.transformation
-        M = np.linalg.inv(T)  # template -> levelled
-        yaw = math.atan2(M[1, 0], M[0, 0])
-        pose = (yaw, float(M[0, 3]), float(M[1, 3]))
-        d = dist(to_template(cluster, pose))
-        rmse, fitness, score = fit_quality(d, inlier_distance, 2 * coarse_distance)
+        coarse.append(run(init, coarse_distance, 15))
+    coarse.sort(key=lambda r: r[2][2])
+    best: Placement | None = None
+    for T, _, _ in coarse[:2]:  # only the two most promising starts are polished
+        if cancel is not None and cancel():
+            raise Cancelled()
+        _, pose, (rmse, fitness, score) = run(T, fine_distance, 25)
         if best is None or score < best.score:
-            best = Placement(yaw % (2 * math.pi), pose[1], pose[2], rmse, fitness, score)
+            best = Placement(pose[0] % (2 * math.pi), pose[1], pose[2], rmse, fitness, score)
     assert best is not None
     return best
 
@@ -192,6 +218,7 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
+    recipe: dict = {}
     pts = cluster if len(cluster) <= n_points else cluster[rng.choice(len(cluster), n_points, replace=False)]
     tree = cKDTree(cluster)
     span = np.maximum(highs - lows, 1e-9)
@@ -218,10 +245,18 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         params, pose = unpack(x)
         V, F = check_mesh(*evaluate(class_name, params), class_name)
         d_scan = MeshDistance(V, F)(to_template(pts, pose))
-        samples, _ = sample_surface(V, F, n_mesh_samples, seed)
+        # Samples fixed on the triangles of the first mesh, weighted by how each
+        # triangle's area changed: the objective stays continuous in the params.
+        area = triangle_areas(V, F)
+        if recipe.get("n_faces") != len(F):
+            tri, bary = surface_recipe(V, F, n_mesh_samples, seed)
+            recipe.update(n_faces=len(F), tri=tri, bary=bary, area0=np.maximum(area[tri], 1e-12))
+        tri, bary = recipe["tri"], recipe["bary"]
+        samples = np.einsum("nk,nkd->nd", bary, V[F[tri]])
+        w = area[tri] / recipe["area0"]
         lev = pose_matrix(*pose)
         d_mesh, _ = tree.query(samples @ lev[:3, :3].T + lev[:3, 3], k=1)
-        d_mesh = np.minimum(d_mesh, coverage_cap)
+        d_mesh = np.minimum(d_mesh, coverage_cap) * np.sqrt(w / w.mean())
         r = np.concatenate([d_scan / math.sqrt(len(pts)),
                             d_mesh * math.sqrt(coverage_weight / len(d_mesh)),
                             (x[:k] - u0) * math.sqrt(prior_weight) * robust_scale])

@@ -304,7 +304,8 @@ def choose_floor(points: np.ndarray, planes: Sequence[Plane], prior: np.ndarray,
     for pl in planes:
         n, d = pl.normal, pl.offset
         h = points @ n + d
-        if np.mean(h < 0) > 0.5:
+        above, below = np.mean(h > margin), np.mean(h < -margin)
+        if below > above or (below == above and n @ prior < 0):
             n, d, h = -n, -d, -h
         if n @ prior < math.cos(math.radians(max_tilt_deg)):
             continue
@@ -587,7 +588,7 @@ def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
         d_before = MeshDistance(V, F)(to_template(p_lev, place.pose))
         params, pose, V_fit, F_fit, d_fit, refined = params0, place.pose, V, F, d_before, False
         if settings.refine:
-            ref = refine_fit(proc, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
+            ref = refine_fit(p_lev, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
                              max_evaluations=settings.refine_evaluations, seed=settings.seed,
                              cancel=st.check)
             if ref.improved:

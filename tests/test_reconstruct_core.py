@@ -1,0 +1,275 @@
+"""End-to-end tests of the bpy-free reconstruction pipeline (addon/reconstruct.py).
+
+The scene is real geometry (open3d box meshes, see test_fitting.standin_evaluate)
+sampled into points with noise; the stand-in predictor identifies clusters by
+measuring them (height) and answers with perturbed true parameters. Every stage
+of the pipeline itself (levelling, plane removal, DBSCAN, ICP, refinement,
+deviations) runs for real.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from scan_to_cad.addon.errors import Cancelled, ScanToCADError
+from scan_to_cad.addon.reconstruct import ReconstructSettings, reconstruct, up_prior
+from scan_to_cad.addon.registry import load_registry
+
+from test_fitting import _box, _mesh, scan_mesh, standin_evaluate, yaw_error_deg
+
+REALDATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "realdata")
+
+# Ground truth: class, params, pose (yaw rad, x, y).
+TRUTH = [
+    ("Table_3", np.array([0.9, 0.5, 0.72, 0.08]), (0.3, 0.8, 0.6)),
+    ("Chair_2", np.array([0.33, 0.44, 0.46, 0.95, 0.46]), (2.0, -0.9, 0.2)),
+    ("Chair_2", np.array([0.30, 0.42, 0.44, 0.82, 0.42]), (4.5, 0.5, -1.1)),
+]
+CLUTTER = (-1.2, -1.3)  # a 0.3 m box: not furniture
+
+
+@dataclass
+class Prediction:
+    class_name: str
+    confidence: float
+    params: np.ndarray
+    probabilities: np.ndarray | None = None
+
+
+class HeightPredictor:
+    """Stand-in for addon.inference.Model: matches each levelled cloud to the ground
+    truth object of the nearest height and returns its class with perturbed
+    parameters (5% of each range), or a low-confidence guess when nothing is close."""
+    name = "furniture"
+
+    def __init__(self, truth, perturb=0.05):
+        self.truth, self.perturb, self.calls = truth, perturb, 0
+        self.registry = load_registry()
+
+    def predict(self, clouds):
+        self.calls += 1
+        out = []
+        for c in clouds:
+            assert c.ndim == 2 and c.shape[1] == 3 and abs(c[:, 2].min()) < 0.1  # levelled, on the floor
+            h = c[:, 2].max()
+            heights = [standin_evaluate(n, p)[0][:, 2].max() for n, p, _ in self.truth]
+            i = int(np.argmin(np.abs(np.array(heights) - h)))
+            name, params, _ = self.truth[i]
+            if abs(heights[i] - h) > 0.05:
+                out.append(Prediction(name, 0.2, params))
+                continue
+            tc = self.registry.get(name)
+            sign = np.where(np.arange(len(params)) % 2 == 0, 1.0, -1.0)
+            out.append(Prediction(name, 0.97, tc.clip(params + sign * self.perturb * (tc.highs - tc.lows))))
+        return out
+
+
+def make_scene(seed=0, noise=0.002):
+    """Floor 5 x 5 m, two walls, three objects and a clutter box, z up: (N, 3)."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    fl = rng.uniform([-2.5, -2.5], [2.5, 2.5], (60000, 2))
+    parts.append(np.column_stack([fl, rng.normal(0, noise, len(fl))]))
+    wall = rng.uniform([-2.5, 0.0], [2.5, 2.5], (30000, 2))
+    parts.append(np.column_stack([np.full(len(wall), -2.5) + rng.normal(0, noise, len(wall)), wall]))
+    parts.append(np.column_stack([wall[:, 0], np.full(len(wall), 2.5) + rng.normal(0, noise, len(wall)), wall[:, 1]]))
+    for k, (name, params, pose) in enumerate(TRUTH):
+        V, F = standin_evaluate(name, params)
+        parts.append(scan_mesh(V, F, pose, seed=seed + k, noise=noise))
+    V, F = _mesh([_box(-0.15, 0.15, -0.15, 0.15, 0.0, 0.3)])
+    parts.append(scan_mesh(V, F, (0.0, *CLUTTER), seed=seed + 9, noise=noise))
+    return np.concatenate(parts)
+
+
+def camera_transform():
+    """(4, 4) z-up world -> Kinect-like camera frame (x right, y down, z forward),
+    camera at (0.3, -5.5, 1.6) looking towards (0, 0, 0.4)."""
+    eye, target = np.array([0.3, -5.5, 1.6]), np.array([0.0, 0.0, 0.4])
+    f = target - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, [0, 0, 1.0])
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)  # down
+    Rw2c = np.stack([r, d, f])
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = Rw2c, -Rw2c @ eye
+    return M
+
+
+def check_objects(result, to_scan=np.eye(4)):
+    reg = load_registry()
+    assert len(result.objects) == len(TRUTH)
+    for name, params, pose in TRUTH:
+        truth_pos = to_scan[:3, :3] @ np.array([pose[1], pose[2], 0.0]) + to_scan[:3, 3]
+        obj = min(result.objects, key=lambda o: np.linalg.norm(o.position - truth_pos))
+        assert obj.class_name == name
+        assert np.linalg.norm(obj.position - truth_pos) < 0.05, (name, obj.position, truth_pos)
+        # The template's x axis in the scan frame, back in the world frame, gives the yaw.
+        x_world = np.linalg.inv(to_scan)[:3, :3] @ obj.matrix[:3, 0]
+        yaw = math.atan2(x_world[1], x_world[0])
+        assert yaw_error_deg(yaw, pose[0], reg.get(name).yaw_symmetry) < 5.0
+        assert np.all(obj.deviations >= 0) and len(obj.deviations) == obj.n_points == len(obj.point_indices)
+        assert obj.mean_dev < 0.01 and obj.mean_dev <= obj.mean_dev_before_refine
+    assert len(result.unidentified) == 1
+    clutter = to_scan[:3, :3] @ np.array([*CLUTTER, 0.15]) + to_scan[:3, 3]
+    assert np.linalg.norm(result.unidentified[0].center - clutter) < 0.1
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene()
+
+
+@pytest.fixture(scope="module")
+def zup_result(scene):
+    pts = scene.copy()
+    model = HeightPredictor(TRUTH, perturb=0.1)
+    stages = []
+    res = reconstruct(pts, {"furniture": model}, standin_evaluate, ReconstructSettings(),
+                      progress=lambda f, t: stages.append((f, t)))
+    return pts, res, model, stages
+
+
+def test_zup_scene_is_reconstructed(scene, zup_result):
+    pts, res, model, stages = zup_result
+    assert np.array_equal(pts, scene)  # the input is never modified
+    assert res.floor_found and abs(res.floor_height) < 0.01
+    assert np.allclose(res.up_rotation, np.eye(3), atol=0.01)
+    assert model.calls == 1  # one batched call for all clusters
+    check_objects(res)
+    fr = [f for f, _ in stages]
+    assert fr == sorted(fr) and fr[-1] == 1.0
+    for key in ("preprocess", "floor", "planes", "cluster", "identify", "place", "refine", "total"):
+        assert key in res.timings
+
+
+def test_refinement_reduces_deviation(zup_result):
+    _, res, _, _ = zup_result
+    assert all(o.refined for o in res.objects)
+    assert np.mean([o.mean_dev for o in res.objects]) < 0.6 * np.mean([o.mean_dev_before_refine for o in res.objects])
+    reg = load_registry()
+    for o in res.objects:  # parameters move towards the truth
+        tc = reg.get(o.class_name)
+        truth = min(TRUTH, key=lambda t: np.hypot(t[2][1] - o.position[0], t[2][2] - o.position[1]))[1]
+        err = lambda p: np.mean(np.abs(tc.as_vector(p) - truth) / (tc.highs - tc.lows))
+        assert err(o.params) < 0.6 * err(o.network_params)
+
+
+def test_point_attributes_and_report(zup_result):
+    pts, res, _, _ = zup_result
+    dev, lab = res.point_deviations(), res.point_labels()
+    assert dev.shape == lab.shape == (len(pts),)
+    assert np.isnan(dev[lab < 0]).all() and (dev[lab >= 0] >= 0).all()
+    # Every point of an object is labelled (the voxel map misses nothing of a cluster).
+    for i, o in enumerate(res.objects):
+        assert (lab[o.point_indices] == i).all()
+    report = json.loads(json.dumps(res.to_report_dict()))
+    assert len(report["objects"]) == 3 and len(report["unidentified"]) == 1
+    o = report["objects"][0]
+    assert set(o["parameters"]) == set(load_registry().get(o["class"]).param_names)
+    for key in ("position", "yaw_deg", "rmse", "mean_deviation", "max_deviation", "n_points", "group"):
+        assert key in o
+
+
+def test_camera_frame_scene_is_levelled(scene):
+    M = camera_transform()
+    pts = scene @ M[:3, :3].T + M[:3, 3]
+    assert np.allclose(up_prior(pts), [0, -1, 0])
+    res = reconstruct(pts, HeightPredictor(TRUTH), standin_evaluate,
+                      ReconstructSettings(refine=False))
+    assert res.floor_found
+    up_scan = res.up_rotation.T @ np.array([0, 0, 1.0])
+    assert np.degrees(np.arccos(np.clip(up_scan @ (M[:3, :3] @ [0, 0, 1.0]), -1, 1))) < 1.0
+    check_objects(res, M)
+
+
+def test_exact_parameters_give_near_zero_deviation():
+    pts = make_scene(seed=5, noise=0.0)
+    res = reconstruct(pts, HeightPredictor(TRUTH, perturb=0.0), standin_evaluate,
+                      ReconstructSettings(refine=False))
+    assert len(res.objects) == 3
+    for o in res.objects:
+        assert o.mean_dev < 0.003 and o.fitness > 0.98
+
+
+def test_cancel_raises_and_leaves_points(scene):
+    pts = scene.copy()
+    calls = {"n": 0}
+
+    def cancel():
+        calls["n"] += 1
+        return calls["n"] > 5
+
+    with pytest.raises(Cancelled):
+        reconstruct(pts, HeightPredictor(TRUTH), standin_evaluate, cancel=cancel)
+    assert np.array_equal(pts, scene)
+
+
+def test_floor_only_gives_an_empty_result_with_a_message():
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-2, 2, (20000, 2)), rng.normal(0, 0.002, 20000)])
+    res = reconstruct(pts, HeightPredictor(TRUTH), standin_evaluate)
+    assert res.objects == [] and res.unidentified == [] and res.floor_found
+    assert any("No object" in m for m in res.messages)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((0, 3)), np.zeros((500, 2)), np.full((500, 3), np.nan),
+                                 [["a", "b", "c"]] * 200, np.zeros((50, 3))])
+def test_bad_input_is_a_clear_error(bad):
+    with pytest.raises(ScanToCADError):
+        reconstruct(bad, HeightPredictor(TRUTH), standin_evaluate)
+
+
+@pytest.mark.parametrize("field,value", [("voxel_size", 0.0), ("cluster_eps", -1.0),
+                                         ("up_axis", "sideways"), ("confidence_threshold", 2.0)])
+def test_bad_settings_are_a_clear_error(scene, field, value):
+    s = ReconstructSettings(**{field: value})
+    with pytest.raises(ScanToCADError):
+        reconstruct(scene, HeightPredictor(TRUTH), standin_evaluate, s)
+
+
+def test_unknown_model_name_is_a_clear_error(scene):
+    with pytest.raises(ScanToCADError, match="robot"):
+        reconstruct(scene, {"furniture": HeightPredictor(TRUTH)}, standin_evaluate,
+                    ReconstructSettings(model="robot"))
+
+
+class NobodyPredictor:
+    name = "furniture"
+
+    def predict(self, clouds):
+        return [Prediction("Table_3", 0.01, np.array([0.8, 0.5, 0.7, 0.1])) for _ in clouds]
+
+
+def _read_real(name):
+    path = os.path.join(REALDATA, name)
+    if not os.path.isfile(path):
+        pytest.skip("../shared/realdata is not present")
+    P = np.asarray(o3d.io.read_point_cloud(path).points)
+    return P[np.isfinite(P).all(axis=1)]
+
+
+def test_real_kinect_office_is_levelled_and_clustered():
+    pts = _read_real("office1.pcd")
+    res = reconstruct(pts, NobodyPredictor(), standin_evaluate)
+    assert res.floor_found
+    up_scan = res.up_rotation.T @ np.array([0, 0, 1.0])
+    assert up_scan @ np.array([0, -1.0, 0]) > 0.95  # Kinect frame: y down
+    assert len(res.unidentified) >= 1  # chairs and the desk are clusters
+    assert res.objects == []
+
+
+def test_real_laser_table_is_levelled_and_clustered():
+    pts = _read_real("table_scene_lms400_downsampled.pcd")
+    res = reconstruct(pts, NobodyPredictor(), standin_evaluate)
+    assert res.floor_found
+    up_scan = res.up_rotation.T @ np.array([0, 0, 1.0])
+    assert up_scan @ np.array([0.0, 0.876, 0.482]) > 0.99  # the floor plane's normal
+    # The table (about 0.68 m above the floor) is one of the clusters.
+    assert any(0.5 < c.size[2] < 0.9 for c in res.unidentified)
