@@ -135,12 +135,18 @@ def load_dataset(directory: str, layout: Layout, only_scanned: bool = False,
 class Augment:
     """On-the-fly augmentation (paper Sect. 4): mirror in x with p = `flip`
     (templates are left/right symmetric, so parameters stay valid), a uniform
-    random rotation about Z, Gaussian jitter of `jitter` metres."""
+    random rotation about Z, Gaussian jitter of `jitter` metres, and a random
+    subset of between `keep_min` and all of the points (density robustness)."""
     flip: float = 0.5
     rotate: bool = True
     jitter: float = 0.003
+    keep_min: float = 0.5
 
     def __call__(self, pts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if self.keep_min < 1.0 and len(pts) > 64:
+            n = max(64, int(len(pts) * rng.uniform(self.keep_min, 1.0)))
+            pts = pts[rng.choice(len(pts), n, replace=False)]
         p = pts.astype(np.float64, copy=True)
         if self.flip and rng.random() < self.flip:
             p[:, 0] = -p[:, 0]
@@ -157,7 +163,7 @@ def augment_for(which: str) -> Augment:
     """Furniture: full augmentation. Robot: its angles include the base yaw and
     the arm is not mirror symmetric in general, so no rotation and no flip."""
     if which == "robot":
-        return Augment(flip=0.0, rotate=False, jitter=0.003)
+        return Augment(flip=0.0, rotate=False)
     return Augment()
 
 

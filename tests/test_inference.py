@@ -1,0 +1,149 @@
+"""onnxruntime inference: metadata check, refusal of bad models, prediction format.
+
+A tiny real ONNX graph (tests/data, built with the onnx helper) stands in for a
+trained model; the shipped models are checked when they are in the repo."""
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from scan_to_cad.addon.errors import ScanToCADError
+from scan_to_cad.addon.inference import ONNX_DIR, load_model
+from scan_to_cad.addon.preprocess import resolve_settings
+from scan_to_cad.addon.registry import load_registry
+
+FIXTURE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "tiny_furniture.onnx")
+
+
+def metadata(names: list[str]) -> dict:
+    reg = load_registry()
+    classes = [reg.get(n) for n in names]
+    slices, start = {}, 0
+    for c in classes:
+        slices[c.name] = [start, start + len(c.params)]
+        start += len(c.params)
+    return {"classes": names, "input": "voxels", "param_slices": slices,
+            "param_names": {c.name: c.param_names for c in classes},
+            "ranges": {c.name: [[p.min, p.max] for p in c.params] for c in classes},
+            "preprocess": resolve_settings({}), "registry_fingerprint": reg.fingerprint(names)}
+
+
+def write_tiny_model(path: str) -> None:
+    """Copy the fixture: a tiny real ONNX graph with the furniture model's inputs and
+    outputs, logits (B, 10) and params (B, 56) (regenerate with
+    `.venv-train/bin/python -m training.tests.tiny_onnx`)."""
+    shutil.copyfile(FIXTURE, path)
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    names = [c.name for c in load_registry().subset("furniture")]
+    meta = metadata(names)
+    path = str(tmp_path / "tiny.onnx")
+    write_tiny_model(path)
+    with open(tmp_path / "tiny.json", "w") as fh:
+        json.dump(meta, fh)
+    return path, meta
+
+
+def rewrite(path: str, meta: dict) -> None:
+    with open(os.path.splitext(path)[0] + ".json", "w") as fh:
+        json.dump(meta, fh)
+
+
+def clouds(n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.uniform(-0.5, 0.5, (int(rng.integers(200, 2000)), 3)) * rng.uniform(0.3, 1.5, 3) for _ in range(n)]
+
+
+def test_predict_format(tiny):
+    path, meta = tiny
+    model = load_model(path)
+    reg = load_registry()
+    preds = model.predict(clouds(5))
+    assert len(preds) == 5
+    for p in preds:
+        cls = reg.get(p.class_name)
+        assert p.group == cls.group
+        assert p.params.shape == (len(cls.params),) and p.params.dtype == np.float64
+        assert np.all(p.params >= cls.lows) and np.all(p.params <= cls.highs)
+        assert list(p.params_dict) == cls.param_names
+        assert p.probabilities.shape == (len(meta["classes"]),)
+        assert abs(p.probabilities.sum() - 1.0) < 1e-6
+        assert p.confidence == pytest.approx(p.probabilities.max())
+    assert model.predict([]) == []
+
+
+def test_batched_equals_single(tiny):
+    model = load_model(tiny[0])
+    cs = clouds(3, seed=4)
+    batched = model.predict(cs)
+    for c, b in zip(cs, batched):
+        single = model.predict([c])[0]
+        assert single.class_name == b.class_name
+        np.testing.assert_allclose(single.params, b.params, atol=1e-6)
+
+
+def test_refuses_other_registry(tiny):
+    path, meta = tiny
+    bad = dict(meta, registry_fingerprint="0" * 64)
+    rewrite(path, bad)
+    with pytest.raises(ScanToCADError, match="different template registry"):
+        load_model(path)
+
+
+def test_refuses_param_order_and_unknown_class(tiny):
+    path, meta = tiny
+    names = dict(meta["param_names"])
+    names["Chair_1"] = list(reversed(names["Chair_1"]))
+    rewrite(path, dict(meta, param_names=names))
+    with pytest.raises(ScanToCADError, match="parameters"):
+        load_model(path)
+    rewrite(path, dict(meta, classes=["Sofa_9"] + meta["classes"]))
+    with pytest.raises(ScanToCADError, match="Sofa_9"):
+        load_model(path)
+    rewrite(path, {k: v for k, v in meta.items() if k != "registry_fingerprint"})
+    with pytest.raises(ScanToCADError, match="incomplete"):
+        load_model(path)
+
+
+def test_refuses_output_shape_mismatch(tmp_path):
+    names = ["Chair_1", "Chair_2"]
+    path = str(tmp_path / "m.onnx")
+    write_tiny_model(path)  # ten logits for two classes
+    rewrite(path, metadata(names))
+    with pytest.raises(ScanToCADError, match="do not match"):
+        load_model(path)
+
+
+def test_missing_and_corrupt_files(tmp_path, tiny):
+    with pytest.raises(ScanToCADError, match="not found"):
+        load_model(str(tmp_path / "nothing.onnx"))
+    path, meta = tiny
+    os.remove(os.path.splitext(path)[0] + ".json")
+    with pytest.raises(ScanToCADError, match="metadata not found"):
+        load_model(path)
+    rewrite(path, meta)
+    with open(path, "wb") as fh:
+        fh.write(b"\x00not an onnx file" * 10)
+    with pytest.raises(ScanToCADError, match="corrupt"):
+        load_model(path)
+    with open(os.path.splitext(path)[0] + ".json", "w") as fh:
+        fh.write("{broken")
+    with pytest.raises(ScanToCADError, match="unreadable"):
+        load_model(path)
+
+
+@pytest.mark.parametrize("name", ["furniture", "robot"])
+def test_shipped_model_loads_and_runs(name):
+    path = os.path.join(ONNX_DIR, f"{name}.onnx")
+    if not os.path.exists(path):
+        pytest.skip(f"{path} not shipped yet")
+    model = load_model(name)
+    feeds = model.inputs(clouds(2))
+    logits, params = model.run(feeds)
+    assert logits.dtype == np.float32 and params.dtype == np.float32
+    assert logits.shape == (2, len(model.classes))
+    assert params.shape == (2, sum(len(c.params) for c in model.classes))

@@ -1,0 +1,121 @@
+"""The shared preprocessing: shapes, invariances, determinism, failures."""
+import numpy as np
+import pytest
+
+from scan_to_cad.addon.errors import ScanToCADError
+from scan_to_cad.addon.preprocess import (DEFAULT_SETTINGS, canonical_rotation, preprocess,
+                                          preprocess_batch, preprocess_points, resolve_settings)
+
+
+def chair_like(seed: int = 0, n: int = 3000) -> np.ndarray:
+    """An asymmetric object: a 0.9 x 0.5 seat slab plus a back at +y, (n, 3)."""
+    rng = np.random.default_rng(seed)
+    seat = rng.uniform([-0.45, -0.25, 0.40], [0.45, 0.25, 0.45], (n * 2 // 3, 3))
+    back = rng.uniform([-0.45, 0.20, 0.45], [0.45, 0.25, 0.95], (n - len(seat), 3))
+    return np.concatenate([seat, back])
+
+
+def yaw(points: np.ndarray, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return points @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+
+
+def test_shapes_and_dtypes():
+    p = preprocess(chair_like())
+    g, ch = DEFAULT_SETTINGS["grid"], len(DEFAULT_SETTINGS["channels"])
+    assert p.voxels.shape == (ch, g, g, g) and p.voxels.dtype == np.float32
+    assert p.size.shape == (7,) and p.size.dtype == np.float32
+    assert p.center.shape == (3,) and p.rotation.shape == (3, 3)
+    assert 0.0 <= p.voxels.min() and p.voxels.max() <= 1.0
+    assert p.voxels[0].sum() > 50  # occupancy
+    v, s = preprocess_batch([chair_like(1), chair_like(2, 500)])
+    assert v.shape == (2, ch, g, g, g) and s.shape == (2, 7)
+    pts, size = preprocess_points(chair_like(), 256)
+    assert pts.shape == (256, 3) and pts.dtype == np.float32 and size.shape == (7,)
+
+
+def test_size_vector_is_metric_extent():
+    p = preprocess(chair_like())
+    xmax, xmin, d = p.size[:3], p.size[3:6], p.size[6]
+    # major horizontal axis (0.9 m) onto x, floor at z = 0, footprint centred
+    np.testing.assert_allclose(xmax - xmin, [0.9, 0.5, 0.55], atol=0.01)
+    assert abs(xmin[2] - 0.0) < 1e-6
+    np.testing.assert_allclose(xmax[:2], -xmin[:2], atol=1e-6)
+    assert abs(d - np.linalg.norm(xmax - xmin)) < 1e-5
+
+
+@pytest.mark.parametrize("angle", [0.3, 1.7, np.pi, -2.5])
+def test_invariant_to_translation_and_yaw(angle):
+    base = chair_like()
+    a = preprocess(base)
+    b = preprocess(yaw(base, angle) + [3.0, -2.0, 0.7])
+    np.testing.assert_allclose(b.size, a.size, atol=1e-5)
+    # voxel boundaries may move by float rounding for a few points only
+    assert np.abs(b.voxels - a.voxels).sum() < 1e-3 * a.voxels.size
+    # the recovered transform maps the input onto the canonical frame
+    canon = (yaw(base, angle) + [3.0, -2.0, 0.7] - b.center) @ b.rotation.T
+    canon0 = (base - a.center) @ a.rotation.T
+    np.testing.assert_allclose(canon, canon0, atol=1e-6)
+
+
+def test_rotation_is_proper_and_about_z():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        r = canonical_rotation(rng.normal(size=(200, 2)) * [2.0, 0.5])
+        assert abs(np.linalg.det(r) - 1.0) < 1e-9
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
+        np.testing.assert_allclose(r[2], [0, 0, 1])
+
+
+def test_without_canonical_yaw_orientation_is_kept():
+    base = chair_like()
+    a = preprocess(base, {"canonical_yaw": False})
+    b = preprocess(yaw(base, np.pi / 2), {"canonical_yaw": False})
+    np.testing.assert_allclose(a.rotation, np.eye(3))
+    np.testing.assert_allclose(a.size[0] - a.size[3], 0.9, atol=0.01)
+    np.testing.assert_allclose(b.size[0] - b.size[3], 0.5, atol=0.01)
+    assert np.abs(a.voxels - b.voxels).sum() > 10
+
+
+def test_deterministic_and_input_untouched():
+    pts = chair_like()
+    keep = pts.copy()
+    a, b = preprocess(pts), preprocess(pts)
+    np.testing.assert_array_equal(a.voxels, b.voxels)
+    np.testing.assert_array_equal(pts, keep)
+    p1, _ = preprocess_points(pts, 100)
+    p2, _ = preprocess_points(pts, 100)
+    np.testing.assert_array_equal(p1, p2)
+
+
+def test_non_finite_rows_ignored():
+    pts = chair_like()
+    bad = np.concatenate([pts, [[np.nan, 0, 0], [np.inf, 1, 1]]])
+    np.testing.assert_array_equal(preprocess(bad).voxels, preprocess(pts).voxels)
+
+
+def test_density_invariant_to_uniform_resampling():
+    # occupancy of a dense cloud barely changes when half of the points are dropped
+    pts = chair_like(n=20000)
+    half = pts[::2]
+    a, b = preprocess(pts), preprocess(half)
+    occ_a, occ_b = a.voxels[0], b.voxels[0]
+    assert (occ_a != occ_b).sum() < 0.05 * occ_a.sum()
+
+
+@pytest.mark.parametrize("bad", [np.zeros((5, 3)), np.zeros((100, 2)), np.zeros(300),
+                                 np.full((100, 3), np.nan)])
+def test_bad_clouds_raise_user_error(bad):
+    with pytest.raises(ScanToCADError):
+        preprocess(bad)
+
+
+def test_settings_validated():
+    with pytest.raises(ScanToCADError):
+        resolve_settings({"gird": 32})
+    with pytest.raises(ScanToCADError):
+        resolve_settings({"channels": ["colour"]})
+    with pytest.raises(ScanToCADError):
+        preprocess_batch([])
+    p = preprocess(chair_like(), {"grid": 16, "channels": ["occupancy"]})
+    assert p.voxels.shape == (1, 16, 16, 16)
