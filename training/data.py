@@ -96,7 +96,8 @@ def load_dataset(directory: str, layout: Layout, only_scanned: bool = False,
             raise ScanToCADError(f"Data set {directory}: {c.name} parameters {mparams[c.name]} "
                                  f"differ from the registry's {c.param_names}")
     remap = np.array([name_to_model.get(n, -1) for n in mclasses], dtype=np.int64)
-    shards = [os.path.join(directory, s) for s in manifest.get("shards", [])] or \
+    shards = [os.path.join(directory, s["file"] if isinstance(s, dict) else s)
+              for s in manifest.get("shards", [])] or \
         sorted(glob.glob(os.path.join(directory, "shard_*.npz")))
     points, cls, raws, scanned = [], [], [], []
     lows, highs = layout.lows, layout.highs

@@ -1,0 +1,248 @@
+"""Labelled training data from the templates themselves: object samples and synthetic rooms.
+
+Never imports bpy: template meshes come from an `evaluate(class_name, params) -> (V, F)`
+callable passed in (operators.templates.Evaluator on the Blender side). Multi-process
+generation spawns workers that build their own evaluate from `evaluate_factory`
+(a zero-argument callable, or its "module:attr" name, returning an evaluate).
+"""
+from __future__ import annotations
+
+import importlib
+import io
+import json
+import multiprocessing as mp
+import os
+import zipfile
+from typing import Callable, Sequence
+
+import numpy as np
+
+from . import scanner
+from .errors import Cancelled, ScanToCADError
+from .registry import Registry, TemplateClass, load_registry
+
+Evaluate = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
+Progress = Callable[[float, str], None]
+
+MODES = ("as-scanned", "hpr", "full", "mixed")
+MIXED_AS_SCANNED = 0.4  # the paper: 40% of the virtually generated clouds replaced by as-scanned ones
+MAX_SENSORS = 3
+DEFAULT_FACTORY = "scan_to_cad.operators.templates:Evaluator"
+_MIN_HITS = 64
+_HPR_DENSE = 20000
+
+
+def sample_seed(seed: int, class_index: int, sample_index: int) -> int:
+    """The per-sample seed, a pure function of (seed, class index, sample index)."""
+    ss = np.random.SeedSequence([int(seed), int(class_index), int(sample_index)])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))  # fits int64
+
+
+def make_object_sample(cls: TemplateClass, evaluate: Evaluate, seed: int, mode: str = "as-scanned",
+                       n_points: int = 4096, sensor: str = "kinect", nthreads: int = 0) -> dict:
+    """One labelled object cloud.
+
+    Returns {"points" (P,3) float32 template space, "class_name", "group", "params" (k,)
+    float64 (registry order), "sensor_poses" (s,4,4) float64 camera-to-world (s = 0 for
+    full surface samples), "seed", "as_scanned" bool, "n_hits" (points before resampling)}.
+    """
+    if mode not in MODES:
+        raise ScanToCADError(f"Unknown generation mode '{mode}'; choose one of {', '.join(MODES)}")
+    rng = np.random.default_rng(seed)
+    params = cls.sample(rng)
+    V, F = evaluate(cls.name, params)
+    if mode == "mixed":
+        mode = "as-scanned" if rng.random() < MIXED_AS_SCANNED else "full"
+    poses = np.empty((0, 4, 4))
+    if mode == "full":
+        pts = scanner.sample_surface(V, F, n_points, rng)
+        n_hits = n_points
+    else:
+        lo, hi = scanner.mesh_bounds(V)
+        center = 0.5 * (lo + hi)
+        for _attempt in range(8):
+            poses = scanner.random_sensor_poses(rng, center)
+            if mode == "as-scanned":
+                raw, info = scanner.scan_mesh(V, F, poses, sensor, rng, max_points=n_points, nthreads=nthreads)
+                n_hits = info["n_hits"]
+            else:
+                dense = scanner.sample_surface(V, F, _HPR_DENSE, rng)
+                raw, info = scanner.hpr_scan(dense, poses[:, :3, 3], rng, sensor=sensor)
+                n_hits = len(info["visible_indices"])
+            if len(raw) >= _MIN_HITS:
+                break
+        else:
+            raise ScanToCADError(f"{cls.name}: no sensor position saw the object (params {params})")
+        pts, _ = scanner.resample(raw, n_points, rng)
+    return {"points": pts.astype(np.float32), "class_name": cls.name, "group": cls.group,
+            "params": params, "sensor_poses": poses, "seed": int(seed),
+            "as_scanned": mode != "full", "n_hits": int(n_hits)}
+
+
+# --------------------------------------------------------------------------- files
+
+def write_npz(path: str, arrays: dict[str, np.ndarray]) -> None:
+    """An .npz (np.load reads it) with fixed zip timestamps, so equal arrays give equal bytes.
+    Written to a temporary name and renamed, so a shard is never half-written."""
+    tmp = path + ".tmp"
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for key, arr in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+            info = zipfile.ZipInfo(key + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
+    os.replace(tmp, path)
+
+
+def _resolve_factory(factory) -> Callable[[], Evaluate]:
+    if callable(factory):
+        return factory
+    if isinstance(factory, str) and ":" in factory:
+        mod_name, attr = factory.split(":", 1)
+        try:
+            return getattr(importlib.import_module(mod_name), attr)
+        except (ImportError, AttributeError) as exc:
+            raise ScanToCADError(f"Cannot import the template evaluator '{factory}': {exc}") from exc
+    raise ScanToCADError(f"evaluate_factory must be a callable or 'module:attr', got {factory!r}")
+
+
+def _shard_jobs(n_classes: int, count: int, shard_size: int) -> list[list[tuple[int, int]]]:
+    """Sample order: sample index major, class minor (every shard mixes the classes)."""
+    order = [(c, i) for i in range(count) for c in range(n_classes)]
+    return [order[k:k + shard_size] for k in range(0, len(order), shard_size)]
+
+
+def _build_shard(classes: Sequence[TemplateClass], jobs, settings: dict, evaluate: Evaluate,
+                 cancel: Callable[[], bool] | None = None) -> dict[str, np.ndarray]:
+    m, P = len(jobs), settings["n_points"]
+    K = max(len(c.params) for c in classes)
+    out = {"points": np.empty((m, P, 3), np.float32), "class_index": np.empty(m, np.int16),
+           "params": np.full((m, K), np.nan, np.float32), "as_scanned": np.empty(m, bool),
+           "seed": np.empty(m, np.int64), "sensor_poses": np.full((m, MAX_SENSORS, 4, 4), np.nan, np.float32),
+           "n_hits": np.empty(m, np.int32)}
+    for j, (c, i) in enumerate(jobs):
+        if cancel is not None and cancel():
+            raise Cancelled()
+        cls = classes[c]
+        s = make_object_sample(cls, evaluate, sample_seed(settings["seed"], c, i), settings["mode"],
+                               P, settings["sensor"], nthreads=settings.get("nthreads", 0))
+        out["points"][j] = s["points"]
+        out["class_index"][j] = c
+        out["params"][j, :len(s["params"])] = s["params"]
+        out["as_scanned"][j] = s["as_scanned"]
+        out["seed"][j] = s["seed"]
+        out["sensor_poses"][j, :len(s["sensor_poses"])] = s["sensor_poses"]
+        out["n_hits"][j] = s["n_hits"]
+    return out
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(factory, registry_path: str) -> None:
+    _WORKER["evaluate"] = _resolve_factory(factory)()
+    _WORKER["registry"] = load_registry(registry_path)
+
+
+def _worker_shard(task) -> tuple[int, int]:
+    k, class_names, jobs, settings, path = task
+    reg = _WORKER["registry"]
+    classes = [reg.get(n) for n in class_names]
+    write_npz(path, _build_shard(classes, jobs, settings, _WORKER["evaluate"]))
+    return k, len(jobs)
+
+
+def resolve_classes(spec: str | Sequence[str], registry: Registry | None = None) -> list[TemplateClass]:
+    """"all", a model name ("furniture", "robot"), a group name, or comma-separated class names."""
+    reg = registry or load_registry()
+    if isinstance(spec, str):
+        if spec == "all":
+            return list(reg.classes)
+        if spec in reg.groups:
+            return [c for c in reg.classes if c.group == spec]
+        try:
+            return reg.subset(spec)
+        except ScanToCADError:
+            spec = [s.strip() for s in spec.split(",") if s.strip()]
+    return [reg.get(n) for n in spec]
+
+
+def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: int, out_dir: str,
+                     seed: int = 0, mode: str = "mixed", n_points: int = 4096, workers: int = 2,
+                     shard_size: int = 256, evaluate_factory=DEFAULT_FACTORY, sensor: str = "kinect",
+                     progress: Progress | None = None, cancel: Callable[[], bool] | None = None,
+                     registry: Registry | None = None) -> dict:
+    """Write shard_00000.npz ... + manifest.json (docs/DESIGN.md) into out_dir; returns the manifest.
+
+    Every sample's seed derives from (seed, class index, sample index), and samples are
+    ordered by (sample index, class index), so the bytes do not depend on `workers`.
+    workers <= 1 runs in this process; more use "spawn" processes, each building its own
+    evaluate from `evaluate_factory` once."""
+    reg = registry or load_registry()
+    if isinstance(classes, str):
+        classes = resolve_classes(classes, reg)
+    classes = list(classes)
+    if not classes:
+        raise ScanToCADError("No template classes selected")
+    if mode not in MODES:
+        raise ScanToCADError(f"Unknown generation mode '{mode}'; choose one of {', '.join(MODES)}")
+    if count_per_class < 1 or n_points < 1 or shard_size < 1:
+        raise ScanToCADError("count, points and shard size must be positive")
+    scanner.get_sensor(sensor)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as exc:
+        raise ScanToCADError(f"Cannot create the output folder {out_dir}: {exc}") from exc
+    settings = {"seed": int(seed), "mode": mode, "n_points": int(n_points), "sensor": sensor,
+                "count_per_class": int(count_per_class), "shard_size": int(shard_size)}
+    shards = _shard_jobs(len(classes), count_per_class, shard_size)
+    names = [c.name for c in classes]
+    paths = [os.path.join(out_dir, f"shard_{k:05d}.npz") for k in range(len(shards))]
+    total, done = sum(len(s) for s in shards), 0
+    if progress:
+        progress(0.0, f"Generating {total} samples ({mode})")
+    if workers <= 1:
+        evaluate = _resolve_factory(evaluate_factory)()
+        try:
+            for k, jobs in enumerate(shards):
+                write_npz(paths[k], _build_shard(classes, jobs, settings, evaluate, cancel))
+                done += len(jobs)
+                if progress:
+                    progress(done / total, f"{done}/{total} samples")
+        finally:
+            close = getattr(evaluate, "close", None)
+            if callable(close):
+                close()
+    else:
+        wsettings = dict(settings, nthreads=1)  # one ray-casting thread per process: no oversubscription
+        tasks = [(k, names, jobs, wsettings, paths[k]) for k, jobs in enumerate(shards)]
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(evaluate_factory, reg.path)) as pool:
+            for _k, m in pool.imap_unordered(_worker_shard, tasks):
+                done += m
+                if progress:
+                    progress(done / total, f"{done}/{total} samples")
+                if cancel is not None and cancel():
+                    pool.terminate()
+                    raise Cancelled()
+    manifest = {"format": "scan_to_cad.dataset/1", "classes": names,
+                "groups": [c.group for c in classes],
+                "params": {c.name: c.param_names for c in classes},
+                "ranges": {c.name: [[p.min, p.max] for p in c.params] for c in classes},
+                "registry_fingerprint": reg.fingerprint(names),
+                "settings": settings,
+                "shards": [{"file": os.path.basename(p), "count": len(s)} for p, s in zip(paths, shards)],
+                "count": total}
+    with open(os.path.join(out_dir, "manifest.json"), "w", encoding="utf-8") as fh:
+        json.dump(manifest, fh, indent=1, sort_keys=True)
+    return manifest
+
+
+def load_shard(path: str) -> dict[str, np.ndarray]:
+    """All arrays of one shard."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise ScanToCADError(f"Cannot read data shard {path}: {exc}") from exc
