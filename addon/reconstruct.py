@@ -53,6 +53,7 @@ class ReconstructSettings:
     max_extent: float = 2.5             # above = too large to be furniture (walls, rooms)
     max_height: float = 2.0
     floor_contact: float = 0.15         # a cluster whose lowest point is higher is flagged
+    require_floor_contact: bool = True  # flagged clusters are reported, never fitted
     confidence_threshold: float = 0.5
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
@@ -542,8 +543,11 @@ def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
                     n_points=len(local), point_indices=valid_idx[local],
                     touches_floor=bool(lo[2] < settings.floor_contact))
         built.append((c, vidx, local))
-        if not c.touches_floor:
-            messages.append(f"A cluster at {np.round(c.center, 2).tolist()} does not touch the floor")
+    floating = sum(not c.touches_floor for c, _, _ in built)
+    if floating:
+        messages.append(f"{floating} cluster(s) do not touch the floor (lowest point above "
+                        f"{settings.floor_contact} m)" + (" and are reported as unidentified"
+                                                          if settings.require_floor_contact else ""))
     st.done("cluster")
     if not built:
         messages.append("No object-sized clusters were found in the scan")
@@ -569,7 +573,8 @@ def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
     todo = []
     for (c, vidx, local), (pred, model_name) in zip(built, predictions):
         c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
-        if c.best_confidence < settings.confidence_threshold or c.best_class not in registry.by_name:
+        if (c.best_confidence < settings.confidence_threshold or c.best_class not in registry.by_name
+                or (settings.require_floor_contact and not c.touches_floor)):
             unidentified.append(c)
         else:
             todo.append((c, vidx, local, pred))

@@ -273,3 +273,38 @@ def test_real_laser_table_is_levelled_and_clustered():
     assert up_scan @ np.array([0.0, 0.876, 0.482]) > 0.99  # the floor plane's normal
     # The table (about 0.68 m above the floor) is one of the clusters.
     assert any(0.5 < c.size[2] < 0.9 for c in res.unidentified)
+
+
+@pytest.mark.blender
+def test_real_templates_are_placed_and_refined():
+    """The real geometry-node templates (operators/templates.py) as evaluate."""
+    from scan_to_cad.operators.templates import Evaluator
+
+    reg = load_registry()
+    truth = [("Table_5", reg.get("Table_5").defaults, (0.4, 0.9, 0.5)),
+             ("Chair_3", reg.get("Chair_3").defaults, (2.5, -0.8, -0.6))]
+    with Evaluator() as ev:
+        rng = np.random.default_rng(1)
+        fl = rng.uniform(-2, 2, (40000, 2))
+        parts = [np.column_stack([fl, rng.normal(0, 0.002, len(fl))])]
+        for k, (name, params, pose) in enumerate(truth):
+            parts.append(scan_mesh(*ev(name, params), pose, seed=k))
+        pts = np.concatenate(parts)
+
+        class Predictor:
+            def predict(self, clouds):
+                out = []
+                for c in clouds:
+                    h = c[:, 2].max()
+                    name, params, _ = min(truth, key=lambda t: abs(ev(t[0], t[1])[0][:, 2].max() - h))
+                    tc = reg.get(name)
+                    out.append(Prediction(name, 0.9, tc.clip(params + 0.06 * (tc.highs - tc.lows))))
+                return out
+
+        res = reconstruct(pts, Predictor(), ev, ReconstructSettings(refine_evaluations=60))
+    assert sorted(o.class_name for o in res.objects) == ["Chair_3", "Table_5"]
+    for name, params, pose in truth:
+        o = next(o for o in res.objects if o.class_name == name)
+        assert np.hypot(o.position[0] - pose[1], o.position[1] - pose[2]) < 0.05
+        assert yaw_error_deg(math.radians(o.yaw_deg), pose[0], reg.get(name).yaw_symmetry) < 5.0
+        assert o.mean_dev <= o.mean_dev_before_refine and o.mean_dev < 0.01
