@@ -1,7 +1,7 @@
 """Import benchmark: 1,000,000-point binary PLY with colours (target <= 1.5 s from
 file to Blender object) and a 10,000,000-point import with peak memory.
 
-Run: .venv/bin/python tools/bench_import.py [--sizes 1000000 10000000] [--keep]
+Run: .venv/bin/python tools/bench_import.py [--sizes 1000000 10000000] [--no-write]
 Prints the figures and the machine they ran on (each size in a fresh process so
 peak RSS is per import).
 """
@@ -19,16 +19,8 @@ import time
 
 import numpy as np
 
-
-def machine_info() -> str:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB RAM, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from tools.results_doc import machine_info, update_section  # noqa: E402
 
 
 def one(n: int, folder: str) -> dict:
@@ -65,12 +57,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--no-write", dest="write", action="store_false", help="do not update docs/results.md")
     args = ap.parse_args()
     if args.one:
         with tempfile.TemporaryDirectory() as d:
             print(json.dumps(one(args.one, d)))
         return
     print("machine:", machine_info())
+    rows = []
     for n in args.sizes:
         out = subprocess.run([sys.executable, __file__, "--one", str(n)], capture_output=True, text=True)
         line = [l for l in out.stdout.splitlines() if l.startswith("{")]
@@ -81,6 +75,22 @@ def main() -> None:
         print(f"{n:>11,} points ({r['file_mb']} MB PLY): read {r['read_s']} s + object {r['object_s']} s"
               f" = {r['import_total_s']} s; depsgraph {r['depsgraph_s']} s; peak RSS {r['peak_rss_mb']} MB"
               f" (Blender baseline {r['peak_rss_mb_before']} MB)")
+        rows.append(r)
+    if args.write and rows:
+        lines = ["## Scan import (issue 2)", "",
+                 f"`.venv/bin/python tools/bench_import.py` on {machine_info()}. Binary PLY with colours,"
+                 " from file to a Blender point object (read + object creation); target: 1,000,000 points"
+                 " in at most 1.5 s; 10,000,000 points without running out of memory.", "",
+                 "| points | file MB | read s | object s | import total s | peak RSS MB (Blender alone) |",
+                 "|---:|---:|---:|---:|---:|---:|"]
+        for r in rows:
+            lines.append(f"| {r['points']:,} | {r['file_mb']} | {r['read_s']} | {r['object_s']} | "
+                         f"**{r['import_total_s']}** | {r['peak_rss_mb']} ({r['peak_rss_mb_before']}) |")
+        one_m = next((r for r in rows if r["points"] == 1_000_000), None)
+        if one_m:
+            lines += ["", f"1M points: {one_m['import_total_s']} s -> "
+                          f"{'meets' if one_m['import_total_s'] <= 1.5 else 'MISSES'} the 1.5 s target."]
+        print("wrote", update_section("bench_import", "\n".join(lines)))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,47 @@
+"""docs/results.md is shared by every benchmark: each owns one section between
+``<!-- NAME:start -->`` and ``<!-- NAME:end -->`` and replaces only that.
+
+    from tools.results_doc import update_section
+    update_section("bench_import", markdown_text)
+"""
+from __future__ import annotations
+
+import os
+import platform
+import re
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "docs", "results.md")
+HEADER = ("# Scan to CAD: measured results\n\n"
+          "Every figure here is written by the script named in its section; rerun it to reproduce.\n")
+
+
+def machine_info() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    try:
+        mem = f", {os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2**30:.0f} GiB RAM"
+    except (ValueError, OSError, AttributeError):
+        mem = ""
+    return f"{cpu}, {os.cpu_count()} cores{mem}, Python {platform.python_version()}"
+
+
+def update_section(name: str, body: str, path: str = RESULTS) -> str:
+    """Replace (or append) the section `name` of docs/results.md with `body`."""
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except FileNotFoundError:
+        text = HEADER
+    block = f"{start}\n{body.rstrip()}\n{end}"
+    pat = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
+    text = pat.sub(lambda _m: block, text) if pat.search(text) else text.rstrip() + "\n\n" + block + "\n"
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    return path
