@@ -1,0 +1,461 @@
+"""The paper's tables on our data: SMA-Net (shipped ONNX, through the add-on's
+inference path) beside the PointNet-style baseline, on a fresh as-scanned test set.
+
+    .venv-train/bin/python -m training.evaluate \\
+        [--furniture runs/furniture_smanet/best.pt] [--baseline runs/furniture_pointnet/best.pt] \\
+        [--robot runs/robot_smanet/best.pt] [--onnx-dir onnx] [--test-count 300] [--seed 777000]
+
+--furniture / --robot CKPT: export that checkpoint to <onnx-dir>/<name>.onnx (+ .json)
+first (training.export, with its torch/onnxruntime agreement check); without it the
+model already in <onnx-dir> is evaluated. The SMA-Net numbers always come from the
+ONNX file through addon.inference (load_model + Model.inputs/run, what Model.predict
+does), 2 onnxruntime threads. --baseline CKPT: the PointNet baseline, metrics from
+the torch checkpoint on the same clouds, speed from a temporary ONNX export through
+the same add-on path.
+
+Test sets: addon.datagen.generate_dataset, mode as-scanned, kinect, 2048 points,
+--test-count per class, furniture seed --seed, robot seed --seed + 1 (both must be
+>= 777000; the per-sample seeds are checked to be disjoint from every training and
+validation set the checkpoints name). Cached in --cache-dir and reused when the
+settings match. Writes docs/results.md between <!-- evaluate:start/end --> and the
+"evaluation" entry of each evaluated model's metadata JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import platform
+import shlex
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from scan_to_cad.addon.datagen import generate_dataset
+from scan_to_cad.addon.errors import ScanToCADError
+from scan_to_cad.addon.inference import Model, load_model
+from scan_to_cad.addon.registry import load_registry
+from scan_to_cad.tools.results_md import RESULTS_MD, write_section
+
+from . import export as export_mod
+from .data import Layout, Samples, layout_for, load_dataset, make_inputs
+from .metrics import compute_metrics, relative_floor
+from .train import build_model, predict
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MIN_SEED = 777000
+N_POINTS = 2048
+SENSOR = "kinect"
+TARGETS = {"accuracy": 0.99, "Erm": 0.02, "robot_mae_deg": 2.0, "ms_per_object": 10.0}
+THREADS = 2
+
+
+# --------------------------------------------------------------------------- test sets
+
+def test_set(which: str, count: int, seed: int, cache_dir: str, workers: int = 1,
+             log=print) -> str:
+    """Directory of the cached as-scanned test set (generated when missing or stale)."""
+    if seed < MIN_SEED:
+        raise ScanToCADError(f"Test seeds must be >= {MIN_SEED} (never used in training); got {seed}")
+    reg = load_registry()
+    names = [c.name for c in reg.subset(which)]
+    d = os.path.join(cache_dir, f"{which}_as-scanned_s{seed}_n{count}_p{N_POINTS}")
+    want = {"seed": seed, "mode": "as-scanned", "n_points": N_POINTS, "sensor": SENSOR, "count_per_class": count}
+    try:
+        with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
+            m = json.load(fh)
+        ok = (all(m["settings"].get(k) == v for k, v in want.items()) and m["classes"] == names
+              and m.get("registry_fingerprint") == reg.fingerprint(names)
+              and all(os.path.exists(os.path.join(d, s["file"])) for s in m["shards"]))
+    except (OSError, KeyError, TypeError, json.JSONDecodeError):
+        ok = False
+    if ok:
+        log(f"test set {which}: reusing {d}")
+        return d
+    log(f"test set {which}: generating {count} as-scanned clouds per class (seed {seed}) into {d}")
+    t = time.perf_counter()
+    generate_dataset(which, count, d, seed=seed, mode="as-scanned", n_points=N_POINTS, workers=workers,
+                     sensor=SENSOR, registry=reg)
+    log(f"test set {which}: {len(names) * count} clouds in {time.perf_counter() - t:.0f} s")
+    return d
+
+
+def _shard_seeds(directory: str) -> np.ndarray:
+    seeds = []
+    for path in sorted(glob.glob(os.path.join(directory, "shard_*.npz"))):
+        with np.load(path) as z:
+            if "seed" in z.files:
+                seeds.append(z["seed"].astype(np.int64))
+    return np.concatenate(seeds) if seeds else np.empty(0, np.int64)
+
+
+def check_disjoint(test_dir: str, training_dirs: list[str], log=print) -> list[str]:
+    """Raise if a test sample's seed occurs in one of the training/validation sets; returns the sets checked."""
+    test_seeds = _shard_seeds(test_dir)
+    checked = []
+    for d in dict.fromkeys(os.path.abspath(x) for x in training_dirs if x):
+        if not os.path.isfile(os.path.join(d, "manifest.json")):
+            continue
+        common = np.intersect1d(test_seeds, _shard_seeds(d))
+        if len(common):
+            raise ScanToCADError(f"{len(common)} test samples of {test_dir} share their seed with {d}; "
+                                 f"choose another --seed")
+        checked.append(os.path.relpath(d, REPO) if d.startswith(REPO) else d)
+    checked.sort()
+    log(f"seeds of {os.path.basename(test_dir)} disjoint from {checked or 'no training set found'}")
+    return checked
+
+
+# --------------------------------------------------------------------------- models
+
+def run_onnx(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Raw outputs through the add-on's path (Model.inputs -> Model.run, as Model.predict)."""
+    logits, params = [], []
+    for i in range(0, len(clouds), batch):
+        lo, pa = model.run(model.inputs(clouds[i:i + batch]))
+        logits.append(lo)
+        params.append(pa)
+    return np.concatenate(logits), np.concatenate(params)
+
+
+def speed_hz(model: Model, clouds: list, batch: int, n: int) -> float:
+    """Objects per second through Model.predict (preprocessing + onnxruntime + decoding)."""
+    n = min(n, len(clouds))
+    model.predict(clouds[:batch])  # warm-up
+    t = time.perf_counter()
+    for i in range(0, n, batch):
+        model.predict(clouds[i:i + batch])
+    return n / (time.perf_counter() - t)
+
+
+def speeds(model: Model, clouds: list) -> dict:
+    return {"batch1_hz": speed_hz(model, clouds, 1, 100), "batch16_hz": speed_hz(model, clouds, 16, 320)}
+
+
+def check_predict_consistent(model: Model, clouds: list, logits: np.ndarray) -> None:
+    """Model.predict must pick the same classes as the raw outputs used for the metrics."""
+    preds = model.predict(clouds[:16])
+    names = [model.class_names[i] for i in logits[:16].argmax(1)]
+    if [p.class_name for p in preds] != names:
+        raise RuntimeError("Model.predict disagrees with Model.run on the test clouds")
+
+
+def maybe_export(ckpt: str | None, onnx_path: str, which: str, log=print) -> None:
+    if not ckpt:
+        return
+    c = torch.load(ckpt, map_location="cpu", weights_only=False)["config"]
+    if c["which"] != which or c["kind"] != "smanet":
+        raise ScanToCADError(f"{ckpt} is a {c['kind']}/{c['which']} checkpoint, expected smanet/{which}")
+    meta = export_mod.export(ckpt, onnx_path)
+    log(f"exported {ckpt} -> {onnx_path} (torch/onnxruntime max abs diff "
+        f"{meta['export_check']['max_abs_diff']:.1e})")
+
+
+def write_evaluation(json_path: str, evaluation: dict) -> None:
+    """Set the "evaluation" entry of a model's metadata JSON in place (atomic)."""
+    with open(json_path, encoding="utf-8") as fh:
+        meta = json.load(fh)
+    meta["evaluation"] = evaluation
+    tmp = json_path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(meta, fh, indent=1)
+    os.replace(tmp, json_path)
+
+
+def training_summary(meta_or_ckpt: dict) -> str:
+    t = meta_or_ckpt.get("training", meta_or_ckpt)
+    epochs = t.get("epochs_done", t.get("epoch"))
+    minutes = t.get("elapsed_min", t.get("elapsed_s", 0) / 60 if "elapsed_s" in t else None)
+    parts = [f"{epochs} epochs" if epochs is not None else None,
+             f"{minutes:.0f} min" if minutes is not None else None]
+    return ", ".join(p for p in parts if p) or "?"
+
+
+def evaluate_onnx(path: str, samples: Samples, layout: Layout, log=print) -> tuple[dict, Model]:
+    model = load_model(path, load_registry(), threads=THREADS)
+    if model.class_names != layout.names:
+        raise ScanToCADError(f"{path} has classes {model.class_names}, expected {layout.names}")
+    t = time.perf_counter()
+    logits, params = run_onnx(model, samples.points)
+    log(f"{os.path.basename(path)}: {len(samples.points)} clouds in {time.perf_counter() - t:.1f} s")
+    check_predict_consistent(model, samples.points, logits)
+    m = compute_metrics(samples.cls, logits, params, samples.raw, layout)
+    m["speed"] = speeds(model, samples.points)
+    m["abs_err"] = _abs_err(params, samples, layout)
+    return m, model
+
+
+def _abs_err(params: np.ndarray, samples: Samples, layout: Layout) -> np.ndarray:
+    from .metrics import denormalise
+    return np.abs(denormalise(params, layout) - samples.raw)
+
+
+def evaluate_baseline(ckpt_path: str, samples: Samples, layout: Layout, log=print) -> dict:
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    config = ckpt["config"]
+    if config["which"] != "furniture":
+        raise ScanToCADError(f"{ckpt_path} is a {config['which']} checkpoint, expected furniture")
+    net = build_model(config)
+    net.load_state_dict(ckpt["model"])
+    net.eval()
+    t = time.perf_counter()
+    inputs = make_inputs(samples.points, config["kind"], config["preprocess"], config["hparams"]["n_points"])
+    logits, params = predict(net, inputs)
+    log(f"baseline (torch): {len(samples.points)} clouds in {time.perf_counter() - t:.1f} s")
+    m = compute_metrics(samples.cls, logits, params, samples.raw, layout)
+    m["architecture"] = config["kind"]
+    m["training"] = training_summary(ckpt)
+    with tempfile.TemporaryDirectory() as tmp:
+        onnx_path = os.path.join(tmp, "baseline.onnx")
+        meta = export_mod.export(ckpt_path, onnx_path)
+        model = load_model(onnx_path, load_registry(), threads=THREADS)
+        o_logits, o_params = run_onnx(model, samples.points[:64])
+        m["onnx_vs_torch_max_abs_diff"] = float(max(np.abs(o_logits - logits[:64]).max(),
+                                                    np.abs(o_params - params[:64]).max()))
+        m["speed"] = speeds(model, samples.points)
+        m["export_check"] = meta["export_check"]
+    return m
+
+
+# --------------------------------------------------------------------------- report
+
+def _fmt_pct(x):
+    return "n/a" if x is None else f"{100 * x:.2f}%"
+
+
+def _met(ok):
+    return "n/a" if ok is None else ("**met**" if ok else "**missed**")
+
+
+def confusion_md(conf: list, names: list[str]) -> str:
+    short = [n.replace("Chair_", "C").replace("Table_", "T") for n in names]
+    lines = ["| true \\ predicted | " + " | ".join(short) + " |",
+             "|---|" + "---:|" * len(names)]
+    for n, row in zip(short, conf):
+        lines.append(f"| {n} | " + " | ".join(str(v) if v else "." for v in row) + " |")
+    return "\n".join(lines)
+
+
+def erm_unfloored(m: dict, layout: Layout) -> float:
+    """Erm over the parameters whose Er denominator is never floored (range not starting at 0)."""
+    floors = relative_floor(layout)
+    means = []
+    for ci, c in enumerate(layout.classes):
+        pc = m["per_class"].get(c.name)
+        a, _ = layout.slices[ci]
+        vals = [pc["Er_avg"][p.name] for k, p in enumerate(c.params) if pc and p.min >= floors[a + k]]
+        if vals:
+            means.append(np.mean(vals))
+    return float(np.mean(means)) if means else float("nan")
+
+
+def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: dict | None) -> list[str]:
+    out = []
+    cols = [("SMA-Net (ONNX)", sma), ("PointNet baseline", base)]
+    cols = [(n, m) for n, m in cols if m is not None]
+    out.append("| | " + " | ".join(n for n, _ in cols) + " |")
+    out.append("|---|" + "---:|" * len(cols))
+    rows = [("classification accuracy", lambda m: _fmt_pct(m["accuracy"])),
+            ("Erm (Eq. 14)", lambda m: f"{m['Erm']:.4f}"),
+            ("Erm without the * parameters (context)", lambda m: f"{erm_unfloored(m, layout):.4f}"),
+            ("Eam (Eq. 14, mm; one angle in deg)", lambda m: f"{m['Eam']:.2f}"),
+            ("speed, batch 1 (Hz)", lambda m: f"{m['speed']['batch1_hz']:.0f}"),
+            ("speed, batch 16 (Hz)", lambda m: f"{m['speed']['batch16_hz']:.0f}")]
+    for label, f in rows:
+        out.append(f"| {label} | " + " | ".join(f(m) for _, m in cols) + " |")
+    trained = [training_summary(sma_meta) if m is sma and sma_meta else m.get("training", "?") for _, m in cols]
+    out.append("| training | " + " | ".join(trained) + " |")
+    out.append("")
+    for name, m in cols:
+        out += [f"Confusion matrix, {name} (rows: true class, columns: predicted; C = Chair_, T = Table_):", "",
+                confusion_md(m["confusion"], layout.names), ""]
+    floors = relative_floor(layout)
+    out.append("Per class: accuracy and, per parameter, Er_avg / Ea_avg (Eq. 13; Ea in mm, or deg for angles). "
+               "Parameters marked * can be 0, so their Er denominator is floored (see below).")
+    out.append("")
+    hdr = "| class | parameter | " + " | ".join(f"{n} Er / Ea" for n, _ in cols) + " |"
+    out += [hdr, "|---|---|" + "---:|" * len(cols)]
+    for ci, c in enumerate(layout.classes):
+        accs = " | ".join(f"acc {_fmt_pct(m['per_class'][c.name]['accuracy'])} (n={m['per_class'][c.name]['n']})"
+                          if c.name in m["per_class"] else "n/a" for _, m in cols)
+        out.append(f"| **{c.name}** | | {accs} |")
+        a, _ = layout.slices[ci]
+        for k, p in enumerate(c.params):
+            star = "*" if p.min < floors[a + k] else ""
+            cells = []
+            for _, m in cols:
+                pc = m["per_class"].get(c.name)
+                cells.append(f"{pc['Er_avg'][p.name]:.3f} / {pc['Ea_avg'][p.name]:.2f}" if pc else "n/a")
+            unit = "mm" if p.unit == "m" else "deg"
+            out.append(f"| | {p.name}{star} ({unit}) | " + " | ".join(cells) + " |")
+    out.append("")
+    return out
+
+
+def robot_summary(m: dict, layout: Layout) -> dict:
+    c = layout.classes[0]
+    err = m["abs_err"][:, layout.slices[0][0]:layout.slices[0][1]]
+    return {"mae_deg": {p.name: float(err[:, k].mean()) for k, p in enumerate(c.params)},
+            "p95_deg": {p.name: float(np.percentile(err[:, k], 95)) for k, p in enumerate(c.params)},
+            "mean_mae_deg": float(err.mean()), "Erm": m["Erm"], "n": m["n"], "speed": m["speed"]}
+
+
+def robot_md(r: dict, meta: dict | None) -> list[str]:
+    names = list(r["mae_deg"])
+    out = ["| | " + " | ".join(names) + " | mean |", "|---|" + "---:|" * (len(names) + 1),
+           "| mean absolute error (deg) | " + " | ".join(f"{r['mae_deg'][n]:.2f}" for n in names)
+           + f" | **{r['mean_mae_deg']:.2f}** |",
+           "| 95th percentile (deg) | " + " | ".join(f"{r['p95_deg'][n]:.2f}" for n in names) + " | |", "",
+           f"Speed: {r['speed']['batch1_hz']:.0f} Hz at batch 1, {r['speed']['batch16_hz']:.0f} Hz at batch 16. "
+           f"Training: {training_summary(meta) if meta else '?'}. Paper (Sect. 5.2): about 0.7 deg on A1, "
+           f"0.6 deg on A2, 3.1 deg on A4.", ""]
+    return out
+
+
+def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: dict | None,
+           furn_meta, robot_meta, layout_f: Layout, elapsed: float) -> str:
+    cmd = ".venv-train/bin/python -m training.evaluate " + " ".join(shlex.quote(a) for a in argv)
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    out = ["## SMA-Net evaluation (paper Tables 1-3 on our data)", "",
+           f"Written by `{cmd.strip()}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
+           f"({elapsed / 60:.1f} min; {platform.machine()}, {os.cpu_count()} cores, load average {load} "
+           f"at the end: speeds are measured on a shared machine).", ""]
+    for which, info in sets.items():
+        out.append(f"- Test set {which}: {info['n']} as-scanned clouds ({info['per_class']} per class, "
+                   f"kinect, {N_POINTS} points, seed {info['seed']}, `{info['dir']}`); per-sample seeds "
+                   f"disjoint from {', '.join(info['checked']) or 'no training set found'}.")
+    out += ["- SMA-Net: the shipped ONNX model through `addon.inference` (Model.inputs / Model.run, i.e. "
+            "Model.predict), onnxruntime CPU, 2 threads. Baseline: torch checkpoint on the same clouds; its "
+            "speed through a temporary ONNX export on the same path.",
+            "- Er = |p_pred - p_true| / max(|p_true|, 0.1 max(|min|, |max|)) per sample, with the true "
+            "class's parameter slice (estimation judged apart from identification); Er_avg/Ea_avg = mean "
+            "over the class's test samples (Eq. 13); Erm/Eam = mean over classes of the mean over that "
+            "class's parameters (Eq. 14). The floor only acts on parameters whose range starts at 0 "
+            "(marked *), where the paper's |p_true| denominator is unbounded.",
+            "- Speed in Hz: objects per second through Model.predict, preprocessing included.", ""]
+    tgt = ["### Targets", "", "| target | measured | |", "|---|---:|---|"]
+    if furn:
+        tgt.append(f"| furniture accuracy >= 99% | {_fmt_pct(furn['accuracy'])} | "
+                   f"{_met(furn['accuracy'] >= TARGETS['accuracy'])} |")
+        tgt.append(f"| furniture Erm <= 0.02 | {furn['Erm']:.4f} | {_met(furn['Erm'] <= TARGETS['Erm'])} |")
+        if base:
+            ahead = furn["accuracy"] >= base["accuracy"] and furn["Erm"] < base["Erm"]
+            tgt.append(f"| SMA-Net ahead of the baseline (accuracy and Erm) | acc {_fmt_pct(furn['accuracy'])} "
+                       f"vs {_fmt_pct(base['accuracy'])}; Erm {furn['Erm']:.4f} vs {base['Erm']:.4f} | "
+                       f"{_met(ahead)} |")
+    if robot:
+        tgt.append(f"| robot mean absolute angle error <= 2 deg | {robot['mean_mae_deg']:.2f} deg | "
+                   f"{_met(robot['mean_mae_deg'] <= TARGETS['robot_mae_deg'])} |")
+    out += tgt + [""]
+    if furn or base:
+        out += ["### Furniture", ""] + furniture_md(furn, base, layout_f, furn_meta)
+    if robot:
+        out += ["### Robot (SMA-Net, ONNX)", ""] + robot_md(robot, robot_meta)
+    return "\n".join(out)
+
+
+def evaluation_entry(m: dict, sets_info: dict, base: dict | None = None) -> dict:
+    keep = {k: v for k, v in m.items() if k not in ("abs_err",)}
+    entry = {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "test_set": sets_info,
+             "metrics": keep, "targets": TARGETS}
+    if base is not None:
+        entry["baseline"] = {k: base[k] for k in ("architecture", "accuracy", "Erm", "Eam", "speed", "training")}
+    return entry
+
+
+# --------------------------------------------------------------------------- main
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--furniture", help="SMA-Net furniture checkpoint to export first")
+    ap.add_argument("--baseline", help="PointNet baseline checkpoint (furniture)")
+    ap.add_argument("--robot", help="SMA-Net robot checkpoint to export first")
+    ap.add_argument("--onnx-dir", default=os.path.join(REPO, "onnx"))
+    ap.add_argument("--test-count", type=int, default=300, help="as-scanned test clouds per class")
+    ap.add_argument("--seed", type=int, default=MIN_SEED, help="furniture test seed; robot uses seed + 1")
+    ap.add_argument("--cache-dir", default=os.path.join(REPO, "out", "testsets"))
+    ap.add_argument("--workers", type=int, default=1, help="processes for test-set generation")
+    ap.add_argument("--results", default=RESULTS_MD, help="markdown file to write the section into")
+    ap.add_argument("--no-write", action="store_true", help="print only; leave results.md and metadata alone")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(THREADS)
+    t0 = time.perf_counter()
+    log = lambda msg: print(f"[evaluate] {msg}", flush=True)  # noqa: E731
+    try:
+        os.makedirs(args.onnx_dir, exist_ok=True)
+        paths = {w: os.path.join(args.onnx_dir, f"{w}.onnx") for w in ("furniture", "robot")}
+        maybe_export(args.furniture, paths["furniture"], "furniture", log)
+        maybe_export(args.robot, paths["robot"], "robot", log)
+        do_f = os.path.exists(paths["furniture"]) or args.baseline
+        do_r = os.path.exists(paths["robot"])
+        if not (do_f or do_r):
+            raise ScanToCADError(f"Nothing to evaluate: no model in {args.onnx_dir} and no checkpoint given")
+        sets, results = {}, {}
+        layout_f = layout_for("furniture")
+        furn = base = robot = None
+        furn_meta = robot_meta = None
+        for which, seed, wanted in (("furniture", args.seed, do_f), ("robot", args.seed + 1, do_r)):
+            if not wanted:
+                continue
+            d = test_set(which, args.test_count, seed, args.cache_dir, args.workers, log)
+            train_dirs = [os.path.join(REPO, "data", x) for x in os.listdir(os.path.join(REPO, "data"))] \
+                if os.path.isdir(os.path.join(REPO, "data")) else []
+            for ck in (args.furniture, args.baseline, args.robot):
+                if ck:
+                    cfg = torch.load(ck, map_location="cpu", weights_only=False)["config"]
+                    train_dirs += [cfg.get("data"), cfg.get("val")]
+            checked = check_disjoint(d, train_dirs, log)
+            layout = layout_for(which)
+            samples = load_dataset(d, layout, only_scanned=True)
+            sets[which] = {"dir": os.path.relpath(d, REPO) if d.startswith(REPO) else d, "seed": seed,
+                           "per_class": args.test_count, "n": len(samples.points), "checked": checked,
+                           "mode": "as-scanned", "sensor": SENSOR, "n_points": N_POINTS}
+            results[which] = samples
+        if do_f:
+            samples = results["furniture"]
+            if os.path.exists(paths["furniture"]):
+                furn, model = evaluate_onnx(paths["furniture"], samples, layout_f, log)
+                furn_meta = model.meta
+                log(f"SMA-Net furniture: accuracy {furn['accuracy']:.4f} Erm {furn['Erm']:.4f} "
+                    f"Eam {furn['Eam']:.2f} speed {furn['speed']['batch1_hz']:.0f}/"
+                    f"{furn['speed']['batch16_hz']:.0f} Hz")
+            if args.baseline:
+                base = evaluate_baseline(args.baseline, samples, layout_f, log)
+                log(f"baseline furniture: accuracy {base['accuracy']:.4f} Erm {base['Erm']:.4f} "
+                    f"Eam {base['Eam']:.2f} speed {base['speed']['batch1_hz']:.0f}/"
+                    f"{base['speed']['batch16_hz']:.0f} Hz")
+        if do_r:
+            layout_r = layout_for("robot")
+            m, model = evaluate_onnx(paths["robot"], results["robot"], layout_r, log)
+            robot_meta = model.meta
+            robot = robot_summary(m, layout_r)
+            robot["metrics"] = m
+            log("SMA-Net robot: MAE " + ", ".join(f"{k} {v:.2f}" for k, v in robot["mae_deg"].items())
+                + f" deg; mean {robot['mean_mae_deg']:.2f} deg")
+        text = report(args, argv, sets, furn, base, robot, furn_meta, robot_meta, layout_f,
+                      time.perf_counter() - t0)
+        print(text)
+        if not args.no_write:
+            write_section("evaluate", text, args.results)
+            log(f"wrote {args.results}")
+            if furn:
+                write_evaluation(os.path.splitext(paths["furniture"])[0] + ".json",
+                                 evaluation_entry(furn, sets["furniture"], base))
+            if robot:
+                entry = evaluation_entry(robot["metrics"], sets["robot"])
+                entry["robot"] = {k: robot[k] for k in ("mae_deg", "p95_deg", "mean_mae_deg")}
+                write_evaluation(os.path.splitext(paths["robot"])[0] + ".json", entry)
+            log("wrote the evaluation into the models' metadata JSON")
+    except ScanToCADError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
