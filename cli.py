@@ -73,9 +73,114 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- reconstruct
+
+def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    # Defaults (None) come from addon.reconstruct.ReconstructSettings, imported only when
+    # the command runs (the core loads open3d).
+    p = sub.add_parser("reconstruct", help="reconstruct a scan into fitted parametric templates "
+                                           "(.blend, optional .glb, JSON report, preview image)")
+    p.add_argument("scan", help="scan file (ply/pcd/xyz/pts/txt/las/laz)")
+    p.add_argument("-o", "--output", required=True, help="output .blend file")
+    p.add_argument("--glb", help="also write the fitted objects as binary glTF (scan's original coordinates)")
+    p.add_argument("--report", help="also write the JSON report (docs/report_schema.md)")
+    p.add_argument("--render", help="also render a preview .png (Cycles, headless)")
+    p.add_argument("--model", choices=["auto", "furniture", "robot"], default="auto",
+                   help="identification model (default auto: every installed model)")
+    p.add_argument("--model-file", action="append", default=None, metavar="ONNX",
+                   help="use this .onnx model (with its .json beside it) instead of onnx/*.onnx; repeatable")
+    p.add_argument("--no-refine", action="store_true", help="skip the parameter/pose refinement")
+    p.add_argument("--voxel", type=float, default=None,
+                   help="processing voxel size in metres (default 0.02)")
+    p.add_argument("--cluster-eps", type=float, default=None,
+                   help="clustering distance in metres (default 0.06)")
+    p.add_argument("--min-points", type=int, default=None,
+                   help="smallest cluster in processing points (default 60)")
+    p.add_argument("--confidence", type=float, default=None,
+                   help="confidence threshold in [0, 1] (default 0.5)")
+    p.add_argument("--up-axis", default="auto", choices=["auto", "+z", "-z", "+y", "-y", "+x", "-x"],
+                   help="up direction of the scan (default auto)")
+    p.add_argument("--deviation-range", type=float, default=0.05,
+                   help="deviation in metres shown red in the colour map (default 0.05)")
+    p.add_argument("--radius", type=float, default=0.005, help="point radius in metres (default 0.005)")
+    p.add_argument("--render-size", type=int, nargs=2, default=(960, 720), metavar=("W", "H"),
+                   help="preview size in pixels (default 960 720)")
+    p.add_argument("--keep-scene", action="store_true",
+                   help="add to the current Blender scene instead of an empty one (inside Blender)")
+    return p
+
+
+def _check_out(path: str | None, ext: str, what: str) -> None:
+    if path is not None and not path.lower().endswith(ext):
+        raise ScanToCADError(f"{what} must be a {ext} file, got '{path}'.")
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    from .addon.reconstruct import ReconstructSettings
+
+    _check_out(args.output, ".blend", "Output")
+    _check_out(args.glb, ".glb", "--glb")
+    _check_out(args.report, ".json", "--report")
+    _check_out(args.render, ".png", "--render")
+    settings = ReconstructSettings(up_axis=args.up_axis, model=args.model, refine=not args.no_refine)
+    for name, value in (("voxel_size", args.voxel), ("cluster_eps", args.cluster_eps),
+                        ("min_cluster_points", args.min_points), ("confidence_threshold", args.confidence)):
+        if value is not None:
+            setattr(settings, name, value)
+    settings.validate()  # before anything is read or created
+    from .operators import export, jobs, reconstruct_ops  # imports bpy
+
+    models = jobs.find_models(args.model, args.model_file)  # fails fast when no model is installed
+    if not args.keep_scene:
+        reset_blender()
+    reconstruct_ops.ensure_properties()  # the results list is saved in the .blend
+    t0 = time.perf_counter()
+    scan = jobs.import_scan(args.scan, progress=log_progress, radius=args.radius)
+    t_import = time.perf_counter() - t0
+    job = jobs.reconstruct_scene(scan, settings, models=models, progress=log_progress,
+                                 deviation_range=args.deviation_range)
+    job.timings["import"] = t_import
+    out = save_blend(args.output)
+    written = [out]
+    if args.glb:
+        if job.objects:
+            written.append(export.export_glb(args.glb, job.objects, scan))
+        else:
+            print("warning: no objects were fitted; no .glb written", file=sys.stderr)
+    if args.report:
+        path = os.path.abspath(args.report)
+        try:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with open(path, "w", encoding="utf-8") as fh:
+                json.dump(jobs.report_dict(job, scan), fh, indent=1)
+        except OSError as exc:
+            raise ScanToCADError(f"Cannot write the report '{path}': {exc.strerror or exc}.") from exc
+        written.append(path)
+    if args.render:
+        t = time.perf_counter()
+        written.append(export.render_preview(args.render, scan, job.objects, resolution=tuple(args.render_size)))
+        print(f"Rendered the preview in {time.perf_counter() - t:.1f} s")
+    r = job.result
+    stages = ", ".join(f"{k} {v:.2f}" for k, v in {**job.timings, **r.timings}.items())
+    print(f"{jobs.summary(job)}; stages (s): {stages}")
+    for fo in r.objects:
+        print(f"  {fo.class_name:10s} conf {fo.confidence:.2f}  at ({fo.position[0]:+.2f}, {fo.position[1]:+.2f},"
+              f" {fo.position[2]:+.2f})  yaw {fo.yaw_deg:6.1f}  mean dev {fo.mean_dev * 100:.2f} cm")
+    for c in r.unidentified:
+        print(f"  unidentified: {c.n_points} points, best guess {c.best_class} at {c.best_confidence:.2f}")
+    for m in r.messages:
+        print(f"  note: {m}")
+    print("Wrote " + ", ".join(written))
+    return 0
+
+
 # Other engineers: add (add_<name>, cmd_<name>) pairs here.
 SUBCOMMANDS: list[tuple[Callable, Callable]] = [
     (add_import, cmd_import),
+    (add_reconstruct, cmd_reconstruct),
 ]
 
 

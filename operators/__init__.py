@@ -12,6 +12,7 @@ import bpy
 _MODULE_NAMES = [
     "import_scan",
     "panels",
+    "reconstruct_ops",
 ]
 
 

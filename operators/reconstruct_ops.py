@@ -1,0 +1,432 @@
+"""Reconstruct Scene in Blender: the operator (modal with a worker thread when run from
+the UI, synchronous from scripts and in background mode), its sidebar settings, the
+results list and the deviation colour map panel.
+
+Both paths call the job in operators/jobs.py: ``execute`` runs
+``jobs.reconstruct_scene``; ``invoke`` runs the same three phases
+(prepare -> compute in a thread -> apply), with the template evaluations the
+core asks for answered on the main thread from the modal timer.
+"""
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
+                       PointerProperty, StringProperty)
+
+from ..addon.errors import Cancelled, ScanToCADError
+from . import jobs
+
+MODEL_ITEMS = [
+    ("auto", "Auto", "Every installed model; the most confident answer wins"),
+    ("furniture", "Furniture", "Chairs and tables"),
+    ("robot", "Robot", "The 4-axis robot"),
+]
+
+
+def _defaults():
+    # The pipeline's own defaults (imported lazily: the core loads open3d).
+    from ..addon.reconstruct import ReconstructSettings
+
+    return ReconstructSettings()
+
+
+def settings_properties() -> dict:
+    """The settings a user can change, with the pipeline's defaults; shared by the
+    scene's sidebar settings and the operator."""
+    d = _defaults()
+    return {
+        "model": EnumProperty(name="Model", items=MODEL_ITEMS, default="auto",
+                              description="Which identification model to use"),
+        "model_file": StringProperty(name="Model File", subtype="FILE_PATH", default="",
+                                     description="Optional .onnx model (with its .json) instead of the "
+                                                 "installed ones"),
+        "voxel_size": FloatProperty(name="Voxel Size", default=d.voxel_size, min=0.002, soft_max=0.1,
+                                    unit="LENGTH", precision=3,
+                                    description="Processing grid (the scan's points are never changed)"),
+        "cluster_eps": FloatProperty(name="Cluster Distance", default=d.cluster_eps, min=0.005, soft_max=0.3,
+                                     unit="LENGTH", precision=3,
+                                     description="DBSCAN neighbourhood: points closer than this join one object"),
+        "cluster_min_points": IntProperty(name="Min Neighbours", default=d.cluster_min_points, min=1,
+                                          soft_max=100, description="DBSCAN core-point neighbours"),
+        "min_cluster_points": IntProperty(name="Min Points", default=d.min_cluster_points, min=1,
+                                          soft_max=5000,
+                                          description="Clusters with fewer processing points are clutter"),
+        "confidence_threshold": FloatProperty(name="Confidence", default=d.confidence_threshold, min=0.0,
+                                              max=1.0, subtype="FACTOR",
+                                              description="Below this a cluster stays unidentified"),
+        "refine": BoolProperty(name="Refine", default=d.refine,
+                               description="Adjust parameters and pose to minimise the point-to-mesh "
+                                           "distance after the network's estimate"),
+        "deviation_range": FloatProperty(name="Colour Range", default=jobs.DEFAULT_DEVIATION_RANGE, min=0.0005,
+                                         soft_max=0.5, unit="LENGTH", precision=3,
+                                         description="Deviation shown as red (blue = on the surface)"),
+    }
+
+
+SETTING_NAMES = ["model", "model_file", "voxel_size", "cluster_eps", "cluster_min_points",
+                 "min_cluster_points", "confidence_threshold", "refine", "deviation_range"]
+
+
+def build_settings(props):
+    """ReconstructSettings from an object holding the properties above."""
+    d = _defaults()
+    d.model = props.model
+    d.voxel_size = float(props.voxel_size)
+    d.cluster_eps = float(props.cluster_eps)
+    d.cluster_min_points = int(props.cluster_min_points)
+    d.min_cluster_points = int(props.min_cluster_points)
+    d.confidence_threshold = float(props.confidence_threshold)
+    d.refine = bool(props.refine)
+    return d
+
+
+def panel_scan(context):
+    """The scan the sidebar works on: the active scan, or the scan of the active fitted object."""
+    obj = context.active_object
+    if jobs.is_scan(obj):
+        return obj
+    if obj is not None and "s2c_scan" in obj:
+        scan = bpy.data.objects.get(obj["s2c_scan"])
+        if jobs.is_scan(scan):
+            return scan
+    return None
+
+
+# ---------------------------------------------------------------- properties
+class SCAN2CAD_PG_settings(bpy.types.PropertyGroup):
+    """Sidebar settings of Reconstruct Scene (per scene)."""
+    __annotations__ = settings_properties()
+
+
+def _select_result(self, context):
+    """Selecting a row selects (and activates) its object."""
+    idx = self.s2c_results_index
+    if not 0 <= idx < len(self.s2c_results):
+        return
+    target = self.s2c_results[idx].object
+    view_layer = context.view_layer
+    if target is None or view_layer is None or view_layer.objects.get(target.name) is None:
+        return
+    for o in view_layer.objects.selected:
+        o.select_set(False, view_layer=view_layer)
+    target.select_set(True, view_layer=view_layer)
+    view_layer.objects.active = target
+
+
+class SCAN2CAD_PG_result(bpy.types.PropertyGroup):
+    """One row of the results list: a fitted object or an unidentified cluster."""
+    class_name: StringProperty(name="Class")
+    confidence: FloatProperty(name="Confidence", subtype="FACTOR")
+    mean_dev: FloatProperty(name="Mean Deviation", unit="LENGTH", precision=4)
+    max_dev: FloatProperty(name="Max Deviation", unit="LENGTH", precision=4)
+    n_points: IntProperty(name="Points")
+    identified: BoolProperty(name="Identified")
+    object: PointerProperty(name="Object", type=bpy.types.Object)
+
+
+_PROPERTY_CLASSES = (SCAN2CAD_PG_settings, SCAN2CAD_PG_result)
+_owns_properties = False
+
+
+def ensure_properties() -> None:
+    """Register the property groups and the scene/object properties once (also used by
+    batch mode, where the add-on itself is not registered)."""
+    global _owns_properties
+    if "s2c_results" in bpy.types.Object.bl_rna.properties:
+        return
+    for cls in _PROPERTY_CLASSES:
+        if not getattr(cls, "is_registered", False):
+            bpy.utils.register_class(cls)
+    bpy.types.Scene.s2c_reconstruct = PointerProperty(type=SCAN2CAD_PG_settings)
+    bpy.types.Object.s2c_results = CollectionProperty(type=SCAN2CAD_PG_result)
+    bpy.types.Object.s2c_results_index = IntProperty(name="Result", default=-1, update=_select_result)
+    _owns_properties = True
+
+
+def remove_properties() -> None:
+    global _owns_properties
+    if not _owns_properties:
+        return
+    for holder, name in ((bpy.types.Object, "s2c_results_index"), (bpy.types.Object, "s2c_results"),
+                         (bpy.types.Scene, "s2c_reconstruct")):
+        if hasattr(holder, name):
+            delattr(holder, name)
+    for cls in reversed(_PROPERTY_CLASSES):
+        if getattr(cls, "is_registered", False):
+            bpy.utils.unregister_class(cls)
+    _owns_properties = False
+
+
+# ---------------------------------------------------------------- operators
+class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
+    """Segment the selected scan, identify the objects, fit parametric templates and colour the deviations"""
+
+    bl_idname = "scan_to_cad.reconstruct"
+    bl_label = "Reconstruct Scene"
+    bl_options = {"REGISTER", "UNDO"}
+
+    __annotations__ = {
+        **settings_properties(),
+        "scan": StringProperty(name="Scan", default="", options={"SKIP_SAVE"},
+                               description="Scan object name (default: the active scan)"),
+    }
+
+    _running = False  # one modal run at a time
+
+    @classmethod
+    def poll(cls, context):
+        if cls._running:
+            cls.poll_message_set("A reconstruction is already running")
+            return False
+        if panel_scan(context) is None:
+            cls.poll_message_set("Select a scan imported with Scan to CAD")
+            return False
+        return True
+
+    def _scan(self, context):
+        if self.scan:
+            obj = bpy.data.objects.get(self.scan)
+            if obj is None:
+                raise ScanToCADError(f"There is no object '{self.scan}'.")
+            return obj
+        return panel_scan(context) or context.active_object
+
+    def _prepare(self, context):
+        return jobs.prepare_reconstruction(self._scan(context), build_settings(self),
+                                           model_paths=[bpy.path.abspath(self.model_file)] if self.model_file else None,
+                                           deviation_range=self.deviation_range)
+
+    # Synchronous path: scripts, background mode, redo panel.
+    def execute(self, context):
+        try:
+            scan = self._scan(context)
+            job = jobs.reconstruct_scene(scan, build_settings(self), context=context,
+                                         model_paths=[bpy.path.abspath(self.model_file)] if self.model_file else None,
+                                         deviation_range=self.deviation_range)
+        except ScanToCADError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, jobs.summary(job))
+        return {"FINISHED"}
+
+    # Interactive path: worker thread + modal timer.
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        from .templates import Evaluator
+
+        try:
+            self._job = self._prepare(context)
+        except ScanToCADError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self._guard = jobs.DataGuard()
+        self._evaluator = Evaluator(self._job.registry)
+        self._worker = jobs.ReconstructWorker(self._job).start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.02, window=context.window)
+        wm.progress_begin(0, 100)
+        type(self)._running = True
+        wm.modal_handler_add(self)
+        self._status(context, "Starting")
+        return {"RUNNING_MODAL"}
+
+    def _status(self, context, text):
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"Scan to CAD: {text}  (Esc to cancel)" if text else None)
+
+    def modal(self, context, event):
+        if event.type == "ESC" and event.value == "PRESS":
+            self._worker.cancel()
+            self._status(context, "Cancelling")
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}  # the UI stays usable while the worker runs
+        self._worker.pump(self._evaluator, 0.03)
+        context.window_manager.progress_update(int(100 * self._worker.fraction))
+        self._status(context, self._worker.text)
+        if not self._worker.done:
+            return {"PASS_THROUGH"}
+        return self._finish(context)
+
+    def _end(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        self._status(context, None)
+        self._evaluator.close()
+        type(self)._running = False
+
+    def _finish(self, context):
+        self._end(context)
+        error = self._worker.error
+        if error is None:
+            try:
+                jobs.apply_reconstruction(self._job, context)
+            except ScanToCADError as exc:
+                error = exc
+            except Exception as exc:  # never leave half a result behind
+                error = exc
+        if error is not None:
+            self._guard.rollback()
+            if isinstance(error, Cancelled):
+                self.report({"INFO"}, str(error))
+            elif isinstance(error, ScanToCADError):
+                self.report({"ERROR"}, str(error))
+            else:
+                self.report({"ERROR"}, f"Reconstruction failed: {error!r}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, jobs.summary(self._job))
+        return {"FINISHED"}
+
+    def cancel(self, context):  # Blender closes the window / file while running
+        self._worker.cancel()
+        self._end(context)
+        self._guard.rollback()
+
+
+class SCAN2CAD_OT_deviation_colors(bpy.types.Operator):
+    """Show the scan coloured by deviation (blue = on the fitted surface, red = far) or in its own colours"""
+
+    bl_idname = "scan_to_cad.deviation_colors"
+    bl_label = "Deviation Colours"
+    bl_options = {"REGISTER", "UNDO"}
+
+    show: BoolProperty(name="Show Deviations", default=True)
+    deviation_range: FloatProperty(name="Colour Range", default=jobs.DEFAULT_DEVIATION_RANGE, min=0.0005,
+                                   unit="LENGTH", precision=3)
+
+    @classmethod
+    def poll(cls, context):
+        scan = panel_scan(context)
+        return scan is not None and jobs.DEVIATION_ATTRIBUTE in scan.data.attributes
+
+    def execute(self, context):
+        try:
+            jobs.apply_deviation_colors(panel_scan(context), self.deviation_range, show=self.show)
+        except ScanToCADError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+# ---------------------------------------------------------------- UI
+class SCAN2CAD_UL_results(bpy.types.UIList):
+    """Class, confidence and mean deviation of each fitted object; unidentified clusters greyed."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        if item.identified:
+            row.label(text=item.class_name, icon="MESH_DATA")
+            row.label(text=f"{item.confidence:.2f}")
+            row.label(text=f"{item.mean_dev * 100:.1f} cm")
+        else:
+            row.active = False
+            guess = f" ({item.class_name}?)" if item.class_name else ""
+            row.label(text=f"unidentified{guess}", icon="QUESTION")
+            row.label(text=f"{item.confidence:.2f}")
+            row.label(text=f"{item.n_points} pts")
+
+
+class _Child:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Scan to CAD"
+    bl_parent_id = "SCAN2CAD_PT_sidebar"
+
+
+class SCAN2CAD_PT_reconstruct(_Child, bpy.types.Panel):
+    bl_idname = "SCAN2CAD_PT_reconstruct"
+    bl_label = "Reconstruct"
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.s2c_reconstruct
+        col = layout.column()
+        col.use_property_split = True
+        col.use_property_decorate = False
+        col.prop(s, "model")
+        col.prop(s, "voxel_size")
+        col.prop(s, "cluster_eps")
+        col.prop(s, "min_cluster_points")
+        col.prop(s, "cluster_min_points")
+        col.prop(s, "confidence_threshold")
+        col.prop(s, "refine")
+        col.prop(s, "deviation_range")
+        col.prop(s, "model_file")
+        op = layout.operator(SCAN2CAD_OT_reconstruct.bl_idname, icon="MOD_BUILD")
+        for name in SETTING_NAMES:
+            setattr(op, name, getattr(s, name))
+        scan = panel_scan(context)
+        if scan is not None:
+            op.scan = scan.name
+
+
+class SCAN2CAD_PT_results(_Child, bpy.types.Panel):
+    bl_idname = "SCAN2CAD_PT_results"
+    bl_label = "Results"
+
+    @classmethod
+    def poll(cls, context):
+        scan = panel_scan(context)
+        return scan is not None and len(scan.s2c_results) > 0
+
+    def draw(self, context):
+        layout = self.layout
+        scan = panel_scan(context)
+        fitted = sum(1 for it in scan.s2c_results if it.identified)
+        layout.label(text=f"{fitted} fitted, {len(scan.s2c_results) - fitted} unidentified")
+        layout.template_list("SCAN2CAD_UL_results", "", scan, "s2c_results", scan, "s2c_results_index", rows=5)
+        idx = scan.s2c_results_index
+        if 0 <= idx < len(scan.s2c_results):
+            it = scan.s2c_results[idx]
+            col = layout.column(align=True)
+            if it.identified and it.object is not None:
+                o = it.object
+                col.label(text=o.name)
+                col.label(text=f"RMSE {o.get('s2c_rmse', 0) * 100:.2f} cm, "
+                               f"max {o.get('s2c_max_dev', 0) * 100:.1f} cm")
+                col.label(text=f"{it.n_points:,} points, model {o.get('s2c_model', '')}")
+            else:
+                col.label(text=f"{it.n_points:,} points, best guess {it.class_name or '-'} "
+                               f"at {it.confidence:.2f}")
+
+
+class SCAN2CAD_PT_deviations(_Child, bpy.types.Panel):
+    bl_idname = "SCAN2CAD_PT_deviations"
+    bl_label = "Deviations"
+
+    @classmethod
+    def poll(cls, context):
+        scan = panel_scan(context)
+        return scan is not None and jobs.DEVIATION_ATTRIBUTE in scan.data.attributes
+
+    def draw(self, context):
+        layout = self.layout
+        scan = panel_scan(context)
+        vmax = float(scan.get("s2c_deviation_range", jobs.DEFAULT_DEVIATION_RANGE))
+        col = layout.column(align=True)
+        col.label(text=f"Range: 0 cm (blue) to {vmax * 100:.1f} cm (red)")
+        col.label(text="blue - cyan - green - yellow - red; grey = not fitted")
+        s = context.scene.s2c_reconstruct
+        row = layout.row(align=True)
+        row.prop(s, "deviation_range", text="Range")
+        showing = bool(scan.get("s2c_show_deviations", False))
+        op = row.operator(SCAN2CAD_OT_deviation_colors.bl_idname, text="Apply", icon="FILE_REFRESH")
+        op.show, op.deviation_range = True, s.deviation_range
+        op = layout.operator(SCAN2CAD_OT_deviation_colors.bl_idname,
+                             text="Show Scan Colours" if showing else "Show Deviations",
+                             icon="COLOR")
+        op.show, op.deviation_range = not showing, vmax
+
+
+def register_extra() -> None:
+    ensure_properties()
+
+
+def unregister_extra() -> None:
+    remove_properties()
+
+
+CLASSES = [SCAN2CAD_OT_reconstruct, SCAN2CAD_OT_deviation_colors, SCAN2CAD_UL_results,
+           SCAN2CAD_PT_reconstruct, SCAN2CAD_PT_results, SCAN2CAD_PT_deviations]
