@@ -1,0 +1,669 @@
+"""Reconstruction benchmark (issue 6 acceptance): quality on synthetic rooms, the robot
+digital twin, speed, and the real scans.
+
+    .venv/bin/python tools/bench_reconstruct.py [--rooms 20] [--quick] [--no-write]
+        [--furniture-model onnx/furniture.onnx] [--robot-model onnx/robot.onnx]
+
+Runs on the bpy module (.venv): templates are evaluated through
+operators.templates.Evaluator, rooms come from addon.rooms (seeds >= 200000, never
+used in training: object training data uses seeds 0..99 and no rooms).
+
+(a) Rooms: every room through reconstruct() with the shipped furniture model.
+    A truth instance is detected when a fitted object's origin (footprint centre on
+    the floor) lies within 20 cm (horizontal) of the truth's; one-to-one matching.
+    Recall = matched / truth instances, precision = matched / fitted objects, class
+    accuracy over matched pairs, yaw error modulo 360/yaw_symmetry (round classes
+    skipped), Erm as in training/metrics.py (|p - p_true| / max(|p_true|, 10% of the
+    largest |bound|), mean over a class's parameters, then over classes) over matched
+    pairs of the right class, after refinement and network-only.
+(b) Robot rooms (classes="robot"): angle errors A1-A4 (deg).
+(c) Speed: a 1,000,000-point room with 8 objects end to end, per-stage split, and the
+    growth 100k -> 1M -> 5M points (subsets / jittered copies of one room's points).
+(d) The real scans in ../shared/realdata: what is found, and docs/real_<name>.png.
+Writes docs/results.md between <!-- bench_reconstruct:start/end --> (unless --no-write).
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from tools.results_doc import machine_info, update_section  # noqa: E402
+
+from scan_to_cad.addon.inference import load_model  # noqa: E402
+from scan_to_cad.addon.reconstruct import ReconstructSettings, reconstruct  # noqa: E402
+from scan_to_cad.addon.registry import load_registry  # noqa: E402
+
+REALDATA = os.path.join(os.path.dirname(ROOT), "shared", "realdata")
+DOCS = os.path.join(ROOT, "docs")
+ROOM_SEED = 200000       # accuracy rooms: 200000 + i
+ROBOT_SEED = 210000      # robot rooms
+SPEED_SEED = 220000      # the speed room
+MATCH_RADIUS = 0.20      # m, horizontal
+TARGETS = {"recall": 0.95, "precision": 0.95, "class_accuracy": 0.95, "yaw_deg": 10.0, "Erm": 0.03,
+           "speed_s": 10.0}
+
+
+def log(*a):
+    print(*a, flush=True)
+
+
+def cpu_load() -> str:
+    """The machine's load while measuring (other processes share the 2 cores)."""
+    try:
+        la = os.getloadavg()
+    except OSError:
+        return "unknown"
+    return f"load average {la[0]:.2f} / {la[1]:.2f} (1 / 5 min) on {os.cpu_count()} cores"
+
+
+# ---------------------------------------------------------------- models
+def default_model(name: str) -> str | None:
+    path = os.path.join(ROOT, "onnx", f"{name}.onnx")
+    return path if os.path.isfile(path) else None
+
+
+def load_models(args, registry):
+    out, notes = {}, []
+    furn = args.furniture_model or default_model("furniture")
+    if furn is None:
+        furn = os.path.join(ROOT, "tests", "data", "tiny_furniture.onnx")
+        notes.append("onnx/furniture.onnx is not there: the tiny test fixture "
+                     "tests/data/tiny_furniture.onnx was used (a weak model)")
+    out["furniture"] = load_model(furn, registry)
+    robot = args.robot_model or default_model("robot")
+    if robot is not None:
+        out["robot"] = load_model(robot, registry)
+    else:
+        notes.append("no robot model (onnx/robot.onnx) was available: the robot part was skipped")
+    return out, {"furniture": furn, "robot": robot}, notes
+
+
+# ---------------------------------------------------------------- rooms
+def make_room(seed, ev, registry, **kw):
+    """addon.rooms.make_room; until that module exists, the small stand-in below."""
+    try:
+        from scan_to_cad.addon import rooms
+    except ImportError:
+        return _standin_room(seed, ev, registry, **kw)
+    return rooms.make_room(seed, ev, registry=registry, **kw)
+
+
+@dataclass
+class _Instance:
+    class_name: str
+    params: np.ndarray
+    position: np.ndarray
+    yaw_deg: float
+    n_points: int = 0
+
+
+@dataclass
+class _Room:
+    points: np.ndarray
+    colors: np.ndarray
+    labels: np.ndarray
+    instances: list
+    seed: int
+
+
+def _standin_room(seed, ev, registry, classes="furniture", n_instances=None, n_sensors=None, **_kw):
+    """A plain room (floor, walls, instances at non-overlapping random spots, clutter boxes)
+    ray-cast from Kinect poses; only for developing the bench before addon/rooms.py exists."""
+    from scan_to_cad.addon import scanner
+
+    rng = np.random.default_rng(seed)
+    W, D, H = rng.uniform(4.5, 7.0), rng.uniform(4.5, 7.0), 2.6
+    pool = registry.subset(classes)
+    n = n_instances or (1 if classes == "robot" else int(rng.integers(3, 9)))
+    Vs, Fs, labs, insts, placed = [], [], [], [], []
+
+    def add(V, F, lab):
+        Fs.append(F + sum(len(v) for v in Vs))
+        Vs.append(V)
+        labs.append(np.full(len(F), lab))
+
+    def box(x0, x1, y0, y1, z0, z1):
+        V = np.array([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)], float)
+        F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+        return V, F
+
+    add(*box(-W / 2, W / 2, -D / 2, D / 2, -0.05, 0.0), -1)
+    add(*box(-W / 2 - 0.1, -W / 2, -D / 2, D / 2, 0, H), -1)
+    add(*box(-W / 2, W / 2, D / 2, D / 2 + 0.1, 0, H), -1)
+    add(*box(W / 2, W / 2 + 0.1, -D / 2, D / 2, 0, H), -1)
+    tries = 0
+    while len(insts) < n and tries < 500:
+        tries += 1
+        tc = pool[int(rng.integers(len(pool)))]
+        params = tc.sample(rng)
+        V, F = ev(tc.name, params)
+        r = 0.5 * np.linalg.norm(V[:, :2].max(0) - V[:, :2].min(0))
+        xy = rng.uniform([-W / 2 + r + 0.3, -D / 2 + r + 0.3], [W / 2 - r - 0.3, D / 2 - r - 0.3])
+        if any(np.linalg.norm(xy - q) < r + rq + 0.3 for q, rq in placed):
+            continue
+        yaw = rng.uniform(0, 360)
+        c, s_ = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+        Vw = V @ np.array([[c, s_, 0], [-s_, c, 0], [0, 0, 1]]) + [xy[0], xy[1], 0]
+        add(Vw, F, len(insts))
+        placed.append((xy, r))
+        insts.append(_Instance(tc.name, params, np.array([xy[0], xy[1], 0.0]), yaw))
+    for _ in range(3):
+        for _t in range(100):
+            xy = rng.uniform([-W / 2 + 0.4, -D / 2 + 0.4], [W / 2 - 0.4, D / 2 - 0.4])
+            if all(np.linalg.norm(xy - q) > rq + 0.5 for q, rq in placed):
+                e = rng.uniform(0.1, 0.2, 3)
+                add(*box(xy[0] - e[0], xy[0] + e[0], xy[1] - e[1], xy[1] + e[1], 0, 2 * e[2]), -1)
+                placed.append((xy, 0.3))
+                break
+    V, F, lab = np.concatenate(Vs), np.concatenate(Fs), np.concatenate(labs)
+    k = n_sensors or int(rng.integers(1, 4))
+    poses = []
+    for _ in range(k):
+        eye = np.array([rng.uniform(-W / 2 + 0.3, W / 2 - 0.3) * 0.8, -D / 2 + 0.3, rng.uniform(0.9, 1.9)])
+        eye[:2] = eye[:2] @ np.array([[1, 0], [0, 1]]) if rng.random() < 0.5 else -eye[:2]
+        poses.append(scanner.look_at(eye, [rng.normal(0, 0.5), rng.normal(0, 0.5), 0.3]))
+    pts, info = scanner.scan_mesh(V, F, np.array(poses), "kinect", rng)
+    prim = info["primitive_ids"]
+    labels = np.where(prim >= 0, lab[np.maximum(prim, 0)], -1).astype(np.int32)
+    for i, inst in enumerate(insts):
+        inst.n_points = int((labels == i).sum())
+    colors = np.full((len(pts), 3), 150, np.uint8)
+    return _Room(pts.astype(np.float32), colors, labels, insts, seed)
+
+
+# ---------------------------------------------------------------- matching and metrics
+def relative_floor(tc) -> np.ndarray:
+    """As training/metrics.py: 10% of the largest |bound| per parameter."""
+    return 0.1 * np.maximum(np.abs(tc.lows), np.abs(tc.highs))
+
+
+def yaw_of(matrix: np.ndarray) -> float:
+    """Yaw (deg) of the template's x axis in a z-up scan frame."""
+    return math.degrees(math.atan2(matrix[1, 0], matrix[0, 0]))
+
+
+def yaw_error(a_deg: float, b_deg: float, symmetry: int) -> float | None:
+    if symmetry == 0:
+        return None
+    period = 360.0 / symmetry
+    d = (a_deg - b_deg) % period
+    return min(d, period - d)
+
+
+def match(objects, instances, radius=MATCH_RADIUS) -> list[tuple[int, int]]:
+    """One-to-one (object index, instance index) pairs within `radius` (xy)."""
+    from scipy.optimize import linear_sum_assignment
+
+    if not objects or not instances:
+        return []
+    P = np.array([o.position[:2] for o in objects])
+    T = np.array([np.asarray(i.position)[:2] for i in instances])
+    D = np.linalg.norm(P[:, None] - T[None], axis=2)
+    r, c = linear_sum_assignment(np.where(D < radius, D, 1e6))
+    return [(int(i), int(j)) for i, j in zip(r, c) if D[i, j] < radius]
+
+
+@dataclass
+class Pair:
+    truth_class: str
+    pred_class: str
+    yaw_err: float | None
+    dist: float
+    rel_after: np.ndarray | None     # (k,) relative errors, right class only
+    rel_before: np.ndarray | None
+    abs_after: np.ndarray | None     # (k,) raw units
+    abs_before: np.ndarray | None
+    mean_dev: float
+    mean_dev_before: float
+    refined: bool
+    confidence: float
+
+
+def evaluate_room(res, room, registry) -> dict:
+    pairs = []
+    for oi, ii in match(res.objects, room.instances):
+        o, inst = res.objects[oi], room.instances[ii]
+        tc = registry.get(inst.class_name)
+        ye = yaw_error(yaw_of(o.matrix), float(inst.yaw_deg), tc.yaw_symmetry)
+        rel_a = rel_b = abs_a = abs_b = None
+        if o.class_name == inst.class_name:
+            truth = np.asarray(inst.params, dtype=np.float64)
+            after, before = tc.as_vector(o.params), tc.as_vector(o.network_params)
+            fl = np.maximum(np.abs(truth), relative_floor(tc))
+            abs_a, abs_b = np.abs(after - truth), np.abs(before - truth)
+            rel_a, rel_b = abs_a / fl, abs_b / fl
+        pairs.append(Pair(inst.class_name, o.class_name, ye,
+                          float(np.linalg.norm(o.position[:2] - np.asarray(inst.position)[:2])),
+                          rel_a, rel_b, abs_a, abs_b, o.mean_dev, o.mean_dev_before_refine,
+                          o.refined, o.confidence))
+    # Segmentation alone: truth instances with any cluster (fitted or not) within the radius.
+    centres = [o.position[:2] for o in res.objects] + [c.center[:2] for c in res.unidentified]
+    seen = 0
+    for inst in room.instances:
+        if centres and np.min(np.linalg.norm(np.array(centres) - np.asarray(inst.position)[:2], axis=1)) < MATCH_RADIUS:
+            seen += 1
+    matched_truth = {ii for _, ii in match(res.objects, room.instances)}
+    missed = [room.instances[i].class_name for i in range(len(room.instances)) if i not in matched_truth]
+    matched_obj = {oi for oi, _ in match(res.objects, room.instances)}
+    false_pos = [res.objects[i].class_name for i in range(len(res.objects)) if i not in matched_obj]
+    return {"pairs": pairs, "n_truth": len(room.instances), "n_objects": len(res.objects),
+            "n_unidentified": len(res.unidentified), "segmented": seen, "missed": missed,
+            "false_positives": false_pos}
+
+
+def summarise(evals: list[dict], registry) -> dict:
+    pairs = [p for e in evals for p in e["pairs"]]
+    n_truth = sum(e["n_truth"] for e in evals)
+    n_obj = sum(e["n_objects"] for e in evals)
+    yaw = [p.yaw_err for p in pairs if p.yaw_err is not None and p.truth_class == p.pred_class]
+    per_class_after, per_class_before = {}, {}
+    for p in pairs:
+        if p.rel_after is not None:
+            per_class_after.setdefault(p.truth_class, []).append(p.rel_after)
+            per_class_before.setdefault(p.truth_class, []).append(p.rel_before)
+
+    def erm(d):
+        if not d:
+            return float("nan")
+        return float(np.mean([np.mean(np.stack(v), axis=0).mean() for v in d.values()]))
+
+    confusion = {}
+    for p in pairs:
+        if p.truth_class != p.pred_class:
+            key = f"{p.truth_class}->{p.pred_class}"
+            confusion[key] = confusion.get(key, 0) + 1
+    return {
+        "rooms": len(evals), "truth": n_truth, "objects": n_obj, "matched": len(pairs),
+        "recall": len(pairs) / max(n_truth, 1), "precision": len(pairs) / max(n_obj, 1),
+        "segmented": sum(e["segmented"] for e in evals) / max(n_truth, 1),
+        "class_accuracy": float(np.mean([p.truth_class == p.pred_class for p in pairs])) if pairs else float("nan"),
+        "yaw_mean": float(np.mean(yaw)) if yaw else float("nan"),
+        "yaw_median": float(np.median(yaw)) if yaw else float("nan"),
+        "yaw_within_10": float(np.mean(np.array(yaw) <= 10.0)) if yaw else float("nan"),
+        "yaw_max": float(np.max(yaw)) if yaw else float("nan"),
+        "Erm_after": erm(per_class_after), "Erm_before": erm(per_class_before),
+        "Erm_per_class": {c: [float(np.mean(np.stack(per_class_before[c]))),
+                              float(np.mean(np.stack(v)))] for c, v in sorted(per_class_after.items())},
+        "mean_dev": float(np.mean([p.mean_dev for p in pairs])) if pairs else float("nan"),
+        "mean_dev_before": float(np.mean([p.mean_dev_before for p in pairs])) if pairs else float("nan"),
+        "refined_share": float(np.mean([p.refined for p in pairs])) if pairs else float("nan"),
+        "centre_error": float(np.mean([p.dist for p in pairs])) if pairs else float("nan"),
+        "missed": sorted(c for e in evals for c in e["missed"]),
+        "false_positives": sorted(c for e in evals for c in e["false_positives"]),
+        "confusions": confusion,
+    }
+
+
+# ---------------------------------------------------------------- (a) rooms
+def bench_rooms(ev, models, registry, n_rooms, seed0, settings, classes="furniture") -> dict:
+    evals, times, npts, per_room = [], [], [], []
+    for i in range(n_rooms):
+        seed = seed0 + i
+        t0 = time.perf_counter()
+        room = make_room(seed, ev, registry, classes=classes)
+        t_gen = time.perf_counter() - t0
+        res = reconstruct(room.points, models, ev, settings, registry=registry)
+        e = evaluate_room(res, room, registry)
+        evals.append(e)
+        times.append(res.timings["total"])
+        npts.append(len(room.points))
+        ok = sum(p.truth_class == p.pred_class for p in e["pairs"])
+        per_room.append({"seed": seed, "points": len(room.points), "truth": e["n_truth"],
+                         "objects": e["n_objects"], "matched": len(e["pairs"]), "right_class": ok,
+                         "unidentified": e["n_unidentified"], "time_s": res.timings["total"]})
+        log(f"  room {seed}: {len(room.points):>8d} pts (gen {t_gen:4.1f} s), truth {e['n_truth']}, "
+            f"fitted {e['n_objects']}, matched {len(e['pairs'])}, right class {ok}, "
+            f"unidentified {e['n_unidentified']}, missed {e['missed']}, false {e['false_positives']}, "
+            f"{res.timings['total']:.1f} s")
+        for p in e["pairs"]:
+            extra = "" if p.rel_after is None else \
+                f" Er {p.rel_before.mean():.3f}->{p.rel_after.mean():.3f}"
+            ye = "-" if p.yaw_err is None else f"{p.yaw_err:5.1f}"
+            log(f"      {p.truth_class:8s} as {p.pred_class:8s} conf {p.confidence:.2f} d {p.dist * 100:4.1f} cm "
+                f"yaw {ye} dev {p.mean_dev_before * 1000:5.1f}->{p.mean_dev * 1000:5.1f} mm{extra}")
+    s = summarise(evals, registry)
+    s.update(time_mean=float(np.mean(times)), points_mean=float(np.mean(npts)), per_room=per_room,
+             evals=evals)
+    return s
+
+
+# ---------------------------------------------------------------- (b) robot
+def bench_robot(ev, models, registry, n_rooms, settings) -> dict:
+    s = bench_rooms(ev, {"robot": models["robot"]}, registry, n_rooms, ROBOT_SEED, settings, classes="robot")
+    names = registry.get("Robot").param_names
+    after = [p.abs_after for e in s["evals"] for p in e["pairs"] if p.abs_after is not None]
+    before = [p.abs_before for e in s["evals"] for p in e["pairs"] if p.abs_before is not None]
+    s["angles_after"] = dict(zip(names, np.mean(after, axis=0).tolist())) if after else {}
+    s["angles_before"] = dict(zip(names, np.mean(before, axis=0).tolist())) if before else {}
+    s["angles_max_after"] = dict(zip(names, np.max(after, axis=0).tolist())) if after else {}
+    return s
+
+
+# ---------------------------------------------------------------- (c) speed
+def resize_cloud(points: np.ndarray, n: int, rng) -> np.ndarray:
+    """n points from a cloud: a random subset, or jittered copies (1 mm) when n is larger."""
+    if n <= len(points):
+        return points[np.sort(rng.choice(len(points), n, replace=False))]
+    reps = int(math.ceil(n / len(points)))
+    out = np.concatenate([points] + [points + rng.normal(0, 0.001, points.shape).astype(points.dtype)
+                                     for _ in range(reps - 1)])
+    return out[:n]
+
+
+def blender_job():
+    """operators.jobs.reconstruct_scene when the Blender side exists, else None."""
+    try:
+        from scan_to_cad.operators import jobs
+    except Exception:  # noqa: BLE001 - a half-finished module elsewhere must not stop the bench
+        return None
+    return getattr(jobs, "reconstruct_scene", None)
+
+
+def bench_speed(ev, models, registry, settings, sizes) -> dict:
+    import bpy
+    from scan_to_cad.addon.io_scan import write_ply
+    from scan_to_cad.operators import jobs
+
+    room = make_room(SPEED_SEED, ev, registry, n_instances=8, n_sensors=5)
+    rng = np.random.default_rng(0)
+    log(f"  speed room {SPEED_SEED}: {len(room.points)} points, {len(room.instances)} instances")
+    out = {"room_points": len(room.points), "instances": len(room.instances), "sizes": []}
+    job = blender_job()
+    out["blender_job"] = job is not None
+    for n in sizes:
+        pts = resize_cloud(room.points, n, rng)
+        res = reconstruct(pts, models, ev, settings, registry=registry)
+        row = {"n": n, "core": dict(res.timings), "objects": len(res.objects),
+               "unidentified": len(res.unidentified)}
+        if n == 1_000_000:
+            # The same points through a PLY file, imported and reconstructed in Blender.
+            with tempfile.TemporaryDirectory() as tmp:
+                ply = os.path.join(tmp, "speed.ply")
+                rows = np.sort(rng.choice(len(room.points), n, replace=n > len(room.points)))
+                write_ply(ply, pts, room.colors[rows].astype(np.float32) / 255.0)
+                bpy.ops.wm.read_factory_settings(use_empty=True)
+                t0 = time.perf_counter()
+                obj = jobs.import_scan(ply)
+                t_import = time.perf_counter() - t0
+                row["import_s"] = t_import
+                if job is not None:
+                    t0 = time.perf_counter()
+                    job_out = job(obj, settings, models=models)
+                    row["blender_s"] = time.perf_counter() - t0
+                    row["end_to_end_s"] = t_import + row["blender_s"]
+                    timings = getattr(job_out, "timings", None) or (job_out.get("timings") if isinstance(job_out, dict) else None)
+                    if timings:
+                        row["blender_timings"] = dict(timings)
+        log(f"  {n:>9d} points: core {res.timings['total']:.2f} s "
+            + " ".join(f"{k} {v:.2f}" for k, v in res.timings.items() if k != "total")
+            + (f"; import {row['import_s']:.2f} s" if "import_s" in row else "")
+            + (f"; Blender job {row['blender_s']:.2f} s, end to end {row['end_to_end_s']:.2f} s"
+               if "blender_s" in row else "")
+            + f"; {row['objects']} objects, {row['unidentified']} unidentified")
+        out["sizes"].append(row)
+    return out
+
+
+# ---------------------------------------------------------------- (d) real scans
+def cli_has_reconstruct() -> bool:
+    try:
+        from scan_to_cad import cli
+    except Exception:  # noqa: BLE001
+        return False
+    return any(getattr(add, "__name__", "") == "add_reconstruct" for add, _ in getattr(cli, "SUBCOMMANDS", []))
+
+
+def render_fallback(scan, res, registry, out_png: str) -> None:
+    """A small Workbench render of the scan's points (grey, fitted points coloured by
+    deviation) and the fitted templates, in the levelled frame, camera framing all."""
+    import bpy
+    from mathutils import Matrix
+
+    from scan_to_cad.addon.colormap import deviation_colors
+    from scan_to_cad.operators import bridge
+    from scan_to_cad.operators.templates import instantiate
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    up = Matrix(res.up.tolist())
+    pts = scan.points
+    step = max(1, len(pts) // 300000)
+    idx = np.arange(0, len(pts), step)
+    dev = res.point_deviations()[idx]
+    lab = res.point_labels()[idx]
+    cols = np.full((len(idx), 3), 0.55, np.float32)
+    if scan.colors is not None:
+        cols = 0.35 + 0.4 * np.asarray(scan.colors, np.float32)[idx]
+    cols[lab <= -2] = (0.85, 0.55, 0.1)   # unidentified clusters: orange
+    fit = np.isfinite(dev)
+    cols[fit] = deviation_colors(dev[fit], 0.05)
+    obj = bridge.points_to_object("scan", pts[idx], cols, radius=0.006)
+    obj.matrix_world = up
+    coll = bpy.data.collections.new("CAD")
+    scene.collection.children.link(coll)
+    for o in res.objects:
+        t = instantiate(o.class_name, registry.get(o.class_name).as_vector(o.params), coll)
+        t.matrix_world = up @ Matrix(o.matrix.tolist())
+        t.color = (0.8, 0.8, 0.85, 0.55)
+    lev = pts @ res.up_rotation.T + res.up_translation
+    lo, hi = np.percentile(lev, 1, axis=0), np.percentile(lev, 99, axis=0)
+    lo[2] = max(lo[2], -0.1)
+    centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo)
+    cam_data = bpy.data.cameras.new("cam")
+    cam = bpy.data.objects.new("cam", cam_data)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    direction = np.array([0.55, -0.75, 0.65])
+    direction /= np.linalg.norm(direction)
+    cam.location = centre + direction * radius * 2.2
+    from mathutils import Vector
+    cam.rotation_euler = (Vector(centre.tolist()) - cam.location).to_track_quat("-Z", "Y").to_euler()
+    cam_data.lens = 35
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.display.shading.light = "STUDIO"
+    scene.display.shading.color_type = "ATTRIBUTE"
+    scene.display.shading.show_cavity = False
+    scene.render.resolution_x, scene.render.resolution_y = 960, 720
+    scene.render.filepath = os.path.abspath(out_png)
+    bpy.ops.render.render(write_still=True)
+
+
+def bench_real(ev, models, registry, settings) -> list[dict]:
+    from scan_to_cad.addon.io_scan import read_scan
+
+    rows = []
+    files = sorted(glob.glob(os.path.join(REALDATA, "*.pcd")) + glob.glob(os.path.join(REALDATA, "*.ply")))
+    use_cli = cli_has_reconstruct()
+    for path in files:
+        name = os.path.splitext(os.path.basename(path))[0]
+        row = {"name": name, "file": os.path.basename(path)}
+        try:
+            scan = read_scan(path)
+            res = reconstruct(scan.points, models, ev, settings, registry=registry)
+            row.update(points=scan.n_points, floor=res.floor_found, time_s=res.timings["total"],
+                       objects=[(o.class_name, o.confidence, o.mean_dev, o.n_points) for o in res.objects],
+                       unidentified=[(c.best_class, c.best_confidence, c.n_points,
+                                      [round(float(v), 2) for v in c.size]) for c in res.unidentified],
+                       messages=res.messages)
+            png = os.path.join(DOCS, f"real_{name}.png")
+            if use_cli:
+                with tempfile.TemporaryDirectory() as tmp:
+                    cmd = [sys.executable, "-m", "scan_to_cad", "reconstruct", path, "-o",
+                           os.path.join(tmp, "r.blend"), "--render", png]
+                    p = subprocess.run(cmd, capture_output=True, text=True)
+                    row["render"] = "CLI reconstruct --render" if p.returncode == 0 else \
+                        f"CLI failed ({p.returncode}): {p.stderr.strip()[-300:]}"
+                    if p.returncode != 0:
+                        render_fallback(scan, res, registry, png)
+            else:
+                render_fallback(scan, res, registry, png)
+                row["render"] = "bench's own Workbench render (no CLI reconstruct yet)"
+            row["png"] = os.path.relpath(png, ROOT)
+        except Exception as exc:  # noqa: BLE001 - report, do not hide
+            row["error"] = f"{type(exc).__name__}: {exc}"
+        log(f"  {name}: " + json.dumps({k: v for k, v in row.items() if k != "name"}, default=str))
+        rows.append(row)
+    return rows
+
+
+# ---------------------------------------------------------------- report
+def fmt(v, d=3):
+    return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{d}f}"
+
+
+def mark(ok: bool) -> str:
+    return "met" if ok else "**missed**"
+
+
+def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after) -> str:
+    L = ["## Reconstruction (issue 6): quality, robot, speed, real scans", "",
+         f"`{cmd}` — run {started} UTC on {machine_info()}; {load_before} at the start, {load_after} "
+         "at the end (training runs shared the cores while the load is above 2: timings are then pessimistic).", "",
+         f"Models: furniture `{os.path.relpath(paths['furniture'], ROOT)}`, robot "
+         f"`{os.path.relpath(paths['robot'], ROOT) if paths['robot'] else 'none'}`. Settings: defaults of "
+         f"ReconstructSettings (voxel {settings.voxel_size} m, DBSCAN eps {settings.cluster_eps} m, "
+         f"confidence >= {settings.confidence_threshold}, {settings.icp_yaw_starts} ICP yaw starts, refinement "
+         f"{'on' if settings.refine else 'off'} with {settings.refine_evaluations} evaluations).", ""]
+    for n in notes:
+        L.append(f"- Note: {n}")
+    if notes:
+        L.append("")
+    if a:
+        L += [f"### (a) {a['rooms']} synthetic rooms (seeds {ROOM_SEED}..{ROOM_SEED + a['rooms'] - 1}, "
+              f"mean {a['points_mean'] / 1e3:.0f}k points, {a['truth']} furniture instances)", "",
+              "| metric | value | target |", "|---|---|---|",
+              f"| detection recall (fitted object within 20 cm) | {fmt(a['recall'])} ({a['matched']}/{a['truth']}) | >= 0.95, {mark(a['recall'] >= 0.95)} |",
+              f"| detection precision | {fmt(a['precision'])} ({a['matched']}/{a['objects']}) | >= 0.95, {mark(a['precision'] >= 0.95)} |",
+              f"| segmentation (any cluster within 20 cm) | {fmt(a['segmented'])} | - |",
+              f"| class accuracy (matched) | {fmt(a['class_accuracy'])} | >= 0.95, {mark(a['class_accuracy'] >= 0.95)} |",
+              f"| yaw error mean / median / max (deg, mod symmetry) | {fmt(a['yaw_mean'], 1)} / {fmt(a['yaw_median'], 1)} / {fmt(a['yaw_max'], 1)} | mean <= 10, {mark(a['yaw_mean'] <= 10)} |",
+              f"| share of yaw errors <= 10 deg | {fmt(a['yaw_within_10'])} | - |",
+              f"| Erm after refinement | {fmt(a['Erm_after'], 4)} | <= 0.03, {mark(a['Erm_after'] <= 0.03)} |",
+              f"| Erm network only | {fmt(a['Erm_before'], 4)} | - |",
+              f"| mean deviation network-only -> refined (mm) | {fmt(a['mean_dev_before'] * 1000, 2)} -> {fmt(a['mean_dev'] * 1000, 2)} | - |",
+              f"| refinement kept (share of objects) | {fmt(a['refined_share'], 2)} | - |",
+              f"| centre error of matched objects (cm) | {fmt(a['centre_error'] * 100, 1)} | - |",
+              f"| mean reconstruct() time per room (s) | {fmt(a['time_mean'], 1)} | - |", "",
+              f"Missed instances: {', '.join(a['missed']) or 'none'}. False positives (fitted, no truth within 20 cm): "
+              f"{', '.join(a['false_positives']) or 'none'}. Confusions: "
+              f"{', '.join(f'{k} x{v}' for k, v in a['confusions'].items()) or 'none'}.", "",
+              "Erm per class (network only -> refined): " + ", ".join(
+                  f"{k} {v[0]:.3f} -> {v[1]:.3f}" for k, v in a["Erm_per_class"].items()) + ".", ""]
+    if b:
+        L += [f"### (b) Robot digital twin: {b['rooms']} robot rooms (seeds {ROBOT_SEED}..)", "",
+              f"Detected {b['matched']}/{b['truth']} robots (precision {fmt(b['precision'])}); yaw error mean "
+              f"{fmt(b['yaw_mean'], 1)} deg (mod 90, the base's symmetry).", "",
+              "| angle | mean abs error network only (deg) | after refinement (deg) | max after (deg) |", "|---|---|---|---|"]
+        for k in b.get("angles_after", {}):
+            L.append(f"| {k} | {b['angles_before'][k]:.2f} | {b['angles_after'][k]:.2f} | {b['angles_max_after'][k]:.2f} |")
+        L.append("")
+    if c:
+        L += [f"### (c) Speed (room seed {SPEED_SEED}, {c['instances']} objects, {c['room_points']} points "
+              "scanned; other sizes are random subsets or 1 mm-jittered copies of it)", "",
+              "| points | core total (s) | preprocess | floor | planes | cluster | identify | place | refine | deviations | import PLY -> Blender (s) | Blender job (s) | end to end (s) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in c["sizes"]:
+            t = r["core"]
+            L.append(f"| {r['n']:,} | {t['total']:.2f} | " + " | ".join(
+                f"{t.get(k, 0.0):.2f}" for k in ("preprocess", "floor", "planes", "cluster", "identify", "place",
+                                                 "refine", "deviations"))
+                + f" | {fmt(r.get('import_s'), 2)} | {fmt(r.get('blender_s'), 2)} | {fmt(r.get('end_to_end_s'), 2)} |")
+        one = next((r for r in c["sizes"] if r["n"] == 1_000_000), None)
+        if one is not None:
+            if "end_to_end_s" in one:
+                L += ["", f"1M points end to end (PLY import, reconstruction, Blender objects, colour map): "
+                          f"{one['end_to_end_s']:.2f} s, target <= 10 s: {mark(one['end_to_end_s'] <= 10)}."]
+            else:
+                tot = one["core"]["total"] + one.get("import_s", 0.0)
+                L += ["", f"operators/jobs.reconstruct_scene does not exist yet, so the Blender object creation and "
+                          f"colour map are not measured: PLY import + core = {tot:.2f} s "
+                          f"(target <= 10 s end to end: {mark(tot <= 10)} for the measured part)."]
+        L.append("")
+    if d:
+        L += ["### (d) Real scans (../shared/realdata)", ""]
+        for r in d:
+            if "error" in r:
+                L.append(f"- `{r['file']}`: **error** {r['error']}")
+                continue
+            objs = "; ".join(f"{cl} (conf {cf:.2f}, mean dev {dv * 1000:.1f} mm, {n} pts)" for cl, cf, dv, n in r["objects"]) or "none"
+            unid = "; ".join(f"{cl or '?'} {cf:.2f} ({n} pts, {s[0]}x{s[1]}x{s[2]} m)" for cl, cf, n, s in r["unidentified"]) or "none"
+            L.append(f"- `{r['file']}` ({r['points']:,} points, floor {'found' if r['floor'] else 'NOT found'}, "
+                     f"{r['time_s']:.1f} s): fitted: {objs}. Unidentified clusters (best guess, confidence): {unid}. "
+                     f"Picture: `{r.get('png', '-')}` ({r.get('render', '')}).")
+        L.append("")
+        for r in d:
+            if "png" in r:
+                L.append(f"![{r['name']}]({os.path.relpath(os.path.join(ROOT, r['png']), DOCS)})")
+        L.append("")
+    return "\n".join(L)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rooms", type=int, default=20)
+    ap.add_argument("--robot-rooms", type=int, default=None, help="default: 10 (--quick: 2)")
+    ap.add_argument("--quick", action="store_true", help="4 rooms, 2 robot rooms, speed 100k and 1M only")
+    ap.add_argument("--furniture-model")
+    ap.add_argument("--robot-model")
+    ap.add_argument("--parts", default="abcd", help="which parts to run (letters of a, b, c, d)")
+    ap.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
+    args = ap.parse_args(argv)
+    n_rooms = 4 if args.quick and args.rooms == 20 else args.rooms
+    n_robot = args.robot_rooms if args.robot_rooms is not None else (2 if args.quick else 10)
+    sizes = [100_000, 1_000_000] if args.quick else [100_000, 1_000_000, 5_000_000]
+    started = time.strftime("%Y-%m-%d %H:%M", time.gmtime())
+    load_before = cpu_load()
+    cmd = "python tools/bench_reconstruct.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    registry = load_registry()
+    models, paths, notes = load_models(args, registry)
+    settings = ReconstructSettings()
+    log(f"bench_reconstruct: {started} UTC, {machine_info()}, {load_before}")
+    log(f"models: {paths}")
+    for n in notes:
+        log("note:", n)
+    from scan_to_cad.operators.templates import Evaluator
+
+    a = b = c = d = None
+    with Evaluator(registry) as ev:
+        if "a" in args.parts:
+            log(f"(a) {n_rooms} furniture rooms")
+            a = bench_rooms(ev, {"furniture": models["furniture"]}, registry, n_rooms, ROOM_SEED, settings)
+            log(json.dumps({k: v for k, v in a.items() if k not in ("per_room", "evals")}, indent=1, default=str))
+        if "b" in args.parts and "robot" in models:
+            log(f"(b) {n_robot} robot rooms")
+            b = bench_robot(ev, models, registry, n_robot, settings)
+            log(json.dumps({k: v for k, v in b.items() if k not in ("per_room", "evals")}, indent=1, default=str))
+        if "c" in args.parts:
+            log("(c) speed")
+            c = bench_speed(ev, {"furniture": models["furniture"]}, registry, settings, sizes)
+        if "d" in args.parts:
+            log("(d) real scans")
+            if os.path.isdir(REALDATA):
+                d = bench_real(ev, models, registry, settings)
+            else:
+                notes.append(f"{REALDATA} is absent: real scans skipped")
+    load_after = cpu_load()
+    md = markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after)
+    log("\n" + md)
+    if not args.no_write:
+        update_section("bench_reconstruct", md)
+        log("wrote docs/results.md (section bench_reconstruct)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
