@@ -177,9 +177,45 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- rooms
+
+def add_rooms(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("rooms", help="generate labelled synthetic rooms: scan .ply + ground-truth .json + .labels.npy")
+    p.add_argument("--count", type=int, default=1, help="number of rooms (default 1)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--seed", type=int, default=100000,
+                   help="seed of the first room; room k gets seed+k (rooms use seeds >= 100000; default 100000)")
+    p.add_argument("--classes", default="furniture",
+                   help="furniture | robot | all | a group | comma-separated class names (default furniture)")
+    p.add_argument("--sensors", type=int, default=None, help="sensor positions per room, 1-5 (default random)")
+    p.add_argument("--objects", type=int, default=None, help="template instances per room, 1-10 (default random)")
+    p.add_argument("--sensor", default="kinect", help="kinect | laser (default kinect)")
+    p.add_argument("--max-points", type=int, default=None, help="cap on points per room (default 2000000)")
+    return p
+
+
+def cmd_rooms(args: argparse.Namespace) -> int:
+    from .addon import rooms
+
+    kwargs = dict(classes=args.classes, n_sensors=args.sensors, n_instances=args.objects,
+                  sensor=args.sensor, max_points=args.max_points)
+    rooms.check_room_args(**kwargs)  # bad arguments fail before Blender loads
+
+    def factory():
+        from .operators.templates import Evaluator  # imports bpy
+        return Evaluator()
+
+    paths = rooms.generate_rooms(args.count, args.out, args.seed, evaluate_factory=factory,
+                                 progress=log_progress, **kwargs)
+    for p in paths:
+        print(p)
+    return 0
+
+
 # Other engineers: add (add_<name>, cmd_<name>) pairs here.
 SUBCOMMANDS: list[tuple[Callable, Callable]] = [
     (add_import, cmd_import),
+    (add_rooms, cmd_rooms),
     (add_reconstruct, cmd_reconstruct),
 ]
 
