@@ -155,7 +155,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         try:
             os.makedirs(os.path.dirname(path), exist_ok=True)
             with open(path, "w", encoding="utf-8") as fh:
-                json.dump(jobs.report_dict(job, scan), fh, indent=1)
+                json.dump(jobs.report_dict(job, scan), fh, indent=1, allow_nan=False)
         except OSError as exc:
             raise ScanToCADError(f"Cannot write the report '{path}': {exc.strerror or exc}.") from exc
         written.append(path)

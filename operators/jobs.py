@@ -319,12 +319,12 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
             o["s2c_confidence"] = float(fo.confidence)
             o["s2c_params"] = json.dumps({k: round(float(v), 6) for k, v in fo.params.items()})
             o["s2c_network_params"] = json.dumps({k: round(float(v), 6) for k, v in fo.network_params.items()})
-            o["s2c_rmse"] = float(fo.rmse)
-            o["s2c_fitness"] = float(fo.fitness)
-            o["s2c_mean_dev"] = float(fo.mean_dev)
-            o["s2c_max_dev"] = float(fo.max_dev)
-            o["s2c_std_dev"] = float(fo.std_dev)
-            o["s2c_mean_dev_before_refine"] = float(fo.mean_dev_before_refine)
+            o["s2c_rmse"] = _finite(fo.rmse)  # -1: no point within the inlier distance
+            o["s2c_fitness"] = _finite(fo.fitness)
+            o["s2c_mean_dev"] = _finite(fo.mean_dev)
+            o["s2c_max_dev"] = _finite(fo.max_dev)
+            o["s2c_std_dev"] = _finite(fo.std_dev)
+            o["s2c_mean_dev_before_refine"] = _finite(fo.mean_dev_before_refine)
             o["s2c_n_points"] = int(fo.n_points)
             o["s2c_model"] = fo.model
             o["s2c_index"] = i
@@ -364,6 +364,23 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
     job.collection, job.objects = coll, made
     job.timings["apply"] = time.perf_counter() - t0
     return coll
+
+
+def _finite(v, missing: float = -1.0) -> float:
+    """Custom properties travel into glTF extras (strict JSON): no inf/NaN."""
+    v = float(v)
+    return v if math.isfinite(v) else missing
+
+
+def _json_safe(x):
+    """Replace inf/NaN by None all through a report (strict JSON)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
 
 
 def _matrix(m):
@@ -415,9 +432,9 @@ def report_dict(job: ReconstructJob, obj=None) -> dict:
         if i < len(rep["objects"]):
             rep["objects"][i]["blender_object"] = o.name
     rep["timings_s"].update({f"blender_{k}": round(v, 4) for k, v in job.timings.items()})
-    return {"format": "scan_to_cad.report/1", "scan": scan,
-            "collection": job.collection.name if job.collection is not None else f"{job.scan_name} CAD",
-            **rep}
+    return _json_safe({"format": "scan_to_cad.report/1", "scan": scan,
+                       "collection": job.collection.name if job.collection is not None else f"{job.scan_name} CAD",
+                       **rep})
 
 
 def reconstruct_scene(obj, settings: ReconstructSettings | None = None, models=None,
