@@ -145,7 +145,7 @@ def _scan_up(scan) -> tuple[np.ndarray, np.ndarray | None]:
 
 def render_preview(path: str, scan: bpy.types.Object | None = None,
                    objects: Sequence[bpy.types.Object] = (), context=None,
-                   resolution: tuple[int, int] = (960, 720), samples: int = 16,
+                   resolution: tuple[int, int] = (960, 720), samples: int = 8,
                    engine: str = "CYCLES") -> str:
     """Render the scan points and the fitted objects to a PNG, headless, with a
     temporary camera framing everything and a temporary sun; the scene's camera,

@@ -1,8 +1,17 @@
 #!/usr/bin/env bash
-# The main command: set up, then run the main job on the bundled sample scan.
-# Result: out/scene.blend (open it in Blender 5.0).
+# The main command: set up, then reconstruct the bundled synthetic room.
+# Result: out/room.blend (open it in Blender 5.0), out/room.glb (fitted models, for a game
+# engine / WebXR), out/room.json (report, docs/report_schema.md), out/room.png (preview).
+# Extra arguments go to the reconstruct command (e.g. --no-refine, --model furniture).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 ./scripts/setup.sh --no-train
-.venv/bin/python -m scan_to_cad import samples/sample_scan.ply -o out/scene.blend "$@"
+if [ -f samples/room.ply ] && compgen -G "onnx/*.onnx" >/dev/null; then
+  .venv/bin/python -m scan_to_cad reconstruct samples/room.ply -o out/room.blend \
+    --glb out/room.glb --report out/room.json --render out/room.png "$@"
+else
+  # Until the bundled room and a trained model (onnx/furniture.onnx) are both in place.
+  echo "main.sh: samples/room.ply or onnx/*.onnx missing; importing the sample scan only" >&2
+  .venv/bin/python -m scan_to_cad import samples/sample_scan.ply -o out/scene.blend
+fi
