@@ -437,6 +437,7 @@ class _Placer:
         return np.asarray(V, np.float64), np.asarray(F, np.int64)
 
     def _accept(self, cls, params, V, F, position, yaw, role, extra=None) -> bool:
+        yaw = float((yaw + 180.0) % 360.0 - 180.0)
         rect = _footprint(V, position, yaw)
         if not (self.L.inside(rect) and self.L.free(rect, self.margin)):
             return False
@@ -547,8 +548,12 @@ def _visibility(scene, eye: np.ndarray, samples: np.ndarray, owner: np.ndarray, 
 
 
 def _choose_poses(L: _Layout, rng, placed: list[dict], V, F, face_label, n_sensors: int,
-                  sensor: scanner.Sensor) -> np.ndarray:
-    """Sensor poses inside the room that see as much of the instances as they can."""
+                  sensor: scanner.Sensor, n_max: int | None = None) -> np.ndarray:
+    """Sensor poses inside the room that see as much of the instances as they can.
+
+    n_sensors poses, then (up to n_max) more while some instance is still unseen
+    (less than 10% of its visibility samples seen), as an operator scans until done."""
+    n_max = n_sensors if n_max is None else max(n_max, n_sensors)
     import open3d as o3d
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
@@ -562,13 +567,25 @@ def _choose_poses(L: _Layout, rng, placed: list[dict], V, F, face_label, n_senso
     centers = np.array([s.mean(axis=0) for s in np.split(samples, len(placed))])
     coverage = np.zeros(len(samples), dtype=bool)
     poses = []
-    for k in range(n_sensors):
+    for k in range(n_max):
+        if k >= n_sensors and all(coverage[owner == i].mean() >= 0.1 for i in range(len(placed))):
+            break
         best, best_score = None, -1.0
         seen_frac = np.array([coverage[owner == i].mean() for i in range(len(placed))])
         weight = np.where(seen_frac < 0.3, 3.0, 1.0)
         for _c in range(_CANDIDATES):
             for _t in range(50):
                 xy = rng.uniform([-L.W / 2 + 0.35, -L.D / 2 + 0.35], [L.W / 2 - 0.35, L.D / 2 - 0.35])
+                if sensor.kind == "pinhole" and rng.random() < 0.7:
+                    # a depth camera mostly stands back near a wall to take in the room
+                    # (half the time in a corner, which takes in the most)
+                    band = rng.uniform(0.35, 1.2, 2)
+                    sx, sy = rng.choice([-1.0, 1.0], 2)
+                    corner = rng.random() < 0.5
+                    if corner or rng.random() < 0.5:
+                        xy[0] = sx * (L.W / 2 - band[0])
+                    if corner or xy[0] != sx * (L.W / 2 - band[0]):
+                        xy[1] = sy * (L.D / 2 - band[1])
                 if L.point_clear(xy, 0.35):
                     break
             else:
@@ -586,8 +603,10 @@ def _choose_poses(L: _Layout, rng, placed: list[dict], V, F, face_label, n_senso
                 target = np.array([0.0, 0.0, z]) if np.linalg.norm(xy) > 0.3 else np.array([1.0, 0.0, z])
             pose = scanner.look_at(eye, target)
             vis = _visibility(scene, eye, samples, owner, face_label, pose, sensor)
-            gain = np.array([(vis & ~coverage)[owner == i].mean() + 0.25 * vis[owner == i].mean()
-                             for i in range(len(placed))])
+            frac = np.array([vis[owner == i].mean() for i in range(len(placed))])
+            new = np.array([(vis & ~coverage)[owner == i].mean() for i in range(len(placed))])
+            # seeing every instance at all counts most, then what is new, then what is seen
+            gain = 0.5 * (frac >= 0.1) + new + 0.25 * frac
             score = float((weight * gain).sum())
             if score > best_score:
                 best, best_score, best_vis = pose, score, vis
@@ -711,6 +730,8 @@ def make_room(seed: int, evaluate: Evaluate, classes="furniture", n_instances: i
     robot_room = all(c.group == "robot" for c in cls_list)
     if n_instances is None:
         n_instances = 1 if robot_room else int(rng.integers(2, MAX_INSTANCES + 1))
+    requested = {"n_instances": n_instances, "n_sensors": n_sensors}
+    fixed_sensors = n_sensors is not None
     if n_sensors is None:
         n_sensors = int(rng.integers(1, MAX_SENSORS + 1))
     n_instances, n_sensors = int(n_instances), int(n_sensors)
@@ -806,7 +827,9 @@ def make_room(seed: int, evaluate: Evaluate, classes="furniture", n_instances: i
     face_label = np.array([p["label"] for p in L.parts], dtype=np.int32)[part_of_face]
 
     # ---- sensors and the scan
-    poses = _choose_poses(L, rng, P.placed, V, F, face_label, n_sensors, sens)
+    poses = _choose_poses(L, rng, P.placed, V, F, face_label, n_sensors, sens,
+                          None if fixed_sensors else MAX_SENSORS)
+    n_sensors = len(poses)
     pts, sinfo = scanner.scan_mesh(V, F, poses, sens, rng, max_points=max_points, outliers=False)
     prim = sinfo["primitive_ids"]
     sidx = sinfo["sensor_index"].astype(np.int64)
@@ -829,8 +852,11 @@ def make_room(seed: int, evaluate: Evaluate, classes="furniture", n_instances: i
         "sensor": sens.name, "n_sensors": n_sensors,
         "points_per_sensor": np.bincount(sidx, minlength=n_sensors).astype(int).tolist(),
         "n_outliers": int((prim < 0).sum()),
-        "settings": {"classes": spec, "n_instances": n_instances, "n_sensors": n_sensors, "sensor": sens.name,
-                     "max_points": max_points, "margin": float(margin), "layout_attempts": attempt + 1},
+        "n_instances": len(instances),
+        # make_room's arguments (None = drawn from the seed): make_room(seed, evaluate, **settings) again
+        "settings": {"classes": spec, **requested, "sensor": sens.name,
+                     "max_points": max_points, "margin": float(margin)},
+        "layout_attempts": attempt + 1,
     }
     return Room(pts.astype(np.float32), colors, labels, instances, poses, int(seed), info)
 
