@@ -1,0 +1,83 @@
+"""training.evaluate end to end on tiny models (a few training steps) and a tiny fresh
+test set: results.md section between its markers (other sections untouched), the
+evaluation written into the metadata, test-set cache reuse, seed rules."""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from scan_to_cad.addon.inference import load_model
+from scan_to_cad.tools.results_md import write_section
+
+from training import evaluate, train
+from training.data import layout_for, write_synthetic_dataset
+
+FAST = ["--batch", "8", "--limit", "16", "--val-limit", "8", "--threads", "1", "--epochs", "1"]
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    out = {}
+    for which, kind in (("furniture", "smanet"), ("furniture", "pointnet"), ("robot", "smanet")):
+        d = str(root / f"data_{which}")
+        if not os.path.exists(d):
+            write_synthetic_dataset(d, layout_for(which), per_class=16 if which == "robot" else 2, seed=3,
+                                    n_points=256)
+        run = str(root / f"{which}_{kind}")
+        assert train.main(["--data", d, "--val", d, "--model", kind, "--which", which, "--out", run,
+                           "--n-points", "128", *FAST]) == 0
+        out[f"{which}_{kind}"] = os.path.join(run, "last.pt")
+    return out
+
+
+def test_write_section_replaces_only_its_own(tmp_path):
+    path = str(tmp_path / "r.md")
+    write_section("a", "first A", path)
+    write_section("b", "only B", path)
+    write_section("a", "second A", path)
+    text = open(path, encoding="utf-8").read()
+    assert "second A" in text and "first A" not in text and "only B" in text
+    assert text.count("<!-- a:start -->") == 1 and text.index("<!-- a:end -->") < text.index("<!-- b:start -->")
+
+
+def test_evaluate_end_to_end(ckpts, tmp_path):
+    onnx_dir, cache, results = tmp_path / "onnx", tmp_path / "cache", tmp_path / "results.md"
+    results.write_text("# r\n\n<!-- other:start -->\nkeep me\n<!-- other:end -->\n")
+    args = ["--furniture", ckpts["furniture_smanet"], "--baseline", ckpts["furniture_pointnet"],
+            "--robot", ckpts["robot_smanet"], "--onnx-dir", str(onnx_dir), "--test-count", "2",
+            "--cache-dir", str(cache), "--results", str(results)]
+    assert evaluate.main(args) == 0
+    text = results.read_text()
+    assert "keep me" in text and text.count("<!-- evaluate:start -->") == 1
+    for needle in ("classification accuracy", "Erm (Eq. 14)", "Confusion matrix, SMA-Net",
+                   "Confusion matrix, PointNet baseline", "| | p_seat (mm) |", "robot mean absolute angle error",
+                   "speed, batch 1 (Hz)", "seed 777000", "seed 777001"):
+        assert needle in text, needle
+    meta = json.load(open(onnx_dir / "furniture.json"))
+    ev = meta["evaluation"]
+    assert ev["test_set"]["seed"] == 777000 and ev["metrics"]["n"] == 20
+    assert 0.0 <= ev["metrics"]["accuracy"] <= 1.0 and ev["metrics"]["speed"]["batch1_hz"] > 0
+    assert ev["baseline"]["architecture"] == "pointnet"
+    assert len(ev["metrics"]["confusion"]) == 10
+    robot = json.load(open(onnx_dir / "robot.json"))["evaluation"]
+    assert set(robot["robot"]["mae_deg"]) == {"A1", "A2", "A3", "A4"}
+    load_model(str(onnx_dir / "furniture.onnx"))  # still a valid shipped model after the update
+
+    # Second run, no checkpoints: evaluates what is in onnx-dir and reuses the cached test sets.
+    mtimes = {(d, p): os.path.getmtime(os.path.join(cache, d, p)) for d in os.listdir(cache)
+              for p in os.listdir(os.path.join(cache, d))}
+    assert evaluate.main(["--onnx-dir", str(onnx_dir), "--test-count", "2", "--cache-dir", str(cache),
+                          "--results", str(results), "--no-write"]) == 0
+    assert mtimes == {(d, p): os.path.getmtime(os.path.join(cache, d, p)) for d in os.listdir(cache)
+                      for p in os.listdir(os.path.join(cache, d))}
+
+
+def test_seed_rules(tmp_path, capsys):
+    assert evaluate.main(["--baseline", "x", "--seed", "5", "--onnx-dir", str(tmp_path),
+                          "--cache-dir", str(tmp_path)]) == 2
+    assert ">= 777000" in capsys.readouterr().err
+    assert evaluate.main(["--onnx-dir", str(tmp_path / "empty")]) == 2
+    assert "Nothing to evaluate" in capsys.readouterr().err
