@@ -52,6 +52,16 @@ N_POINTS = 2048
 SENSOR = "kinect"
 TARGETS = {"accuracy": 0.99, "Erm": 0.02, "robot_mae_deg": 2.0, "ms_per_object": 10.0}
 THREADS = 2
+#: The paper's furniture numbers that survived text extraction (../shared/paper/NOTES.md):
+#: (class, parameter) -> (PointNet2-dagger Er, Ea, SMA-Net Er, Ea); Ea in mm or deg.
+PAPER = {
+    ("Table_3", "upLength"): (0.014, 12.90, 0.005, 4.56), ("Table_3", "downLength"): (0.019, 10.16, 0.009, 4.57),
+    ("Table_3", "legHigh"): (0.012, 6.15, 0.004, 1.79), ("Table_3", "legDia"): (0.047, 6.03, 0.017, 2.34),
+    ("Table_5", "width"): (0.024, 19.63, 0.009, 7.14), ("Table_5", "length"): (0.014, 15.69, 0.008, 9.28),
+    ("Table_5", "high"): (0.010, 7.87, 0.003, 2.12), ("Table_5", "radius"): (0.323, 71.72, 0.029, 5.29),
+    ("Table_6", "high"): (0.011, 8.50, 0.003, 2.68), ("Table_6", "dia"): (0.017, 14.50, 0.011, 9.08),
+    ("Table_6", "leg_angle"): (0.028, 2.59, 0.014, 1.32), ("Table_6", "support_dis"): (0.083, 18.06, 0.025, 5.35),
+}
 
 
 # --------------------------------------------------------------------------- test sets
@@ -292,6 +302,19 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
                 cells.append(f"{pc['Er_avg'][p.name]:.3f} / {pc['Ea_avg'][p.name]:.2f}" if pc else "n/a")
             unit = "mm" if p.unit == "m" else "deg"
             out.append(f"| | {p.name}{star} ({unit}) | " + " | ".join(cells) + " |")
+    out.append("")
+    out += ["Beside the paper (its furniture numbers that survived extraction, ../shared/paper/NOTES.md; "
+            "the paper's templates and ranges differ from ours, so this is a scale check, not a like-for-like "
+            "comparison). Er / Ea:", "",
+            "| class | parameter | paper PointNet2† | paper SMA-Net | " + " | ".join(f"ours: {n}" for n, _ in cols) + " |",
+            "|---|---|---:|---:|" + "---:|" * len(cols)]
+    for (cname, pname), (pe, pa, se, sa) in PAPER.items():
+        cells = []
+        for _, m in cols:
+            pc = m["per_class"].get(cname)
+            ok = pc is not None and pname in pc["Er_avg"]
+            cells.append(f"{pc['Er_avg'][pname]:.3f} / {pc['Ea_avg'][pname]:.2f}" if ok else "n/a")
+        out.append(f"| {cname} | {pname} | {pe:.3f} / {pa:.2f} | {se:.3f} / {sa:.2f} | " + " | ".join(cells) + " |")
     out.append("")
     return out
 
