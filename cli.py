@@ -100,6 +100,8 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="confidence threshold in [0, 1] (default 0.5)")
     p.add_argument("--up-axis", default="auto", choices=["auto", "+z", "-z", "+y", "-y", "+x", "-x"],
                    help="up direction of the scan (default auto)")
+    p.add_argument("--setting", action="append", default=[], metavar="NAME=VALUE",
+                   help="set any other pipeline setting (addon/reconstruct.py ReconstructSettings); repeatable")
     p.add_argument("--deviation-range", type=float, default=0.05,
                    help="deviation in metres shown red in the colour map (default 0.05)")
     p.add_argument("--radius", type=float, default=0.005, help="point radius in metres (default 0.005)")
@@ -130,8 +132,16 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                         ("min_cluster_points", args.min_points), ("confidence_threshold", args.confidence)):
         if value is not None:
             setattr(settings, name, value)
-    settings.validate()  # before anything is read or created
     from .operators import export, jobs, reconstruct_ops  # imports bpy
+
+    overrides = {}
+    for item in args.setting:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ScanToCADError(f"--setting needs NAME=VALUE, got '{item}'.")
+        overrides[name.strip()] = value.strip()
+    jobs.override_settings(settings, overrides)
+    settings.validate()  # before anything is read or created
 
     models = jobs.find_models(args.model, args.model_file)  # fails fast when no model is installed
     if not args.keep_scene:

@@ -141,6 +141,43 @@ def find_models(selected: str = "auto", paths=None, registry: Registry | None = 
     return models
 
 
+def override_settings(settings, overrides) -> object:
+    """Set ReconstructSettings fields from a mapping {name: value} (scripts, the
+    operator's Advanced field, the CLI's --setting), type-checked; returns settings."""
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(settings)}
+    for name, value in dict(overrides or {}).items():
+        if name not in fields:
+            raise ScanToCADError(f"Unknown setting '{name}'. Known: {', '.join(fields)}.")
+        kind = type(getattr(settings, name))
+        try:
+            if kind is bool and isinstance(value, str):
+                if value.lower() not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                    raise ValueError(value)
+                value = value.lower() in ("true", "1", "yes", "on")
+            elif kind is int and isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            value = kind(value)
+        except (TypeError, ValueError):
+            raise ScanToCADError(f"Setting {name} needs a {kind.__name__}, got {value!r}.") from None
+        setattr(settings, name, value)
+    return settings
+
+
+def parse_overrides(text: str) -> dict:
+    """The operator's Advanced field: a JSON object, or empty."""
+    if not text or not text.strip():
+        return {}
+    try:
+        out = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ScanToCADError(f"Advanced settings must be a JSON object like {{\"min_fitness\": 0.5}}: {exc}") from None
+    if not isinstance(out, dict):
+        raise ScanToCADError("Advanced settings must be a JSON object like {\"min_fitness\": 0.5}.")
+    return out
+
+
 @dataclass
 class ReconstructJob:
     """State of one reconstruction, handed from phase to phase."""
@@ -428,6 +465,11 @@ def report_dict(job: ReconstructJob, obj=None) -> dict:
     scan["offset"] = offset
     for o, fo in zip(rep["objects"], job.result.objects):
         o["position_file"] = [round(float(a + b), 5) for a, b in zip(fo.position, offset)]
+        m = np.array(fo.matrix, dtype=np.float64)
+        m[:3, 3] += offset
+        o["matrix_file"] = np.round(m, 6).tolist()
+    for c, cl in zip(rep["unidentified"], job.result.unidentified):
+        c["center_file"] = [round(float(a + b), 5) for a, b in zip(cl.center, offset)]
     for i, o in enumerate(job.objects or []):
         if i < len(rep["objects"]):
             rep["objects"][i]["blender_object"] = o.name

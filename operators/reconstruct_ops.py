@@ -57,6 +57,9 @@ def settings_properties() -> dict:
         "refine": BoolProperty(name="Refine", default=d.refine,
                                description="Adjust parameters and pose to minimise the point-to-mesh "
                                            "distance after the network's estimate"),
+        "advanced": StringProperty(name="Advanced", default="",
+                                   description="JSON object overriding any other pipeline setting, "
+                                               "e.g. {\"refine_evaluations\": 50, \"min_extent\": 0.1}"),
         "deviation_range": FloatProperty(name="Colour Range", default=jobs.DEFAULT_DEVIATION_RANGE, min=0.0005,
                                          soft_max=0.5, unit="LENGTH", precision=3,
                                          description="Deviation shown as red (blue = on the surface)"),
@@ -64,7 +67,7 @@ def settings_properties() -> dict:
 
 
 SETTING_NAMES = ["model", "model_file", "voxel_size", "cluster_eps", "cluster_min_points",
-                 "min_cluster_points", "confidence_threshold", "refine", "deviation_range"]
+                 "min_cluster_points", "confidence_threshold", "refine", "advanced", "deviation_range"]
 
 
 def build_settings(props):
@@ -77,7 +80,7 @@ def build_settings(props):
     d.min_cluster_points = int(props.min_cluster_points)
     d.confidence_threshold = float(props.confidence_threshold)
     d.refine = bool(props.refine)
-    return d
+    return jobs.override_settings(d, jobs.parse_overrides(props.advanced))
 
 
 def panel_scan(context):
@@ -240,6 +243,8 @@ class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
             self._worker.cancel()
             self._status(context, "Cancelling")
             return {"RUNNING_MODAL"}
+        if event.type == "Z" and (event.ctrl or event.oskey):
+            return {"RUNNING_MODAL"}  # no undo while running: it would free the data the run uses
         if event.type != "TIMER":
             return {"PASS_THROUGH"}  # the UI stays usable while the worker runs
         self._worker.pump(self._evaluator, 0.03)
@@ -354,6 +359,7 @@ class SCAN2CAD_PT_reconstruct(_Child, bpy.types.Panel):
         col.prop(s, "refine")
         col.prop(s, "deviation_range")
         col.prop(s, "model_file")
+        col.prop(s, "advanced")
         op = layout.operator(SCAN2CAD_OT_reconstruct.bl_idname, icon="MOD_BUILD")
         for name in SETTING_NAMES:
             setattr(op, name, getattr(s, name))

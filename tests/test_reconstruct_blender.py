@@ -33,11 +33,15 @@ from test_inference import FIXTURE, metadata
 LAYOUT = [("Table_1", (0.3, 0.9, 0.5)), ("Chair_1", (2.0, -0.8, -0.5))]
 
 
+# The tiny model's templates fit badly: keep them instead of rejecting them as poor fits.
+LENIENT = {"min_fitness": 0.0} if hasattr(ReconstructSettings(), "min_fitness") else {}
+
+
 def fast(**kw) -> ReconstructSettings:
     kw.setdefault("confidence_threshold", 0.0)  # the tiny model is never confident
     kw.setdefault("refine", False)
     kw.setdefault("icp_yaw_starts", 4)
-    return ReconstructSettings(**kw)
+    return ReconstructSettings(**{**LENIENT, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -272,8 +276,8 @@ def test_operator_results_list_and_colours(files, registered_addon):
     from scan_to_cad.operators import reconstruct_ops
 
     scan = _scan(files)
-    assert bpy.ops.scan_to_cad.reconstruct(confidence_threshold=0.0, refine=False,
-                                           model_file=files["model"]) == {"FINISHED"}
+    assert bpy.ops.scan_to_cad.reconstruct(confidence_threshold=0.0, refine=False, model_file=files["model"],
+                                           advanced=json.dumps(LENIENT)) == {"FINISHED"}
     coll = bpy.data.collections["room CAD"]
     rows = scan.s2c_results
     fitted = [r for r in rows if r.identified]
@@ -296,6 +300,10 @@ def test_operator_results_list_and_colours(files, registered_addon):
     bpy.context.view_layer.objects.active = scan
     with pytest.raises(RuntimeError, match="not found"):
         bpy.ops.scan_to_cad.reconstruct(model_file=str(files["dir"] / "missing.onnx"))
+    with pytest.raises(RuntimeError, match="Unknown setting 'bogus'"):
+        bpy.ops.scan_to_cad.reconstruct(model_file=files["model"], advanced='{"bogus": 1}')
+    with pytest.raises(RuntimeError, match="JSON object"):
+        bpy.ops.scan_to_cad.reconstruct(model_file=files["model"], advanced="[1, 2]")
     assert scene_snapshot() == before
     assert hasattr(bpy.types, "SCAN2CAD_PT_reconstruct") and hasattr(bpy.types, "SCAN2CAD_UL_results")
     assert bpy.context.scene.s2c_reconstruct.voxel_size == pytest.approx(ReconstructSettings().voxel_size)
@@ -310,7 +318,8 @@ def test_cli_writes_blend_glb_report_png(files, tmp_path):
     out = tmp_path / "o"
     r = _cli("reconstruct", files["geo"], "-o", str(out / "room.blend"), "--glb", str(out / "room.glb"),
              "--report", str(out / "room.json"), "--render", str(out / "room.png"), "--render-size", "160", "120",
-             "--model-file", files["model"], "--confidence", "0", "--no-refine")
+             "--model-file", files["model"], "--confidence", "0", "--no-refine", "--setting", "icp_yaw_starts=4",
+             *[f"--setting={k}={v}" for k, v in LENIENT.items()])
     assert r.returncode == 0, r.stderr[-3000:]
     assert "stages (s):" in r.stdout
     rep = json.loads((out / "room.json").read_text())
@@ -364,6 +373,8 @@ def test_cli_bad_input_exits_2(files, tmp_path):
           "--model-file", files["model"]], ".glb"),
         (["reconstruct", files["scan"], "-o", str(tmp_path / "x.blend"), "--voxel", "-1",
           "--model-file", files["model"]], "voxel_size"),
+        (["reconstruct", files["scan"], "-o", str(tmp_path / "x.blend"), "--setting", "refine=maybe",
+          "--model-file", files["model"]], "needs a bool"),
         (["reconstruct", files["scan"], "-o", str(tmp_path / "x.blend"), "--model", "robot",
           "--model-file", files["model"]], "robot"),
     ]
