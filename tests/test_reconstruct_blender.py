@@ -384,3 +384,23 @@ def test_cli_bad_input_exits_2(files, tmp_path):
         assert msg in r.stderr and "Traceback" not in r.stderr
         assert r.stderr.strip().count("\n") == 0  # one clear line
     assert not (tmp_path / "x.blend").exists()
+
+
+def test_undo_restores_the_scene(files, registered_addon):
+    """Undo after Reconstruct Scene gives the scene back as it was; redo brings the result back.
+    (In background mode operators called from Python push no undo step: pushed here by hand.)"""
+    scan = _scan(files)
+    bpy.context.view_layer.objects.active = scan
+    bpy.ops.ed.undo_push(message="import")
+    before = scene_snapshot()
+    attrs = sorted(scan.data.attributes.keys())
+    assert bpy.ops.scan_to_cad.reconstruct(confidence_threshold=0.0, refine=False, model_file=files["model"],
+                                           advanced=json.dumps(LENIENT)) == {"FINISHED"}
+    after = scene_snapshot()
+    bpy.ops.ed.undo_push(message="Reconstruct Scene")
+    bpy.ops.ed.undo()
+    assert scene_snapshot() == before
+    assert sorted(bpy.data.objects["room"].data.attributes.keys()) == attrs
+    bpy.ops.ed.redo()
+    assert scene_snapshot()["scene_objects"] == after["scene_objects"]
+    assert len(bpy.data.objects["room"].s2c_results) >= 1
