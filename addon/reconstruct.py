@@ -45,16 +45,26 @@ class ReconstructSettings:
     plane_distance: float = 0.025       # RANSAC inlier distance
     max_planes: int = 10
     min_plane_fraction: float = 0.02    # stop RANSAC when a plane holds less of the cloud
+    wall_min_z: float = 1.2             # walls are searched among the points above this height
+    max_walls: int = 8
+    min_wall_fraction: float = 0.04     # of the points above wall_min_z
+    min_wall_width: float = 0.7         # a wall piece reaching above wall_min_z this wide is structural
     floor_band: float = 0.03            # points below this height count as floor
-    cluster_eps: float = 0.06           # DBSCAN neighbourhood (m)
-    cluster_min_points: int = 8         # DBSCAN core-point neighbours
-    min_cluster_points: int = 60        # processing points; fewer = clutter
+    plane_axis_tolerance_deg: float = 10.0  # walls / floors / ceilings: vertical or horizontal within this
+    low_plane_height: float = 0.15      # large horizontal planes below this are floor remnants
+    cluster_eps: float = 0.08           # DBSCAN neighbourhood (m)
+    cluster_min_points: int = 6         # DBSCAN core-point neighbours (a thin leg is a line of voxels)
+    merge_gap: float = 0.10             # a small cluster this close (box to box, m) to a larger one joins it
+    fragment_points: int = 400          # processing points; clusters below this may be merged as fragments
+    min_cluster_points: int = 120       # processing points; fewer = clutter
     min_extent: float = 0.15            # largest side of a cluster's box, below = too small
     max_extent: float = 2.5             # above = too large to be furniture (walls, rooms)
     max_height: float = 2.0
     floor_contact: float = 0.15         # a cluster whose lowest point is higher is flagged
     require_floor_contact: bool = True  # flagged clusters are reported, never fitted
     confidence_threshold: float = 0.5
+    reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
+    min_fitness: float = 0.7            # within reject_distance of the mesh is reported as unidentified
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
     icp_yaw_starts: int = 8
@@ -89,11 +99,16 @@ class Cluster:
     best_class: str | None = None
     best_confidence: float = 0.0
     model: str | None = None
+    reason: str = ""            # why it stayed unidentified: low confidence, floating, poor fit
+    fit_share: float = float("nan")  # for "poor fit": share of points within reject_distance
 
     def to_report_dict(self) -> dict:
-        return {"center": _r(self.center), "size": _r(self.size), "n_points": int(self.n_points),
-                "touches_floor": bool(self.touches_floor), "best_guess": self.best_class,
-                "confidence": round(float(self.best_confidence), 4)}
+        out = {"center": _r(self.center), "size": _r(self.size), "n_points": int(self.n_points),
+               "touches_floor": bool(self.touches_floor), "best_guess": self.best_class,
+               "confidence": round(float(self.best_confidence), 4), "reason": self.reason}
+        if math.isfinite(self.fit_share):
+            out["fit_share"] = round(float(self.fit_share), 4)
+        return out
 
 
 @dataclass
@@ -258,6 +273,7 @@ class Plane:
     normal: np.ndarray  # (3,) unit
     offset: float       # plane: normal . p + offset = 0
     n_inliers: int
+    wall: bool = False  # found among the points above furniture height (find_walls)
 
 
 def find_planes(points: np.ndarray, settings: ReconstructSettings) -> list[Plane]:
@@ -278,6 +294,45 @@ def find_planes(points: np.ndarray, settings: ReconstructSettings) -> list[Plane
         planes.append(Plane(n / norm, float(model[3]) / norm, len(idx)))
         rest = rest.select_by_index(idx, invert=True)
     return planes
+
+
+def find_walls(levelled: np.ndarray, settings: ReconstructSettings) -> list[Plane]:
+    """Vertical planes through the points above furniture height (wall_min_z): walls.
+
+    The first RANSAC pass on the whole scan spends its planes on the floor, its noisy
+    remnants and table tops; above wall_min_z only walls, tall cupboards and shelves
+    remain, so every wall of the room is found. levelled (m, 3) -> planes in the
+    levelled frame."""
+    high = levelled[levelled[:, 2] > settings.wall_min_z]
+    if len(high) < 100:
+        return []
+    rest = np.asarray(_pcd(high).voxel_down_sample(settings.plane_voxel_size).points)
+    n_total = len(rest)
+    need = max(50, settings.min_wall_fraction * n_total)
+    sin_tol = math.sin(math.radians(settings.plane_axis_tolerance_deg))
+    walls: list[Plane] = []
+    for _ in range(settings.max_walls):
+        if len(rest) < need:
+            break
+        model, idx = _pcd(rest).segment_plane(settings.plane_distance, 3, 200)
+        if len(idx) < need:
+            break
+        n = np.asarray(model[:3], dtype=np.float64)
+        n /= np.linalg.norm(n)
+        if abs(n[2]) >= sin_tol:  # a ceiling or something slanted: not a wall
+            rest = np.delete(rest, np.asarray(idx, dtype=np.int64), axis=0)
+            continue
+        # The band above wall_min_z constrains a wall's tilt poorly: refit it as an
+        # exactly vertical plane (a line through the inliers' xy), then take its inliers.
+        xy = rest[np.asarray(idx, dtype=np.int64), :2]
+        c = xy.mean(axis=0)
+        _, _, vt = np.linalg.svd(xy - c, full_matrices=False)
+        nv = np.array([vt[1, 0], vt[1, 1], 0.0])
+        off = -float(nv[:2] @ c)
+        near = np.abs(rest[:, :2] @ nv[:2] + off) < settings.plane_distance
+        walls.append(Plane(nv, off, int(near.sum()), wall=True))
+        rest = rest[~near]
+    return walls
 
 
 def up_prior(points: np.ndarray) -> np.ndarray:
@@ -369,14 +424,28 @@ def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray
                     settings: ReconstructSettings) -> np.ndarray:
     """(m,) bool: points of walls, ceilings and other planes too large for furniture.
 
-    Each plane's inliers are split into connected pieces on a 2D grid in the
-    plane; only pieces larger than furniture (max_extent) or, for vertical
-    planes, taller than max_height are structural, so a table top stays."""
+    Only (nearly) vertical planes (walls, wall cupboards) and (nearly) horizontal
+    ones (floor remnants, ceilings) are considered; RANSAC's tilted planes that
+    cut through several objects are not structure. Each plane's inliers are
+    split into connected pieces on a 2D grid in the plane; a vertical piece is
+    structural when wider than furniture (max_extent) or taller than max_height,
+    a horizontal one when it is wider than max_extent and lies within
+    low_plane_height of the floor or above max_height: a large table top, a
+    desk run or a bench at furniture height stays."""
     mask = np.zeros(len(levelled), dtype=bool)
     cell = max(2 * settings.plane_voxel_size, 0.08)
+    sin_tol = math.sin(math.radians(settings.plane_axis_tolerance_deg))
     for pl in planes:
         n = R @ pl.normal
         d = pl.offset - n @ t
+        vertical = abs(n[2]) < sin_tol
+        horizontal = math.sqrt(max(0.0, 1.0 - n[2] ** 2)) < sin_tol
+        if not (vertical or horizontal):
+            continue
+        if horizontal:
+            height = -d / n[2]
+            if settings.low_plane_height < height < settings.max_height:
+                continue
         h = levelled @ n + d
         inl = np.nonzero(np.abs(h) < settings.plane_distance)[0]
         if len(inl) < 10:
@@ -392,7 +461,6 @@ def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray
         grid[ij[:, 0], ij[:, 1]] = True
         lab, n_lab = ndimage.label(grid, structure=np.ones((3, 3)))
         point_lab = lab[ij[:, 0], ij[:, 1]]
-        vertical = abs(n[2]) < 0.3
         for obj, sl in enumerate(ndimage.find_objects(lab), start=1):
             if sl is None:
                 continue
@@ -400,7 +468,11 @@ def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray
             sel = inl[point_lab == obj]
             z = levelled[sel, 2]
             tall = vertical and (z.max() - z.min()) > settings.max_height
-            if ext > settings.max_extent or tall:
+            # A piece of a wall that reaches above furniture height and is wider than a
+            # chair back (a wall between a door and a corner, seen only up to 1.9 m).
+            wall_piece = pl.wall and z.max() > settings.wall_min_z and \
+                (sl[0].stop - sl[0].start) * cell > settings.min_wall_width
+            if ext > settings.max_extent or tall or wall_piece:
                 mask[sel] = True
     return mask
 
@@ -412,6 +484,60 @@ def cluster_points(points: np.ndarray, settings: ReconstructSettings) -> np.ndar
         return np.zeros(0, dtype=np.int32)
     labels = np.asarray(_pcd(points).cluster_dbscan(settings.cluster_eps, settings.cluster_min_points))
     return labels.astype(np.int32)
+
+
+def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
+    """Join DBSCAN fragments (an occlusion shadow splits a chair's back from its seat) to
+    their object: a cluster of fewer than fragment_points points whose bounding box lies
+    within merge_gap (per axis, horizontally) of a larger cluster's box, overlapping it in
+    height, takes that cluster's label (the largest such). points (m, 3) levelled,
+    labels (m,) int32 -> new labels (m,)."""
+    groups = _group_indices(labels)
+    if len(groups) < 2:
+        return labels
+    keys = sorted(groups, key=lambda k: -len(groups[k]))
+    lo = {k: points[groups[k]].min(0) for k in keys}
+    hi = {k: points[groups[k]].max(0) for k in keys}
+    anchors: list[int] = []
+    target: dict[int, int] = {}
+    g = settings.merge_gap
+    for k in keys:
+        if len(groups[k]) < settings.fragment_points:
+            for a in anchors:  # largest first
+                gap = np.maximum(lo[k][:2] - hi[a][:2], lo[a][:2] - hi[k][:2]).max()
+                if gap <= g and lo[k][2] <= hi[a][2] + g and lo[a][2] <= hi[k][2] + g:
+                    target[k] = a
+                    break
+        if k not in target:
+            anchors.append(k)
+    # A piece that does not reach the floor above (most of) the footprint of one that
+    # does is the same object: a table top whose thin legs were cut off it, a seat
+    # over its frame. It joins the floor-standing cluster it overlaps most.
+    merged = {a: [a] + [k for k, t in target.items() if t == a] for a in anchors}
+    lo2 = {a: np.min([lo[k] for k in ks], axis=0) for a, ks in merged.items()}
+    hi2 = {a: np.max([hi[k] for k in ks], axis=0) for a, ks in merged.items()}
+    standing = [a for a in anchors if lo2[a][2] < settings.floor_contact
+                and (hi2[a][:2] - lo2[a][:2]).max() <= settings.max_extent]
+    for a in anchors:
+        if lo2[a][2] < settings.floor_contact:
+            continue
+        best, best_share = None, 0.5
+        area_a = np.prod(np.maximum(hi2[a][:2] - lo2[a][:2], 1e-3))
+        for b in standing:
+            ov = np.prod(np.maximum(np.minimum(hi2[a][:2], hi2[b][:2]) - np.maximum(lo2[a][:2], lo2[b][:2]), 0.0))
+            share = ov / min(area_a, np.prod(np.maximum(hi2[b][:2] - lo2[b][:2], 1e-3)))
+            union = np.maximum(hi2[a], hi2[b]) - np.minimum(lo2[a], lo2[b])
+            if share > best_share and union[:2].max() <= settings.max_extent and union[2] <= settings.max_height:
+                best, best_share = b, share
+        if best is not None:
+            for k in merged[a]:
+                target[k] = best
+    if not target:
+        return labels
+    out = labels.copy()
+    for k, a in target.items():
+        out[groups[k]] = a
+    return out
 
 
 def _group_indices(labels: np.ndarray) -> dict[int, np.ndarray]:
@@ -475,6 +601,23 @@ def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
     Cancelled when `cancel()` returns True. A scene where nothing is found gives
     an empty result with a message.
     """
+    # The fitting does many tiny linear-algebra calls (least-squares SVDs of ~2000 x 12
+    # Jacobians); a multi-threaded BLAS spends far longer synchronising its threads on
+    # those than computing (150 ms instead of 0.3 ms per SVD on a busy 2-core machine).
+    with _single_thread_blas():
+        return _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
+
+
+def _single_thread_blas():
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: only speed depends on it
+        import contextlib
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _reconstruct(points, models, evaluate, settings, progress, cancel, registry) -> ReconstructResult:
     settings = settings or ReconstructSettings()
     settings.validate()
     registry = registry or load_registry()
@@ -505,13 +648,16 @@ def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
     candidate = keep & (lev[:, 2] > settings.floor_band)
     structural = np.zeros(len(vox), dtype=bool)
     cand_idx = np.nonzero(candidate)[0]
-    structural[cand_idx] = structural_mask(lev[cand_idx], planes, R, t, settings)
+    walls = []
+    for w in find_walls(lev[keep], settings):  # levelled frame -> scan frame
+        walls.append(Plane(R.T @ w.normal, float(w.normal @ t + w.offset), w.n_inliers, wall=True))
+    structural[cand_idx] = structural_mask(lev[cand_idx], list(planes) + walls, R, t, settings)
     candidate &= ~structural
     st.done("planes")
 
     st.report(0.3, "Clustering")
     cand_idx = np.nonzero(candidate)[0]
-    labels = cluster_points(lev[cand_idx], settings)
+    labels = merge_fragments(lev[cand_idx], cluster_points(lev[cand_idx], settings), settings)
     voxel_label = np.full(len(vox), -1, dtype=np.int64)
     dropped = {"too_few_points": 0, "too_small": 0, "too_large": 0}
     accepted: list[np.ndarray] = []  # processing voxel indices per kept cluster
@@ -573,8 +719,13 @@ def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
     todo = []
     for (c, vidx, local), (pred, model_name) in zip(built, predictions):
         c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
-        if (c.best_confidence < settings.confidence_threshold or c.best_class not in registry.by_name
-                or (settings.require_floor_contact and not c.touches_floor)):
+        if c.best_class not in registry.by_name:
+            c.reason = "unknown class"
+        elif c.best_confidence < settings.confidence_threshold:
+            c.reason = "low confidence"
+        elif settings.require_floor_contact and not c.touches_floor:
+            c.reason = "does not touch the floor"
+        if c.reason:
             unidentified.append(c)
         else:
             todo.append((c, vidx, local, pred))
@@ -603,6 +754,14 @@ def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
                     params, pose, V_fit, F_fit, d_fit, refined = ref.params, ref.pose, V2, F2, d2, True
             st.done("refine")
         rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
+        share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
+        if share < settings.min_fitness:
+            # The best fit of the named template leaves much of the cluster far from it:
+            # not that template (clutter, or a misidentification); report, do not place.
+            c.reason, c.fit_share = "poor fit", share
+            unidentified.append(c)
+            st.done("deviations")
+            continue
         M = L_inv @ pose_matrix(*pose)
         objects.append(FittedObject(
             class_name=tc.name, group=tc.group, confidence=c.best_confidence,
