@@ -234,12 +234,16 @@ class DataGuard:
     so a failed or cancelled run leaves the file as it was."""
     KINDS = ("objects", "meshes", "materials", "node_groups", "collections", "images",
              "textures", "scenes", "cameras", "lights", "worlds")
+    #: What appending templates brings in; the modal run guards only these, because the
+    #: user may add objects of their own while it runs (the run removes its own objects).
+    TEMPLATE_KINDS = ("materials", "node_groups", "images", "textures")
 
-    def __init__(self):
-        self.before = {k: {i.as_pointer() for i in getattr(bpy.data, k)} for k in self.KINDS}
+    def __init__(self, kinds: tuple[str, ...] = KINDS):
+        self.kinds = kinds
+        self.before = {k: {i.as_pointer() for i in getattr(bpy.data, k)} for k in kinds}
 
     def new_ids(self) -> list:
-        return [i for k in self.KINDS for i in getattr(bpy.data, k) if i.as_pointer() not in self.before[k]]
+        return [i for k in self.kinds for i in getattr(bpy.data, k) if i.as_pointer() not in self.before[k]]
 
     def rollback(self) -> None:
         new = self.new_ids()
@@ -273,6 +277,9 @@ def _remove_cad_collection(coll, keep_in) -> None:
     for m in meshes:
         if m.users == 0:
             bpy.data.meshes.remove(m)
+    for child in list(coll.children):  # collections the user nested there stay in the scene
+        if keep_in is not None and child.name not in keep_in.children:
+            keep_in.children.link(child)
     bpy.data.collections.remove(coll)
 
 

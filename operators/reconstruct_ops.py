@@ -223,7 +223,7 @@ class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
         except ScanToCADError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self._guard = jobs.DataGuard()
+        self._guard = jobs.DataGuard(jobs.DataGuard.TEMPLATE_KINDS)
         self._evaluator = Evaluator(self._job.registry)
         self._worker = jobs.ReconstructWorker(self._job).start()
         wm = context.window_manager

@@ -166,7 +166,10 @@ def test_rerun_replaces_only_its_collection(files):
     first = _run(scan, files)
     names = sorted(o.name for o in first.objects)
     n_meshes = len(bpy.data.meshes)
+    mine = bpy.data.collections.new("Mine")  # the user keeps something inside the result collection
+    bpy.data.collections["room CAD"].children.link(mine)
     second = _run(scan, files, voxel_size=0.025)
+    assert "Mine" in bpy.context.scene.collection.children  # moved beside it, not deleted
     assert [c.name for c in bpy.data.collections if c.name.startswith("room")] == ["room CAD"]
     assert sorted(o.name for o in bpy.data.collections["room CAD"].objects) == \
         sorted(o.name for o in second.objects)
@@ -247,7 +250,7 @@ def test_worker_thread_with_main_thread_evaluation(files):
     # Cancel while the worker is waiting for the main thread: it stops, nothing is made.
     before = scene_snapshot()
     job2 = jobs.prepare_reconstruction(scan, fast(), model_paths=[files["model"]])
-    guard = jobs.DataGuard()
+    guard = jobs.DataGuard(jobs.DataGuard.TEMPLATE_KINDS)  # as the modal operator
     worker = jobs.ReconstructWorker(job2).start()
     while worker.evaluate.requests.empty() and not worker.done:
         worker.thread.join(0.01)
@@ -394,8 +397,8 @@ def test_undo_restores_the_scene(files, registered_addon):
     bpy.ops.ed.undo_push(message="import")
     before = scene_snapshot()
     attrs = sorted(scan.data.attributes.keys())
-    assert bpy.ops.scan_to_cad.reconstruct(confidence_threshold=0.0, refine=False, model_file=files["model"],
-                                           advanced=json.dumps(LENIENT)) == {"FINISHED"}
+    assert bpy.ops.scan_to_cad.reconstruct("INVOKE_DEFAULT", confidence_threshold=0.0, refine=False,
+                                           model_file=files["model"], advanced=json.dumps(LENIENT)) == {"FINISHED"}
     after = scene_snapshot()
     bpy.ops.ed.undo_push(message="Reconstruct Scene")
     bpy.ops.ed.undo()
