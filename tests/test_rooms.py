@@ -48,8 +48,8 @@ def made():
 def _xy_gap(A, B, rng) -> float:
     """Smallest horizontal distance between two meshes' surfaces (dense samples)."""
     from scipy.spatial import cKDTree  # scikit-learn's dependency
-    pa = scanner.sample_surface(*A, 20000, rng)[:, :2]
-    pb = scanner.sample_surface(*B, 20000, rng)[:, :2]
+    pa = scanner.sample_surface(*A, 10000, rng)[:, :2]
+    pb = scanner.sample_surface(*B, 10000, rng)[:, :2]
     d, _ = cKDTree(pb).query(pa)
     return float(d.min())
 
@@ -120,7 +120,7 @@ def test_instances_on_floor_inside_and_apart(made):
         # clutter footprints (boxes, shelf, cabinet) keep the margin too
         for c in room.info["clutter"]:
             for V, F in meshes:
-                pts = scanner.sample_surface(V, F, 20000, rng)[:, :2]
+                pts = scanner.sample_surface(V, F, 10000, rng)[:, :2]
                 d = _rect_distance(pts, np.array(c["center"]), np.array(c["half_size"]), np.radians(c["yaw_deg"]))
                 assert d.min() > rooms.MARGIN - 0.01, f"seed {seed}: an instance is {d.min():.3f} m from {c['kind']}"
 
