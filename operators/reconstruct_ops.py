@@ -212,82 +212,127 @@ class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
         self.report({"INFO"}, jobs.summary(job))
         return {"FINISHED"}
 
-    # Interactive path: worker thread + modal timer.
+    # Interactive path: worker thread + modal timer (ModalRun does the work).
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
-        from .templates import Evaluator
-
         try:
-            self._job = self._prepare(context)
+            job = self._prepare(context)
         except ScanToCADError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self._guard = jobs.DataGuard(jobs.DataGuard.TEMPLATE_KINDS)
-        self._evaluator = Evaluator(self._job.registry)
-        self._worker = jobs.ReconstructWorker(self._job).start()
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.02, window=context.window)
-        wm.progress_begin(0, 100)
+        self._run = ModalRun(job, self.report).start(context)
         type(self)._running = True
-        wm.modal_handler_add(self)
-        self._status(context, "Starting")
+        context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "Z" and (event.ctrl or event.oskey):
+            return {"RUNNING_MODAL"}  # no undo while running: it would free the data the run uses
+        if event.type == "ESC" and event.value == "PRESS":
+            self._run.cancel(context)
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}  # the UI stays usable while the worker runs
+        state = self._run.step(context)
+        if state == "RUNNING":
+            return {"PASS_THROUGH"}
+        type(self)._running = False
+        return {state}
+
+    def cancel(self, context):  # Blender closes the window / loads a file while running
+        self._run.abort(context)
+        type(self)._running = False
+
+
+class ModalRun:
+    """One interactive reconstruction: the core in a worker thread, the template
+    evaluations it asks for answered on the main thread at each timer step, the
+    progress bar and status text, Esc; then apply (or roll back) on the main thread.
+
+    The modal operator feeds it its events; tests drive the same object with step()."""
+
+    def __init__(self, job, report=None):
+        self.job, self.report = job, report or (lambda kind, text: None)
+        self.guard = self.evaluator = self.worker = self.timer = None
+        self.state = "NEW"
+
+    def start(self, context, interval: float = 0.02):
+        from .templates import Evaluator
+
+        self.guard = jobs.DataGuard(jobs.DataGuard.TEMPLATE_KINDS)
+        self.evaluator = Evaluator(self.job.registry)
+        self.worker = jobs.ReconstructWorker(self.job).start()
+        wm = context.window_manager
+        if context.window is not None:
+            self.timer = wm.event_timer_add(interval, window=context.window)
+        wm.progress_begin(0, 100)
+        self._status(context, "Starting")
+        self.state = "RUNNING"
+        return self
 
     def _status(self, context, text):
         if context.workspace is not None:
             context.workspace.status_text_set(f"Scan to CAD: {text}  (Esc to cancel)" if text else None)
 
-    def modal(self, context, event):
-        if event.type == "ESC" and event.value == "PRESS":
-            self._worker.cancel()
-            self._status(context, "Cancelling")
-            return {"RUNNING_MODAL"}
-        if event.type == "Z" and (event.ctrl or event.oskey):
-            return {"RUNNING_MODAL"}  # no undo while running: it would free the data the run uses
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}  # the UI stays usable while the worker runs
-        self._worker.pump(self._evaluator, 0.03)
-        context.window_manager.progress_update(int(100 * self._worker.fraction))
-        self._status(context, self._worker.text)
-        if not self._worker.done:
-            return {"PASS_THROUGH"}
+    def cancel(self, context):
+        """Esc: ask the worker to stop; the next steps finish the run with nothing made."""
+        self.worker.cancel()
+        self._status(context, "Cancelling")
+
+    def step(self, context, budget_s: float = 0.03) -> str:
+        """One timer tick: answer evaluations for up to budget_s, update the progress;
+        returns "RUNNING", "FINISHED" or "CANCELLED"."""
+        if self.state != "RUNNING":
+            return self.state
+        self.worker.pump(self.evaluator, budget_s)
+        context.window_manager.progress_update(int(100 * self.worker.fraction))
+        self._status(context, self.worker.text)
+        if not self.worker.done:
+            return "RUNNING"
         return self._finish(context)
 
     def _end(self, context):
         wm = context.window_manager
-        wm.event_timer_remove(self._timer)
+        if self.timer is not None:
+            wm.event_timer_remove(self.timer)
+            self.timer = None
         wm.progress_end()
         self._status(context, None)
-        self._evaluator.close()
-        type(self)._running = False
+        self.evaluator.close()
 
-    def _finish(self, context):
+    def _finish(self, context) -> str:
         self._end(context)
-        error = self._worker.error
+        error = self.worker.error
         if error is None:
             try:
-                jobs.apply_reconstruction(self._job, context)
-            except ScanToCADError as exc:
-                error = exc
+                jobs.apply_reconstruction(self.job, context)
             except Exception as exc:  # never leave half a result behind
                 error = exc
         if error is not None:
-            self._guard.rollback()
+            self.guard.rollback()
             if isinstance(error, Cancelled):
                 self.report({"INFO"}, str(error))
             elif isinstance(error, ScanToCADError):
                 self.report({"ERROR"}, str(error))
             else:
                 self.report({"ERROR"}, f"Reconstruction failed: {error!r}")
-            return {"CANCELLED"}
-        self.report({"INFO"}, jobs.summary(self._job))
-        return {"FINISHED"}
+            self.state = "CANCELLED"
+        else:
+            self.report({"INFO"}, jobs.summary(self.job))
+            self.state = "FINISHED"
+        return self.state
 
-    def cancel(self, context):  # Blender closes the window / file while running
-        self._worker.cancel()
+    def abort(self, context) -> None:
+        """Blender ended the operator: stop the worker, drop everything it made."""
+        if self.state != "RUNNING":
+            return
+        self.worker.cancel()
+        while not self.worker.done:  # it may be waiting for an evaluation: answer until it stops
+            self.worker.pump(self.evaluator, 0.05)
         self._end(context)
-        self._guard.rollback()
+        self.guard.rollback()
+        self.state = "CANCELLED"
 
 
 class SCAN2CAD_OT_deviation_colors(bpy.types.Operator):

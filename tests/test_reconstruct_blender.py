@@ -407,3 +407,33 @@ def test_undo_restores_the_scene(files, registered_addon):
     bpy.ops.ed.redo()
     assert scene_snapshot()["scene_objects"] == after["scene_objects"]
     assert len(bpy.data.objects["room"].s2c_results) >= 1
+
+
+def test_modal_run_steps_finish_and_cancel(files, registered_addon):
+    """The modal operator's driver, stepped as the timer would: progress, result, and Esc."""
+    from scan_to_cad.operators import reconstruct_ops
+
+    scan = _scan(files)
+    ctx = bpy.context
+    reports = []
+    job = jobs.prepare_reconstruction(scan, fast(), model_paths=[files["model"]])
+    run = reconstruct_ops.ModalRun(job, lambda kind, text: reports.append((kind, text))).start(ctx)
+    steps = 0
+    while (state := run.step(ctx)) == "RUNNING":
+        steps += 1
+        assert steps < 20000
+    assert state == "FINISHED", reports
+    assert steps > 1 and reports[-1][0] == {"INFO"} and "Reconstructed" in reports[-1][1]
+    assert len(bpy.data.collections["room CAD"].objects) == len(job.result.objects) >= 1
+    assert jobs.DEVIATION_ATTRIBUTE in scan.data.attributes
+    # Esc: nothing changes.
+    before = scene_snapshot()
+    dev_before = _attr(scan, jobs.DEVIATION_ATTRIBUTE)
+    job = jobs.prepare_reconstruction(scan, fast(voxel_size=0.03), model_paths=[files["model"]])
+    run = reconstruct_ops.ModalRun(job, lambda kind, text: reports.append((kind, text))).start(ctx)
+    run.cancel(ctx)  # Esc right away (a later Esc is the same flag; the worker test covers a wait)
+    while (state := run.step(ctx)) == "RUNNING":
+        pass
+    assert state == "CANCELLED" and "Cancelled" in reports[-1][1]
+    assert scene_snapshot() == before
+    np.testing.assert_array_equal(_attr(scan, jobs.DEVIATION_ATTRIBUTE), dev_before)
