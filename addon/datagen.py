@@ -12,7 +12,9 @@ import io
 import json
 import multiprocessing as mp
 import os
+import sys
 import zipfile
+from contextlib import contextmanager
 from typing import Callable, Sequence
 
 import numpy as np
@@ -140,6 +142,27 @@ def _build_shard(classes: Sequence[TemplateClass], jobs, settings: dict, evaluat
 _WORKER: dict = {}
 
 
+@contextmanager
+def _spawnable_sys_path():
+    """Spawned children start with the parent's sys.path. Once a process has imported the
+    bpy module, Blender's scripts folders come first on it and their `bpy` package shadows
+    the module itself, so a child could not import bpy ("No module named '_bpy'"). Hide
+    those folders while the children start; the bpy a child imports adds them back itself."""
+    bpy_mod = sys.modules.get("bpy")
+    bpy_file = getattr(bpy_mod, "__file__", None) or ""
+    parts = os.path.normpath(bpy_file).split(os.sep)
+    if "scripts" not in parts:
+        yield
+        return
+    scripts = os.sep.join(parts[:len(parts) - 1 - parts[::-1].index("scripts")])
+    saved = list(sys.path)
+    sys.path[:] = [p for p in saved if not os.path.normpath(os.path.abspath(p or ".")).startswith(scripts + os.sep)]
+    try:
+        yield
+    finally:
+        sys.path[:] = saved
+
+
 def _worker_init(factory, registry_path: str) -> None:
     _WORKER["evaluate"] = _resolve_factory(factory)()
     _WORKER["registry"] = load_registry(registry_path)
@@ -218,7 +241,9 @@ def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: in
         wsettings = dict(settings, nthreads=1)  # one ray-casting thread per process: no oversubscription
         tasks = [(k, names, jobs, wsettings, paths[k]) for k, jobs in enumerate(shards)]
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(evaluate_factory, reg.path)) as pool:
+        with _spawnable_sys_path():  # the workers start here
+            pool = ctx.Pool(workers, initializer=_worker_init, initargs=(evaluate_factory, reg.path))
+        with pool:
             for _k, m in pool.imap_unordered(_worker_shard, tasks):
                 done += m
                 if progress:
