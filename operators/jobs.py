@@ -2,7 +2,6 @@
 tests all call these, so every entry point behaves the same."""
 from __future__ import annotations
 
-import glob
 import json
 import math
 import os
@@ -109,8 +108,8 @@ def find_models(selected: str = "auto", paths=None, registry: Registry | None = 
 
     paths: explicit .onnx files (each needs its .json beside it); their name is
     "robot" when they cover only the robot group, else "furniture". Without
-    paths every onnx/*.onnx shipped with the add-on is loaded (furniture.onnx,
-    robot.onnx). selected: "auto" (all) or a model name."""
+    paths the add-on's onnx/furniture.onnx and onnx/robot.onnx are loaded, those
+    that exist. selected: "auto" (all) or a model name."""
     from ..addon.inference import ONNX_DIR, load_model
 
     registry = registry or load_registry()
@@ -125,9 +124,11 @@ def find_models(selected: str = "auto", paths=None, registry: Registry | None = 
                 key = os.path.splitext(os.path.basename(p))[0]
             models[key] = m
     else:
-        for p in sorted(glob.glob(os.path.join(ONNX_DIR, "*.onnx"))):
-            name = os.path.splitext(os.path.basename(p))[0]
-            if selected in ("auto", name):
+        # Only the shipped names: other .onnx files there (baselines, experiments) would
+        # compete with them under "auto"; use them through `paths`.
+        for name in MODEL_NAMES:
+            p = os.path.join(ONNX_DIR, f"{name}.onnx")
+            if selected in ("auto", name) and os.path.isfile(p):
                 models[name] = load_model(p, registry)
     if selected != "auto":
         models = {k: v for k, v in models.items() if k == selected}

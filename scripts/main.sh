@@ -7,11 +7,11 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 ./scripts/setup.sh --no-train
-if [ -f samples/room.ply ] && compgen -G "onnx/*.onnx" >/dev/null; then
+if [ -f samples/room.ply ] && { [ -f onnx/furniture.onnx ] || [ -f onnx/robot.onnx ]; }; then
   .venv/bin/python -m scan_to_cad reconstruct samples/room.ply -o out/room.blend \
     --glb out/room.glb --report out/room.json --render out/room.png "$@"
 else
   # Until the bundled room and a trained model (onnx/furniture.onnx) are both in place.
-  echo "main.sh: samples/room.ply or onnx/*.onnx missing; importing the sample scan only" >&2
+  echo "main.sh: samples/room.ply or a trained model (onnx/furniture.onnx) missing; importing the sample scan only" >&2
   .venv/bin/python -m scan_to_cad import samples/sample_scan.ply -o out/scene.blend
 fi

@@ -437,3 +437,18 @@ def test_modal_run_steps_finish_and_cancel(files, registered_addon):
     assert state == "CANCELLED" and "Cancelled" in reports[-1][1]
     assert scene_snapshot() == before
     np.testing.assert_array_equal(_attr(scan, jobs.DEVIATION_ATTRIBUTE), dev_before)
+
+
+def test_find_models(files):
+    from scan_to_cad.addon.inference import ONNX_DIR
+
+    assert list(jobs.find_models("auto", [files["model"]])) == ["furniture"]
+    assert list(jobs.find_models("furniture", [files["model"]])) == ["furniture"]
+    with pytest.raises(ScanToCADError, match="auto, furniture or robot"):
+        jobs.find_models("sofa")
+    installed = [n for n in jobs.MODEL_NAMES if os.path.isfile(os.path.join(ONNX_DIR, f"{n}.onnx"))]
+    if installed:  # the shipped models are picked up by name
+        assert sorted(jobs.find_models("auto")) == sorted(installed)
+    else:
+        with pytest.raises(ScanToCADError, match="No trained identification model"):
+            jobs.find_models("auto")
