@@ -67,7 +67,10 @@ def files(tmp_path_factory):
     write_ply(d / "room.ply", pts, cols)
     write_ply(d / "geo.ply", pts + [10000.0, 20000.0, 0.0], cols, coord_type="double")
     write_ply(d / "few.ply", pts[:50], cols[:50])
+    floor = np.column_stack([fl, rng.normal(0, 0.002, len(fl))])
+    write_ply(d / "floor.ply", floor)
     return {"dir": d, "scan": str(d / "room.ply"), "geo": str(d / "geo.ply"), "few": str(d / "few.ply"),
+            "floor": str(d / "floor.ply"),
             "model": str(d / "tiny.onnx"), "n": len(pts)}
 
 
@@ -452,3 +455,14 @@ def test_find_models(files):
     else:
         with pytest.raises(ScanToCADError, match="No trained identification model"):
             jobs.find_models("auto")
+
+
+def test_nothing_found_gives_an_empty_result(files):
+    scan = _scan(files, "floor")
+    job = _run(scan, files)
+    assert job.result.objects == [] and job.objects == []
+    assert any("No object-sized clusters" in m for m in job.result.messages)
+    assert len(bpy.data.collections["floor CAD"].objects) == 0
+    dev = _attr(scan, jobs.DEVIATION_ATTRIBUTE)
+    assert np.all(dev == jobs.NO_DEVIATION) and np.all(_attr(scan, jobs.CLUSTER_ATTRIBUTE, np.int32) == -1)
+    assert "Reconstructed 0 object(s)" in jobs.summary(job)
