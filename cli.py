@@ -222,9 +222,77 @@ def cmd_rooms(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- generate
+
+GENERATE_MODES = ("as-scanned", "hpr", "full", "mixed")
+
+
+def add_generate(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "generate", help="generate a labelled object training data set (shard_*.npz + manifest.json)",
+        description="Labelled object point clouds from the templates: random parameters, the template "
+                    "evaluated in Blender, then scanned by virtual depth sensors (as-scanned), hidden point "
+                    "removal (hpr), the whole surface (full) or 40%% as-scanned / 60%% full (mixed).")
+    p.add_argument("--classes", default="all",
+                   help="all | furniture | robot | a group (chairs, tables) | comma-separated class names "
+                        "(default all)")
+    p.add_argument("--count", required=True, metavar="N", help="samples per class")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (must not hold a data set yet)")
+    p.add_argument("--seed", default="0", metavar="S", help="seed; same seed, same bytes (default 0)")
+    p.add_argument("--mode", default="mixed", metavar="|".join(GENERATE_MODES),
+                   help="sampling mode (default mixed)")
+    p.add_argument("--points", default="4096", metavar="P", help="points per sample (default 4096)")
+    p.add_argument("--workers", default="2", metavar="W",
+                   help="worker processes; 1 runs in this process (default 2)")
+    p.add_argument("--sensor", default="kinect", metavar="kinect|laser", help="virtual sensor (default kinect)")
+    p.add_argument("--shard-size", default="256", metavar="M", help="samples per shard file (default 256)")
+    p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
+    return p
+
+
+def _whole(name: str, text: str, low: int) -> int:
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        raise ScanToCADError(f"--{name} must be a whole number, got '{text}'.") from None
+    if value < low:
+        raise ScanToCADError(f"--{name} must be at least {low}, got {value}.")
+    return value
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    import time
+
+    count = _whole("count", args.count, 1)
+    seed = _whole("seed", args.seed, 0)
+    points = _whole("points", args.points, 1)
+    workers = _whole("workers", args.workers, 1)
+    shard_size = _whole("shard-size", args.shard_size, 1)
+    if args.mode not in GENERATE_MODES:
+        raise ScanToCADError(f"--mode must be one of {', '.join(GENERATE_MODES)}, got '{args.mode}'.")
+    from .operators import jobs  # imports bpy
+
+    t0 = time.perf_counter()
+    try:
+        manifest = jobs.generate_training_data(
+            args.out, classes=args.classes, count=count, seed=seed, mode=args.mode, n_points=points,
+            sensor=args.sensor, workers=workers, shard_size=shard_size, overwrite=args.overwrite,
+            progress=log_progress)
+    except KeyboardInterrupt:
+        print("error: interrupted; the shards written so far were deleted", file=sys.stderr)
+        return 130
+    dt = time.perf_counter() - t0
+    n = manifest["count"]
+    print(f"Wrote {n} samples ({len(manifest['classes'])} classes x {count}, {args.mode}, {points} points,"
+          f" {len(manifest['shards'])} shards) to {os.path.abspath(args.out)} in {dt:.1f} s"
+          f" ({n / dt:.1f} samples/s with {workers} worker{'s' if workers > 1 else ''})")
+    return 0
+
+
 # Other engineers: add (add_<name>, cmd_<name>) pairs here.
 SUBCOMMANDS: list[tuple[Callable, Callable]] = [
     (add_import, cmd_import),
+    (add_generate, cmd_generate),
     (add_rooms, cmd_rooms),
     (add_reconstruct, cmd_reconstruct),
 ]

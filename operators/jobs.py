@@ -398,6 +398,7 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
         for i, (o, fo) in enumerate(zip(made, result.objects)):  # names freed by the old objects
             o.name = o.data.name = _object_name(obj.name, fo.class_name, i)
     parent.children.link(coll)
+    job.collection, job.objects = coll, made
     obj["s2c_cad_collection"] = coll
     obj["s2c_up_rotation"] = [float(v) for v in np.asarray(result.up_rotation).ravel()]
     obj["s2c_up_translation"] = [float(v) for v in np.asarray(result.up_translation).ravel()]
@@ -406,7 +407,6 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
     view_layer = context.view_layer
     if view_layer is not None:
         view_layer.update()
-    job.collection, job.objects = coll, made
     job.timings["apply"] = time.perf_counter() - t0
     return coll
 
@@ -600,3 +600,93 @@ class ReconstructWorker:
             if t_end is not None and time.perf_counter() > t_end:
                 raise ScanToCADError("The reconstruction did not finish in time.")
         self.thread.join()
+
+
+def generate_training_data(
+    out_dir: str,
+    classes="all",
+    count: int = 100,
+    seed: int = 0,
+    mode: str = "mixed",
+    n_points: int = 4096,
+    sensor: str = "kinect",
+    workers: int = 1,
+    shard_size: int = 256,
+    overwrite: bool = False,
+    progress: Progress = None,
+    cancel: Callable[[], bool] | None = None,
+    evaluate_factory=None,
+) -> dict:
+    """Write a labelled object data set (docs/DESIGN.md, "Data set files") into out_dir;
+    returns its manifest.
+
+    `classes`: "all", a model ("furniture", "robot"), a group ("chairs"), comma-separated
+    class names, or a list of names; `count` samples per class. Everything is checked
+    before anything is written. A folder that already holds a data set is refused unless
+    `overwrite` (then its old shards and manifest are deleted first). On failure or cancel
+    the shards written so far are deleted, so a folder never holds half a data set.
+    workers <= 1 evaluates the templates in this process (with `evaluate_factory()`, by
+    default a templates.Evaluator); more workers are spawned processes that load the
+    templates themselves. Does not touch the user's scenes.
+    """
+    from ..addon import datagen, scanner
+    from ..addon.registry import load_registry
+    from . import templates
+
+    reg = load_registry()
+    for name, value, low in (("count", count, 1), ("points", n_points, 1), ("workers", workers, 1),
+                             ("shard size", shard_size, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ScanToCADError(f"The {name} must be a whole number >= {low}, got {value!r}.")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScanToCADError(f"The seed must be a whole number >= 0, got {seed!r}.")
+    if mode not in datagen.MODES:
+        raise ScanToCADError(f"Unknown generation mode '{mode}'; choose one of {', '.join(datagen.MODES)}.")
+    scanner.get_sensor(sensor)
+    selected = datagen.resolve_classes(classes, reg)
+    names = [c.name for c in selected]
+    if not names:
+        raise ScanToCADError("No template classes selected.")
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ScanToCADError(f"Class(es) listed twice: {', '.join(dupes)}.")
+    if not out_dir or not str(out_dir).strip():
+        raise ScanToCADError("No output folder given.")
+    out_dir = os.path.abspath(os.path.expanduser(str(out_dir)))
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ScanToCADError(f"The output path '{out_dir}' is a file, not a folder.")
+
+    def old_files() -> list[str]:
+        if not os.path.isdir(out_dir):
+            return []
+        return sorted(os.path.join(out_dir, f) for f in os.listdir(out_dir)
+                      if f == "manifest.json" or (f.startswith("shard_") and (f.endswith(".npz")
+                                                                               or f.endswith(".npz.tmp"))))
+
+    existing = old_files()
+    if existing and not overwrite:
+        raise ScanToCADError(f"The folder '{out_dir}' already holds a data set; choose another folder "
+                             "or allow overwriting it (--overwrite).")
+    if os.path.isdir(out_dir) and not os.access(out_dir, os.W_OK):
+        raise ScanToCADError(f"Cannot write to folder '{out_dir}'.")
+    for path in existing:
+        try:
+            os.remove(path)
+        except OSError as exc:
+            raise ScanToCADError(f"Cannot remove the old data set file '{path}': {exc.strerror or exc}.") from exc
+    if evaluate_factory is None:
+        # In-process: the class itself. Spawned workers: its import name (works under the
+        # package name this add-on was loaded as).
+        evaluate_factory = templates.Evaluator if workers <= 1 else f"{templates.__name__}:Evaluator"
+    try:
+        return datagen.generate_dataset(selected, count, out_dir, seed=seed, mode=mode, n_points=n_points,
+                                        workers=workers, shard_size=shard_size,
+                                        evaluate_factory=evaluate_factory, sensor=sensor,
+                                        progress=progress, cancel=cancel, registry=reg)
+    except BaseException:
+        for path in old_files():  # no half data set left behind
+            try:
+                os.remove(path)
+            except OSError:
+                pass
+        raise
