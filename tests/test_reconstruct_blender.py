@@ -158,6 +158,7 @@ def test_job_creates_collection_with_live_templates(files):
     assert nodes[0].attribute_name == bridge.COLOR_ATTRIBUTE
     rep = json.loads(scan["s2c_report"])
     assert rep["format"] == "scan_to_cad.report/1" and len(rep["objects"]) == len(res.objects)
+    assert [o["blender_object"] for o in rep["objects"]] == [o.name for o in job.objects]
 
 
 def test_rerun_replaces_only_its_collection(files):
