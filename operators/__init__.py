@@ -13,6 +13,7 @@ _MODULE_NAMES = [
     "import_scan",
     "panels",
     "reconstruct_ops",
+    "datagen_ops",
 ]
 
 
