@@ -49,7 +49,10 @@ class ReconstructSettings:
     max_walls: int = 8
     min_wall_fraction: float = 0.04     # of the points above wall_min_z
     min_wall_width: float = 0.7         # a wall piece reaching above wall_min_z this wide is structural
-    floor_band: float = 0.03            # points below this height count as floor
+    max_wall_band: float = 0.12         # walls are removed within 3 sigma of their noise, at most this
+    floor_band: float = 0.03            # points below this height count as floor (at least)
+    max_floor_band: float = 0.08        # the band grows with the floor's local noise up to this
+    floor_cell: float = 0.5             # cell size (m) of the local floor-noise estimate
     plane_axis_tolerance_deg: float = 10.0  # walls / floors / ceilings: vertical or horizontal within this
     low_plane_height: float = 0.15      # large horizontal planes below this are floor remnants
     cluster_eps: float = 0.08           # DBSCAN neighbourhood (m)
@@ -71,6 +74,8 @@ class ReconstructSettings:
     icp_inlier_distance: float = 0.03
     refine: bool = True
     refine_evaluations: int = 150
+    refine_points: int = 1500           # cluster points in the refinement's objective
+    compare_points: int = 20000         # points for the before/after mean deviation
     seed: int = 0
 
     def validate(self) -> None:
@@ -274,6 +279,7 @@ class Plane:
     offset: float       # plane: normal . p + offset = 0
     n_inliers: int
     wall: bool = False  # found among the points above furniture height (find_walls)
+    band: float = 0.0   # inlier distance for removal (0 = settings.plane_distance)
 
 
 def find_planes(points: np.ndarray, settings: ReconstructSettings) -> list[Plane]:
@@ -329,8 +335,14 @@ def find_walls(levelled: np.ndarray, settings: ReconstructSettings) -> list[Plan
         _, _, vt = np.linalg.svd(xy - c, full_matrices=False)
         nv = np.array([vt[1, 0], vt[1, 1], 0.0])
         off = -float(nv[:2] @ c)
-        near = np.abs(rest[:, :2] @ nv[:2] + off) < settings.plane_distance
-        walls.append(Plane(nv, off, int(near.sum()), wall=True))
+        # A far wall is thick with noise (a Kinect's sigma is 4 cm at 6 m): the removal
+        # band is 3 robust sigmas of the wall's own points above furniture height.
+        r_all = high[:, :2] @ nv[:2] + off
+        r = r_all[np.abs(r_all) < 0.15]
+        sigma = 1.4826 * float(np.median(np.abs(r - np.median(r)))) if len(r) > 20 else 0.0
+        band = float(np.clip(3.0 * sigma, settings.plane_distance, settings.max_wall_band))
+        near = np.abs(rest[:, :2] @ nv[:2] + off) < band
+        walls.append(Plane(nv, off, int(near.sum()), wall=True, band=band))
         rest = rest[~near]
     return walls
 
@@ -420,6 +432,34 @@ def level_scan(points: np.ndarray, settings: ReconstructSettings) -> tuple[np.nd
     return R, t, -offset, found, planes
 
 
+def floor_band_map(levelled: np.ndarray, keep: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
+    """(m,) height below which each levelled point counts as floor.
+
+    A depth camera's noise grows with range (1.5 mm at 1 m, 2.5 cm at 5 m for a
+    Kinect), so a fixed band leaves a far floor's noisy upper tail standing, and
+    DBSCAN chains the furniture together through it. The band is 3 x the RMS
+    height of the floor points (|z| < 0.1 m) in each floor_cell x floor_cell cell,
+    clamped to [floor_band, max_floor_band]; cells without floor points take the
+    median band."""
+    lo_b, hi_b = settings.floor_band, max(settings.max_floor_band, settings.floor_band)
+    near = keep & (np.abs(levelled[:, 2]) < 0.1)
+    if near.sum() < 50 or hi_b <= lo_b:
+        return np.full(len(levelled), lo_b)
+    xy0 = levelled[:, :2].min(axis=0)
+    ij = np.floor((levelled[:, :2] - xy0) / settings.floor_cell).astype(np.int64)
+    nj = int(ij[:, 1].max()) + 1
+    cell = ij[:, 0] * nj + ij[:, 1]
+    n_cells = int(cell.max()) + 1
+    cnt = np.bincount(cell[near], minlength=n_cells)
+    ms = np.bincount(cell[near], weights=levelled[near, 2] ** 2, minlength=n_cells)
+    ok = cnt >= 20
+    band_cell = np.full(n_cells, np.nan)
+    band_cell[ok] = np.clip(3.0 * np.sqrt(ms[ok] / cnt[ok]), lo_b, hi_b)
+    fill = float(np.median(band_cell[ok])) if ok.any() else lo_b
+    band_cell[~ok] = fill
+    return band_cell[cell]
+
+
 def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray, t: np.ndarray,
                     settings: ReconstructSettings) -> np.ndarray:
     """(m,) bool: points of walls, ceilings and other planes too large for furniture.
@@ -447,7 +487,7 @@ def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray
             if settings.low_plane_height < height < settings.max_height:
                 continue
         h = levelled @ n + d
-        inl = np.nonzero(np.abs(h) < settings.plane_distance)[0]
+        inl = np.nonzero(np.abs(h) < (pl.band or settings.plane_distance))[0]
         if len(inl) < 10:
             continue
         # Orthonormal basis of the plane.
@@ -645,12 +685,12 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     st.done("floor")
 
     st.report(0.2, "Removing floor and walls")
-    candidate = keep & (lev[:, 2] > settings.floor_band)
+    candidate = keep & (lev[:, 2] > floor_band_map(lev, keep, settings))
     structural = np.zeros(len(vox), dtype=bool)
     cand_idx = np.nonzero(candidate)[0]
     walls = []
     for w in find_walls(lev[keep], settings):  # levelled frame -> scan frame
-        walls.append(Plane(R.T @ w.normal, float(w.normal @ t + w.offset), w.n_inliers, wall=True))
+        walls.append(Plane(R.T @ w.normal, float(w.normal @ t + w.offset), w.n_inliers, wall=True, band=w.band))
     structural[cand_idx] = structural_mask(lev[cand_idx], list(planes) + walls, R, t, settings)
     candidate &= ~structural
     st.done("planes")
@@ -741,18 +781,23 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                              cancel=st.check)
         st.done("place")
         p_lev = pts[local] @ R.T + t
-        d_before = MeshDistance(V, F)(to_template(p_lev, place.pose))
-        params, pose, V_fit, F_fit, d_fit, refined = params0, place.pose, V, F, d_before, False
+        # Before/after comparisons on a fixed random subset (the mean of 20k distances is
+        # within a fraction of a percent of the full cluster's); the per-point
+        # deviations of the final fit are computed for every point below.
+        sub = p_lev if len(p_lev) <= settings.compare_points else \
+            p_lev[rng.choice(len(p_lev), settings.compare_points, replace=False)]
+        d_before = MeshDistance(V, F)(to_template(sub, place.pose)).mean()
+        params, pose, V_fit, F_fit, refined = params0, place.pose, V, F, False
         if settings.refine:
-            ref = refine_fit(p_lev, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
-                             max_evaluations=settings.refine_evaluations, seed=settings.seed,
-                             cancel=st.check)
+            ref = refine_fit(sub, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
+                             max_evaluations=settings.refine_evaluations, n_points=settings.refine_points,
+                             seed=settings.seed, cancel=st.check)
             if ref.improved:
                 V2, F2 = check_mesh(*evaluate(tc.name, ref.params), tc.name)
-                d2 = MeshDistance(V2, F2)(to_template(p_lev, ref.pose))
-                if d2.mean() < d_before.mean():
-                    params, pose, V_fit, F_fit, d_fit, refined = ref.params, ref.pose, V2, F2, d2, True
+                if MeshDistance(V2, F2)(to_template(sub, ref.pose)).mean() < d_before:
+                    params, pose, V_fit, F_fit, refined = ref.params, ref.pose, V2, F2, True
             st.done("refine")
+        d_fit = MeshDistance(V_fit, F_fit)(to_template(p_lev, pose))
         rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
         share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
         if share < settings.min_fitness:
@@ -768,7 +813,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             params=tc.as_dict(params), matrix=M, position=M[:3, 3].copy(),
             yaw_deg=math.degrees(pose[0]) % 360.0, rmse=rmse, fitness=fitness,
             mean_dev=float(d_fit.mean()), max_dev=float(d_fit.max()), std_dev=float(d_fit.std()),
-            mean_dev_before_refine=float(d_before.mean()), refined=refined,
+            mean_dev_before_refine=float(d_before), refined=refined,
             n_points=c.n_points, point_indices=c.point_indices, deviations=d_fit.astype(np.float32),
             network_params=tc.as_dict(params0), model=c.model or "", touches_floor=c.touches_floor))
         st.done("deviations")
