@@ -177,11 +177,12 @@ class GenerationRunner:
     def finished(self) -> bool:
         return self.thread is not None and not self.thread.is_alive()
 
-    def pump(self, budget_s: float = 0.03) -> int:
-        """Run queued template evaluations for up to budget_s seconds; returns how many."""
+    def pump(self, budget_s: float = 0.03, limit: int | None = None) -> int:
+        """Run queued template evaluations for up to budget_s seconds (at most `limit`
+        of them); returns how many."""
         deadline = time.perf_counter() + budget_s
         n = 0
-        while True:
+        while limit is None or n < limit:
             remaining = deadline - time.perf_counter()
             if remaining <= 0 or self.finished:
                 return n
@@ -195,6 +196,7 @@ class GenerationRunner:
                 req.error = exc
             req.done.set()
             n += 1
+        return n
 
     def cancel(self) -> None:
         self.cancelled.set()
