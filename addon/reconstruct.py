@@ -55,6 +55,7 @@ class ReconstructSettings:
     floor_cell: float = 0.5             # cell size (m) of the local floor-noise estimate
     plane_axis_tolerance_deg: float = 10.0  # walls / floors / ceilings: vertical or horizontal within this
     low_plane_height: float = 0.15      # large horizontal planes below this are floor remnants
+    sparse_neighbors: int = 3           # before DBSCAN, drop points with fewer neighbours within 2.5 voxels
     cluster_eps: float = 0.08           # DBSCAN neighbourhood (m)
     cluster_min_points: int = 6         # DBSCAN core-point neighbours (a thin leg is a line of voxels)
     merge_gap: float = 0.10             # a small cluster this close (box to box, m) to a larger one joins it
@@ -67,7 +68,7 @@ class ReconstructSettings:
     require_floor_contact: bool = True  # flagged clusters are reported, never fitted
     confidence_threshold: float = 0.5
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
-    min_fitness: float = 0.7            # within reject_distance of the mesh is reported as unidentified
+    min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
     icp_yaw_starts: int = 8
@@ -526,6 +527,34 @@ def cluster_points(points: np.ndarray, settings: ReconstructSettings) -> np.ndar
     return labels.astype(np.int32)
 
 
+def split_oversized(points: np.ndarray, labels: np.ndarray, settings: ReconstructSettings,
+                    rounds: int = 2) -> np.ndarray:
+    """Re-cluster, with a tighter DBSCAN, every cluster too large to be furniture: two
+    pieces of furniture 30 cm apart are often bridged by a haze of flying pixels
+    (grazing rays over a table top), which is sparser than a surface. points (m, 3)
+    levelled, labels (m,) -> labels (m,) (new labels above the old ones)."""
+    out = labels.copy()
+    eps, min_pts = settings.cluster_eps, settings.cluster_min_points
+    for _ in range(rounds):
+        eps, min_pts = 0.6 * eps, 2 * min_pts
+        nxt = int(out.max()) + 1 if len(out) else 0
+        changed = False
+        for lab, idx in _group_indices(out).items():
+            p = points[idx]
+            size = p.max(0) - p.min(0)
+            if size[:2].max() <= settings.max_extent and size[2] <= settings.max_height:
+                continue
+            sub = np.asarray(_pcd(p).cluster_dbscan(max(eps, 1.5 * settings.voxel_size), min_pts))
+            if sub.max() < 1:
+                continue
+            out[idx] = np.where(sub >= 0, nxt + sub, -1)
+            nxt += int(sub.max()) + 1
+            changed = True
+        if not changed:
+            break
+    return out
+
+
 def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
     """Join DBSCAN fragments (an occlusion shadow splits a chair's back from its seat) to
     their object: a cluster of fewer than fragment_points points whose bounding box lies
@@ -697,7 +726,15 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
 
     st.report(0.3, "Clustering")
     cand_idx = np.nonzero(candidate)[0]
-    labels = merge_fragments(lev[cand_idx], cluster_points(lev[cand_idx], settings), settings)
+    if settings.sparse_neighbors > 0 and len(cand_idx) > settings.sparse_neighbors:
+        # Flying pixels and scattered outliers hang on the edge of every cluster (DBSCAN
+        # border points), inflating its box and feeding junk to the network. A surface,
+        # and a thin leg (a line of voxels), has neighbours within 2.5 voxels; they do not.
+        _, ok = _pcd(lev[cand_idx]).remove_radius_outlier(settings.sparse_neighbors,
+                                                          2.5 * settings.voxel_size)
+        cand_idx = cand_idx[np.asarray(ok, dtype=np.int64)]
+    labels = cluster_points(lev[cand_idx], settings)
+    labels = merge_fragments(lev[cand_idx], split_oversized(lev[cand_idx], labels, settings), settings)
     voxel_label = np.full(len(vox), -1, dtype=np.int64)
     dropped = {"too_few_points": 0, "too_small": 0, "too_large": 0}
     accepted: list[np.ndarray] = []  # processing voxel indices per kept cluster
