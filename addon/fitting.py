@@ -230,6 +230,7 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     lo = np.concatenate([np.zeros(k), np.full(3, -np.inf)])
     hi = np.concatenate([np.ones(k), np.full(3, np.inf)])
     state = {"n": 0, "best": None, "best_cost": np.inf}
+    mesh_cache: dict = {}
 
     def unpack(x):
         params = lows + np.clip(x[:k], 0, 1) * span
@@ -243,11 +244,14 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
             raise _BudgetSpent()
         state["n"] += 1
         params, pose = unpack(x)
-        V, F = check_mesh(*evaluate(class_name, params), class_name)
-        d_scan = MeshDistance(V, F)(to_template(pts, pose))
+        key = params.tobytes()
+        if mesh_cache.get("key") != key:  # the pose columns of the Jacobian reuse the mesh
+            V, F = check_mesh(*evaluate(class_name, params), class_name)
+            mesh_cache.update(key=key, V=V, F=F, dist=MeshDistance(V, F), area=triangle_areas(V, F))
+        V, F, area = mesh_cache["V"], mesh_cache["F"], mesh_cache["area"]
+        d_scan = mesh_cache["dist"](to_template(pts, pose))
         # Samples fixed on the triangles of the first mesh, weighted by how each
         # triangle's area changed: the objective stays continuous in the params.
-        area = triangle_areas(V, F)
         if recipe.get("n_faces") != len(F):
             tri, bary = surface_recipe(V, F, n_mesh_samples, seed)
             recipe.update(n_faces=len(F), tri=tri, bary=bary, area0=np.maximum(area[tri], 1e-12))

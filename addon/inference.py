@@ -29,6 +29,10 @@ class Prediction:
     probabilities: np.ndarray
     params: np.ndarray
     params_dict: dict
+    # Every class's estimate from the same network output, {class: (k,) raw units}:
+    # the reconstruction tries the runner-up classes' own parameters when it verifies
+    # the identification geometrically.
+    all_params: dict | None = None
 
 
 def _softmax(x: np.ndarray) -> np.ndarray:
@@ -115,10 +119,10 @@ class Model:
         for b in range(len(clouds)):
             ci = int(probs[b].argmax())
             c = self.classes[ci]
-            a, e = self.slices[ci]
-            vec = np.clip(raw[b, a:e], c.lows, c.highs)
+            every = {k.name: np.clip(raw[b, a:e], k.lows, k.highs) for k, (a, e) in zip(self.classes, self.slices)}
+            vec = every[c.name]
             out.append(Prediction(c.name, c.group, float(probs[b, ci]), probs[b].copy(), vec,
-                                  c.as_dict(vec)))
+                                  c.as_dict(vec), every))
         return out
 
 

@@ -66,7 +66,9 @@ class ReconstructSettings:
     max_height: float = 2.0
     floor_contact: float = 0.15         # a cluster whose lowest point is higher is flagged
     require_floor_contact: bool = True  # flagged clusters are reported, never fitted
-    confidence_threshold: float = 0.5
+    confidence_threshold: float = 0.5  # (summed over the candidate classes)
+    max_class_candidates: int = 3       # classes tried by ICP per cluster; the best fit wins
+    candidate_probability: float = 0.1  # a runner-up class is tried from this probability on
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
     model: str = "auto"                 # "auto" = every given model, best confidence wins
@@ -139,6 +141,7 @@ class FittedObject:
     network_params: dict[str, float] = field(default_factory=dict)
     model: str = ""
     touches_floor: bool = True
+    network_class: str = ""       # the network's first choice (class_name may be a runner-up that fits better)
 
     def to_report_dict(self) -> dict:
         return {"class": self.class_name, "group": self.group, "model": self.model,
@@ -152,6 +155,7 @@ class FittedObject:
                 "std_deviation": round(float(self.std_dev), 5),
                 "mean_deviation_before_refine": round(float(self.mean_dev_before_refine), 5),
                 "refined": bool(self.refined), "n_points": int(self.n_points),
+                "network_class": self.network_class or self.class_name,
                 "touches_floor": bool(self.touches_floor)}
 
 
@@ -654,6 +658,24 @@ def identify(clouds: list[np.ndarray], models, selected: str) -> list[tuple[Any,
     return best  # type: ignore[return-value]
 
 
+def class_candidates(pred, settings: ReconstructSettings, registry: Registry) -> list[tuple[str, float, np.ndarray]]:
+    """[(class, probability, params)] to try on a cluster: the network's choice, then up
+    to max_class_candidates - 1 runners-up with probability >= candidate_probability
+    (when the prediction carries every class's parameters, Prediction.all_params)."""
+    out = [(str(pred.class_name), float(pred.confidence), np.asarray(pred.params, dtype=np.float64))]
+    every = getattr(pred, "all_params", None)
+    probs = getattr(pred, "probabilities", None)
+    if every is None or probs is None or len(every) != len(probs) or settings.max_class_candidates < 2:
+        return out
+    ranked = sorted(zip(every, probs), key=lambda kv: -float(kv[1]))
+    for name, p in ranked:
+        if len(out) >= settings.max_class_candidates or float(p) < settings.candidate_probability:
+            break
+        if name != out[0][0] and name in registry.by_name:
+            out.append((name, float(p), np.asarray(every[name], dtype=np.float64)))
+    return out
+
+
 # ---------------------------------------------------------------- pipeline
 def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
                 settings: ReconstructSettings | None = None,
@@ -796,9 +818,10 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     todo = []
     for (c, vidx, local), (pred, model_name) in zip(built, predictions):
         c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
+        cands = class_candidates(pred, settings, registry)
         if c.best_class not in registry.by_name:
             c.reason = "unknown class"
-        elif c.best_confidence < settings.confidence_threshold:
+        elif sum(p for _, p, _ in cands) < settings.confidence_threshold:
             c.reason = "low confidence"
         elif settings.require_floor_contact and not c.touches_floor:
             c.reason = "does not touch the floor"
@@ -809,13 +832,20 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     for k, (c, vidx, local, pred) in enumerate(todo):
         frac = 0.5 + 0.45 * k / len(todo)
         st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
-        tc = registry.get(c.best_class)
-        params0 = tc.clip(np.asarray(pred.params, dtype=np.float64))
-        V, F = check_mesh(*evaluate(tc.name, params0), tc.name)
         proc = lev[vidx]
-        place = place_by_icp(proc, V, F, tc.yaw_symmetry, settings.icp_yaw_starts,
-                             inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
-                             cancel=st.check)
+        # Each candidate class (the network's choice and runners-up it finds likely)
+        # with its own estimated parameters, placed by ICP; the best fit wins.
+        best = None
+        for name, prob, p0 in class_candidates(pred, settings, registry):
+            tc_k = registry.get(name)
+            params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
+            V_k, F_k = check_mesh(*evaluate(tc_k.name, params_k), tc_k.name)
+            pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
+                                inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
+                                cancel=st.check)
+            if best is None or pl_k.score < best[0].score:
+                best = (pl_k, tc_k, params_k, V_k, F_k, prob)
+        place, tc, params0, V, F, prob = best
         st.done("place")
         p_lev = pts[local] @ R.T + t
         # Before/after comparisons on a fixed random subset (the mean of 20k distances is
@@ -846,7 +876,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             continue
         M = L_inv @ pose_matrix(*pose)
         objects.append(FittedObject(
-            class_name=tc.name, group=tc.group, confidence=c.best_confidence,
+            class_name=tc.name, group=tc.group, confidence=prob, network_class=c.best_class,
             params=tc.as_dict(params), matrix=M, position=M[:3, 3].copy(),
             yaw_deg=math.degrees(pose[0]) % 360.0, rmse=rmse, fitness=fitness,
             mean_dev=float(d_fit.mean()), max_dev=float(d_fit.max()), std_dev=float(d_fit.std()),
