@@ -24,6 +24,12 @@ DEFAULT_SETTINGS: dict = {
     "canonical_yaw": True,  # rotate about Z so the major horizontal axis is +X
     "channels": ["occupancy", "density", "height"],
     "min_points": 16,
+    # Statistical outlier removal before anything is measured: a point whose mean
+    # distance to its k nearest neighbours exceeds mean + ratio * std of those means
+    # is dropped, so flying pixels and stray points do not stretch the bounding box
+    # (and with it G_r and the grid scale). 0 neighbours = off.
+    "outlier_neighbors": 8,
+    "outlier_std_ratio": 2.0,
 }
 
 CHANNELS = ("occupancy", "density", "height")
@@ -103,7 +109,19 @@ def _valid_points(points: np.ndarray, s: dict) -> np.ndarray:
         pts = pts[finite]
     if len(pts) < int(s["min_points"]):
         raise ScanToCADError(f"A cluster has {len(pts)} valid points; at least {s['min_points']} are needed")
-    return pts
+    return remove_outliers(pts, int(s["outlier_neighbors"]), float(s["outlier_std_ratio"]))
+
+
+def remove_outliers(pts: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
+    """Statistical outlier removal (open3d, deterministic): keep the points whose mean
+    distance to their k nearest neighbours is at most mean + std_ratio * std over the cloud."""
+    if k <= 0 or len(pts) <= 2 * k:
+        return pts
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    _, keep = pcd.remove_statistical_outlier(k, std_ratio)
+    return pts[np.asarray(keep, dtype=np.int64)]
 
 
 def _canonicalise(pts: np.ndarray, s: dict):

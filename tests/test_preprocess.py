@@ -119,3 +119,16 @@ def test_settings_validated():
         preprocess_batch([])
     p = preprocess(chair_like(), {"grid": 16, "channels": ["occupancy"]})
     assert p.voxels.shape == (1, 16, 16, 16)
+
+
+def test_stray_points_do_not_stretch_the_size_vector():
+    """Flying pixels metres away (as real and virtual depth scans have) are removed
+    before G_r and the grid scale are measured; without the filter they would not be."""
+    clean = chair_like(3)
+    rng = np.random.default_rng(4)
+    stray = rng.uniform([-2.0, -2.0, 0.0], [2.0, 2.0, 2.0], (40, 3))  # ~1.3% of the points
+    noisy = np.concatenate([clean, stray])
+    ref = preprocess(clean).size
+    np.testing.assert_allclose(preprocess(noisy).size, ref, atol=0.02)
+    raw = preprocess(noisy, {"outlier_neighbors": 0}).size
+    assert np.abs(raw - ref).max() > 0.5
