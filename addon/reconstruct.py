@@ -69,6 +69,7 @@ class ReconstructSettings:
     confidence_threshold: float = 0.5  # (summed over the candidate classes)
     max_class_candidates: int = 3       # classes tried by ICP per cluster; the best fit wins
     candidate_probability: float = 0.1  # a runner-up class is tried from this probability on
+    min_extent_ratio: float = 0.5       # a cluster lower or narrower than this x its fitted template is rejected
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
     model: str = "auto"                 # "auto" = every given model, best confidence wins
@@ -676,6 +677,24 @@ def class_candidates(pred, settings: ReconstructSettings, registry: Registry) ->
     return out
 
 
+def _n_classes(pred) -> int:
+    probs = getattr(pred, "probabilities", None)
+    return len(probs) if probs is not None else 1
+
+
+def identify_all(clouds: list[np.ndarray], models, selected: str) -> list[list[tuple[Any, str]]]:
+    """Every model's prediction per cloud, [(prediction, model name)] (one batched
+    predict call per model)."""
+    out: list[list[tuple[Any, str]]] = [[] for _ in clouds]
+    for name, model in _model_items(models, selected):
+        preds = model.predict(clouds)
+        if len(preds) != len(clouds):
+            raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(clouds)} clusters")
+        for i, p in enumerate(preds):
+            out[i].append((p, name))
+    return out
+
+
 # ---------------------------------------------------------------- pipeline
 def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
                 settings: ReconstructSettings | None = None,
@@ -808,7 +827,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         if len(idx) > settings.max_points_per_cluster:
             idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
         clouds.append(pts[idx] @ R.T + t)
-    predictions = identify(clouds, models, settings.model)
+    predictions = identify_all(clouds, models, settings.model)
     st.done("identify")
 
     objects: list[FittedObject] = []
@@ -816,27 +835,33 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     L_inv = np.eye(4)
     L_inv[:3, :3], L_inv[:3, 3] = R.T, -R.T @ t
     todo = []
-    for (c, vidx, local), (pred, model_name) in zip(built, predictions):
+    for (c, vidx, local), per_model in zip(built, predictions):
+        # A one-class model (the robot) is always certain; a multi-class model's own
+        # confidence names the cluster's best guess.
+        pred, model_name = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
         c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
-        cands = class_candidates(pred, settings, registry)
+        cands = [(n, p, v, m) for pr, m in per_model for n, p, v in class_candidates(pr, settings, registry)]
         if c.best_class not in registry.by_name:
             c.reason = "unknown class"
-        elif sum(p for _, p, _ in cands) < settings.confidence_threshold:
+        elif max(sum(p for _, p, _ in class_candidates(pr, settings, registry)) for pr, _ in per_model) \
+                < settings.confidence_threshold:
             c.reason = "low confidence"
         elif settings.require_floor_contact and not c.touches_floor:
             c.reason = "does not touch the floor"
         if c.reason:
             unidentified.append(c)
         else:
-            todo.append((c, vidx, local, pred))
-    for k, (c, vidx, local, pred) in enumerate(todo):
+            todo.append((c, vidx, local, cands))
+    for k, (c, vidx, local, cands) in enumerate(todo):
         frac = 0.5 + 0.45 * k / len(todo)
         st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
         proc = lev[vidx]
         # Each candidate class (the network's choice and runners-up it finds likely)
         # with its own estimated parameters, placed by ICP; the best fit wins.
         best = None
-        for name, prob, p0 in class_candidates(pred, settings, registry):
+        for name, prob, p0, model_k in cands:  # the candidates of every model
+            if name not in registry.by_name:
+                continue
             tc_k = registry.get(name)
             params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
             V_k, F_k = check_mesh(*evaluate(tc_k.name, params_k), tc_k.name)
@@ -844,8 +869,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                                 inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
                                 cancel=st.check)
             if best is None or pl_k.score < best[0].score:
-                best = (pl_k, tc_k, params_k, V_k, F_k, prob)
-        place, tc, params0, V, F, prob = best
+                best = (pl_k, tc_k, params_k, V_k, F_k, prob, model_k)
+        place, tc, params0, V, F, prob, model_used = best
         st.done("place")
         p_lev = pts[local] @ R.T + t
         # Before/after comparisons on a fixed random subset (the mean of 20k distances is
@@ -867,10 +892,15 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         d_fit = MeshDistance(V_fit, F_fit)(to_template(p_lev, pose))
         rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
         share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
-        if share < settings.min_fitness:
-            # The best fit of the named template leaves much of the cluster far from it:
-            # not that template (clutter, or a misidentification); report, do not place.
-            c.reason, c.fit_share = "poor fit", share
+        ext = V_fit.max(axis=0) - V_fit.min(axis=0)
+        covers = c.size[2] >= settings.min_extent_ratio * ext[2] and \
+            c.size[:2].max() >= settings.min_extent_ratio * ext[:2].max()
+        if share < settings.min_fitness or not covers:
+            # The best fit of the named template leaves much of the cluster far from it,
+            # or the cluster is a small piece of the template's size: not that template
+            # (clutter, or a misidentification); report, do not place.
+            c.reason = "poor fit" if share < settings.min_fitness else "smaller than the template"
+            c.fit_share = share
             unidentified.append(c)
             st.done("deviations")
             continue
@@ -882,7 +912,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             mean_dev=float(d_fit.mean()), max_dev=float(d_fit.max()), std_dev=float(d_fit.std()),
             mean_dev_before_refine=float(d_before), refined=refined,
             n_points=c.n_points, point_indices=c.point_indices, deviations=d_fit.astype(np.float32),
-            network_params=tc.as_dict(params0), model=c.model or "", touches_floor=c.touches_floor))
+            network_params=tc.as_dict(params0), model=model_used or "", touches_floor=c.touches_floor))
         st.done("deviations")
     if not objects:
         messages.append("Clusters were found but none was identified above the confidence threshold")

@@ -394,7 +394,7 @@ def render_fallback(scan, res, registry, out_png: str) -> None:
     bpy.ops.render.render(write_still=True)
 
 
-def bench_real(ev, models, registry, settings) -> list[dict]:
+def bench_real(ev, models, registry, settings, paths=None) -> list[dict]:
     from scan_to_cad.addon.io_scan import read_scan
 
     rows = []
@@ -409,13 +409,18 @@ def bench_real(ev, models, registry, settings) -> list[dict]:
             row.update(points=scan.n_points, floor=res.floor_found, time_s=res.timings["total"],
                        objects=[(o.class_name, o.confidence, o.mean_dev, o.n_points) for o in res.objects],
                        unidentified=[(c.best_class, c.best_confidence, c.n_points,
-                                      [round(float(v), 2) for v in c.size]) for c in res.unidentified],
+                                      [round(float(v), 2) for v in c.size],
+                                      c.reason + (f" {c.fit_share:.0%} within 5 cm" if math.isfinite(c.fit_share) else ""))
+                                     for c in res.unidentified],
                        messages=res.messages)
             png = os.path.join(DOCS, f"real_{name}.png")
             if use_cli:
                 with tempfile.TemporaryDirectory() as tmp:
                     cmd = [sys.executable, "-m", "scan_to_cad", "reconstruct", path, "-o",
                            os.path.join(tmp, "r.blend"), "--render", png]
+                    for mp in (paths or {}).values():
+                        if mp:
+                            cmd += ["--model-file", mp]
                     p = subprocess.run(cmd, capture_output=True, text=True)
                     row["render"] = "CLI reconstruct --render" if p.returncode == 0 else \
                         f"CLI failed ({p.returncode}): {p.stderr.strip()[-300:]}"
@@ -512,7 +517,8 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
                 L.append(f"- `{r['file']}`: **error** {r['error']}")
                 continue
             objs = "; ".join(f"{cl} (conf {cf:.2f}, mean dev {dv * 1000:.1f} mm, {n} pts)" for cl, cf, dv, n in r["objects"]) or "none"
-            unid = "; ".join(f"{cl or '?'} {cf:.2f} ({n} pts, {s[0]}x{s[1]}x{s[2]} m)" for cl, cf, n, s in r["unidentified"]) or "none"
+            unid = "; ".join(f"{cl or '?'} {cf:.2f} ({n} pts, {s[0]}x{s[1]}x{s[2]} m, {why})"
+                             for cl, cf, n, s, why in r["unidentified"]) or "none"
             L.append(f"- `{r['file']}` ({r['points']:,} points, floor {'found' if r['floor'] else 'NOT found'}, "
                      f"{r['time_s']:.1f} s): fitted: {objs}. Unidentified clusters (best guess, confidence): {unid}. "
                      f"Picture: `{r.get('png', '-')}` ({r.get('render', '')}).")
@@ -565,7 +571,7 @@ def main(argv=None) -> int:
         if "d" in args.parts:
             log("(d) real scans")
             if os.path.isdir(REALDATA):
-                d = bench_real(ev, models, registry, settings)
+                d = bench_real(ev, models, registry, settings, paths)
             else:
                 notes.append(f"{REALDATA} is absent: real scans skipped")
     load_after = cpu_load()
