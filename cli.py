@@ -283,6 +283,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
         return 130
     dt = time.perf_counter() - t0
     n = manifest["count"]
+    if not jobs.workers_can_start():
+        workers = 1
     print(f"Wrote {n} samples ({len(manifest['classes'])} classes x {count}, {args.mode}, {points} points,"
           f" {len(manifest['shards'])} shards) to {os.path.abspath(args.out)} in {dt:.1f} s"
           f" ({n / dt:.1f} samples/s with {workers} worker{'s' if workers > 1 else ''})")

@@ -164,11 +164,18 @@ def _spawnable_sys_path():
 
 
 def _worker_init(factory, registry_path: str) -> None:
-    _WORKER["evaluate"] = _resolve_factory(factory)()
-    _WORKER["registry"] = load_registry(registry_path)
+    # An exception here would make the pool start a new worker, forever (the parent
+    # would wait for ever): keep it and raise it from the first task instead.
+    try:
+        _WORKER["evaluate"] = _resolve_factory(factory)()
+        _WORKER["registry"] = load_registry(registry_path)
+    except Exception as exc:  # noqa: BLE001 - reported to the parent by _worker_shard
+        _WORKER["error"] = f"A data generation worker could not start: {exc}"
 
 
 def _worker_shard(task) -> tuple[int, int]:
+    if "error" in _WORKER:
+        raise ScanToCADError(_WORKER["error"])
     k, class_names, jobs, settings, path = task
     reg = _WORKER["registry"]
     classes = [reg.get(n) for n in class_names]

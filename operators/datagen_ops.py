@@ -137,6 +137,8 @@ class GenerationRunner:
         self.thread: threading.Thread | None = None
         self.evaluator = None
         self.started = self.ended = None
+        self.served = 0  # template evaluations run = samples started (one each)
+        self.total = 0
 
     # -- called from the generation thread
     def _evaluate(self, class_name, params):
@@ -168,6 +170,12 @@ class GenerationRunner:
     def start(self) -> None:
         from .templates import Evaluator
 
+        from ..addon.datagen import resolve_classes
+
+        try:
+            self.total = len(resolve_classes(self.job_kwargs.get("classes", "all"))) * int(self.job_kwargs["count"])
+        except (ScanToCADError, KeyError, TypeError, ValueError):
+            self.total = 0  # the job itself reports the problem
         self.evaluator = Evaluator()
         self.started = time.perf_counter()
         self.thread = threading.Thread(target=self._run, name="scan2cad-datagen", daemon=True)
@@ -196,7 +204,16 @@ class GenerationRunner:
                 req.error = exc
             req.done.set()
             n += 1
+            self.served += 1
         return n
+
+    @property
+    def status(self) -> tuple[float, str]:
+        """(fraction, text) for a progress bar: per sample, finer than the job's per-shard steps."""
+        if self.total and not self.finished:
+            done = max(self.served - 1, 0)  # the last one asked for is still being scanned
+            return max(self.fraction, done / self.total), f"{done}/{self.total} samples"
+        return self.fraction, self.text
 
     def cancel(self) -> None:
         self.cancelled.set()
@@ -294,9 +311,10 @@ class SCAN2CAD_OT_generate_training_data(_DatagenSettings, bpy.types.Operator):
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         runner.pump(0.03)
-        context.window_manager.progress_update(int(runner.fraction * 100))
+        fraction, text = runner.status
+        context.window_manager.progress_update(int(fraction * 100))
         if not runner.cancelled.is_set():
-            context.workspace.status_text_set(f"Generate Training Data: {runner.text} (Esc to cancel)")
+            context.workspace.status_text_set(f"Generate Training Data: {text} (Esc to cancel)")
         if not runner.finished:
             return {"RUNNING_MODAL"}
         return self._finish(context)

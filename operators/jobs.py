@@ -602,6 +602,13 @@ class ReconstructWorker:
         self.thread.join()
 
 
+def workers_can_start() -> bool:
+    """Spawned workers import this package by its name in a plain Python with the bpy
+    module: impossible for an installed extension (bl_ext.* exists only inside the
+    Blender that set it up) and inside the Blender program (its Python has no bpy module)."""
+    return __name__.split(".")[0] != "bl_ext" and not bpy.app.binary_path
+
+
 def generate_training_data(
     out_dir: str,
     classes="all",
@@ -627,7 +634,8 @@ def generate_training_data(
     the shards written so far are deleted, so a folder never holds half a data set.
     workers <= 1 evaluates the templates in this process (with `evaluate_factory()`, by
     default a templates.Evaluator); more workers are spawned processes that load the
-    templates themselves. Does not touch the user's scenes.
+    templates themselves (where they cannot start, see workers_can_start, it runs in
+    this process and says so through `progress`). Does not touch the user's scenes.
     """
     from ..addon import datagen, scanner
     from ..addon.registry import load_registry
@@ -674,6 +682,11 @@ def generate_training_data(
             os.remove(path)
         except OSError as exc:
             raise ScanToCADError(f"Cannot remove the old data set file '{path}': {exc.strerror or exc}.") from exc
+    if workers > 1 and evaluate_factory is None and not workers_can_start():
+        workers = 1
+        if progress is not None:
+            progress(0.0, "Worker processes need the scan_to_cad package outside Blender "
+                          "(python -m scan_to_cad from the repository); running in this process")
     if evaluate_factory is None:
         # In-process: the class itself. Spawned workers: its import name (works under the
         # package name this add-on was loaded as).

@@ -370,12 +370,13 @@ def test_background_runner_same_bytes_and_cancel(tmp_path, registered_addon):
     kw = dict(classes="Chair_3,Table_4", count=3, seed=1, mode="as-scanned", n_points=256, shard_size=2)
     runner = GenerationRunner(out_dir=str(tmp_path / "bg"), **kw)
     runner.start()
-    served = 0
+    served, seen = 0, []
     while not runner.finished:
         served += runner.pump(0.02)
+        seen.append(runner.status[0])
     runner.close()
-    assert runner.error is None and runner.manifest["count"] == 6 and served >= 6
-    assert runner.fraction == 1.0
+    assert runner.error is None and runner.manifest["count"] == 6 and served == runner.served == 6
+    assert runner.status == (1.0, "6/6 samples") and seen == sorted(seen)
     jobs.generate_training_data(str(tmp_path / "sync"), workers=1, **kw)
     assert _files(tmp_path / "bg") == _files(tmp_path / "sync")
     # cancel once the first shard is written: no half data set is left, the evaluator is cleaned up
@@ -408,3 +409,24 @@ def test_job_rejects_bad_settings_before_writing(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(ScanToCADError, match="is a file"):
         jobs.generate_training_data(str(tmp_path / "file"), classes="Robot", count=1)
+
+
+def test_a_worker_that_cannot_start_is_an_error_not_a_hang(tmp_path):
+    import threading
+
+    result = {}
+
+    def go():
+        try:
+            datagen.generate_dataset("Robot", 2, str(tmp_path / "w"), n_points=64, workers=2,
+                                     evaluate_factory="scan_to_cad.no_such_module:Evaluator")
+        except Exception as exc:  # noqa: BLE001
+            result["error"] = exc
+
+    t = threading.Thread(target=go, daemon=True)
+    t.start()
+    t.join(120)
+    assert not t.is_alive(), "generate_dataset hangs when its workers cannot start"
+    assert isinstance(result.get("error"), ScanToCADError)
+    assert "could not start" in str(result["error"]) and "no_such_module" in str(result["error"])
+    assert jobs.workers_can_start()  # here (the bpy module, package on sys.path) they can
