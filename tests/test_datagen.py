@@ -355,6 +355,10 @@ def test_operator_matches_the_job_and_leaves_the_scene(tmp_path, registered_addo
     jobs.generate_training_data(str(tmp_path / "job"), classes="robot", count=3, mode="as-scanned",
                                 n_points=300, seed=9, shard_size=2)
     assert _files(out) == _files(tmp_path / "job")
+    # INVOKE without a window (background) runs synchronously too
+    r = bpy.ops.scan_to_cad.generate_training_data("INVOKE_DEFAULT", classes="Chair_4", count=1, points=100,
+                                                   directory=str(tmp_path / "inv"), mode="full")
+    assert r == {"FINISHED"} and sorted(os.listdir(tmp_path / "inv")) == ["manifest.json", "shard_00000.npz"]
     # failures: nothing written, scene untouched
     with pytest.raises(RuntimeError, match="Save the .blend file first"):
         bpy.ops.scan_to_cad.generate_training_data(classes="robot", count=1, directory="//training_data")
