@@ -330,9 +330,12 @@ def test_cli_refuses_existing_data_set_unless_overwrite(tmp_path, capsys):
     manifest, data = _load_all(out)
     assert manifest["settings"]["seed"] == 1 and len(data["seed"]) == 1
     assert sorted(os.listdir(out)) == ["manifest.json", "shard_00000.npz"]
-    with pytest.raises(SystemExit) as exc:  # argparse: missing required option
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:  # argparse: a missing option
         cli.main(["generate", "--out", out])
     assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: generate: ") and "--count" in err and err.count("\n") == 1, err
 
 
 def test_operator_matches_the_job_and_leaves_the_scene(tmp_path, registered_addon):
