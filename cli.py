@@ -248,7 +248,7 @@ def add_generate(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--shard-size", default="256", metavar="M", help="samples per shard file (default 256)")
     p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
 
-    def one_line_error(message: str):  # a missing or unknown option: one line, exit 2
+    def one_line_error(message: str):  # a missing option, say: one line, exit 2
         print(f"error: generate: {message} (see python -m scan_to_cad generate --help)", file=sys.stderr)
         sys.exit(EXIT_USER_ERROR)
 
