@@ -77,8 +77,9 @@ class ReconstructSettings:
     icp_yaw_starts: int = 8
     icp_inlier_distance: float = 0.03
     refine: bool = True
-    refine_evaluations: int = 150
-    refine_points: int = 1500           # cluster points in the refinement's objective
+    refine_evaluations: int = 80        # objective evaluations per object (the speed/quality knob)
+    refine_points: int = 800            # cluster points in the refinement's objective
+    min_fitness_to_refine: float = 0.25 # placed fits with fewer points within reject_distance are not refined
     compare_points: int = 20000         # points for the before/after mean deviation
     seed: int = 0
 
@@ -878,9 +879,11 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         # deviations of the final fit are computed for every point below.
         sub = p_lev if len(p_lev) <= settings.compare_points else \
             p_lev[rng.choice(len(p_lev), settings.compare_points, replace=False)]
-        d_before = MeshDistance(V, F)(to_template(sub, place.pose)).mean()
+        d_sub = MeshDistance(V, F)(to_template(sub, place.pose))
+        d_before = float(d_sub.mean())
         params, pose, V_fit, F_fit, refined = params0, place.pose, V, F, False
-        if settings.refine:
+        hopeless = float(np.mean(d_sub < settings.reject_distance)) < settings.min_fitness_to_refine
+        if settings.refine and not hopeless:
             ref = refine_fit(sub, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
                              max_evaluations=settings.refine_evaluations, n_points=settings.refine_points,
                              seed=settings.seed, cancel=st.check)

@@ -307,6 +307,7 @@ def bench_speed(ev, models, registry, settings, sizes) -> dict:
                 ply = os.path.join(tmp, "speed.ply")
                 rows = np.sort(rng.choice(len(room.points), n, replace=n > len(room.points)))
                 write_ply(ply, pts, room.colors[rows].astype(np.float32) / 255.0)
+                ev.close()  # its hidden scene goes with the reset; it starts a new one on its next call
                 bpy.ops.wm.read_factory_settings(use_empty=True)
                 t0 = time.perf_counter()
                 obj = jobs.import_scan(ply)
@@ -320,11 +321,15 @@ def bench_speed(ev, models, registry, settings, sizes) -> dict:
                     timings = getattr(job_out, "timings", None) or (job_out.get("timings") if isinstance(job_out, dict) else None)
                     if timings:
                         row["blender_timings"] = dict(timings)
+                    if getattr(job_out, "result", None) is not None:
+                        row["job_core"] = dict(job_out.result.timings)
         log(f"  {n:>9d} points: core {res.timings['total']:.2f} s "
             + " ".join(f"{k} {v:.2f}" for k, v in res.timings.items() if k != "total")
             + (f"; import {row['import_s']:.2f} s" if "import_s" in row else "")
-            + (f"; Blender job {row['blender_s']:.2f} s, end to end {row['end_to_end_s']:.2f} s"
-               if "blender_s" in row else "")
+            + (f"; Blender job {row['blender_s']:.2f} s (" + " ".join(
+                f"{k} {v:.2f}" for k, v in {**row.get("blender_timings", {}),
+                                           "core": row.get("job_core", {}).get("total", float("nan"))}.items())
+               + f"), end to end {row['end_to_end_s']:.2f} s" if "blender_s" in row else "")
             + f"; {row['objects']} objects, {row['unidentified']} unidentified")
         out["sizes"].append(row)
     return out
@@ -339,7 +344,7 @@ def cli_has_reconstruct() -> bool:
     return any(getattr(add, "__name__", "") == "add_reconstruct" for add, _ in getattr(cli, "SUBCOMMANDS", []))
 
 
-def render_fallback(scan, res, registry, out_png: str) -> None:
+def render_fallback(scan, res, registry, out_png: str, ev=None) -> None:
     """A small Workbench render of the scan's points (grey, fitted points coloured by
     deviation) and the fitted templates, in the levelled frame, camera framing all."""
     import bpy
@@ -349,6 +354,8 @@ def render_fallback(scan, res, registry, out_png: str) -> None:
     from scan_to_cad.operators import bridge
     from scan_to_cad.operators.templates import instantiate
 
+    if ev is not None:
+        ev.close()
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     up = Matrix(res.up.tolist())
@@ -425,9 +432,9 @@ def bench_real(ev, models, registry, settings, paths=None) -> list[dict]:
                     row["render"] = "CLI reconstruct --render" if p.returncode == 0 else \
                         f"CLI failed ({p.returncode}): {p.stderr.strip()[-300:]}"
                     if p.returncode != 0:
-                        render_fallback(scan, res, registry, png)
+                        render_fallback(scan, res, registry, png, ev)
             else:
-                render_fallback(scan, res, registry, png)
+                render_fallback(scan, res, registry, png, ev)
                 row["render"] = "bench's own Workbench render (no CLI reconstruct yet)"
             row["png"] = os.path.relpath(png, ROOT)
         except Exception as exc:  # noqa: BLE001 - report, do not hide
@@ -502,8 +509,15 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
         one = next((r for r in c["sizes"] if r["n"] == 1_000_000), None)
         if one is not None:
             if "end_to_end_s" in one:
-                L += ["", f"1M points end to end (PLY import, reconstruction, Blender objects, colour map): "
-                          f"{one['end_to_end_s']:.2f} s, target <= 10 s: {mark(one['end_to_end_s'] <= 10)}."]
+                bt = one.get("blender_timings", {})
+                jc = one.get("job_core", {})
+                L += ["", f"1M points end to end through the Blender job (operators/jobs.import_scan of the PLY, then "
+                          f"jobs.reconstruct_scene: reading the points from the object, the core, creating the "
+                          f"template objects + deviation attributes + colour map): {one['end_to_end_s']:.2f} s "
+                          f"(import {one['import_s']:.2f} s, " + ", ".join(f"{k} {v:.2f} s" for k, v in bt.items())
+                          + f", core {jc.get('total', float('nan')):.2f} s: " + ", ".join(
+                              f"{k} {v:.2f}" for k, v in jc.items() if k != "total")
+                          + f"); target <= 10 s: {mark(one['end_to_end_s'] <= 10)}."]
             else:
                 tot = one["core"]["total"] + one.get("import_s", 0.0)
                 L += ["", f"operators/jobs.reconstruct_scene does not exist yet, so the Blender object creation and "
