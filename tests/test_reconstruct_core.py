@@ -40,6 +40,7 @@ class Prediction:
     confidence: float
     params: np.ndarray
     probabilities: np.ndarray | None = None
+    all_params: dict | None = None
 
 
 class HeightPredictor:
@@ -308,3 +309,111 @@ def test_real_templates_are_placed_and_refined():
         assert np.hypot(o.position[0] - pose[1], o.position[1] - pose[2]) < 0.05
         assert yaw_error_deg(math.radians(o.yaw_deg), pose[0], reg.get(name).yaw_symmetry) < 5.0
         assert o.mean_dev <= o.mean_dev_before_refine and o.mean_dev < 0.01
+
+
+# ---------------------------------------------------------------- segmentation details
+from scan_to_cad.addon.reconstruct import (class_candidates, find_walls, floor_band_map,  # noqa: E402
+                                           merge_fragments, split_oversized, structural_mask,
+                                           Plane)
+
+
+def _slab(rng, lo, hi, n):
+    return rng.uniform(lo, hi, (n, 3))
+
+
+def test_floating_part_and_fragment_join_their_object():
+    rng = np.random.default_rng(0)
+    legs = _slab(rng, [0, 0, 0], [0.05, 0.05, 0.3], 300)          # standing, cut short
+    seat = _slab(rng, [-0.2, -0.2, 0.42], [0.25, 0.25, 0.45], 900)  # floating above it
+    frag = _slab(rng, [0.3, 0.0, 0.5], [0.33, 0.1, 0.7], 100)      # small, 5 cm beside the seat
+    other = _slab(rng, [1.5, 1.5, 0], [1.9, 1.9, 0.7], 900)         # another object, far
+    pts = np.concatenate([legs, seat, frag, other])
+    labels = np.repeat(np.arange(4, dtype=np.int32), [300, 900, 100, 900])
+    out = merge_fragments(pts, labels, ReconstructSettings())
+    assert len(set(out[:1300])) == 1 and out[1300] != out[0]
+
+
+def test_floor_band_grows_with_local_noise():
+    rng = np.random.default_rng(1)
+    near = np.column_stack([rng.uniform(0, 2, (20000, 2)), rng.normal(0, 0.003, 20000)])
+    far = np.column_stack([rng.uniform(4, 6, (20000, 2)), rng.normal(0, 0.02, 20000)])
+    pts = np.concatenate([near, far])
+    s = ReconstructSettings()
+    band = floor_band_map(pts, np.ones(len(pts), bool), s)
+    assert np.allclose(band[:20000], s.floor_band)               # quiet floor: the minimum
+    assert 0.05 < np.median(band[20000:]) <= s.max_floor_band     # noisy floor: ~3 sigma
+
+
+def test_walls_are_removed_and_a_long_desk_top_stays():
+    rng = np.random.default_rng(2)
+    s = ReconstructSettings()
+    wall = np.column_stack([rng.uniform(-3, 3, 60000), rng.normal(3.0, 0.01, 60000), rng.uniform(0, 2.5, 60000)])
+    top = np.column_stack([rng.uniform(-1.4, 1.4, 30000), rng.uniform(0, 0.8, 30000), rng.normal(0.72, 0.003, 30000)])
+    pts = np.concatenate([wall, top])
+    walls = find_walls(pts, s)
+    assert walls and all(abs(w.normal[2]) < 1e-9 for w in walls)
+    assert any(abs(abs(w.offset) - 3.0) < 0.02 for w in walls)
+    # The first RANSAC pass finds the table top as a plane too: it must not be removed.
+    planes = [Plane(np.array([0, 0, 1.0]), -0.72, 30000)] + walls
+    mask = structural_mask(pts, planes, np.eye(3), np.zeros(3), s)
+    assert mask[:60000].mean() > 0.95 and mask[60000:].mean() < 0.01
+
+
+def test_haze_bridge_between_two_objects_is_split():
+    rng = np.random.default_rng(3)
+    a = _slab(rng, [0, 0, 0], [0.3, 0.3, 0.3], 6000)
+    b = _slab(rng, [2.7, 0, 0], [3.0, 0.3, 0.3], 6000)
+    haze = _slab(rng, [0.3, 0.1, 0.15], [2.7, 0.2, 0.25], 500)   # 20x sparser than the objects
+    pts = np.concatenate([a, b, haze])
+    s = ReconstructSettings()
+    labels = np.zeros(len(pts), np.int32)  # as if DBSCAN had joined everything
+    out = split_oversized(pts, labels, s)
+    assert out[0] >= 0 and out[6000] >= 0 and out[0] != out[6000]
+    assert len(set(out[:6000][out[:6000] >= 0])) == 1
+
+
+class RunnerUpPredictor:
+    """Names the chair a table (wrong) with the chair second: geometry must pick the chair."""
+    name = "furniture"
+
+    def __init__(self):
+        self.reg = load_registry()
+        self.names = [c.name for c in self.reg.subset("furniture")]
+
+    def predict(self, clouds):
+        out = []
+        for c in clouds:
+            h = c[:, 2].max()
+            truth = min(TRUTH, key=lambda t: abs(standin_evaluate(t[0], t[1])[0][:, 2].max() - h))
+            probs = np.full(len(self.names), 0.01)
+            every = {n: self.reg.get(n).defaults for n in self.names}
+            every.update({n: p for n, p, _ in TRUTH})
+            if truth[0] == "Chair_2":
+                probs[self.names.index("Table_3")], probs[self.names.index("Chair_2")] = 0.55, 0.35
+                top = "Table_3"
+            else:
+                probs[self.names.index(truth[0])] = 0.9
+                top = truth[0]
+            out.append(Prediction(top, float(probs.max()), every[top], probs, every))
+        return out
+
+
+def test_runner_up_class_that_fits_better_wins(scene):
+    res = reconstruct(scene, RunnerUpPredictor(), standin_evaluate, ReconstructSettings(refine=False))
+    chairs = [o for o in res.objects if o.class_name == "Chair_2"]
+    assert len(chairs) == 2 and all(o.network_class == "Table_3" for o in chairs)
+    assert all(abs(o.confidence - 0.35) < 1e-9 for o in chairs)
+
+
+def test_confident_wrong_template_is_a_poor_fit():
+    class AlwaysTable:
+        name = "furniture"
+
+        def predict(self, clouds):
+            return [Prediction("Table_3", 0.99, np.array([0.6, 0.4, 0.65, 0.06])) for _ in clouds]
+
+    res = reconstruct(make_scene(seed=1), AlwaysTable(), standin_evaluate, ReconstructSettings(refine=False))
+    reasons = {c.reason for c in res.unidentified}
+    assert res.objects == [] or all(o.class_name == "Table_3" for o in res.objects)
+    assert reasons & {"poor fit", "smaller than the template"}
+    assert all("reason" in c for c in res.to_report_dict()["unidentified"])
