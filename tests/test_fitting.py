@@ -152,3 +152,21 @@ def test_deviation_colors_ramp():
     assert np.allclose(c[4], [0.5, 0.5, 0.5])
     with pytest.raises(ScanToCADError):
         deviation_colors(np.zeros(3), 0.0)
+
+
+def test_refine_evaluates_the_template_only_when_parameters_change():
+    tc = load_registry().get("Table_3")
+    true = np.array([0.9, 0.5, 0.72, 0.08])
+    V, F = standin_evaluate("Table_3", true)
+    cloud = scan_mesh(V, F, (0.2, 0.5, 0.3), n_per_m2=2000, seed=3)
+    calls = []
+
+    def counting(name, params):
+        calls.append(np.array(params))
+        return standin_evaluate(name, params)
+
+    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, counting, np.array([0.8, 0.56, 0.68, 0.06]),
+                     (0.23, 0.53, 0.28), max_evaluations=60)
+    # the 3 pose columns of each finite-difference Jacobian reuse the mesh
+    assert len(calls) < ref.n_evaluations - 10
+    assert ref.improved
