@@ -67,8 +67,8 @@ class ReconstructSettings:
     floor_contact: float = 0.15         # a cluster whose lowest point is higher is flagged
     require_floor_contact: bool = True  # flagged clusters are reported, never fitted
     confidence_threshold: float = 0.5  # (summed over the candidate classes)
-    max_class_candidates: int = 3       # classes tried by ICP per cluster; the best fit wins
-    candidate_probability: float = 0.1  # a runner-up class is tried from this probability on
+    max_class_candidates: int = 4       # classes tried by ICP per cluster; the best fit wins
+    candidate_probability: float = 0.05 # a runner-up class is tried from this probability on
     min_extent_ratio: float = 0.5       # a cluster lower or narrower than this x its fitted template is rejected
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
@@ -79,7 +79,7 @@ class ReconstructSettings:
     refine: bool = True
     refine_evaluations: int = 80        # objective evaluations per object (the speed/quality knob)
     refine_points: int = 800            # cluster points in the refinement's objective
-    min_fitness_to_refine: float = 0.25 # placed fits with fewer points within reject_distance are not refined
+    min_fitness_to_refine: float = 0.0  # placed fits with fewer points within reject_distance are not refined (0: all)
     compare_points: int = 20000         # points for the before/after mean deviation
     seed: int = 0
 
@@ -111,6 +111,7 @@ class Cluster:
     model: str | None = None
     reason: str = ""            # why it stayed unidentified: low confidence, floating, poor fit
     fit_share: float = float("nan")  # for "poor fit": share of points within reject_distance
+    tried: list = field(default_factory=list)  # [(class, probability, ICP mean truncated distance m)]
 
     def to_report_dict(self) -> dict:
         out = {"center": _r(self.center), "size": _r(self.size), "n_points": int(self.n_points),
@@ -118,6 +119,9 @@ class Cluster:
                "confidence": round(float(self.best_confidence), 4), "reason": self.reason}
         if math.isfinite(self.fit_share):
             out["fit_share"] = round(float(self.fit_share), 4)
+        if self.tried:
+            out["classes_tried"] = [{"class": n, "probability": round(float(p), 4), "icp_score": round(float(sc), 5)}
+                                    for n, p, sc in self.tried]
         return out
 
 
@@ -869,6 +873,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
                                 inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
                                 cancel=st.check)
+            c.tried.append((name, prob, pl_k.score))
             if best is None or pl_k.score < best[0].score:
                 best = (pl_k, tc_k, params_k, V_k, F_k, prob, model_k)
         place, tc, params0, V, F, prob, model_used = best
