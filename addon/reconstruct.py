@@ -148,6 +148,7 @@ class FittedObject:
     model: str = ""
     touches_floor: bool = True
     network_class: str = ""       # the network's first choice (class_name may be a runner-up that fits better)
+    classes_tried: list = field(default_factory=list)  # [(class, probability, ICP score m)]
 
     def to_report_dict(self) -> dict:
         return {"class": self.class_name, "group": self.group, "model": self.model,
@@ -162,6 +163,8 @@ class FittedObject:
                 "mean_deviation_before_refine": round(float(self.mean_dev_before_refine), 5),
                 "refined": bool(self.refined), "n_points": int(self.n_points),
                 "network_class": self.network_class or self.class_name,
+                "classes_tried": [{"class": n, "probability": round(float(p), 4), "icp_score": round(float(sc), 5)}
+                                  for n, p, sc in self.classes_tried],
                 "touches_floor": bool(self.touches_floor)}
 
 
@@ -915,6 +918,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         M = L_inv @ pose_matrix(*pose)
         objects.append(FittedObject(
             class_name=tc.name, group=tc.group, confidence=prob, network_class=c.best_class,
+            classes_tried=list(c.tried),
             params=tc.as_dict(params), matrix=M, position=M[:3, 3].copy(),
             yaw_deg=math.degrees(pose[0]) % 360.0, rmse=rmse, fitness=fitness,
             mean_dev=float(d_fit.mean()), max_dev=float(d_fit.max()), std_dev=float(d_fit.std()),
