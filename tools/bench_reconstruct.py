@@ -449,6 +449,21 @@ def fmt(v, d=3):
     return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{d}f}"
 
 
+def model_note(path) -> str:
+    """The model file and what its metadata says about its training."""
+    if not path:
+        return "none"
+    rel = path if not path.startswith(ROOT) else os.path.relpath(path, ROOT)
+    try:
+        with open(os.path.splitext(path)[0] + ".json", encoding="utf-8") as fh:
+            tr = json.load(fh).get("training") or {}
+        vm = tr.get("val_metrics") or {}
+        return (f"`{rel}` ({tr.get('kind', '?')}, {tr.get('epochs_done', '?')} epochs, validation accuracy "
+                f"{vm.get('accuracy', float('nan')):.3f}, Erm {vm.get('Erm', float('nan')):.3f})")
+    except (OSError, ValueError, TypeError):
+        return f"`{rel}`"
+
+
 def mark(ok: bool) -> str:
     return "met" if ok else "**missed**"
 
@@ -457,8 +472,8 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
     L = ["## Reconstruction (issue 6): quality, robot, speed, real scans", "",
          f"`{cmd}` — run {started} UTC on {machine_info()}; {load_before} at the start, {load_after} "
          "at the end (training runs shared the cores while the load is above 2: timings are then pessimistic).", "",
-         f"Models: furniture `{os.path.relpath(paths['furniture'], ROOT)}`, robot "
-         f"`{os.path.relpath(paths['robot'], ROOT) if paths['robot'] else 'none'}`. Settings: defaults of "
+         f"Models: furniture {model_note(paths['furniture'])}, robot "
+         f"{model_note(paths['robot'])}. Settings: defaults of "
          f"ReconstructSettings (voxel {settings.voxel_size} m, DBSCAN eps {settings.cluster_eps} m, "
          f"confidence >= {settings.confidence_threshold}, {settings.icp_yaw_starts} ICP yaw starts, refinement "
          f"{'on' if settings.refine else 'off'} with {settings.refine_evaluations} evaluations).", ""]
