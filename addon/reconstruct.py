@@ -2,10 +2,17 @@
 
 ``reconstruct(points, models, evaluate, settings)`` runs, in order:
 preprocess (voxel grid + statistical outliers) -> up direction and floor
-(RANSAC planes) -> removal of floor, walls and other large planes -> DBSCAN
-clusters -> one batched identification per model -> ICP placement from
-several yaw starts -> optional parameter + pose refinement -> per-point
-deviations for every input point of each fitted cluster.
+(RANSAC planes; a camera-frame scan gets its up prior from the frame) ->
+removal of the floor (a band that follows the local floor noise), of walls
+(vertical planes found above furniture height, removed within 3 sigma of their
+noise) and of ceilings -> sparse-point filter, DBSCAN, re-clustering of
+oversized clusters, merging of fragments and floating parts -> size filters ->
+one batched identification per model -> for each cluster, the candidate
+classes (the network's choice and likely runners-up, from every model) placed
+by point-to-plane ICP from several yaw starts, the best fit kept -> parameter
++ pose refinement inside the registry ranges (kept when it lowers the mean
+deviation) -> rejection of poor fits (reported as unidentified, with the
+reason) -> per-point deviations for every input point of each fitted cluster.
 
 Frames: *scan* = the input points' own frame; *levelled* = ``R @ p + t``,
 floor at z = 0, z up. Matrices reported map template space to the scan frame.
