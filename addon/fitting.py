@@ -160,12 +160,18 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
     est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     crit = o3d.pipelines.registration.ICPConvergenceCriteria
 
-    def run(T, max_d, iters):
+    # The coarse starts are ranked on a third of the points (enough to tell a right
+    # start from a wrong one); the polished ones are scored on all of them.
+    n_score = max(200, len(cluster) // 3)
+    scoring = cluster if n_score >= len(cluster) else \
+        cluster[np.random.default_rng(seed + 1).choice(len(cluster), n_score, replace=False)]
+
+    def run(T, max_d, iters, pts=cluster):
         T = o3d.pipelines.registration.registration_icp(source, target, max_d, T, est,
                                                         crit(max_iteration=iters)).transformation
         M = np.linalg.inv(T)  # template -> levelled
         pose = (math.atan2(M[1, 0], M[0, 0]), float(M[0, 3]), float(M[1, 3]))
-        d = dist(to_template(cluster, pose))
+        d = dist(to_template(pts, pose))
         # Re-derive the levelled -> template transform from the projected pose.
         return np.linalg.inv(pose_matrix(*pose)), pose, fit_quality(d, inlier_distance, 2 * coarse_distance)
 
@@ -174,7 +180,7 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
         if cancel is not None and cancel():
             raise Cancelled()
         init = np.linalg.inv(pose_matrix(yaw0, centre[0], centre[1]))  # levelled -> template
-        coarse.append(run(init, coarse_distance, 15))
+        coarse.append(run(init, coarse_distance, 15, scoring))
     coarse.sort(key=lambda r: r[2][2])
     best: Placement | None = None
     for T, _, _ in coarse[:2]:  # only the two most promising starts are polished

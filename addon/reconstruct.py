@@ -81,10 +81,12 @@ class ReconstructSettings:
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
-    icp_yaw_starts: int = 8
+    icp_yaw_starts: int = 6
     icp_inlier_distance: float = 0.03
     refine: bool = True
     refine_evaluations: int = 80        # objective evaluations per object (the speed/quality knob)
+    # Articulated templates need more (the robot: 200 finds 70% of robots in clutter, 80 finds 50%).
+    refine_evaluations_by_group: dict = field(default_factory=lambda: {"robot": 200})
     refine_points: int = 800            # cluster points in the refinement's objective
     min_fitness_to_refine: float = 0.0  # placed fits with fewer points within reject_distance are not refined (0: all)
     compare_points: int = 20000         # points for the before/after mean deviation
@@ -100,6 +102,9 @@ class ReconstructSettings:
             raise ScanToCADError(f"Setting up_axis must be 'auto' or one of {list(_UP_PRIORS)}")
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
+        if not isinstance(self.refine_evaluations_by_group, Mapping) or not all(
+                isinstance(v, int) and v >= 1 for v in self.refine_evaluations_by_group.values()):
+            raise ScanToCADError("Setting refine_evaluations_by_group must map group names to positive integers")
         if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
             raise ScanToCADError("cluster_min_points and icp_yaw_starts must be at least 1")
 
@@ -900,7 +905,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         hopeless = float(np.mean(d_sub < settings.reject_distance)) < settings.min_fitness_to_refine
         if settings.refine and not hopeless:
             ref = refine_fit(sub, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
-                             max_evaluations=settings.refine_evaluations, n_points=settings.refine_points,
+                             max_evaluations=int(settings.refine_evaluations_by_group.get(
+                                 tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
                              seed=settings.seed, cancel=st.check)
             if ref.improved:
                 V2, F2 = check_mesh(*evaluate(tc.name, ref.params), tc.name)
