@@ -559,6 +559,29 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
     return "\n".join(L)
 
 
+def previous_parts(letters) -> dict:
+    """{letter: markdown block} of the parts `letters` in the current results.md section,
+    so a partial run (e.g. --parts c on a quiet machine) keeps the others."""
+    import re
+
+    from tools.results_doc import RESULTS
+    try:
+        with open(RESULTS, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError:
+        return {}
+    m = re.search(r"<!-- bench_reconstruct:start -->(.*?)<!-- bench_reconstruct:end -->", text, re.S)
+    if not m:
+        return {}
+    blocks = re.split(r"(?m)^(?=### \()", m.group(1))
+    out = {}
+    for b in blocks:
+        hit = re.match(r"### \(([abcd])\)", b)
+        if hit and hit.group(1) in letters:
+            out[hit.group(1)] = re.sub(r"\n\(Part \([abcd]\) above is from the previous.*?\)\n", "\n", b, flags=re.S)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rooms", type=int, default=20)
@@ -605,6 +628,10 @@ def main(argv=None) -> int:
                 notes.append(f"{REALDATA} is absent: real scans skipped")
     load_after = cpu_load()
     md = markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after)
+    kept = previous_parts(set("abcd") - {k for k, v in zip("abcd", (a, b, c, d)) if v})
+    if kept:
+        md += "\n" + "\n".join(f"{block.rstrip()}\n\n(Part ({k}) above is from the previous full run; this run "
+                                f"did not repeat it.)\n" for k, block in sorted(kept.items()))
     log("\n" + md)
     if not args.no_write:
         update_section("bench_reconstruct", md)
