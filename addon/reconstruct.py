@@ -60,6 +60,9 @@ class ReconstructSettings:
     floor_band: float = 0.03            # points below this height count as floor (at least)
     max_floor_band: float = 0.08        # the band grows with the floor's local noise up to this
     floor_cell: float = 0.5             # cell size (m) of the local floor-noise estimate
+    id_floor_cut: float = 0.015         # the network also sees a cluster's points down to this height
+    id_floor_sigmas: float = 2.5        # (or this many local floor-noise sigmas, if higher)
+    id_floor_reach: float = 0.05        # horizontally within this of the cluster's own points
     plane_axis_tolerance_deg: float = 10.0  # walls / floors / ceilings: vertical or horizontal within this
     low_plane_height: float = 0.15      # large horizontal planes below this are floor remnants
     sparse_neighbors: int = 3           # before DBSCAN, drop points with fewer neighbours within 2.5 voxels
@@ -463,27 +466,64 @@ def floor_band_map(levelled: np.ndarray, keep: np.ndarray, settings: Reconstruct
 
     A depth camera's noise grows with range (1.5 mm at 1 m, 2.5 cm at 5 m for a
     Kinect), so a fixed band leaves a far floor's noisy upper tail standing, and
-    DBSCAN chains the furniture together through it. The band is 3 x the RMS
-    height of the floor points (|z| < 0.1 m) in each floor_cell x floor_cell cell,
+    DBSCAN chains the furniture together through it. The band is 3 x the robust
+    sigma of the floor points (|z| < 0.1 m) in each floor_cell x floor_cell cell,
     clamped to [floor_band, max_floor_band]; cells without floor points take the
     median band."""
+    band, _ = floor_noise(levelled, keep, settings)
+    return band
+
+
+def floor_noise(levelled: np.ndarray, keep: np.ndarray, settings: ReconstructSettings) -> tuple[np.ndarray, np.ndarray]:
+    """(band (m,), sigma (m,)): floor_band_map's band and the local floor-noise RMS it came from."""
     lo_b, hi_b = settings.floor_band, max(settings.max_floor_band, settings.floor_band)
     near = keep & (np.abs(levelled[:, 2]) < 0.1)
     if near.sum() < 50 or hi_b <= lo_b:
-        return np.full(len(levelled), lo_b)
+        return np.full(len(levelled), lo_b), np.full(len(levelled), lo_b / 3.0)
     xy0 = levelled[:, :2].min(axis=0)
     ij = np.floor((levelled[:, :2] - xy0) / settings.floor_cell).astype(np.int64)
     nj = int(ij[:, 1].max()) + 1
     cell = ij[:, 0] * nj + ij[:, 1]
     n_cells = int(cell.max()) + 1
-    cnt = np.bincount(cell[near], minlength=n_cells)
-    ms = np.bincount(cell[near], weights=levelled[near, 2] ** 2, minlength=n_cells)
+    # Robust per-cell sigma, 1.4826 x the median |height| of the points near the floor:
+    # the legs and runners of an object in the cell do not inflate it.
+    c_near = cell[near]
+    a_near = np.abs(levelled[near, 2])
+    order = np.lexsort((a_near, c_near))
+    cnt = np.bincount(c_near, minlength=n_cells)
+    start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
     ok = cnt >= 20
-    band_cell = np.full(n_cells, np.nan)
-    band_cell[ok] = np.clip(3.0 * np.sqrt(ms[ok] / cnt[ok]), lo_b, hi_b)
-    fill = float(np.median(band_cell[ok])) if ok.any() else lo_b
-    band_cell[~ok] = fill
-    return band_cell[cell]
+    sig_cell = np.full(n_cells, np.nan)
+    sig_cell[ok] = 1.4826 * a_near[order[start[ok] + cnt[ok] // 2]]
+    sig_cell[~ok] = float(np.median(sig_cell[ok])) if ok.any() else lo_b / 3.0
+    band_cell = np.clip(3.0 * sig_cell, lo_b, hi_b)
+    return band_cell[cell], sig_cell[cell]
+
+
+def _low_parts(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma: np.ndarray,
+               inverse: np.ndarray, clusters: list[np.ndarray], settings: ReconstructSettings) -> dict:
+    """{cluster: rows of the input points} just above the floor under each cluster, for the
+    network's input only: what the floor band cut off (a chair's U-shaped runner is 2-3 cm
+    tall; without it the network takes Chair_1 for Chair_3). Voxels between
+    id_floor_sigmas x the local floor noise (at least id_floor_cut) and the band, within
+    id_floor_reach (horizontally) of a cluster's voxels."""
+    from scipy.spatial import cKDTree
+
+    if not clusters or settings.id_floor_reach <= 0:
+        return {}
+    cut = np.clip(settings.id_floor_sigmas * sigma, settings.id_floor_cut, band)
+    low = np.nonzero(keep & (lev[:, 2] > cut) & (lev[:, 2] <= band))[0]
+    if len(low) == 0:
+        return {}
+    all_v = np.concatenate(clusters)
+    owner = np.repeat(np.arange(len(clusters)), [len(c) for c in clusters])
+    d, j = cKDTree(lev[all_v, :2]).query(lev[low, :2], distance_upper_bound=settings.id_floor_reach)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return {}
+    vox_owner = np.full(len(lev), -1, dtype=np.int64)
+    vox_owner[low[ok]] = owner[j[ok]]
+    return _group_indices(vox_owner[inverse])
 
 
 def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray, t: np.ndarray,
@@ -775,7 +815,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     st.done("floor")
 
     st.report(0.2, "Removing floor and walls")
-    candidate = keep & (lev[:, 2] > floor_band_map(lev, keep, settings))
+    band, floor_sigma = floor_noise(lev, keep, settings)
+    candidate = keep & (lev[:, 2] > band)
     structural = np.zeros(len(vox), dtype=bool)
     cand_idx = np.nonzero(candidate)[0]
     walls = []
@@ -842,8 +883,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     st.report(0.4, f"Identifying {len(built)} clusters")
     rng = np.random.default_rng(settings.seed)
     clouds = []
-    for _, _, local in built:
-        idx = local
+    id_extra = _low_parts(lev, keep, band, floor_sigma, inverse, [vidx for _, vidx, _ in built], settings)
+    for ci, (_, _, local) in enumerate(built):
+        idx = local if ci not in id_extra else np.concatenate([local, id_extra[ci]])
         if len(idx) > settings.max_points_per_cluster:
             idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
         clouds.append(pts[idx] @ R.T + t)

@@ -417,3 +417,27 @@ def test_confident_wrong_template_is_a_poor_fit():
     assert res.objects == [] or all(o.class_name == "Table_3" for o in res.objects)
     assert reasons & {"poor fit", "smaller than the template"}
     assert all("reason" in c for c in res.to_report_dict()["unidentified"])
+
+
+def test_network_sees_the_low_parts_the_floor_band_cut():
+    """A runner lying on the floor (2.5 cm tall) is cut by the floor band, but the
+    identification cloud gets it back; the floor around it stays out."""
+    rng = np.random.default_rng(4)
+    floor = np.column_stack([rng.uniform(-2, 2, (60000, 2)), rng.normal(0, 0.002, 60000)])
+    runner = np.column_stack([rng.uniform(-0.2, 0.2, 3000), rng.uniform(-0.02, 0.02, 3000), rng.uniform(0.0, 0.025, 3000)])
+    body = _slab(rng, [-0.2, -0.2, 0.03], [0.2, 0.2, 0.8], 20000)
+    pts = np.concatenate([floor, runner, body])
+    seen = []
+
+    class Recorder:
+        name = "furniture"
+
+        def predict(self, clouds):
+            seen.extend(clouds)
+            return [Prediction("Table_3", 0.01, np.array([0.8, 0.5, 0.7, 0.1])) for _ in clouds]
+
+    reconstruct(pts, Recorder(), standin_evaluate, ReconstructSettings(max_points_per_cluster=100000))
+    c = max(seen, key=len)
+    low = c[c[:, 2] < 0.03]
+    assert len(low) > 500                          # the runner's top is back
+    assert np.abs(low[:, 0]).max() < 0.35         # and nothing of the floor far from the object
