@@ -93,9 +93,9 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--voxel", type=float, default=None,
                    help="processing voxel size in metres (default 0.02)")
     p.add_argument("--cluster-eps", type=float, default=None,
-                   help="clustering distance in metres (default 0.06)")
+                   help="clustering distance in metres (default 0.08)")
     p.add_argument("--min-points", type=int, default=None,
-                   help="smallest cluster in processing points (default 60)")
+                   help="smallest cluster in processing points (default 120)")
     p.add_argument("--confidence", type=float, default=None,
                    help="confidence threshold in [0, 1] (default 0.5)")
     p.add_argument("--up-axis", default="auto", choices=["auto", "+z", "-z", "+y", "-y", "+x", "-x"],
