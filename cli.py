@@ -83,7 +83,7 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("scan", help="scan file (ply/pcd/xyz/pts/txt/las/laz)")
     p.add_argument("-o", "--output", required=True, help="output .blend file")
     p.add_argument("--glb", help="also write the fitted objects as binary glTF (scan's original coordinates)")
-    p.add_argument("--report", help="also write the JSON report (docs/report_schema.md)")
+    p.add_argument("--report", help="also write the JSON report (schema in README.md)")
     p.add_argument("--render", help="also render a preview .png (Cycles, headless)")
     p.add_argument("--model", choices=["auto", "furniture", "robot"], default="auto",
                    help="identification model (default auto: every installed model)")

@@ -462,7 +462,7 @@ def _fill_results_list(obj, result: ReconstructResult, made) -> None:
 
 
 def report_dict(job: ReconstructJob, obj=None) -> dict:
-    """The batch report (docs/report_schema.md): the core's report plus the scan."""
+    """The batch report (schema in README.md): the core's report plus the scan."""
     rep = job.result.to_report_dict()
     offset = [0.0, 0.0, 0.0]
     scan = {"name": job.scan_name, "n_points": int(len(job.points))}

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main command: set up, then reconstruct the bundled synthetic room.
 # Result: out/room.blend (open it in Blender 5.0), out/room.glb (fitted models, for a game
-# engine / WebXR), out/room.json (report, docs/report_schema.md), out/room.png (preview).
+# engine / WebXR), out/room.json (report, schema in README.md), out/room.png (preview).
 # Extra arguments go to the reconstruct command (e.g. --no-refine, --model furniture).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
