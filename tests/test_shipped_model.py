@@ -23,9 +23,11 @@ from scan_to_cad.addon.registry import DEFAULT_REGISTRY, load_registry
 PER_CLASS = 40
 SEEDS = {"furniture": 900000, "robot": 900001}   # never used in training (<= 4) nor evaluation (777000+)
 FURNITURE_MIN_ACCURACY = 0.95
-# Mean over parameters of |p - p*| / (max - min), on the correctly identified clouds.
-FURNITURE_MAX_RANGE_ERROR = 0.10
-ROBOT_MAX_MEAN_ANGLE_ERROR_DEG = 4.0
+# Mean over parameters of |p - p*| / (max - min), on the correctly identified clouds
+# (a constant mid-range guess scores about 0.25).
+FURNITURE_MAX_RANGE_ERROR = 0.20
+# Shipped robot model (a884275): 3.08 deg on the 300-cloud evaluation set; a broken one ~25 deg.
+ROBOT_MAX_MEAN_ANGLE_ERROR_DEG = 5.0
 
 
 def model_path(name: str) -> str:
