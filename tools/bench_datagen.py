@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import resource
 import shutil
 import sys
@@ -23,19 +22,8 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-RESULTS = os.path.join(ROOT, "docs", "results.md")
-START, END = "<!-- bench_datagen:start -->", "<!-- bench_datagen:end -->"
-
-
-def machine_info() -> str:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB RAM, {platform.system()} {platform.release()}"
+sys.path.insert(0, ROOT)
+from tools.results_doc import RESULTS, machine_info, update_section  # noqa: E402
 
 
 def run(count: int, workers: int, points: int, mode: str, shard_size: int, seed: int = 0) -> dict:
@@ -78,7 +66,6 @@ def section(r: dict, command: str) -> str:
     target = 100.0
     verdict = "meets" if r["rate"] >= target else "misses"
     return "\n".join([
-        START,
         "## Data generation",
         "",
         f"As-scanned object samples per second, `{command}` "
@@ -103,26 +90,7 @@ def section(r: dict, command: str) -> str:
         f"Machine: {machine_info()}. It was shared: the training runs and other work were using the CPUs "
         f"at the same time (1-min load average {r['load_before']:.1f} before, {r['load_after']:.1f} after, "
         f"on {os.cpu_count()} cores), so the wall-clock rates above are lower than on an idle machine.",
-        END,
     ])
-
-
-def write_section(text: str, path: str = RESULTS) -> None:
-    """Replace the text between the markers, or append the section; other sections stay."""
-    old = ""
-    if os.path.exists(path):
-        with open(path, encoding="utf-8") as fh:
-            old = fh.read()
-    if START in old and END in old and old.index(START) < old.index(END):
-        new = old[:old.index(START)] + text + old[old.index(END) + len(END):]
-    elif old:
-        new = old.rstrip("\n") + "\n\n" + text + "\n"
-    else:
-        new = "# Results\n\n" + text + "\n"
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(new)
-    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
@@ -143,7 +111,7 @@ def main(argv=None) -> int:
     if not args.no_write:
         cmd = "python tools/bench_datagen.py" + "".join(
             f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
-        write_section(section(r, cmd))
+        update_section("bench_datagen", section(r, cmd))
         print(f"updated {RESULTS}")
     return 0
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from scan_to_cad.addon.datagen import generate_dataset, load_shard
 from scan_to_cad.addon.inference import ONNX_DIR, load_model
-from scan_to_cad.tools.results_md import RESULTS_MD, write_section
+from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, update_section as write_section
 
 TARGET_MS = 10.0
 THREADS = 2

@@ -41,7 +41,9 @@ def update_section(name: str, body: str, path: str = RESULTS) -> str:
     block = f"{start}\n{body.rstrip()}\n{end}"
     pat = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
     text = pat.sub(lambda _m: block, text) if pat.search(text) else text.rstrip() + "\n\n" + block + "\n"
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "w", encoding="utf-8") as fh:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
         fh.write(text)
+    os.replace(tmp, path)  # readers never see a half-written file
     return path

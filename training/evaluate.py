@@ -39,7 +39,7 @@ from scan_to_cad.addon.datagen import generate_dataset
 from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.inference import Model, load_model
 from scan_to_cad.addon.registry import load_registry
-from scan_to_cad.tools.results_md import RESULTS_MD, write_section
+from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, update_section as write_section
 
 from . import export as export_mod
 from .data import Layout, Samples, layout_for, load_dataset, make_inputs

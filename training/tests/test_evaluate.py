@@ -9,7 +9,7 @@ import os
 import pytest
 
 from scan_to_cad.addon.inference import load_model
-from scan_to_cad.tools.results_md import write_section
+from scan_to_cad.tools.results_doc import update_section as write_section
 
 from training import evaluate, train
 from training.data import layout_for, write_synthetic_dataset
