@@ -33,14 +33,9 @@ def reset_blender() -> None:
 def save_blend(path: str) -> str:
     import bpy
 
-    path = os.path.abspath(path)
-    folder = os.path.dirname(path)
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError as exc:
-        raise ScanToCADError(f"Cannot create folder '{folder}': {exc.strerror or exc}.") from exc
-    if not os.access(folder, os.W_OK):
-        raise ScanToCADError(f"Cannot write to folder '{folder}'.")
+    from .addon.io_scan import check_output_path
+
+    path = check_output_path(path, ".blend", "output")
     result = bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False)
     if "FINISHED" not in result:
         raise ScanToCADError(f"Blender could not save '{path}'.")

@@ -327,6 +327,22 @@ def _read_ply(path: str) -> tuple[dict, str]:
     return _fields_from_columns(lambda k: rec[k], set(pnames), dtypes), short
 
 
+def check_output_path(path: str, ext: str, what: str) -> str:
+    """Absolute path of an output file with extension `ext` whose folder exists (created)
+    and is writable; ScanToCADError (naming `what`) otherwise."""
+    if not path.lower().endswith(ext):
+        raise ScanToCADError(f"The {what} must be a {ext} file, got '{path}'.")
+    path = os.path.abspath(path)
+    folder = os.path.dirname(path)
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as exc:
+        raise ScanToCADError(f"Cannot create folder '{folder}': {exc.strerror or exc}.") from exc
+    if not os.access(folder, os.W_OK):
+        raise ScanToCADError(f"Cannot write to folder '{folder}'.")
+    return path
+
+
 def write_ply(
     path: str,
     points: np.ndarray,

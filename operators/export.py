@@ -9,22 +9,9 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from ..addon import io_scan
 from ..addon.errors import ScanToCADError
 from . import bridge
-
-
-def _check_output(path: str, ext: str, what: str) -> str:
-    if not path.lower().endswith(ext):
-        raise ScanToCADError(f"The {what} must be a {ext} file, got '{path}'.")
-    path = os.path.abspath(path)
-    folder = os.path.dirname(path)
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError as exc:
-        raise ScanToCADError(f"Cannot create folder '{folder}': {exc.strerror or exc}.") from exc
-    if not os.access(folder, os.W_OK):
-        raise ScanToCADError(f"Cannot write to folder '{folder}'.")
-    return path
 
 
 def _offset_matrix(scan) -> Matrix:
@@ -40,7 +27,7 @@ def export_glb(path: str, objects: Sequence[bpy.types.Object], scan: bpy.types.O
     and their materials, placed in the scan file's original coordinates (the scan's
     s2c_offset added back; glTF is y-up, the exporter converts). Selection, active
     object and transforms are restored afterwards."""
-    path = _check_output(path, ".glb", "glTF output")
+    path = io_scan.check_output_path(path, ".glb", "glTF output")
     objects = [o for o in objects if o is not None and o.name in bpy.data.objects]
     if not objects:
         raise ScanToCADError("Nothing to export to glTF: the reconstruction fitted no objects.")
@@ -150,7 +137,7 @@ def render_preview(path: str, scan: bpy.types.Object | None = None,
     """Render the scan points and the fitted objects to a PNG, headless, with a
     temporary camera framing everything and a temporary sun; the scene's camera,
     world and render settings are restored and the temporary data removed."""
-    path = _check_output(path, ".png", "preview image")
+    path = io_scan.check_output_path(path, ".png", "preview image")
     context = context or bpy.context
     scene = context.scene
     objects = [o for o in objects if o is not None and o.name in bpy.data.objects]
