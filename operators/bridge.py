@@ -10,7 +10,8 @@ points and to the material's Attribute node.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from contextlib import contextmanager
+from typing import Callable, Iterator, Sequence
 
 import bpy
 import numpy as np
@@ -169,3 +170,25 @@ def _scan_material(name: str, mean_color) -> bpy.types.Material:
     bsdf.inputs["Emission Strength"].default_value = 0.5
     mat.diffuse_color = (*[float(v) for v in mean_color], 1.0)
     return mat
+
+
+@contextmanager
+def ui_progress(context, label: str = "") -> Iterator[Callable[[float, str], None]]:
+    """Progress callback for a synchronous operator: the window's progress bar and
+    status text while the block runs (nothing in background mode), cleared after."""
+    wm = context.window_manager
+    interactive = not bpy.app.background and context.window is not None
+
+    def progress(fraction: float, text: str) -> None:
+        if interactive:
+            wm.progress_update(int(fraction * 100))
+            context.workspace.status_text_set(f"{label}: {text}" if label else text)
+
+    if interactive:
+        wm.progress_begin(0, 100)
+    try:
+        yield progress
+    finally:
+        if interactive:
+            wm.progress_end()
+            context.workspace.status_text_set(None)

@@ -19,7 +19,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..addon.errors import Cancelled, ScanToCADError
-from . import jobs
+from . import bridge, jobs
 
 MODE_ITEMS = [
     ("mixed", "Mixed", "40% as-scanned, 60% whole-surface clouds (the paper's training mix)"),
@@ -260,27 +260,14 @@ class SCAN2CAD_OT_generate_training_data(_DatagenSettings, bpy.types.Operator):
 
     def execute(self, context):
         """Synchronous, in this process (scripts, batch mode, tests)."""
-        wm = context.window_manager
-        interactive = not bpy.app.background and context.window is not None
-
-        def progress(fraction: float, text: str) -> None:
-            if interactive:
-                wm.progress_update(int(fraction * 100))
-                context.workspace.status_text_set(f"Generate Training Data: {text}")
-
         t0 = time.perf_counter()
-        if interactive:
-            wm.progress_begin(0, 100)
         try:
             kwargs = job_arguments(self)
-            manifest = jobs.generate_training_data(workers=1, progress=progress, **kwargs)
+            with bridge.ui_progress(context, "Generate Training Data") as progress:
+                manifest = jobs.generate_training_data(workers=1, progress=progress, **kwargs)
         except ScanToCADError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        finally:
-            if interactive:
-                wm.progress_end()
-                context.workspace.status_text_set(None)
         self.report({"INFO"}, summary(manifest, kwargs["out_dir"], time.perf_counter() - t0))
         return {"FINISHED"}
 

@@ -9,7 +9,7 @@ from bpy_extras.io_utils import ImportHelper
 
 from ..addon.errors import ScanToCADError
 from ..addon.io_scan import SUPPORTED_EXTENSIONS
-from . import jobs
+from . import bridge, jobs
 
 FILTER_GLOB = ";".join(f"*{ext}" for ext in SUPPORTED_EXTENSIONS)
 MENU_LABEL = "Point Cloud Scan (.ply/.pcd/.xyz/.pts/.txt/.las/.laz)"
@@ -35,26 +35,13 @@ class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
         return ImportHelper.invoke(self, context, event)
 
     def execute(self, context):
-        wm = context.window_manager
-        interactive = not bpy.app.background and context.window is not None
-
-        def progress(fraction: float, text: str) -> None:
-            if interactive:
-                wm.progress_update(int(fraction * 100))
-                context.workspace.status_text_set(text)
-
-        if interactive:
-            wm.progress_begin(0, 100)
         try:
-            obj = jobs.import_scan(self.filepath, context=context, progress=progress,
-                                   radius=self.point_radius)
+            with bridge.ui_progress(context) as progress:
+                obj = jobs.import_scan(self.filepath, context=context, progress=progress,
+                                       radius=self.point_radius)
         except ScanToCADError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        finally:
-            if interactive:
-                wm.progress_end()
-                context.workspace.status_text_set(None)
         n = len(obj.data.vertices)
         dropped = obj.get("s2c_invalid_dropped", 0)
         msg = f"Imported {n} points from {os.path.basename(self.filepath)}"
