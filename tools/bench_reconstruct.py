@@ -564,16 +564,11 @@ def previous_parts(letters) -> dict:
     so a partial run (e.g. --parts c on a quiet machine) keeps the others."""
     import re
 
-    from tools.results_doc import RESULTS
-    try:
-        with open(RESULTS, encoding="utf-8") as fh:
-            text = fh.read()
-    except OSError:
+    from tools.results_doc import read_section
+    section = read_section("bench_reconstruct")
+    if section is None:
         return {}
-    m = re.search(r"<!-- bench_reconstruct:start -->(.*?)<!-- bench_reconstruct:end -->", text, re.S)
-    if not m:
-        return {}
-    blocks = re.split(r"(?m)^(?=### \()", m.group(1))
+    blocks = re.split(r"(?m)^(?=### \()", section)
     out = {}
     for b in blocks:
         hit = re.match(r"### \(([abcd])\)", b)

@@ -30,6 +30,20 @@ def machine_info() -> str:
     return f"{cpu}, {os.cpu_count()} cores{mem}, Python {platform.python_version()}"
 
 
+def _pattern(name: str) -> re.Pattern:
+    return re.compile(re.escape(f"<!-- {name}:start -->") + r"(.*?)" + re.escape(f"<!-- {name}:end -->"), re.S)
+
+
+def read_section(name: str, path: str = RESULTS) -> str | None:
+    """The current text of section `name` (between its markers), or None."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            m = _pattern(name).search(fh.read())
+    except OSError:
+        return None
+    return m.group(1) if m else None
+
+
 def update_section(name: str, body: str, path: str = RESULTS) -> str:
     """Replace (or append) the section `name` of docs/results.md with `body`."""
     start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
@@ -39,7 +53,7 @@ def update_section(name: str, body: str, path: str = RESULTS) -> str:
     except FileNotFoundError:
         text = HEADER
     block = f"{start}\n{body.rstrip()}\n{end}"
-    pat = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
+    pat = _pattern(name)
     text = pat.sub(lambda _m: block, text) if pat.search(text) else text.rstrip() + "\n\n" + block + "\n"
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.{os.getpid()}.tmp"
