@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import open3d as o3d
@@ -140,13 +140,17 @@ def yaw_starts(n_starts: int, yaw_symmetry: int) -> np.ndarray:
 def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry: int = 1,
                  n_starts: int = 8, coarse_distance: float = 0.15, fine_distance: float = 0.04,
                  inlier_distance: float = 0.03, n_samples: int = 4000, max_points: int = 1500,
-                 seed: int = 0, cancel: Callable[[], bool] | None = None) -> Placement:
+                 seed: int = 0, cancel: Callable[[], bool] | None = None,
+                 start_yaws: Sequence[float] | None = None,
+                 start_xy: Sequence[float] | None = None) -> Placement:
     """Align a template mesh to its cluster by point-to-plane ICP from several yaw starts.
 
     cluster: (N, 3) levelled points of one object; V, F: template mesh (template space).
     The ICP result is projected back onto yaw + (x, y) translation (objects
     stand on the floor) and scored by true point-to-mesh distances; the best
-    start wins (ICP runs on at most max_points of the cluster). Returns a Placement.
+    start wins (ICP runs on at most max_points of the cluster). start_yaws (rad) replaces
+    the starts spread over the symmetry period; start_xy the cluster's box centre as the
+    template origin's first position. Returns a Placement.
     """
     if len(cluster) > max_points:
         rng = np.random.default_rng(seed)
@@ -156,7 +160,8 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
     target.normals = o3d.utility.Vector3dVector(normals)
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cluster))
     dist = MeshDistance(V, F)
-    centre = 0.5 * (cluster[:, :2].min(0) + cluster[:, :2].max(0))
+    centre = 0.5 * (cluster[:, :2].min(0) + cluster[:, :2].max(0)) if start_xy is None else \
+        np.asarray(start_xy, dtype=np.float64)[:2]
     est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     crit = o3d.pipelines.registration.ICPConvergenceCriteria
 
@@ -176,7 +181,7 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
         return np.linalg.inv(pose_matrix(*pose)), pose, fit_quality(d, inlier_distance, 2 * coarse_distance)
 
     coarse = []
-    for yaw0 in yaw_starts(n_starts, yaw_symmetry):
+    for yaw0 in (yaw_starts(n_starts, yaw_symmetry) if start_yaws is None else start_yaws):
         if cancel is not None and cancel():
             raise Cancelled()
         init = np.linalg.inv(pose_matrix(yaw0, centre[0], centre[1]))  # levelled -> template
@@ -191,6 +196,44 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
             best = Placement(pose[0] % (2 * math.pi), pose[1], pose[2], rmse, fitness, score)
     assert best is not None
     return best
+
+
+def place_at_yaw(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw: float, xy: Sequence[float],
+                 coarse_distance: float = 0.15, fine_distance: float = 0.04, inlier_distance: float = 0.03,
+                 n_samples: int = 4000, max_points: int = 1500, iterations: int = 16,
+                 seed: int = 0) -> Placement:
+    """Place a template at a known yaw (rad): only the horizontal translation is solved,
+    from `xy`, by point-to-plane steps (regularised towards point-to-point where the
+    normals are vertical), the first half within coarse_distance, the rest within
+    fine_distance. Scored like place_by_icp. For a template whose frame is measured
+    on the cluster itself (the robot's square base), where a free ICP yaw would trade
+    the base's alignment for the arm's."""
+    if len(cluster) > max_points:
+        cluster = cluster[np.random.default_rng(seed).choice(len(cluster), max_points, replace=False)]
+    samples, normals = sample_surface(V, F, n_samples, seed)
+    tree = cKDTree(samples)
+    tx, ty = float(xy[0]), float(xy[1])
+    c, s = math.cos(yaw), math.sin(yaw)
+    lam = 0.05
+    for it in range(iterations):
+        max_d = coarse_distance if it < iterations // 2 else fine_distance
+        q = to_template(cluster, (yaw, tx, ty))
+        d, j = tree.query(q, distance_upper_bound=max_d)
+        ok = np.isfinite(d)
+        if ok.sum() < 10:
+            break
+        n, r = normals[j[ok]], q[ok] - samples[j[ok]]
+        nr = np.einsum("ij,ij->i", n, r)
+        A = n[:, :2].T @ n[:, :2] + lam * ok.sum() * np.eye(2)
+        b = n[:, :2].T @ nr + lam * r[:, :2].sum(axis=0)
+        u = -np.linalg.solve(A, b)                         # template-frame shift of the points
+        dx, dy = -(c * u[0] - s * u[1]), -(s * u[0] + c * u[1])  # = the levelled translation change
+        tx, ty = tx + dx, ty + dy
+        if math.hypot(dx, dy) < 1e-4:
+            break
+    d = MeshDistance(V, F)(to_template(cluster, (yaw, tx, ty)))
+    rmse, fitness, score = fit_quality(d, inlier_distance, 2 * coarse_distance)
+    return Placement(yaw % (2 * math.pi), tx, ty, rmse, fitness, score)
 
 
 @dataclass
@@ -212,7 +255,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                max_evaluations: int = 150, n_points: int = 1500, n_mesh_samples: int = 800,
                robust_scale: float = 0.02, coverage_weight: float = 0.3, coverage_cap: float = 0.05,
                prior_weight: float = 0.05, seed: int = 0,
-               cancel: Callable[[], bool] | None = None) -> RefineResult:
+               cancel: Callable[[], bool] | None = None,
+               yaw_tolerance: float | None = None) -> RefineResult:
     """Adjust template parameters and pose to minimise the point-to-mesh distance.
 
     Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
@@ -220,7 +264,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     surface samples to the cluster (capped at `coverage_cap` so unseen parts
     cost a constant, which stops the model from shrinking into the points),
     plus a weak pull towards the network's values (unobservable parameters stay
-    where the network put them). Parameters stay inside [lows, highs].
+    where the network put them). Parameters stay inside [lows, highs]; with
+    yaw_tolerance (rad) the yaw stays within that of pose0's.
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
@@ -235,6 +280,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     k = len(u0)
     lo = np.concatenate([np.zeros(k), np.full(3, -np.inf)])
     hi = np.concatenate([np.ones(k), np.full(3, np.inf)])
+    if yaw_tolerance is not None:
+        lo[k], hi[k] = x0[k] - yaw_tolerance / pose_scale[0], x0[k] + yaw_tolerance / pose_scale[0]
     state = {"n": 0, "best": None, "best_cost": np.inf}
     mesh_cache: dict = {}
 

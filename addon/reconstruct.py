@@ -29,8 +29,8 @@ import open3d as o3d
 from scipy import ndimage
 
 from .errors import Cancelled, ScanToCADError
-from .fitting import (Evaluate, MeshDistance, check_mesh, fit_quality, place_by_icp, pose_matrix,
-                      refine_fit, to_template)
+from .fitting import (Evaluate, MeshDistance, check_mesh, fit_quality, place_at_yaw, place_by_icp,
+                      pose_matrix, refine_fit, to_template)
 from .registry import Registry, load_registry
 
 Progress = Callable[[float, str], None]
@@ -85,6 +85,10 @@ class ReconstructSettings:
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
     icp_yaw_starts: int = 6
+    footprint_band: float = 0.08        # frame-bound models (the robot): the lowest slab that shows the base
+    footprint_reach: float = 0.3        # ... found this far (horizontally) around the cluster
+    footprint_neighbors: int = 4        # ... among dense voxels (floor noise is sparse)
+    frame_yaw_tolerance_deg: float = 3.0  # ... and how far the refinement may turn it from the measured yaw
     icp_inlier_distance: float = 0.03
     refine: bool = True
     refine_evaluations: int = 80        # objective evaluations per object (the speed/quality knob)
@@ -526,6 +530,37 @@ def _low_parts(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma: np.nd
     return _group_indices(vox_owner[inverse])
 
 
+def _footprint_clouds(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma: np.ndarray,
+                      clusters: list[np.ndarray], settings: ReconstructSettings) -> list[np.ndarray]:
+    """Per cluster, the levelled voxels of what it stands on: dense voxels between the
+    floor noise (id_floor_sigmas x sigma, at least id_floor_cut) and footprint_band, within footprint_reach (horizontally)
+    of the cluster's voxels. The robot's 5 cm base plate lies inside the floor band,
+    so the cluster itself hardly shows it; its outline gives the template frame.
+    Sparse voxels (floor noise above the cut) are left out: a surface voxel has
+    footprint_neighbors others within 1.5 voxels."""
+    from scipy.spatial import cKDTree
+
+    # A base in a floor cell inflates that cell's noise estimate (and its band) to the
+    # base's height: the local sigma counts up to twice the scan's median only.
+    sig = np.minimum(sigma, 2.0 * float(np.median(sigma)))
+    cut = np.clip(settings.id_floor_sigmas * sig, settings.id_floor_cut, settings.footprint_band)
+    low = np.nonzero(keep & (lev[:, 2] > cut) & (lev[:, 2] <= settings.footprint_band))[0]
+    out = [np.zeros((0, 3)) for _ in clusters]
+    if len(low) == 0 or not clusters:
+        return out
+    tree = cKDTree(lev[low])
+    n_near = np.array([len(v) for v in tree.query_ball_point(lev[low], 1.5 * settings.voxel_size)]) - 1
+    low = low[n_near >= settings.footprint_neighbors]
+    if len(low) == 0:
+        return out
+    low_tree = cKDTree(lev[low, :2])
+    for i, vidx in enumerate(clusters):
+        near = low_tree.query_ball_point(lev[vidx, :2], settings.footprint_reach)
+        rows = np.unique(np.fromiter((j for lst in near for j in lst), dtype=np.int64))
+        out[i] = lev[low[rows]]
+    return out
+
+
 def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray, t: np.ndarray,
                     settings: ReconstructSettings) -> np.ndarray:
     """(m,) bool: points of walls, ceilings and other planes too large for furniture.
@@ -742,16 +777,87 @@ def _n_classes(pred) -> int:
     return len(probs) if probs is not None else 1
 
 
-def identify_all(clouds: list[np.ndarray], models, selected: str) -> list[list[tuple[Any, str]]]:
-    """Every model's prediction per cloud, [(prediction, model name)] (one batched
-    predict call per model)."""
-    out: list[list[tuple[Any, str]]] = [[] for _ in clouds]
+def is_frame_bound(model) -> bool:
+    """A model trained in its template's own frame (no canonical yaw: the robot, whose A1
+    is a rotation about Z) must see a cluster turned into that frame."""
+    return not bool(getattr(model, "settings", {}).get("canonical_yaw", True))
+
+
+def footprint(points: np.ndarray, band: float = 0.08) -> tuple[float, np.ndarray]:
+    """(yaw, centre) of the smallest rectangle around the lowest `band` metres of a
+    levelled cluster (a base plate, a table's feet): yaw in [0, pi/2) rad by 1 degree
+    steps, then 0.1 degree, on the 1-99 percentile box so stray points do not pull it;
+    centre (2,) the rectangle's centre. Turning the cluster by -yaw about Z lines the
+    rectangle up with the axes."""
+    low = points[points[:, 2] < points[:, 2].min() + band]
+    if len(low) < 20:
+        low = points
+    mean = low[:, :2].mean(axis=0)
+    xy = low[:, :2] - mean
+
+    def boxes(angles):
+        c, s = np.cos(angles), np.sin(angles)
+        X = xy[:, :1] * c + xy[:, 1:2] * s
+        Y = -xy[:, :1] * s + xy[:, 1:2] * c
+        lo_x, hi_x = np.percentile(X, 1, axis=0), np.percentile(X, 99, axis=0)
+        lo_y, hi_y = np.percentile(Y, 1, axis=0), np.percentile(Y, 99, axis=0)
+        return (hi_x - lo_x) * (hi_y - lo_y), 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y)
+
+    coarse = np.deg2rad(np.arange(0.0, 90.0, 1.0))
+    a0 = coarse[int(np.argmin(boxes(coarse)[0]))]
+    fine = a0 + np.deg2rad(np.arange(-1.0, 1.01, 0.1))
+    area, cx, cy = boxes(fine)
+    k = int(np.argmin(area))
+    yaw = float(fine[k])
+    c, s = math.cos(yaw), math.sin(yaw)
+    centre = mean + np.array([c * cx[k] - s * cy[k], s * cx[k] + c * cy[k]])
+    return yaw % (math.pi / 2), centre
+
+
+def frame_hints(points: np.ndarray, band: float = 0.08) -> list[tuple[float, float, float]]:
+    """The four candidate template frames (yaw, x, y) of a cluster: its footprint's yaw
+    + k quarter turns, at the footprint's centre."""
+    yaw, centre = footprint(points, band)
+    return [(yaw + k * math.pi / 2, float(centre[0]), float(centre[1])) for k in range(4)]
+
+
+def _turned(cloud: np.ndarray, yaw: float) -> np.ndarray:
+    """cloud (levelled) expressed in a frame turned by `yaw` about Z (template = Rz(-yaw) levelled)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = cloud.copy()
+    out[:, 0] = c * cloud[:, 0] + s * cloud[:, 1]
+    out[:, 1] = -s * cloud[:, 0] + c * cloud[:, 1]
+    return out
+
+
+def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band: float = 0.08,
+                 footprints: list[np.ndarray] | None = None) -> list[list[tuple[Any, str, Any]]]:
+    """Every model's predictions per cloud, [(prediction, model name, frame hint)], one
+    batched predict call per model. A frame-bound model sees each cloud turned into
+    its four candidate template frames (frame_hints) and gives one prediction per frame,
+    with that frame (yaw, x, y) as the hint for the placement; other models give one
+    prediction (hint None). footprints: per cloud, the points whose outline gives its
+    frame (_footprint_clouds); where one has fewer than 20, the cloud's lowest
+    footprint_band metres are used."""
+    out: list[list[tuple[Any, str, Any]]] = [[] for _ in clouds]
+
+    def hints(i):
+        if footprints is not None and len(footprints[i]) >= 20:
+            return frame_hints(footprints[i], math.inf)
+        return frame_hints(clouds[i], footprint_band)
+
     for name, model in _model_items(models, selected):
-        preds = model.predict(clouds)
-        if len(preds) != len(clouds):
-            raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(clouds)} clusters")
-        for i, p in enumerate(preds):
-            out[i].append((p, name))
+        if is_frame_bound(model):
+            frames = [hints(i) for i in range(len(clouds))]
+            batch = [_turned(c, h[0]) for c, hs in zip(clouds, frames) for h in hs]
+            owner = [(i, h) for i, hs in enumerate(frames) for h in hs]
+        else:
+            batch, owner = list(clouds), [(i, None) for i in range(len(clouds))]
+        preds = model.predict(batch)
+        if len(preds) != len(batch):
+            raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(batch)} clusters")
+        for (i, yaw), p in zip(owner, preds):
+            out[i].append((p, name, yaw))
     return out
 
 
@@ -889,7 +995,10 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         if len(idx) > settings.max_points_per_cluster:
             idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
         clouds.append(pts[idx] @ R.T + t)
-    predictions = identify_all(clouds, models, settings.model)
+    footprints = None
+    if any(is_frame_bound(m) for _, m in _model_items(models, settings.model)):
+        footprints = _footprint_clouds(lev, keep, band, floor_sigma, [vidx for _, vidx, _ in built], settings)
+    predictions = identify_all(clouds, models, settings.model, settings.footprint_band, footprints)
     st.done("identify")
 
     objects: list[FittedObject] = []
@@ -900,12 +1009,12 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     for (c, vidx, local), per_model in zip(built, predictions):
         # A one-class model (the robot) is always certain; a multi-class model's own
         # confidence names the cluster's best guess.
-        pred, model_name = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
+        pred, model_name, _ = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
         c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
-        cands = [(n, p, v, m) for pr, m in per_model for n, p, v in class_candidates(pr, settings, registry)]
+        cands = [(n, p, v, m, hint) for pr, m, hint in per_model for n, p, v in class_candidates(pr, settings, registry)]
         if c.best_class not in registry.by_name:
             c.reason = "unknown class"
-        elif max(sum(p for _, p, _ in class_candidates(pr, settings, registry)) for pr, _ in per_model) \
+        elif max(sum(p for _, p, _ in class_candidates(pr, settings, registry)) for pr, _, _ in per_model) \
                 < settings.confidence_threshold:
             c.reason = "low confidence"
         elif settings.require_floor_contact and not c.touches_floor:
@@ -921,19 +1030,25 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         # Each candidate class (the network's choice and runners-up it finds likely)
         # with its own estimated parameters, placed by ICP; the best fit wins.
         best = None
-        for name, prob, p0, model_k in cands:  # the candidates of every model
+        for name, prob, p0, model_k, hint in cands:  # the candidates of every model
             if name not in registry.by_name:
                 continue
             tc_k = registry.get(name)
             params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
             V_k, F_k = check_mesh(*evaluate(tc_k.name, params_k), tc_k.name)
-            pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
-                                inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
-                                cancel=st.check)
+            # A frame-bound candidate starts from its own frame's yaw (and an eighth turn off it).
+            if hint is None:
+                pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
+                                    inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
+                                    cancel=st.check)
+            else:  # a frame-bound candidate stands in its measured frame: only x, y are solved
+                st.check()
+                pl_k = place_at_yaw(proc, V_k, F_k, hint[0], hint[1:],
+                                    inlier_distance=settings.icp_inlier_distance, seed=settings.seed)
             c.tried.append((name, prob, pl_k.score))
             if best is None or pl_k.score < best[0].score:
-                best = (pl_k, tc_k, params_k, V_k, F_k, prob, model_k)
-        place, tc, params0, V, F, prob, model_used = best
+                best = (pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
+        place, tc, params0, V, F, prob, model_used, hint = best
         st.done("place")
         p_lev = pts[local] @ R.T + t
         # Before/after comparisons on a fixed random subset (the mean of 20k distances is
@@ -949,7 +1064,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             ref = refine_fit(sub, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
                              max_evaluations=int(settings.refine_evaluations_by_group.get(
                                  tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
-                             seed=settings.seed, cancel=st.check)
+                             seed=settings.seed, cancel=st.check,
+                             yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg))
             if ref.improved:
                 V2, F2 = check_mesh(*evaluate(tc.name, ref.params), tc.name)
                 if MeshDistance(V2, F2)(to_template(sub, ref.pose)).mean() < d_before:

@@ -10,8 +10,8 @@ import pytest
 
 from scan_to_cad.addon.colormap import deviation_colors
 from scan_to_cad.addon.errors import ScanToCADError
-from scan_to_cad.addon.fitting import (MeshDistance, place_by_icp, pose_matrix, refine_fit,
-                                       sample_surface, to_template, yaw_starts)
+from scan_to_cad.addon.fitting import (MeshDistance, place_at_yaw, place_by_icp, pose_matrix,
+                                       refine_fit, sample_surface, to_template, yaw_starts)
 from scan_to_cad.addon.registry import load_registry
 
 
@@ -116,6 +116,49 @@ def test_icp_recovers_yaw_and_position_of_a_chair(true_yaw):
     assert yaw_error_deg(pl.yaw, true_yaw, 1) < 3.0
     assert np.hypot(pl.tx - 1.2, pl.ty + 0.4) < 0.02
     assert pl.fitness > 0.95 and pl.rmse < 0.01
+
+
+def _plate_and_arm():
+    """A square 0.42 m base plate with a column and a one-sided arm: the robot's layout
+    (4-fold base, the arm breaking the symmetry)."""
+    return _mesh([_box(-0.21, 0.21, -0.21, 0.21, 0.0, 0.05), _box(-0.1, 0.1, -0.1, 0.1, 0.05, 0.4),
+                  _box(-0.05, 0.05, 0.0, 0.6, 0.35, 0.45)])
+
+
+@pytest.mark.parametrize("true_yaw", [0.2, 1.3, 2.9])
+def test_footprint_gives_the_base_frame(true_yaw):
+    from scan_to_cad.addon.reconstruct import footprint, frame_hints
+
+    V, F = _plate_and_arm()
+    cloud = scan_mesh(V, F, (true_yaw, 0.7, -1.1), seed=3)
+    yaw, centre = footprint(cloud, band=0.06)
+    assert yaw_error_deg(yaw, true_yaw, 4) < 1.0
+    assert np.hypot(centre[0] - 0.7, centre[1] + 1.1) < 0.02
+    hints = frame_hints(cloud, band=0.06)
+    assert len(hints) == 4 and min(yaw_error_deg(h[0], true_yaw, 1) for h in hints) < 1.0
+
+
+def test_place_at_yaw_solves_the_translation_and_keeps_the_yaw():
+    V, F = _plate_and_arm()
+    pose = (0.7, 1.5, 0.4)
+    cloud = scan_mesh(V, F, pose, seed=4)
+    pl = place_at_yaw(cloud, V, F, 0.7, (1.5 + 0.09, 0.4 - 0.07))
+    assert pl.yaw == pytest.approx(0.7)
+    assert np.hypot(pl.tx - 1.5, pl.ty - 0.4) < 0.01
+    assert pl.fitness > 0.95
+    # The wrong quarter turn of the same base fits worse (the arm points elsewhere).
+    wrong = place_at_yaw(cloud, V, F, 0.7 + math.pi / 2, (1.5, 0.4))
+    assert wrong.score > 2 * pl.score
+
+
+def test_refine_yaw_tolerance_holds_the_yaw():
+    tc = load_registry().get("Table_3")
+    true = np.array([0.9, 0.5, 0.72, 0.08])
+    V, F = standin_evaluate("Table_3", true)
+    cloud = scan_mesh(V, F, (0.5, 0.0, 0.0), n_per_m2=3000, seed=5)
+    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, true, (0.3, 0.0, 0.0),
+                     max_evaluations=60, yaw_tolerance=math.radians(3.0))
+    assert abs(ref.pose[0] - 0.3) <= math.radians(3.0) + 1e-9
 
 
 def test_refine_reduces_deviation_and_stays_in_range():

@@ -87,6 +87,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--resume-lr", type=float, default=None,
+                    help="with --resume: restart from this learning rate (the step decay then continues from it)")
     ap.add_argument("--checkpoint-min", type=float, default=10.0)
     ap.add_argument("--limit", type=int, default=None, help="use at most this many training samples")
     ap.add_argument("--val-limit", type=int, default=2000)
@@ -146,6 +148,12 @@ def main(argv=None) -> int:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
+        # The decay step follows the (possibly extended) epoch count, not the saved one.
+        sched.step_size = step
+        if args.resume_lr:
+            for g in opt.param_groups:
+                g["lr"] = args.resume_lr
+            sched.base_lrs = [args.resume_lr] * len(opt.param_groups)
         start_epoch, best_score = ckpt["epoch"], ckpt["best_score"]
         elapsed0, history = ckpt["elapsed_s"], ckpt["history"]
 
