@@ -1,7 +1,8 @@
 """THE preprocessing shared by training and inference (numpy only).
 
-A levelled cloud (z up) is centred (x, y by the bounding-box centre, z by its
-minimum, so the floor is at z = 0), optionally turned about Z into a canonical
+A levelled cloud (z up, the floor at z = 0) is centred (x, y by the bounding-box
+centre; z stays measured from the floor, or from the cloud's lowest point where
+that lies below the floor, setting z_reference), optionally turned about Z into a canonical
 yaw (PCA of the horizontal coordinates, deterministic sign), measured into the
 7-value size vector G_r = (X_max, X_min, diagonal) in metres, scaled
 isotropically into a G^3 grid and voxelised into C channels.
@@ -24,6 +25,11 @@ DEFAULT_SETTINGS: dict = {
     "canonical_yaw": True,  # rotate about Z so the major horizontal axis is +X
     "channels": ["occupancy", "density", "height"],
     "min_points": 16,
+    # "floor": heights stay measured from z = 0 (the floor of a levelled scan, the
+    # ground of a template), or from the lowest point if that is below it: a cluster
+    # whose lowest centimetres the floor removal cut keeps its true height.
+    # "min": heights from the lowest point.
+    "z_reference": "floor",
     # Statistical outlier removal before anything is measured: a point whose mean
     # distance to its k nearest neighbours exceeds mean + ratio * std of those means
     # is dropped, so flying pixels and stray points do not stretch the bounding box
@@ -65,6 +71,8 @@ def resolve_settings(settings: Mapping | None = None) -> dict:
     bad = [c for c in out["channels"] if c not in CHANNELS]
     if bad or not out["channels"]:
         raise ScanToCADError(f"Preprocessing channels must be among {CHANNELS}, got {out['channels']}")
+    if out["z_reference"] not in ("floor", "min"):
+        raise ScanToCADError(f"Preprocessing z_reference must be 'floor' or 'min', got {out['z_reference']!r}")
     if int(out["grid"]) < 4:
         raise ScanToCADError("Preprocessing grid must be at least 4")
     out["grid"] = int(out["grid"])
@@ -127,7 +135,8 @@ def remove_outliers(pts: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
 def _canonicalise(pts: np.ndarray, s: dict):
     """(N, 3) float64 -> local (N, 3), center (3,), rotation (3, 3), size (7,) float32, extent."""
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    center = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    z0 = min(lo[2], 0.0) if s["z_reference"] == "floor" else lo[2]
+    center = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z0])
     local = pts - center
     if s["canonical_yaw"]:
         rot = canonical_rotation(local[:, :2])

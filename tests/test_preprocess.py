@@ -35,7 +35,7 @@ def test_shapes_and_dtypes():
 
 
 def test_size_vector_is_metric_extent():
-    p = preprocess(chair_like())
+    p = preprocess(chair_like(), {"z_reference": "min"})
     xmax, xmin, d = p.size[:3], p.size[3:6], p.size[6]
     # major horizontal axis (0.9 m) onto x, floor at z = 0, footprint centred
     np.testing.assert_allclose(xmax - xmin, [0.9, 0.5, 0.55], atol=0.01)
@@ -45,17 +45,35 @@ def test_size_vector_is_metric_extent():
 
 
 @pytest.mark.parametrize("angle", [0.3, 1.7, np.pi, -2.5])
-def test_invariant_to_translation_and_yaw(angle):
+@pytest.mark.parametrize("z_reference,dz", [("floor", 0.0), ("min", 0.7)])
+def test_invariant_to_translation_and_yaw(angle, z_reference, dz):
     base = chair_like()
-    a = preprocess(base)
-    b = preprocess(yaw(base, angle) + [3.0, -2.0, 0.7])
+    s = {"z_reference": z_reference}
+    a = preprocess(base, s)
+    b = preprocess(yaw(base, angle) + [3.0, -2.0, dz], s)
     np.testing.assert_allclose(b.size, a.size, atol=1e-5)
     # voxel boundaries may move by float rounding for a few points only
     assert np.abs(b.voxels - a.voxels).sum() < 1e-3 * a.voxels.size
     # the recovered transform maps the input onto the canonical frame
-    canon = (yaw(base, angle) + [3.0, -2.0, 0.7] - b.center) @ b.rotation.T
+    canon = (yaw(base, angle) + [3.0, -2.0, dz] - b.center) @ b.rotation.T
     canon0 = (base - a.center) @ a.rotation.T
     np.testing.assert_allclose(canon, canon0, atol=1e-6)
+
+
+def test_floor_reference_keeps_the_height_of_a_cut_cloud():
+    """A cluster whose lowest 3 cm the floor removal cut keeps its height above the floor
+    (z_reference "floor"); measured from its lowest point ("min") it shrinks by 3 cm."""
+    base = chair_like() - [0.0, 0.0, 0.40]  # standing on the floor
+    cut = base[base[:, 2] >= 0.03]
+    full = preprocess(base)
+    floor, low = preprocess(cut), preprocess(cut, {"z_reference": "min"})
+    assert abs(floor.size[2] - full.size[2]) < 1e-6 and abs(floor.center[2]) < 1e-12
+    assert abs(low.size[2] - (full.size[2] - 0.03)) < 0.01
+    # a cloud reaching below the floor (noise) is measured from its lowest point
+    sunk = preprocess(base - [0.0, 0.0, 0.01])
+    assert abs(sunk.center[2] - (base[:, 2].min() - 0.01)) < 1e-9 and abs(sunk.size[5]) < 1e-6
+    with pytest.raises(ScanToCADError, match="z_reference"):
+        preprocess(base, {"z_reference": "lowest"})
 
 
 def test_rotation_is_proper_and_about_z():

@@ -137,17 +137,26 @@ class Augment:
     """On-the-fly augmentation (paper Sect. 4): mirror in x with p = `flip`
     (templates are left/right symmetric, so parameters stay valid), a uniform
     random rotation about Z, Gaussian jitter of `jitter` metres, and a random
-    subset of between `keep_min` and all of the points (density robustness)."""
+    subset of between `keep_min` and all of the points (density robustness); with
+    p = `floor_cut` the points below a random height up to `floor_cut_max` metres are
+    dropped, as a scan's floor removal cuts an object's lowest centimetres (a sled
+    chair's runners, a base plate)."""
     flip: float = 0.5
     rotate: bool = True
     jitter: float = 0.003
     keep_min: float = 0.5
+    floor_cut: float = 0.5
+    floor_cut_max: float = 0.05
 
     def __call__(self, pts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         pts = pts[np.isfinite(pts).all(axis=1)]
         if self.keep_min < 1.0 and len(pts) > 64:
             n = max(64, int(len(pts) * rng.uniform(self.keep_min, 1.0)))
             pts = pts[rng.choice(len(pts), n, replace=False)]
+        if self.floor_cut and rng.random() < self.floor_cut:
+            above = pts[pts[:, 2] >= rng.uniform(0.0, self.floor_cut_max)]
+            if len(above) >= 64:
+                pts = above
         p = pts.astype(np.float64, copy=True)
         if self.flip and rng.random() < self.flip:
             p[:, 0] = -p[:, 0]

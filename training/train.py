@@ -115,6 +115,9 @@ def main(argv=None) -> int:
             return 2
         ckpt = torch.load(last_path, map_location="cpu", weights_only=False)
         config = ckpt["config"]
+        # Settings added since the checkpoint was written are recorded with their values.
+        config["preprocess"] = resolve_settings(config["preprocess"])
+        config["augment"] = augment_for(config["which"]).__dict__
         if args.epochs:
             config["epochs"] = args.epochs
         log(f"resuming from {last_path} at epoch {ckpt['epoch']} ({ckpt['elapsed_s'] / 60:.1f} min done)")
