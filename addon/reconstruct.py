@@ -88,6 +88,7 @@ class ReconstructSettings:
     footprint_band: float = 0.08        # frame-bound models (the robot): the lowest slab that shows the base
     footprint_reach: float = 0.3        # ... found this far (horizontally) around the cluster
     footprint_neighbors: int = 4        # ... among dense voxels (floor noise is sparse)
+    split_poor_fit_extent: float = 1.0  # a poorly fitting cluster this wide is split and tried again
     frame_yaw_tolerance_deg: float = 3.0  # ... and how far the refinement may turn it from the measured yaw
     icp_inlier_distance: float = 0.03
     refine: bool = True
@@ -655,6 +656,20 @@ def split_oversized(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
     return out
 
 
+def split_cluster(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
+    """Labels (m,) of one cluster's levelled voxels re-clustered tighter (DBSCAN at 0.6 x
+    cluster_eps with twice the core neighbours, then 0.36 x / four times if that
+    leaves it whole); -1 = noise."""
+    eps, min_pts = settings.cluster_eps, settings.cluster_min_points
+    sub = np.zeros(len(points), dtype=np.int64)
+    for _ in range(2):
+        eps, min_pts = 0.6 * eps, 2 * min_pts
+        sub = np.asarray(_pcd(points).cluster_dbscan(max(eps, 1.5 * settings.voxel_size), min_pts))
+        if sub.max() >= 1:
+            break
+    return sub
+
+
 def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
     """Join DBSCAN fragments (an occlusion shadow splits a chair's back from its seat) to
     their object: a cluster of fewer than fragment_points points whose bounding box lies
@@ -963,17 +978,22 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         accepted.append(vidx)
     point_cluster = voxel_label[inverse]  # (n_valid,)
     groups = _group_indices(point_cluster)
-    Rt_inv = R.T
-    built: list[tuple[Cluster, np.ndarray, np.ndarray]] = []  # (cluster, voxels, rows of pts)
-    for ci, vidx in enumerate(accepted):
-        local = groups.get(ci, np.zeros(0, dtype=np.int64))
+
+    def make_cluster(vidx, local=None):
+        """(Cluster, its processing voxels, its rows of pts)."""
+        if local is None:
+            member = np.zeros(len(vox), dtype=bool)
+            member[vidx] = True
+            local = np.nonzero(member[inverse])[0]
         p_lev = pts[local] @ R.T + t
         lo, hi = p_lev.min(0), p_lev.max(0)
         c_lev = 0.5 * (lo + hi)
-        c = Cluster(center=Rt_inv @ (c_lev - t), center_levelled=c_lev, size=hi - lo,
+        c = Cluster(center=R.T @ (c_lev - t), center_levelled=c_lev, size=hi - lo,
                     n_points=len(local), point_indices=valid_idx[local],
                     touches_floor=bool(lo[2] < settings.floor_contact))
-        built.append((c, vidx, local))
+        return c, vidx, local
+
+    built = [make_cluster(vidx, groups.get(ci, np.zeros(0, dtype=np.int64))) for ci, vidx in enumerate(accepted)]
     floating = sum(not c.touches_floor for c, _, _ in built)
     if floating:
         messages.append(f"{floating} cluster(s) do not touch the floor (lowest point above "
@@ -986,117 +1006,152 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         return ReconstructResult([], [], st.timings, R, t, floor_height, floor_found, n_input,
                                  settings, messages, dropped)
 
-    st.report(0.4, f"Identifying {len(built)} clusters")
     rng = np.random.default_rng(settings.seed)
-    clouds = []
-    id_extra = _low_parts(lev, keep, band, floor_sigma, inverse, [vidx for _, vidx, _ in built], settings)
-    for ci, (_, _, local) in enumerate(built):
-        idx = local if ci not in id_extra else np.concatenate([local, id_extra[ci]])
-        if len(idx) > settings.max_points_per_cluster:
-            idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
-        clouds.append(pts[idx] @ R.T + t)
-    footprints = None
-    if any(is_frame_bound(m) for _, m in _model_items(models, settings.model)):
-        footprints = _footprint_clouds(lev, keep, band, floor_sigma, [vidx for _, vidx, _ in built], settings)
-    predictions = identify_all(clouds, models, settings.model, settings.footprint_band, footprints)
-    st.done("identify")
-
-    objects: list[FittedObject] = []
-    unidentified: list[Cluster] = []
     L_inv = np.eye(4)
     L_inv[:3, :3], L_inv[:3, 3] = R.T, -R.T @ t
-    todo = []
-    for (c, vidx, local), per_model in zip(built, predictions):
-        # A one-class model (the robot) is always certain; a multi-class model's own
-        # confidence names the cluster's best guess.
-        pred, model_name, _ = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
-        c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
-        cands = [(n, p, v, m, hint) for pr, m, hint in per_model for n, p, v in class_candidates(pr, settings, registry)]
-        if c.best_class not in registry.by_name:
-            c.reason = "unknown class"
-        elif max(sum(p for _, p, _ in class_candidates(pr, settings, registry)) for pr, _, _ in per_model) \
-                < settings.confidence_threshold:
-            c.reason = "low confidence"
-        elif settings.require_floor_contact and not c.touches_floor:
-            c.reason = "does not touch the floor"
-        if c.reason:
-            unidentified.append(c)
-        else:
-            todo.append((c, vidx, local, cands))
-    for k, (c, vidx, local, cands) in enumerate(todo):
-        frac = 0.5 + 0.45 * k / len(todo)
-        st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
-        proc = lev[vidx]
-        # Each candidate class (the network's choice and runners-up it finds likely)
-        # with its own estimated parameters, placed by ICP; the best fit wins.
-        best = None
-        for name, prob, p0, model_k, hint in cands:  # the candidates of every model
-            if name not in registry.by_name:
+
+    def identify_and_fit(built, f0, f1):
+        """Identify the clusters (one batched call per model), place and refine the
+        candidates, keep the best fit: (objects, unidentified)."""
+        st.report(f0, f"Identifying {len(built)} clusters")
+        clouds = []
+        id_extra = _low_parts(lev, keep, band, floor_sigma, inverse, [vidx for _, vidx, _ in built], settings)
+        for ci, (_, _, local) in enumerate(built):
+            idx = local if ci not in id_extra else np.concatenate([local, id_extra[ci]])
+            if len(idx) > settings.max_points_per_cluster:
+                idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
+            clouds.append(pts[idx] @ R.T + t)
+        footprints = None
+        if any(is_frame_bound(m) for _, m in _model_items(models, settings.model)):
+            footprints = _footprint_clouds(lev, keep, band, floor_sigma, [vidx for _, vidx, _ in built], settings)
+        predictions = identify_all(clouds, models, settings.model, settings.footprint_band, footprints)
+        st.done("identify")
+
+        objects: list[FittedObject] = []
+        unidentified: list[Cluster] = []
+        todo = []
+        for (c, vidx, local), per_model in zip(built, predictions):
+            # A one-class model (the robot) is always certain; a multi-class model's own
+            # confidence names the cluster's best guess.
+            pred, model_name, _ = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
+            c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
+            cands = [(n, p, v, m, hint) for pr, m, hint in per_model
+                     for n, p, v in class_candidates(pr, settings, registry)]
+            if c.best_class not in registry.by_name:
+                c.reason = "unknown class"
+            elif max(sum(p for _, p, _ in class_candidates(pr, settings, registry)) for pr, _, _ in per_model) \
+                    < settings.confidence_threshold:
+                c.reason = "low confidence"
+            elif settings.require_floor_contact and not c.touches_floor:
+                c.reason = "does not touch the floor"
+            if c.reason:
+                unidentified.append(c)
+            else:
+                todo.append((c, vidx, local, cands))
+        for k, (c, vidx, local, cands) in enumerate(todo):
+            frac = f0 + 0.1 + (f1 - f0 - 0.1) * k / len(todo)
+            st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
+            proc = lev[vidx]
+            # Each candidate class (the network's choice and runners-up it finds likely)
+            # with its own estimated parameters, placed by ICP; the best fit wins.
+            best = None
+            for name, prob, p0, model_k, hint in cands:  # the candidates of every model
+                if name not in registry.by_name:
+                    continue
+                tc_k = registry.get(name)
+                params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
+                V_k, F_k = check_mesh(*evaluate(tc_k.name, params_k), tc_k.name)
+                # A frame-bound candidate starts from its own frame's yaw (and an eighth turn off it).
+                if hint is None:
+                    pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
+                                        inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
+                                        cancel=st.check)
+                else:  # a frame-bound candidate stands in its measured frame: only x, y are solved
+                    st.check()
+                    pl_k = place_at_yaw(proc, V_k, F_k, hint[0], hint[1:],
+                                        inlier_distance=settings.icp_inlier_distance, seed=settings.seed)
+                c.tried.append((name, prob, pl_k.score))
+                if best is None or pl_k.score < best[0].score:
+                    best = (pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
+            place, tc, params0, V, F, prob, model_used, hint = best
+            st.done("place")
+            p_lev = pts[local] @ R.T + t
+            # Before/after comparisons on a fixed random subset (the mean of 20k distances is
+            # within a fraction of a percent of the full cluster's); the per-point
+            # deviations of the final fit are computed for every point below.
+            sub = p_lev if len(p_lev) <= settings.compare_points else \
+                p_lev[rng.choice(len(p_lev), settings.compare_points, replace=False)]
+            d_sub = MeshDistance(V, F)(to_template(sub, place.pose))
+            d_before = float(d_sub.mean())
+            params, pose, V_fit, F_fit, refined = params0, place.pose, V, F, False
+            hopeless = float(np.mean(d_sub < settings.reject_distance)) < settings.min_fitness_to_refine
+            if settings.refine and not hopeless:
+                ref = refine_fit(sub, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
+                                 max_evaluations=int(settings.refine_evaluations_by_group.get(
+                                     tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
+                                 seed=settings.seed, cancel=st.check,
+                                 yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg))
+                if ref.improved:
+                    V2, F2 = check_mesh(*evaluate(tc.name, ref.params), tc.name)
+                    if MeshDistance(V2, F2)(to_template(sub, ref.pose)).mean() < d_before:
+                        params, pose, V_fit, F_fit, refined = ref.params, ref.pose, V2, F2, True
+                st.done("refine")
+            d_fit = MeshDistance(V_fit, F_fit)(to_template(p_lev, pose))
+            rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
+            share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
+            ext = V_fit.max(axis=0) - V_fit.min(axis=0)
+            covers = c.size[2] >= settings.min_extent_ratio * ext[2] and \
+                c.size[:2].max() >= settings.min_extent_ratio * ext[:2].max()
+            if share < settings.min_fitness or not covers:
+                # The best fit of the named template leaves much of the cluster far from it,
+                # or the cluster is a small piece of the template's size: not that template
+                # (clutter, or a misidentification); report, do not place.
+                c.reason = "poor fit" if share < settings.min_fitness else "smaller than the template"
+                c.fit_share = share
+                unidentified.append(c)
+                st.done("deviations")
                 continue
-            tc_k = registry.get(name)
-            params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
-            V_k, F_k = check_mesh(*evaluate(tc_k.name, params_k), tc_k.name)
-            # A frame-bound candidate starts from its own frame's yaw (and an eighth turn off it).
-            if hint is None:
-                pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
-                                    inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
-                                    cancel=st.check)
-            else:  # a frame-bound candidate stands in its measured frame: only x, y are solved
-                st.check()
-                pl_k = place_at_yaw(proc, V_k, F_k, hint[0], hint[1:],
-                                    inlier_distance=settings.icp_inlier_distance, seed=settings.seed)
-            c.tried.append((name, prob, pl_k.score))
-            if best is None or pl_k.score < best[0].score:
-                best = (pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
-        place, tc, params0, V, F, prob, model_used, hint = best
-        st.done("place")
-        p_lev = pts[local] @ R.T + t
-        # Before/after comparisons on a fixed random subset (the mean of 20k distances is
-        # within a fraction of a percent of the full cluster's); the per-point
-        # deviations of the final fit are computed for every point below.
-        sub = p_lev if len(p_lev) <= settings.compare_points else \
-            p_lev[rng.choice(len(p_lev), settings.compare_points, replace=False)]
-        d_sub = MeshDistance(V, F)(to_template(sub, place.pose))
-        d_before = float(d_sub.mean())
-        params, pose, V_fit, F_fit, refined = params0, place.pose, V, F, False
-        hopeless = float(np.mean(d_sub < settings.reject_distance)) < settings.min_fitness_to_refine
-        if settings.refine and not hopeless:
-            ref = refine_fit(sub, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
-                             max_evaluations=int(settings.refine_evaluations_by_group.get(
-                                 tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
-                             seed=settings.seed, cancel=st.check,
-                             yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg))
-            if ref.improved:
-                V2, F2 = check_mesh(*evaluate(tc.name, ref.params), tc.name)
-                if MeshDistance(V2, F2)(to_template(sub, ref.pose)).mean() < d_before:
-                    params, pose, V_fit, F_fit, refined = ref.params, ref.pose, V2, F2, True
-            st.done("refine")
-        d_fit = MeshDistance(V_fit, F_fit)(to_template(p_lev, pose))
-        rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
-        share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
-        ext = V_fit.max(axis=0) - V_fit.min(axis=0)
-        covers = c.size[2] >= settings.min_extent_ratio * ext[2] and \
-            c.size[:2].max() >= settings.min_extent_ratio * ext[:2].max()
-        if share < settings.min_fitness or not covers:
-            # The best fit of the named template leaves much of the cluster far from it,
-            # or the cluster is a small piece of the template's size: not that template
-            # (clutter, or a misidentification); report, do not place.
-            c.reason = "poor fit" if share < settings.min_fitness else "smaller than the template"
-            c.fit_share = share
-            unidentified.append(c)
+            M = L_inv @ pose_matrix(*pose)
+            objects.append(FittedObject(
+                class_name=tc.name, group=tc.group, confidence=prob, network_class=c.best_class,
+                classes_tried=list(c.tried),
+                params=tc.as_dict(params), matrix=M, position=M[:3, 3].copy(),
+                yaw_deg=math.degrees(pose[0]) % 360.0, rmse=rmse, fitness=fitness,
+                mean_dev=float(d_fit.mean()), max_dev=float(d_fit.max()), std_dev=float(d_fit.std()),
+                mean_dev_before_refine=float(d_before), refined=refined,
+                n_points=c.n_points, point_indices=c.point_indices, deviations=d_fit.astype(np.float32),
+                network_params=tc.as_dict(params0), model=model_used or "", touches_floor=c.touches_floor))
             st.done("deviations")
-            continue
-        M = L_inv @ pose_matrix(*pose)
-        objects.append(FittedObject(
-            class_name=tc.name, group=tc.group, confidence=prob, network_class=c.best_class,
-            classes_tried=list(c.tried),
-            params=tc.as_dict(params), matrix=M, position=M[:3, 3].copy(),
-            yaw_deg=math.degrees(pose[0]) % 360.0, rmse=rmse, fitness=fitness,
-            mean_dev=float(d_fit.mean()), max_dev=float(d_fit.max()), std_dev=float(d_fit.std()),
-            mean_dev_before_refine=float(d_before), refined=refined,
-            n_points=c.n_points, point_indices=c.point_indices, deviations=d_fit.astype(np.float32),
-            network_params=tc.as_dict(params0), model=model_used or "", touches_floor=c.touches_floor))
-        st.done("deviations")
+        return objects, unidentified
+
+    objects, unidentified = identify_and_fit(built, 0.4, 0.9)
+    # A poor fit of a large cluster is often two pieces of furniture joined (a chair
+    # pushed up to a table, a bridge of flying pixels): its voxels are clustered again,
+    # tighter, and the pieces identified and fitted; where a piece fits, the pieces
+    # replace the cluster.
+    voxels_of = {id(c): vidx for c, vidx, _ in built}
+    retry = [c for c in unidentified
+             if c.reason == "poor fit" and c.size[:2].max() >= settings.split_poor_fit_extent]
+    if retry:
+        st.report(0.9, f"Splitting {len(retry)} poorly fitting cluster(s)")
+        pieces, owner = [], []
+        for c in retry:
+            vidx = voxels_of[id(c)]
+            for members in _group_indices(split_cluster(lev[vidx], settings)).values():
+                piece = vidx[members]
+                size = lev[piece].max(0) - lev[piece].min(0)
+                if len(piece) >= settings.min_cluster_points and size.max() >= settings.min_extent:
+                    pieces.append(make_cluster(piece))
+                    owner.append(id(c))
+        st.done("cluster")
+        if pieces:
+            objs2, unid2 = identify_and_fit(pieces, 0.9, 0.99)
+            fitted = {id(o.point_indices) for o in objs2}
+            solved = {ow for (pc, _, _), ow in zip(pieces, owner) if id(pc.point_indices) in fitted}
+            left = {id(u) for u in unid2}
+            objects += objs2
+            unidentified = [c for c in unidentified if id(c) not in solved] + \
+                [pc for (pc, _, _), ow in zip(pieces, owner) if ow in solved and id(pc) in left]
     if not objects:
         messages.append("Clusters were found but none was identified above the confidence threshold")
     st.report(1.0, f"Done: {len(objects)} objects, {len(unidentified)} unidentified")
