@@ -441,3 +441,27 @@ def test_network_sees_the_low_parts_the_floor_band_cut():
     low = c[c[:, 2] < 0.03]
     assert len(low) > 500                          # the runner's top is back
     assert np.abs(low[:, 0]).max() < 0.35         # and nothing of the floor far from the object
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_poorly_fitting_joined_cluster_is_split_and_both_are_fitted(split):
+    """A chair 7 cm from a table is one DBSCAN cluster (eps 8 cm) that no template fits;
+    clustered again tighter, both pieces are identified and fitted."""
+    truth = [("Table_3", np.array([0.9, 0.5, 0.72, 0.08]), (0.0, 0.0, 0.0)),
+             ("Chair_2", np.array([0.33, 0.44, 0.46, 0.95, 0.46]), (0.0, 0.45 + 0.07 + 0.23, 0.0))]
+    rng = np.random.default_rng(7)
+    fl = rng.uniform(-2.0, 2.0, (40000, 2))
+    parts = [np.column_stack([fl, rng.normal(0, 0.002, len(fl))])]
+    for k, (name, params, pose) in enumerate(truth):
+        parts.append(scan_mesh(*standin_evaluate(name, params), pose, seed=20 + k))
+    settings = ReconstructSettings(refine_evaluations=30,
+                                   split_poor_fit_extent=1.0 if split else math.inf)
+    res = reconstruct(np.concatenate(parts), HeightPredictor(truth), standin_evaluate, settings)
+    if not split:
+        assert res.objects == [] and [c.reason for c in res.unidentified] == ["poor fit"]
+        return
+    assert sorted(o.class_name for o in res.objects) == ["Chair_2", "Table_3"]
+    for name, _, pose in truth:
+        o = next(o for o in res.objects if o.class_name == name)
+        assert np.hypot(o.position[0] - pose[1], o.position[1] - pose[2]) < 0.05
+    assert all(c.reason != "poor fit" for c in res.unidentified)
