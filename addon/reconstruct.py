@@ -78,7 +78,9 @@ class ReconstructSettings:
     require_floor_contact: bool = True  # flagged clusters are reported, never fitted
     confidence_threshold: float = 0.5  # (summed over the candidate classes)
     max_class_candidates: int = 4       # classes tried by ICP per cluster; the best fit wins
-    candidate_probability: float = 0.05 # a runner-up class is tried from this probability on
+    # A runner-up class is tried from this probability on (the benchmark rooms with the
+    # 7-epoch model: 0.05 -> recall 0.940, class accuracy 0.857; 0.01 -> 0.955, 0.867).
+    candidate_probability: float = 0.01
     min_extent_ratio: float = 0.5       # a cluster lower or narrower than this x its fitted template is rejected
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified

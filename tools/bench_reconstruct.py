@@ -586,6 +586,8 @@ def main(argv=None) -> int:
     ap.add_argument("--robot-model")
     ap.add_argument("--parts", default="abcd", help="which parts to run (letters of a, b, c, d)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
+    ap.add_argument("--setting", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a ReconstructSettings field (JSON value), e.g. candidate_probability=0.01")
     args = ap.parse_args(argv)
     n_rooms = 4 if args.quick and args.rooms == 20 else args.rooms
     n_robot = args.robot_rooms if args.robot_rooms is not None else (2 if args.quick else 10)
@@ -596,6 +598,11 @@ def main(argv=None) -> int:
     registry = load_registry()
     models, paths, notes = load_models(args, registry)
     settings = ReconstructSettings()
+    for item in args.setting:
+        name, _, value = item.partition("=")
+        if not hasattr(settings, name):
+            ap.error(f"unknown setting {name!r}")
+        setattr(settings, name, json.loads(value))
     log(f"bench_reconstruct: {started} UTC, {machine_info()}, {load_before}")
     log(f"models: {paths}")
     for n in notes:
