@@ -385,7 +385,7 @@ class RunnerUpPredictor:
         for c in clouds:
             h = c[:, 2].max()
             truth = min(TRUTH, key=lambda t: abs(standin_evaluate(t[0], t[1])[0][:, 2].max() - h))
-            probs = np.full(len(self.names), 0.01)
+            probs = np.full(len(self.names), 0.005)  # below candidate_probability
             every = {n: self.reg.get(n).defaults for n in self.names}
             every.update({n: p for n, p, _ in TRUTH})
             if truth[0] == "Chair_2":
