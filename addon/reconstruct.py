@@ -81,6 +81,7 @@ class ReconstructSettings:
     # A runner-up class is tried from this probability on (the benchmark rooms with the
     # 7-epoch model: 0.05 -> recall 0.940, class accuracy 0.857; 0.01 -> 0.955, 0.867).
     candidate_probability: float = 0.01
+    class_switch_margin: float = 0.2    # a runner-up replaces the network's class if its fit is this much better
     min_extent_ratio: float = 0.5       # a cluster lower or narrower than this x its fitted template is rejected
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
@@ -110,6 +111,8 @@ class ReconstructSettings:
                 raise ScanToCADError(f"Setting {name} must be a positive number, got {v!r}")
         if self.up_axis != "auto" and self.up_axis not in _UP_PRIORS:
             raise ScanToCADError(f"Setting up_axis must be 'auto' or one of {list(_UP_PRIORS)}")
+        if not 0.0 <= self.class_switch_margin < 1.0:
+            raise ScanToCADError("Setting class_switch_margin must lie in [0, 1)")
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
         if not isinstance(self.refine_evaluations_by_group, Mapping) or not all(
@@ -1073,9 +1076,13 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                     pl_k = place_at_yaw(proc, V_k, F_k, hint[0], hint[1:],
                                         inlier_distance=settings.icp_inlier_distance, seed=settings.seed)
                 c.tried.append((name, prob, pl_k.score))
-                if best is None or pl_k.score < best[0].score:
-                    best = (pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
-            place, tc, params0, V, F, prob, model_used, hint = best
+                # Another class than the network's choice must fit clearly better to win:
+                # similar templates (a sled chair without its runners and a four-legged
+                # one) fit within a few per cent of each other.
+                rank = pl_k.score * (1.0 if name == c.best_class else 1.0 / (1.0 - settings.class_switch_margin))
+                if best is None or rank < best[0]:
+                    best = (rank, pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
+            _, place, tc, params0, V, F, prob, model_used, hint = best
             st.done("place")
             p_lev = pts[local] @ R.T + t
             # Before/after comparisons on a fixed random subset (the mean of 20k distances is

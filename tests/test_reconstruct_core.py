@@ -403,6 +403,12 @@ def test_runner_up_class_that_fits_better_wins(scene):
     chairs = [o for o in res.objects if o.class_name == "Chair_2"]
     assert len(chairs) == 2 and all(o.network_class == "Table_3" for o in chairs)
     assert all(abs(o.confidence - 0.35) < 1e-9 for o in chairs)
+    # The runner-up must fit better by class_switch_margin: asked for a 1000x better fit,
+    # the network's (wrong) Table_3 stays, fits the chairs poorly and is not placed.
+    strict = reconstruct(scene, RunnerUpPredictor(), standin_evaluate,
+                         ReconstructSettings(refine=False, class_switch_margin=0.999))
+    assert not [o for o in strict.objects if o.class_name == "Chair_2"]
+    assert sum(c.reason == "poor fit" and c.best_class == "Table_3" for c in strict.unidentified) >= 2
 
 
 def test_confident_wrong_template_is_a_poor_fit():
