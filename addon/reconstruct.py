@@ -653,6 +653,7 @@ def split_oversized(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
             sub = np.asarray(_pcd(p).cluster_dbscan(max(eps, 1.5 * settings.voxel_size), min_pts))
             if sub.max() < 1:
                 continue
+            sub = _reattach_noise(p, sub, settings.cluster_eps)
             out[idx] = np.where(sub >= 0, nxt + sub, -1)
             nxt += int(sub.max()) + 1
             changed = True
@@ -664,7 +665,7 @@ def split_oversized(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
 def split_cluster(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
     """Labels (m,) of one cluster's levelled voxels re-clustered tighter (DBSCAN at 0.6 x
     cluster_eps with twice the core neighbours, then 0.36 x / four times if that
-    leaves it whole); -1 = noise."""
+    leaves it whole), noise within cluster_eps of a piece joining it; -1 = noise."""
     eps, min_pts = settings.cluster_eps, settings.cluster_min_points
     sub = np.zeros(len(points), dtype=np.int64)
     for _ in range(2):
@@ -672,7 +673,33 @@ def split_cluster(points: np.ndarray, settings: ReconstructSettings) -> np.ndarr
         sub = np.asarray(_pcd(points).cluster_dbscan(max(eps, 1.5 * settings.voxel_size), min_pts))
         if sub.max() >= 1:
             break
-    return sub
+    return _reattach_noise(points, sub, settings.cluster_eps)
+
+
+def _reattach_noise(points: np.ndarray, labels: np.ndarray, reach: float, passes: int = 30) -> np.ndarray:
+    """A tighter DBSCAN leaves the thin vertical parts of an object as noise (a chair's
+    legs seen from above, a line of sparse voxels): a noise point whose nearest labelled
+    point lies within `reach` (the first clustering's eps), more below or above it than
+    beside it, takes its label, pass after pass down the leg. Haze between objects,
+    spread sideways, stays noise."""
+    from scipy.spatial import cKDTree
+
+    out = labels.copy()
+    for _ in range(passes):
+        noise = out < 0
+        if not noise.any() or noise.all():
+            break
+        lab_idx, noise_idx = np.nonzero(~noise)[0], np.nonzero(noise)[0]
+        d, j = cKDTree(points[lab_idx]).query(points[noise_idx], distance_upper_bound=reach)
+        ok = np.isfinite(d)
+        if not ok.any():
+            break
+        off = points[noise_idx[ok]] - points[lab_idx[j[ok]]]
+        vertical = np.abs(off[:, 2]) >= np.linalg.norm(off[:, :2], axis=1)
+        if not vertical.any():
+            break
+        out[noise_idx[ok][vertical]] = out[lab_idx[j[ok][vertical]]]
+    return out
 
 
 def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: ReconstructSettings) -> np.ndarray:

@@ -372,6 +372,23 @@ def test_haze_bridge_between_two_objects_is_split():
     assert len(set(out[:6000][out[:6000] >= 0])) == 1
 
 
+def test_split_keeps_the_sparse_legs_with_their_object():
+    """The tighter DBSCAN of a split leaves a thin leg seen edge-on (points 3.5 cm apart)
+    as noise; it is handed back to the object it hangs from, so the object still
+    stands on the floor. Haze far from both objects stays noise."""
+    rng = np.random.default_rng(4)
+    a = _slab(rng, [0, 0, 0.4], [0.4, 0.4, 0.45], 6000)            # a seat ...
+    leg = np.column_stack([np.full(12, 0.02), np.full(12, 0.02), np.arange(12) * 0.035])  # ... its leg
+    b = _slab(rng, [2.7, 0, 0], [3.0, 0.3, 0.3], 6000)
+    haze = _slab(rng, [0.6, 0.1, 0.15], [2.5, 0.2, 0.25], 400)
+    pts = np.concatenate([a, leg, b, haze])
+    out = split_oversized(pts, np.zeros(len(pts), np.int32), ReconstructSettings())
+    seat, legs = out[0], out[6000:6012]
+    assert seat >= 0 and np.all(legs == seat) and out[6012] != seat
+    far = np.abs(haze[:, 0] - 1.55) < 0.5
+    assert not np.isin(out[6012 + 6000:][far], [seat, out[6012]]).any()
+
+
 class RunnerUpPredictor:
     """Names the chair a table (wrong) with the chair second: geometry must pick the chair."""
     name = "furniture"
