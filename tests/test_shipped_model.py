@@ -26,7 +26,7 @@ FURNITURE_MIN_ACCURACY = 0.95
 # Mean over parameters of |p - p*| / (max - min), on the correctly identified clouds
 # (a constant mid-range guess scores about 0.25).
 FURNITURE_MAX_RANGE_ERROR = 0.20
-# Shipped robot model (a884275): 3.08 deg on the 300-cloud evaluation set; a broken one ~25 deg.
+# Shipped robot model (22 epochs): 3.09 deg on the 300-cloud evaluation set; a broken one ~25 deg.
 ROBOT_MAX_MEAN_ANGLE_ERROR_DEG = 5.0
 
 

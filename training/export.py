@@ -12,6 +12,7 @@ import sys
 import numpy as np
 import torch
 
+from scan_to_cad.addon.preprocess import resolve_settings
 from scan_to_cad.addon.registry import load_registry
 
 from .data import layout_for, make_inputs
@@ -37,7 +38,7 @@ def metadata_for(ckpt: dict) -> dict:
         "param_names": {c.name: c.param_names for c in layout.classes},
         "ranges": {c.name: [[p.min, p.max] for p in c.params] for c in layout.classes},
         "units": {c.name: [p.unit for p in c.params] for c in layout.classes},
-        "preprocess": config["preprocess"],
+        "preprocess": resolve_settings(config["preprocess"]),  # every setting inference will use
         "registry_version": reg.version,
         "registry_fingerprint": reg.fingerprint(layout.names),
         "training": {k: v for k, v in config.items() if k not in ("classes", "param_slices")}
