@@ -10,6 +10,7 @@ quality of the identification (the benchmark does that).
 from __future__ import annotations
 
 import json
+import re
 import os
 import shutil
 import subprocess
@@ -177,8 +178,9 @@ def test_rerun_replaces_only_its_collection(files):
     assert [c.name for c in bpy.data.collections if c.name.startswith("room")] == ["room CAD"]
     assert sorted(o.name for o in bpy.data.collections["room CAD"].objects) == \
         sorted(o.name for o in second.objects)
-    if len(second.objects) == len(first.objects):
-        assert sorted(o.name for o in second.objects) == names  # no ".001" names
+    # No ".001" names (the tiny model may name a cluster differently at another voxel size).
+    assert not [o.name for o in second.objects if re.search(r"\.\d{3}$", o.name)]
+    if sorted(o.name for o in second.objects) == names:
         assert len(bpy.data.meshes) == n_meshes  # old meshes went with their objects
     assert sorted(o.name for o in bpy.data.collections["other CAD"].objects) == other_objs
     assert bpy.data.objects["UserThing"] == user and user.data.name == "UserMesh"

@@ -48,7 +48,11 @@ def test_robot_is_found_in_its_base_frame_with_its_angles(twins):
         d = (o.yaw_deg - inst.yaw_deg) % 90.0
         assert min(d, 90.0 - d) < 5.0, f"room {room.seed}: base yaw off by {min(d, 90 - d):.1f} deg"
         err = np.abs(np.array([o.params[f"A{k}"] for k in range(1, 5)]) - np.asarray(inst.params))
-        # The benchmark's mean over 10 rooms is 4.6 / 0.7 / 2.2 / 6.5 deg; a robot
+        # A1 near a range end (0 / 90 deg) is the same shape as the other end with the
+        # square base a quarter turn on: the turret's heading (base yaw + A1) is judged.
+        h = (o.yaw_deg + o.params["A1"] - inst.yaw_deg - inst.params[0]) % 360.0
+        err[0] = min(h, 360.0 - h)
+        # The benchmark's mean over 10 rooms is 4.5 / 0.8 / 1.5 / 4.3 deg; a robot
         # placed by a free ICP yaw (A1 traded against the base) is 20-70 deg off in A1.
         assert err[0] < 15.0 and err[1:3].max() < 10.0, f"room {room.seed}: angle errors {err.round(1)}"
         assert o.mean_dev < 0.015
