@@ -788,19 +788,6 @@ def _model_items(models, selected: str) -> list[tuple[str, Any]]:
     return items
 
 
-def identify(clouds: list[np.ndarray], models, selected: str) -> list[tuple[Any, str]]:
-    """Best prediction per cloud over the models (one batched predict call per model)."""
-    best: list[tuple[Any, str] | None] = [None] * len(clouds)
-    for name, model in _model_items(models, selected):
-        preds = model.predict(clouds)
-        if len(preds) != len(clouds):
-            raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(clouds)} clusters")
-        for i, p in enumerate(preds):
-            if best[i] is None or float(p.confidence) > float(best[i][0].confidence):
-                best[i] = (p, name)
-    return best  # type: ignore[return-value]
-
-
 def class_candidates(pred, settings: ReconstructSettings, registry: Registry) -> list[tuple[str, float, np.ndarray]]:
     """[(class, probability, params)] to try on a cluster: the network's choice, then up
     to max_class_candidates - 1 runners-up with probability >= candidate_probability
