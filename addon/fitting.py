@@ -140,17 +140,13 @@ def yaw_starts(n_starts: int, yaw_symmetry: int) -> np.ndarray:
 def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry: int = 1,
                  n_starts: int = 8, coarse_distance: float = 0.15, fine_distance: float = 0.04,
                  inlier_distance: float = 0.03, n_samples: int = 4000, max_points: int = 1500,
-                 seed: int = 0, cancel: Callable[[], bool] | None = None,
-                 start_yaws: Sequence[float] | None = None,
-                 start_xy: Sequence[float] | None = None) -> Placement:
+                 seed: int = 0, cancel: Callable[[], bool] | None = None) -> Placement:
     """Align a template mesh to its cluster by point-to-plane ICP from several yaw starts.
 
     cluster: (N, 3) levelled points of one object; V, F: template mesh (template space).
     The ICP result is projected back onto yaw + (x, y) translation (objects
     stand on the floor) and scored by true point-to-mesh distances; the best
-    start wins (ICP runs on at most max_points of the cluster). start_yaws (rad) replaces
-    the starts spread over the symmetry period; start_xy the cluster's box centre as the
-    template origin's first position. Returns a Placement.
+    start wins (ICP runs on at most max_points of the cluster). Returns a Placement.
     """
     if len(cluster) > max_points:
         rng = np.random.default_rng(seed)
@@ -160,8 +156,7 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
     target.normals = o3d.utility.Vector3dVector(normals)
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cluster))
     dist = MeshDistance(V, F)
-    centre = 0.5 * (cluster[:, :2].min(0) + cluster[:, :2].max(0)) if start_xy is None else \
-        np.asarray(start_xy, dtype=np.float64)[:2]
+    centre = 0.5 * (cluster[:, :2].min(0) + cluster[:, :2].max(0))
     est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     crit = o3d.pipelines.registration.ICPConvergenceCriteria
 
@@ -181,7 +176,7 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
         return np.linalg.inv(pose_matrix(*pose)), pose, fit_quality(d, inlier_distance, 2 * coarse_distance)
 
     coarse = []
-    for yaw0 in (yaw_starts(n_starts, yaw_symmetry) if start_yaws is None else start_yaws):
+    for yaw0 in yaw_starts(n_starts, yaw_symmetry):
         if cancel is not None and cancel():
             raise Cancelled()
         init = np.linalg.inv(pose_matrix(yaw0, centre[0], centre[1]))  # levelled -> template
