@@ -88,10 +88,10 @@ class ReconstructSettings:
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
     icp_yaw_starts: int = 6
+    split_poor_fit_extent: float = 1.0  # a poorly fitting cluster this wide is split and tried again
     footprint_band: float = 0.08        # frame-bound models (the robot): the lowest slab that shows the base
     footprint_reach: float = 0.3        # ... found this far (horizontally) around the cluster
     footprint_neighbors: int = 4        # ... among dense voxels (floor noise is sparse)
-    split_poor_fit_extent: float = 1.0  # a poorly fitting cluster this wide is split and tried again
     frame_yaw_tolerance_deg: float = 3.0  # ... and how far the refinement may turn it from the measured yaw
     icp_inlier_distance: float = 0.03
     refine: bool = True
@@ -539,8 +539,8 @@ def _low_parts(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma: np.nd
 def _footprint_clouds(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma: np.ndarray,
                       clusters: list[np.ndarray], settings: ReconstructSettings) -> list[np.ndarray]:
     """Per cluster, the levelled voxels of what it stands on: dense voxels between the
-    floor noise (id_floor_sigmas x sigma, at least id_floor_cut) and footprint_band, within footprint_reach (horizontally)
-    of the cluster's voxels. The robot's 5 cm base plate lies inside the floor band,
+    floor noise (id_floor_sigmas x sigma, at least id_floor_cut) and footprint_band,
+    within footprint_reach (horizontally) of the cluster's voxels. The robot's 5 cm base plate lies inside the floor band,
     so the cluster itself hardly shows it; its outline gives the template frame.
     Sparse voxels (floor noise above the cut) are left out: a surface voxel has
     footprint_neighbors others within 1.5 voxels."""
@@ -650,10 +650,9 @@ def split_oversized(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
             size = p.max(0) - p.min(0)
             if size[:2].max() <= settings.max_extent and size[2] <= settings.max_height:
                 continue
-            sub = np.asarray(_pcd(p).cluster_dbscan(max(eps, 1.5 * settings.voxel_size), min_pts))
+            sub = _tight_dbscan(p, eps, min_pts, settings)
             if sub.max() < 1:
                 continue
-            sub = _reattach_noise(p, sub, settings.cluster_eps)
             out[idx] = np.where(sub >= 0, nxt + sub, -1)
             nxt += int(sub.max()) + 1
             changed = True
@@ -670,9 +669,16 @@ def split_cluster(points: np.ndarray, settings: ReconstructSettings) -> np.ndarr
     sub = np.zeros(len(points), dtype=np.int64)
     for _ in range(2):
         eps, min_pts = 0.6 * eps, 2 * min_pts
-        sub = np.asarray(_pcd(points).cluster_dbscan(max(eps, 1.5 * settings.voxel_size), min_pts))
+        sub = _tight_dbscan(points, eps, min_pts, settings)
         if sub.max() >= 1:
             break
+    return sub
+
+
+def _tight_dbscan(points: np.ndarray, eps: float, min_pts: int, settings: ReconstructSettings) -> np.ndarray:
+    """The re-clustering both splits use: DBSCAN at eps (never below 1.5 voxels), then
+    the thin vertical parts it leaves as noise handed back (_reattach_noise)."""
+    sub = np.asarray(_pcd(points).cluster_dbscan(max(eps, 1.5 * settings.voxel_size), min_pts))
     return _reattach_noise(points, sub, settings.cluster_eps)
 
 
@@ -890,8 +896,8 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
         preds = model.predict(batch)
         if len(preds) != len(batch):
             raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(batch)} clusters")
-        for (i, yaw), p in zip(owner, preds):
-            out[i].append((p, name, yaw))
+        for (i, hint), p in zip(owner, preds):
+            out[i].append((p, name, hint))
     return out
 
 
@@ -1080,7 +1086,6 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 tc_k = registry.get(name)
                 params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
                 V_k, F_k = check_mesh(*evaluate(tc_k.name, params_k), tc_k.name)
-                # A frame-bound candidate starts from its own frame's yaw (and an eighth turn off it).
                 if hint is None:
                     pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
                                         inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
