@@ -129,13 +129,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             setattr(settings, name, value)
     from .operators import export, jobs, reconstruct_ops  # imports bpy
 
-    overrides = {}
-    for item in args.setting:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ScanToCADError(f"--setting needs NAME=VALUE, got '{item}'.")
-        overrides[name.strip()] = value.strip()
-    jobs.override_settings(settings, overrides)
+    jobs.override_settings(settings, jobs.setting_items(args.setting))
     settings.validate()  # before anything is read or created
 
     models = jobs.find_models(args.model, args.model_file)  # fails fast when no model is installed

@@ -142,6 +142,18 @@ def find_models(selected: str = "auto", paths=None, registry: Registry | None = 
     return models
 
 
+def setting_items(items) -> dict:
+    """["NAME=VALUE", ...] (the CLI's and the benchmark's --setting) -> {name: value} for
+    override_settings."""
+    overrides = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ScanToCADError(f"--setting needs NAME=VALUE, got '{item}'.")
+        overrides[name.strip()] = value.strip()
+    return overrides
+
+
 def override_settings(settings, overrides) -> object:
     """Set ReconstructSettings fields from a mapping {name: value} (scripts, the
     operator's Advanced field, the CLI's --setting), type-checked; returns settings."""

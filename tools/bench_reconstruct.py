@@ -42,6 +42,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from tools.results_doc import machine_info, update_section  # noqa: E402
 
+from scan_to_cad.addon.errors import ScanToCADError  # noqa: E402
 from scan_to_cad.addon.inference import load_model  # noqa: E402
 from scan_to_cad.addon.reconstruct import ReconstructSettings, reconstruct  # noqa: E402
 from scan_to_cad.addon.registry import load_registry  # noqa: E402
@@ -598,11 +599,14 @@ def main(argv=None) -> int:
     registry = load_registry()
     models, paths, notes = load_models(args, registry)
     settings = ReconstructSettings()
-    for item in args.setting:
-        name, _, value = item.partition("=")
-        if not hasattr(settings, name):
-            ap.error(f"unknown setting {name!r}")
-        setattr(settings, name, json.loads(value))
+    if args.setting:
+        from scan_to_cad.operators import jobs  # the CLI's --setting parsing and type checks
+
+        try:
+            jobs.override_settings(settings, jobs.setting_items(args.setting))
+            settings.validate()
+        except ScanToCADError as exc:
+            ap.error(str(exc))
     log(f"bench_reconstruct: {started} UTC, {machine_info()}, {load_before}")
     log(f"models: {paths}")
     for n in notes:
