@@ -65,6 +65,10 @@ class ReconstructSettings:
     id_floor_reach: float = 0.05        # horizontally within this of the cluster's own points
     plane_axis_tolerance_deg: float = 10.0  # walls / floors / ceilings: vertical or horizontal within this
     low_plane_height: float = 0.15      # large horizontal planes below this are floor remnants
+    # ... except under an object: points of such a plane within this (horizontally) of the
+    # points above low_plane_height stay (a swivel chair's star feet at 6-9 cm, seen with
+    # the noisy floor's upper tail, made a "floor remnant" plane and were cut away).
+    low_plane_keep_reach: float = 0.12
     sparse_neighbors: int = 3           # before DBSCAN, drop points with fewer neighbours within 2.5 voxels
     cluster_eps: float = 0.08           # DBSCAN neighbourhood (m)
     cluster_min_points: int = 6         # DBSCAN core-point neighbours (a thin leg is a line of voxels)
@@ -567,6 +571,25 @@ def _footprint_clouds(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma
     return out
 
 
+def under_objects(levelled: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
+    """(m,) bool: points below low_plane_height within low_plane_keep_reach (horizontally)
+    of a point above it: what stands under a chair, a table or the robot's arm."""
+    low = levelled[:, 2] <= settings.low_plane_height
+    out = np.zeros(len(levelled), dtype=bool)
+    if settings.low_plane_keep_reach <= 0 or low.all() or not low.any():
+        return out
+    cell = max(settings.voxel_size, 0.02)
+    xy0 = levelled[:, :2].min(axis=0)
+    ij = np.floor((levelled[:, :2] - xy0) / cell).astype(np.int64)
+    grid = np.zeros(ij.max(axis=0) + 1, dtype=bool)
+    grid[ij[~low, 0], ij[~low, 1]] = True
+    r = int(math.ceil(settings.low_plane_keep_reach / cell))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    grid = ndimage.binary_dilation(grid, structure=(xx ** 2 + yy ** 2) <= r * r)
+    out[low] = grid[ij[low, 0], ij[low, 1]]
+    return out
+
+
 def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray, t: np.ndarray,
                     settings: ReconstructSettings) -> np.ndarray:
     """(m,) bool: points of walls, ceilings and other planes too large for furniture.
@@ -578,8 +601,10 @@ def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray
     structural when wider than furniture (max_extent) or taller than max_height,
     a horizontal one when it is wider than max_extent and lies within
     low_plane_height of the floor or above max_height: a large table top, a
-    desk run or a bench at furniture height stays."""
+    desk run or a bench at furniture height stays. A low plane leaves what
+    stands under an object (under_objects)."""
     mask = np.zeros(len(levelled), dtype=bool)
+    protect = None
     cell = max(2 * settings.plane_voxel_size, 0.08)
     sin_tol = math.sin(math.radians(settings.plane_axis_tolerance_deg))
     for pl in planes:
@@ -594,7 +619,12 @@ def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray
             if settings.low_plane_height < height < settings.max_height:
                 continue
         h = levelled @ n + d
-        inl = np.nonzero(np.abs(h) < (pl.band or settings.plane_distance))[0]
+        near = np.abs(h) < (pl.band or settings.plane_distance)
+        if horizontal and -d / n[2] <= settings.low_plane_height:
+            if protect is None:
+                protect = under_objects(levelled, settings)
+            near &= ~protect
+        inl = np.nonzero(near)[0]
         if len(inl) < 10:
             continue
         # Orthonormal basis of the plane.

@@ -359,6 +359,30 @@ def test_walls_are_removed_and_a_long_desk_top_stays():
     assert mask[:60000].mean() > 0.95 and mask[60000:].mean() < 0.01
 
 
+def test_low_floor_remnant_plane_leaves_what_stands_under_an_object():
+    # A noisy floor's upper tail makes RANSAC find a "floor remnant" plane at 6.5 cm; a
+    # swivel chair's star feet (6-9 cm) lie in it. The remnant goes, the feet stay.
+    rng = np.random.default_rng(7)
+    s = ReconstructSettings()
+    remnant = np.column_stack([rng.uniform(-3, 3, (40000, 2)), rng.normal(0.065, 0.008, 40000)])
+    remnant = remnant[np.linalg.norm(remnant[:, :2], axis=1) > 0.3]  # touching the feet
+    ang = rng.uniform(0, 2 * np.pi, 3000)
+    rad = rng.uniform(0.0, 0.33, 3000)
+    feet = np.column_stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(0.06, 0.09, 3000)])
+    seat = np.column_stack([rng.uniform(-0.24, 0.24, (4000, 2)), rng.normal(0.45, 0.003, 4000)])
+    pts = np.concatenate([remnant, feet, seat])
+    planes = [Plane(np.array([0, 0, 1.0]), -0.065, len(remnant))]
+    mask = structural_mask(pts, planes, np.eye(3), np.zeros(3), s)
+    n_r = len(remnant)
+    away = np.abs(remnant[:, :2]).max(axis=1) > 0.24 + s.low_plane_keep_reach + 0.03
+    assert mask[:n_r][away].mean() > 0.99
+    assert mask[n_r:n_r + 3000].mean() < 0.02 and not mask[n_r + 3000:].any()
+    # Without the protection (reach 0) the feet would go with the remnant.
+    s.low_plane_keep_reach = 0.0
+    mask = structural_mask(pts, planes, np.eye(3), np.zeros(3), s)
+    assert mask[n_r:n_r + 3000].mean() > 0.9
+
+
 def test_haze_bridge_between_two_objects_is_split():
     rng = np.random.default_rng(3)
     a = _slab(rng, [0, 0, 0], [0.3, 0.3, 0.3], 6000)

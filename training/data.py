@@ -132,6 +132,16 @@ def load_dataset(directory: str, layout: Layout, only_scanned: bool = False,
                    np.array(scanned, dtype=bool), manifest)
 
 
+def concat_samples(parts: list[Samples]) -> Samples:
+    """Several data sets of one layout as one; the first one's manifest is kept."""
+    if len(parts) == 1:
+        return parts[0]
+    return Samples([p for s in parts for p in s.points], np.concatenate([s.cls for s in parts]),
+                   np.concatenate([s.target for s in parts]), np.concatenate([s.mask for s in parts]),
+                   np.concatenate([s.raw for s in parts]), np.concatenate([s.as_scanned for s in parts]),
+                   parts[0].manifest)
+
+
 @dataclass
 class Augment:
     """On-the-fly augmentation (paper Sect. 4): mirror in x with p = `flip`

@@ -431,7 +431,10 @@ def main(argv=None) -> int:
             for ck in (args.furniture, args.baseline, args.robot):
                 if ck:
                     cfg = torch.load(ck, map_location="cpu", weights_only=False)["config"]
-                    train_dirs += [cfg.get("data"), cfg.get("val")]
+                    data = cfg.get("data")
+                    train_dirs += (data if isinstance(data, list) else [data]) + [cfg.get("val")]
+                    train_dirs += [d for h in cfg.get("data_history", [])
+                                   for d in (h["data"] if isinstance(h["data"], list) else [h["data"]])]
             checked = check_disjoint(d, train_dirs, log)
             layout = layout_for(which)
             samples = load_dataset(d, layout, only_scanned=True)

@@ -25,7 +25,7 @@ import torch
 from scan_to_cad.addon.preprocess import resolve_settings
 
 from .baseline import PointNetBaseline
-from .data import Layout, augment_for, layout_for, load_dataset, make_inputs
+from .data import Layout, augment_for, concat_samples, layout_for, load_dataset, make_inputs
 from .metrics import compute_metrics
 from .model import SMANet, multitask_loss
 
@@ -72,9 +72,17 @@ def save_checkpoint(path: str, state: dict) -> None:
     os.replace(tmp, path)
 
 
+def data_record(dirs: list[str]) -> str | list[str]:
+    """The training data as recorded in the config: one absolute path, or a list of them."""
+    paths = [os.path.abspath(d) for d in dirs]
+    return paths[0] if len(paths) == 1 else paths
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True, help="training data set directory (mixed virtual/as-scanned)")
+    ap.add_argument("--data", required=True, action="append",
+                    help="training data set directory (mixed virtual/as-scanned); give it again to "
+                         "train on several sets together (e.g. a fresh set added on --resume)")
     ap.add_argument("--val", required=True, help="validation data set directory (as-scanned clouds used)")
     ap.add_argument("--model", choices=("smanet", "pointnet"), default="smanet")
     ap.add_argument("--which", choices=("furniture", "robot"), default="furniture")
@@ -120,6 +128,11 @@ def main(argv=None) -> int:
         config["augment"] = augment_for(config["which"]).__dict__
         if args.epochs:
             config["epochs"] = args.epochs
+        if data_record(args.data) != config.get("data"):
+            log(f"training data changes on resume: {config.get('data')} -> {data_record(args.data)}")
+            config.setdefault("data_history", []).append(
+                {"from_epoch": ckpt["epoch"], "data": data_record(args.data)})
+            config["data"] = data_record(args.data)
         log(f"resuming from {last_path} at epoch {ckpt['epoch']} ({ckpt['elapsed_s'] / 60:.1f} min done)")
     else:
         pre = {}
@@ -135,7 +148,7 @@ def main(argv=None) -> int:
                   "hparams": {"width": args.width, "tokens": 8, "token_dim": 32, "n_points": args.n_points},
                   "epochs": args.epochs or 20, "batch": args.batch, "lr": args.lr, "seed": args.seed,
                   "reg_weight": args.reg_weight, "time_budget_min": args.time_budget_min,
-                  "data": os.path.abspath(args.data), "val": os.path.abspath(args.val),
+                  "data": data_record(args.data), "val": os.path.abspath(args.val),
                   "augment": augment_for(args.which).__dict__}
     layout = layout_for(config["which"])
     settings = config["preprocess"]
@@ -161,7 +174,7 @@ def main(argv=None) -> int:
         elapsed0, history = ckpt["elapsed_s"], ckpt["history"]
 
     t_load = time.perf_counter()
-    train = load_dataset(args.data, layout, limit=args.limit)
+    train = concat_samples([load_dataset(d, layout, limit=args.limit) for d in args.data])
     val = load_dataset(args.val, layout, only_scanned=True, limit=args.val_limit)
     val_inputs = make_inputs(val.points, kind, settings, n_points)
     config["data_manifest_settings"] = train.manifest.get("settings", {})
