@@ -578,11 +578,14 @@ def under_objects(levelled: np.ndarray, settings: ReconstructSettings) -> np.nda
     out = np.zeros(len(levelled), dtype=bool)
     if settings.low_plane_keep_reach <= 0 or low.all() or not low.any():
         return out
-    cell = max(settings.voxel_size, 0.02)
+    # Cells of 2 x 2 voxels holding at least 3 points above: a surface or a leg, not the
+    # scattered flying pixels of haze (which would shelter the floor tail under them).
+    cell = 2.0 * max(settings.voxel_size, 0.01)
     xy0 = levelled[:, :2].min(axis=0)
     ij = np.floor((levelled[:, :2] - xy0) / cell).astype(np.int64)
-    grid = np.zeros(ij.max(axis=0) + 1, dtype=bool)
-    grid[ij[~low, 0], ij[~low, 1]] = True
+    shape = ij.max(axis=0) + 1
+    counts = np.bincount(ij[~low, 0] * shape[1] + ij[~low, 1], minlength=int(shape[0] * shape[1]))
+    grid = counts.reshape(shape) >= 3
     r = int(math.ceil(settings.low_plane_keep_reach / cell))
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     grid = ndimage.binary_dilation(grid, structure=(xx ** 2 + yy ** 2) <= r * r)
