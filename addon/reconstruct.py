@@ -94,7 +94,8 @@ class ReconstructSettings:
     icp_yaw_starts: int = 6
     split_poor_fit_extent: float = 1.0  # a poorly fitting cluster this wide is split and tried again
     footprint_band: float = 0.08        # frame-bound models (the robot): the lowest slab that shows the base
-    footprint_reach: float = 0.3        # ... found this far (horizontally) around the cluster
+    footprint_reach: float = 0.3        # ... found this far (horizontally) around the cluster's
+    footprint_anchor_height: float = 0.3  # ... points below this (the robot's turret), not its arm
     footprint_neighbors: int = 4        # ... among dense voxels (floor noise is sparse)
     frame_yaw_tolerance_deg: float = 3.0  # ... and how far the refinement may turn it from the measured yaw
     icp_inlier_distance: float = 0.03
@@ -544,7 +545,8 @@ def _footprint_clouds(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma
                       clusters: list[np.ndarray], settings: ReconstructSettings) -> list[np.ndarray]:
     """Per cluster, the levelled voxels of what it stands on: dense voxels between the
     floor noise (id_floor_sigmas x sigma, at least id_floor_cut) and footprint_band,
-    within footprint_reach (horizontally) of the cluster's voxels. The robot's 5 cm base plate lies inside the floor band,
+    within footprint_reach (horizontally) of the cluster's voxels below
+    footprint_anchor_height (all of them if it has hardly any). The robot's 5 cm base plate lies inside the floor band,
     so the cluster itself hardly shows it; its outline gives the template frame.
     Sparse voxels (floor noise above the cut) are left out: a surface voxel has
     footprint_neighbors others within 1.5 voxels."""
@@ -565,10 +567,37 @@ def _footprint_clouds(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma
         return out
     low_tree = cKDTree(lev[low, :2])
     for i, vidx in enumerate(clusters):
-        near = low_tree.query_ball_point(lev[vidx, :2], settings.footprint_reach)
+        # Around the cluster's lowest part: an arm stretched over the floor would gather
+        # the low voxels of clutter or another object into the outline.
+        anchor = vidx[lev[vidx, 2] <= settings.footprint_anchor_height]
+        if len(anchor) < 10:
+            anchor = vidx
+        near = low_tree.query_ball_point(lev[anchor, :2], settings.footprint_reach)
         rows = np.unique(np.fromiter((j for lst in near for j in lst), dtype=np.int64))
-        out[i] = lev[low[rows]]
+        out[i] = _central_piece(lev[low[rows]], np.median(lev[anchor, :2], axis=0),
+                                2.5 * settings.voxel_size)
     return out
+
+
+def _central_piece(points: np.ndarray, centre: np.ndarray, link: float) -> np.ndarray:
+    """The connected piece (links up to `link`, horizontally) of `points` with the most
+    points within 0.25 m of `centre`: the base under a turret, not the low parts of
+    the clutter beside it."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(points) < 2:
+        return points
+    pairs = cKDTree(points[:, :2]).query_pairs(link, output_type="ndarray")
+    n = len(points)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    central = np.linalg.norm(points[:, :2] - centre, axis=1) < 0.25
+    if not central.any():
+        return points
+    best = np.bincount(comp[central]).argmax()
+    return points[comp == best]
 
 
 def under_objects(levelled: np.ndarray, settings: ReconstructSettings) -> np.ndarray:

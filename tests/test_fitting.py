@@ -213,3 +213,37 @@ def test_refine_evaluates_the_template_only_when_parameters_change():
     # the 3 pose columns of each finite-difference Jacobian reuse the mesh
     assert len(calls) < ref.n_evaluations - 10
     assert ref.improved
+
+
+def test_footprint_cloud_is_the_base_under_the_turret_not_the_clutter_by_the_arm():
+    # Voxels of a levelled scan: a 0.42 m base plate (top at 5 cm) turned by 30 deg, a
+    # turret on it, an arm reaching out and down towards a crate whose low rim lies
+    # 0.35 m beyond the plate. The crate's low voxels are within footprint_reach of
+    # the arm's end; the outline must still be the plate's alone.
+    from scan_to_cad.addon.reconstruct import ReconstructSettings, _footprint_clouds, footprint
+
+    s = ReconstructSettings()
+    v = s.voxel_size
+    yaw = math.radians(30.0)
+    g = np.arange(-0.21, 0.21 + 1e-9, v)
+    gx, gy = np.meshgrid(g, g)
+    c, sn = math.cos(yaw), math.sin(yaw)
+    plate = np.column_stack([c * gx.ravel() - sn * gy.ravel(), sn * gx.ravel() + c * gy.ravel(),
+                             np.full(gx.size, 0.05)])
+    h = np.arange(0.06, 0.30, v)
+    a = np.linspace(0, 2 * math.pi, 40, endpoint=False)
+    turret = np.array([(0.13 * math.cos(t), 0.13 * math.sin(t), z) for z in h for t in a])
+    s_arm = np.linspace(0, 1, 60)
+    arm = np.column_stack([0.1 + 0.7 * s_arm, np.zeros(60), 0.45 - 0.3 * s_arm])
+    cx, cy = np.meshgrid(np.arange(0.0, 0.4, v), np.arange(-0.15, 0.15, v))
+    crate = np.column_stack([0.9 + cx.ravel(), cy.ravel(), np.full(cx.size, 0.06)])
+    lev = np.concatenate([plate, turret, arm, crate])
+    n_p, n_t, n_a = len(plate), len(turret), len(arm)
+    cluster = np.arange(n_p, n_p + n_t + n_a)        # what DBSCAN kept above the floor band
+    keep = np.ones(len(lev), dtype=bool)
+    band = np.full(len(lev), 0.08)
+    sigma = np.full(len(lev), 0.003)
+    (out,) = _footprint_clouds(lev, keep, band, sigma, [cluster], s)
+    assert len(out) >= n_p and np.linalg.norm(out[:, :2], axis=1).max() < 0.31  # no crate voxel
+    got, centre = footprint(out, band=s.footprint_band)
+    assert yaw_error_deg(got, yaw, 4) < 1.0 and np.hypot(*centre[:2]) < 0.02
