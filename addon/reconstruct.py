@@ -87,6 +87,7 @@ class ReconstructSettings:
     candidate_probability: float = 0.01
     class_switch_margin: float = 0.2    # a runner-up replaces the network's class if its fit is this much better
     min_extent_ratio: float = 0.5       # a cluster lower or narrower than this x its fitted template is rejected
+    min_depth_ratio: float = 0.25       # ... or, in the template's axes, spanning less than this of it either way
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
     model: str = "auto"                 # "auto" = every given model, best confidence wins
@@ -1190,8 +1191,13 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
             share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
             ext = V_fit.max(axis=0) - V_fit.min(axis=0)
+            # In the fitted template's own axes, too: a sliver (a shelf's side, a door
+            # frame) spans the template one way only.
+            loc = to_template(p_lev, pose)
+            loc_ext = np.percentile(loc, 99, axis=0) - np.percentile(loc, 1, axis=0)
             covers = c.size[2] >= settings.min_extent_ratio * ext[2] and \
-                c.size[:2].max() >= settings.min_extent_ratio * ext[:2].max()
+                c.size[:2].max() >= settings.min_extent_ratio * ext[:2].max() and \
+                bool(np.all(loc_ext[:2] >= settings.min_depth_ratio * ext[:2]))
             if share < settings.min_fitness or not covers:
                 # The best fit of the named template leaves much of the cluster far from it,
                 # or the cluster is a small piece of the template's size: not that template
