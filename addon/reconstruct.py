@@ -580,6 +580,19 @@ def _footprint_clouds(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma
     return out
 
 
+def covers_template(cluster_size: np.ndarray, local: np.ndarray, mesh_extent: np.ndarray,
+                    settings: ReconstructSettings) -> bool:
+    """Is the cluster big enough for its fitted template? Its box at least
+    min_extent_ratio of the template's height and largest width, and in the template's
+    own axes (local: the cluster's points in template space) at least min_depth_ratio
+    of the template either way: a sliver (a shelf's side, a door frame) that a thin
+    part of a template fits spans it one way only."""
+    span = np.percentile(local, 99, axis=0) - np.percentile(local, 1, axis=0)
+    return bool(cluster_size[2] >= settings.min_extent_ratio * mesh_extent[2]
+                and cluster_size[:2].max() >= settings.min_extent_ratio * mesh_extent[:2].max()
+                and np.all(span[:2] >= settings.min_depth_ratio * mesh_extent[:2]))
+
+
 def _central_piece(points: np.ndarray, centre: np.ndarray, link: float) -> np.ndarray:
     """The connected piece (links up to `link`, horizontally) of `points` with the most
     points within 0.25 m of `centre`: the base under a turret, not the low parts of
@@ -1191,13 +1204,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
             share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
             ext = V_fit.max(axis=0) - V_fit.min(axis=0)
-            # In the fitted template's own axes, too: a sliver (a shelf's side, a door
-            # frame) spans the template one way only.
-            loc = to_template(p_lev, pose)
-            loc_ext = np.percentile(loc, 99, axis=0) - np.percentile(loc, 1, axis=0)
-            covers = c.size[2] >= settings.min_extent_ratio * ext[2] and \
-                c.size[:2].max() >= settings.min_extent_ratio * ext[:2].max() and \
-                bool(np.all(loc_ext[:2] >= settings.min_depth_ratio * ext[:2]))
+            covers = covers_template(c.size, to_template(p_lev, pose), ext, settings)
             if share < settings.min_fitness or not covers:
                 # The best fit of the named template leaves much of the cluster far from it,
                 # or the cluster is a small piece of the template's size: not that template

@@ -512,3 +512,21 @@ def test_poorly_fitting_joined_cluster_is_split_and_both_are_fitted(split):
         o = next(o for o in res.objects if o.class_name == name)
         assert np.hypot(o.position[0] - pose[1], o.position[1] - pose[2]) < 0.05
     assert all(c.reason != "poor fit" for c in res.unidentified)
+
+
+def test_a_sliver_does_not_cover_its_template():
+    from scan_to_cad.addon.reconstruct import covers_template
+
+    s = ReconstructSettings()
+    rng = np.random.default_rng(3)
+    mesh_ext = np.array([0.45, 0.45, 1.2])             # a robot-sized template
+    body = rng.uniform([-0.2, -0.2, 0.0], [0.2, 0.2, 1.1], (2000, 3))
+    assert covers_template(body.max(0) - body.min(0), body, mesh_ext, s)
+    sliver = rng.uniform([-0.02, -0.2, 0.0], [0.02, 0.2, 1.1], (2000, 3))   # a shelf's side
+    assert not covers_template(sliver.max(0) - sliver.min(0), sliver, mesh_ext, s)
+    # Turned 45 deg in the scan, its box is square, yet in the template's axes it is thin.
+    c = math.cos(math.pi / 4)
+    turned = sliver @ np.array([[c, -c, 0], [c, c, 0], [0, 0, 1]]).T
+    assert not covers_template(turned.max(0) - turned.min(0), sliver, mesh_ext, s)
+    low = body * np.array([1, 1, 0.3])                  # a third of its height
+    assert not covers_template(low.max(0) - low.min(0), low, mesh_ext, s)
