@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import open3d as o3d
@@ -99,6 +99,7 @@ class ReconstructSettings:
     footprint_anchor_height: float = 0.3  # ... points below this (the robot's turret), not its arm
     footprint_neighbors: int = 4        # ... among dense voxels (floor noise is sparse)
     frame_yaw_tolerance_deg: float = 3.0  # ... and how far the refinement may turn it from the measured yaw
+    footprint_size_tolerance: float = 0.5  # ... and a footprint outside 1/1.5-1.5x the template's base is not it
     icp_inlier_distance: float = 0.03
     refine: bool = True
     refine_evaluations: int = 80        # objective evaluations per object (the speed/quality knob)
@@ -900,11 +901,17 @@ def is_frame_bound(model) -> bool:
 
 
 def footprint(points: np.ndarray, band: float = 0.08) -> tuple[float, np.ndarray]:
-    """(yaw, centre) of the smallest rectangle around the lowest `band` metres of a
+    """(yaw, centre) of footprint_rect."""
+    yaw, centre, _ = footprint_rect(points, band)
+    return yaw, centre
+
+
+def footprint_rect(points: np.ndarray, band: float = 0.08) -> tuple[float, np.ndarray, np.ndarray]:
+    """(yaw, centre, size) of the smallest rectangle around the lowest `band` metres of a
     levelled cluster (a base plate, a table's feet): yaw in [0, pi/2) rad by 1 degree
     steps, then 0.1 degree, on the 1-99 percentile box so stray points do not pull it;
-    centre (2,) the rectangle's centre. Turning the cluster by -yaw about Z lines the
-    rectangle up with the axes."""
+    centre (2,) the rectangle's centre, size (2,) its sides along the turned x and y.
+    Turning the cluster by -yaw about Z lines the rectangle up with the axes."""
     low = points[points[:, 2] < points[:, 2].min() + band]
     if len(low) < 20:
         low = points
@@ -917,24 +924,48 @@ def footprint(points: np.ndarray, band: float = 0.08) -> tuple[float, np.ndarray
         Y = -xy[:, :1] * s + xy[:, 1:2] * c
         lo_x, hi_x = np.percentile(X, 1, axis=0), np.percentile(X, 99, axis=0)
         lo_y, hi_y = np.percentile(Y, 1, axis=0), np.percentile(Y, 99, axis=0)
-        return (hi_x - lo_x) * (hi_y - lo_y), 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y)
+        return (hi_x - lo_x) * (hi_y - lo_y), 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y), hi_x - lo_x, hi_y - lo_y
 
     coarse = np.deg2rad(np.arange(0.0, 90.0, 1.0))
     a0 = coarse[int(np.argmin(boxes(coarse)[0]))]
     fine = a0 + np.deg2rad(np.arange(-1.0, 1.01, 0.1))
-    area, cx, cy = boxes(fine)
+    area, cx, cy, sx, sy = boxes(fine)
     k = int(np.argmin(area))
     yaw = float(fine[k])
     c, s = math.cos(yaw), math.sin(yaw)
     centre = mean + np.array([c * cx[k] - s * cy[k], s * cx[k] + c * cy[k]])
-    return yaw % (math.pi / 2), centre
+    size = np.array([sx[k], sy[k]])
+    if yaw >= math.pi / 2:  # yaw % (pi/2) turns the rectangle a quarter: its sides swap
+        size = size[::-1]
+    return yaw % (math.pi / 2), centre, size
 
 
-def frame_hints(points: np.ndarray, band: float = 0.08) -> list[tuple[float, float, float]]:
-    """The four candidate template frames (yaw, x, y) of a cluster: its footprint's yaw
-    + k quarter turns, at the footprint's centre."""
-    yaw, centre = footprint(points, band)
-    return [(yaw + k * math.pi / 2, float(centre[0]), float(centre[1])) for k in range(4)]
+class Frame(NamedTuple):
+    """A candidate template frame of a cluster: yaw (rad), centre x, y (m), and the
+    footprint's sides along the frame's x and y (m)."""
+    yaw: float
+    x: float
+    y: float
+    size_x: float
+    size_y: float
+
+
+def frame_hints(points: np.ndarray, band: float = 0.08) -> list[Frame]:
+    """The four candidate template frames of a cluster: its footprint's yaw + k quarter
+    turns, at the footprint's centre."""
+    yaw, centre, size = footprint_rect(points, band)
+    return [Frame(yaw + k * math.pi / 2, float(centre[0]), float(centre[1]),
+                  float(size[k % 2]), float(size[(k + 1) % 2])) for k in range(4)]
+
+
+def footprint_matches(frame: Frame, V: np.ndarray, band: float, tolerance: float) -> bool:
+    """Does the cluster's footprint have the size of the template's (the extents of the
+    mesh's lowest `band` metres, in its own axes), within a factor 1 + tolerance either way?"""
+    low = V[V[:, 2] <= V[:, 2].min() + band]
+    want = low[:, :2].max(axis=0) - low[:, :2].min(axis=0)
+    got = np.array([frame.size_x, frame.size_y])
+    ratio = np.maximum(got, 1e-3) / np.maximum(want, 1e-3)
+    return bool(np.all(ratio <= 1.0 + tolerance) and np.all(ratio >= 1.0 / (1.0 + tolerance)))
 
 
 def _turned(cloud: np.ndarray, yaw: float) -> np.ndarray:
@@ -1162,13 +1193,16 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 tc_k = registry.get(name)
                 params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
                 V_k, F_k = check_mesh(*evaluate(tc_k.name, params_k), tc_k.name)
+                if hint is not None and not footprint_matches(hint, V_k, settings.footprint_band,
+                                                              settings.footprint_size_tolerance):
+                    continue  # what it stands on is not the template's base (a sliver, a box)
                 if hint is None:
                     pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
                                         inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
                                         cancel=st.check)
                 else:  # a frame-bound candidate stands in its measured frame: only x, y are solved
                     st.check()
-                    pl_k = place_at_yaw(proc, V_k, F_k, hint[0], hint[1:],
+                    pl_k = place_at_yaw(proc, V_k, F_k, hint.yaw, (hint.x, hint.y),
                                         inlier_distance=settings.icp_inlier_distance, seed=settings.seed)
                 c.tried.append((name, prob, pl_k.score))
                 # Another class than the network's choice must fit clearly better to win:
@@ -1177,6 +1211,11 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 rank = pl_k.score * (1.0 if name == c.best_class else 1.0 / (1.0 - settings.class_switch_margin))
                 if best is None or rank < best[0]:
                     best = (rank, pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
+            if best is None:
+                c.reason = "footprint unlike the template's"
+                unidentified.append(c)
+                st.done("place")
+                continue
             _, place, tc, params0, V, F, prob, model_used, hint = best
             st.done("place")
             p_lev = pts[local] @ R.T + t

@@ -247,3 +247,21 @@ def test_footprint_cloud_is_the_base_under_the_turret_not_the_clutter_by_the_arm
     assert len(out) >= n_p and np.linalg.norm(out[:, :2], axis=1).max() < 0.31  # no crate voxel
     got, centre = footprint(out, band=s.footprint_band)
     assert yaw_error_deg(got, yaw, 4) < 1.0 and np.hypot(*centre[:2]) < 0.02
+
+
+def test_frame_sizes_and_footprint_match():
+    from scan_to_cad.addon.reconstruct import footprint_matches, frame_hints
+
+    V, F = _plate_and_arm()
+    cloud = scan_mesh(V, F, (0.4, 0.0, 0.0), seed=5)
+    hints = frame_hints(cloud, band=0.06)
+    low = V[V[:, 2] <= 0.06]
+    plate = low[:, :2].max(0) - low[:, :2].min(0)
+    for h in hints:  # each quarter-turned frame carries the footprint's sides in its own axes
+        assert sorted([h.size_x, h.size_y]) == pytest.approx(sorted(plate), abs=0.03)
+        assert footprint_matches(h, V, 0.06, 0.5)
+    # A sliver (a shelf's side) stands on a strip: no frame of it matches the base.
+    sliver = np.column_stack([np.random.default_rng(1).uniform(-0.02, 0.02, 3000),
+                              np.random.default_rng(2).uniform(-0.2, 0.2, 3000),
+                              np.random.default_rng(3).uniform(0.0, 0.9, 3000)])
+    assert not any(footprint_matches(h, V, 0.06, 0.5) for h in frame_hints(sliver, band=0.06))
