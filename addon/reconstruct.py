@@ -959,13 +959,18 @@ def frame_hints(points: np.ndarray, band: float = 0.08) -> list[Frame]:
 
 
 def footprint_matches(frame: Frame, V: np.ndarray, band: float, tolerance: float) -> bool:
-    """Does the cluster's footprint have the size of the template's (the extents of the
-    mesh's lowest `band` metres, in its own axes), within a factor 1 + tolerance either way?"""
+    """Could the cluster's footprint be the template's base (the extents of the mesh's
+    lowest `band` metres, in its own axes)? Its longer side within a factor 1 + tolerance
+    of the base's side along it, its shorter side no longer than 1 + tolerance times
+    the base's: a base seen edge-on shows one side only (a strip), a box or a shelf
+    stands on something of another size."""
     low = V[V[:, 2] <= V[:, 2].min() + band]
-    want = low[:, :2].max(axis=0) - low[:, :2].min(axis=0)
+    want = np.maximum(low[:, :2].max(axis=0) - low[:, :2].min(axis=0), 1e-3)
     got = np.array([frame.size_x, frame.size_y])
-    ratio = np.maximum(got, 1e-3) / np.maximum(want, 1e-3)
-    return bool(np.all(ratio <= 1.0 + tolerance) and np.all(ratio >= 1.0 / (1.0 + tolerance)))
+    i = int(np.argmax(got))
+    r_long = got[i] / want[i]
+    return bool(1.0 / (1.0 + tolerance) <= r_long <= 1.0 + tolerance
+                and got[1 - i] <= (1.0 + tolerance) * want[1 - i])
 
 
 def _turned(cloud: np.ndarray, yaw: float) -> np.ndarray:

@@ -260,8 +260,13 @@ def test_frame_sizes_and_footprint_match():
     for h in hints:  # each quarter-turned frame carries the footprint's sides in its own axes
         assert sorted([h.size_x, h.size_y]) == pytest.approx(sorted(plate), abs=0.03)
         assert footprint_matches(h, V, 0.06, 0.5)
-    # A sliver (a shelf's side) stands on a strip: no frame of it matches the base.
-    sliver = np.column_stack([np.random.default_rng(1).uniform(-0.02, 0.02, 3000),
-                              np.random.default_rng(2).uniform(-0.2, 0.2, 3000),
-                              np.random.default_rng(3).uniform(0.0, 0.9, 3000)])
-    assert not any(footprint_matches(h, V, 0.06, 0.5) for h in frame_hints(sliver, band=0.06))
+    rng = np.random.default_rng(1)
+
+    def block(dx, dy):
+        return rng.uniform([-dx / 2, -dy / 2, 0.0], [dx / 2, dy / 2, 0.9], (3000, 3))
+
+    # The base seen edge-on (only its front side, a 0.42 m strip) may still be it ...
+    assert any(footprint_matches(h, V, 0.06, 0.5) for h in frame_hints(block(0.42, 0.03), band=0.06))
+    # ... a short sliver, a wide box or a long bench are not.
+    for dx, dy in ((0.04, 0.2), (0.9, 0.7), (1.4, 0.4)):
+        assert not any(footprint_matches(h, V, 0.06, 0.5) for h in frame_hints(block(dx, dy), band=0.06))
