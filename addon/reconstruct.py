@@ -86,6 +86,9 @@ class ReconstructSettings:
     # 7-epoch model: 0.05 -> recall 0.940, class accuracy 0.857; 0.01 -> 0.955, 0.867).
     candidate_probability: float = 0.01
     class_switch_margin: float = 0.2    # a runner-up replaces the network's class if its fit is this much better
+    # ... and a class of another model (model "auto": the robot for a cluster the furniture
+    # network named) if its fit is this much better (a box stack had been placed as a robot)
+    model_switch_margin: float = 0.5
     min_extent_ratio: float = 0.5       # a cluster lower or narrower than this x its fitted template is rejected
     min_depth_ratio: float = 0.25       # ... or, in the template's axes, spanning less than this of it either way
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
@@ -118,8 +121,8 @@ class ReconstructSettings:
                 raise ScanToCADError(f"Setting {name} must be a positive number, got {v!r}")
         if self.up_axis != "auto" and self.up_axis not in _UP_PRIORS:
             raise ScanToCADError(f"Setting up_axis must be 'auto' or one of {list(_UP_PRIORS)}")
-        if not 0.0 <= self.class_switch_margin < 1.0:
-            raise ScanToCADError("Setting class_switch_margin must lie in [0, 1)")
+        if not (0.0 <= self.class_switch_margin < 1.0 and 0.0 <= self.model_switch_margin < 1.0):
+            raise ScanToCADError("Settings class_switch_margin and model_switch_margin must lie in [0, 1)")
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
         if not isinstance(self.refine_evaluations_by_group, Mapping) or not all(
@@ -1213,7 +1216,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 # Another class than the network's choice must fit clearly better to win:
                 # similar templates (a sled chair without its runners and a four-legged
                 # one) fit within a few per cent of each other.
-                rank = pl_k.score * (1.0 if name == c.best_class else 1.0 / (1.0 - settings.class_switch_margin))
+                margin = 0.0 if name == c.best_class else \
+                    settings.class_switch_margin if model_k == c.model else settings.model_switch_margin
+                rank = pl_k.score / (1.0 - margin)
                 if best is None or rank < best[0]:
                     best = (rank, pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
             if best is None:

@@ -452,6 +452,42 @@ def test_runner_up_class_that_fits_better_wins(scene):
     assert sum(c.reason == "poor fit" and c.best_class == "Table_3" for c in strict.unidentified) >= 2
 
 
+class ChairOnlyModel:
+    """A one-class stand-in (like the robot model): every cluster is Chair_2, its
+    parameters those of the nearest-height truth chair."""
+    def predict(self, clouds):
+        chairs = [t for t in TRUTH if t[0] == "Chair_2"]
+        out = []
+        for c in clouds:
+            h = c[:, 2].max()
+            p = min(chairs, key=lambda t: abs(standin_evaluate(t[0], t[1])[0][:, 2].max() - h))[1]
+            out.append(Prediction("Chair_2", 1.0, p))
+        return out
+
+
+def test_another_models_class_must_fit_much_better(scene):
+    # The furniture network names every cluster Table_3 (the chairs wrongly, the chair
+    # not among its candidates); a second, one-class model offers Chair_2. Its fit of the
+    # chairs is far better: it wins at the default model_switch_margin ...
+    class TableOnly(RunnerUpPredictor):
+        def predict(self, clouds):
+            out = []
+            for p in super().predict(clouds):
+                probs = np.full(len(self.names), 0.005)
+                probs[self.names.index("Table_3")] = 0.95
+                out.append(Prediction("Table_3", 0.95, p.all_params["Table_3"], probs, p.all_params))
+            return out
+
+    models = {"furniture": TableOnly(), "chairs": ChairOnlyModel()}
+    res = reconstruct(scene, models, standin_evaluate, ReconstructSettings(refine=False))
+    chairs = [o for o in res.objects if o.class_name == "Chair_2"]
+    assert len(chairs) == 2 and all(o.network_class == "Table_3" and o.model == "chairs" for o in chairs)
+    # ... and stays out when asked for a 1000x better fit.
+    strict = reconstruct(scene, models, standin_evaluate,
+                         ReconstructSettings(refine=False, model_switch_margin=0.999))
+    assert not [o for o in strict.objects if o.class_name == "Chair_2"]
+
+
 def test_confident_wrong_template_is_a_poor_fit():
     class AlwaysTable:
         name = "furniture"
