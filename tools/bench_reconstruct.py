@@ -474,7 +474,9 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
          f"`{cmd}` — run {started} UTC on {machine_info()}; {load_before} at the start, {load_after} "
          "at the end (training runs shared the cores while the load is above 2: timings are then pessimistic).", "",
          f"Models: furniture {model_note(paths['furniture'])}, robot "
-         f"{model_note(paths['robot'])}. Settings: defaults of "
+         f"{model_note(paths['robot'])}; rooms (a) and speed (c) with "
+         f"{'the furniture model alone (--furniture-only)' if args.furniture_only else 'every model given, as the default model auto does'}"
+         f". Settings: defaults of "
          f"ReconstructSettings (voxel {settings.voxel_size} m, DBSCAN eps {settings.cluster_eps} m, "
          f"confidence >= {settings.confidence_threshold}, {settings.icp_yaw_starts} ICP yaw starts, refinement "
          f"{'on' if settings.refine else 'off'} with {settings.refine_evaluations} evaluations).", ""]
@@ -587,6 +589,9 @@ def main(argv=None) -> int:
     ap.add_argument("--robot-model")
     ap.add_argument("--parts", default="abcd", help="which parts to run (letters of a, b, c, d)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
+    ap.add_argument("--furniture-only", action="store_true",
+                    help="rooms (a) and speed (c) with the furniture model alone; by default every model "
+                         "is given, as the add-on's default (model 'auto') does")
     ap.add_argument("--setting", action="append", default=[], metavar="NAME=VALUE",
                     help="override a ReconstructSettings field (JSON value), e.g. candidate_probability=0.01")
     args = ap.parse_args(argv)
@@ -614,10 +619,11 @@ def main(argv=None) -> int:
     from scan_to_cad.operators.templates import Evaluator
 
     a = b = c = d = None
+    room_models = {"furniture": models["furniture"]} if args.furniture_only else models
     with Evaluator(registry) as ev:
         if "a" in args.parts:
             log(f"(a) {n_rooms} furniture rooms")
-            a = bench_rooms(ev, {"furniture": models["furniture"]}, registry, n_rooms, ROOM_SEED, settings)
+            a = bench_rooms(ev, room_models, registry, n_rooms, ROOM_SEED, settings)
             log(json.dumps({k: v for k, v in a.items() if k not in ("per_room", "evals")}, indent=1, default=str))
         if "b" in args.parts and "robot" in models:
             log(f"(b) {n_robot} robot rooms")
@@ -625,7 +631,7 @@ def main(argv=None) -> int:
             log(json.dumps({k: v for k, v in b.items() if k not in ("per_room", "evals")}, indent=1, default=str))
         if "c" in args.parts:
             log("(c) speed")
-            c = bench_speed(ev, {"furniture": models["furniture"]}, registry, settings, sizes)
+            c = bench_speed(ev, room_models, registry, settings, sizes)
         if "d" in args.parts:
             log("(d) real scans")
             if os.path.isdir(REALDATA):
