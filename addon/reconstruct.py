@@ -625,18 +625,21 @@ def under_objects(levelled: np.ndarray, settings: ReconstructSettings) -> np.nda
     out = np.zeros(len(levelled), dtype=bool)
     if settings.low_plane_keep_reach <= 0 or low.all() or not low.any():
         return out
+    from scipy.spatial import cKDTree
+
     # Cells of 2 x 2 voxels holding at least 3 points above: a surface or a leg, not the
     # scattered flying pixels of haze (which would shelter the floor tail under them).
+    # Only the occupied cells are kept (a laser scan may span hundreds of metres).
     cell = 2.0 * max(settings.voxel_size, 0.01)
-    xy0 = levelled[:, :2].min(axis=0)
-    ij = np.floor((levelled[:, :2] - xy0) / cell).astype(np.int64)
-    shape = ij.max(axis=0) + 1
-    counts = np.bincount(ij[~low, 0] * shape[1] + ij[~low, 1], minlength=int(shape[0] * shape[1]))
-    grid = counts.reshape(shape) >= 3
-    r = int(math.ceil(settings.low_plane_keep_reach / cell))
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-    grid = ndimage.binary_dilation(grid, structure=(xx ** 2 + yy ** 2) <= r * r)
-    out[low] = grid[ij[low, 0], ij[low, 1]]
+    ij = np.floor(levelled[~low, :2] / cell).astype(np.int64)
+    cells, counts = np.unique(ij, axis=0, return_counts=True)
+    dense = (cells[counts >= 3] + 0.5) * cell
+    if len(dense) == 0:
+        return out
+    # Within the reach of the cell (its centre plus half its diagonal).
+    d, _ = cKDTree(dense).query(levelled[low, :2],
+                                distance_upper_bound=settings.low_plane_keep_reach + cell / math.sqrt(2.0))
+    out[low] = np.isfinite(d)
     return out
 
 
@@ -938,7 +941,7 @@ def footprint_rect(points: np.ndarray, band: float = 0.08) -> tuple[float, np.nd
     c, s = math.cos(yaw), math.sin(yaw)
     centre = mean + np.array([c * cx[k] - s * cy[k], s * cx[k] + c * cy[k]])
     size = np.array([sx[k], sy[k]])
-    if yaw >= math.pi / 2:  # yaw % (pi/2) turns the rectangle a quarter: its sides swap
+    if not 0.0 <= yaw < math.pi / 2:  # yaw % (pi/2) turns the rectangle a quarter: its sides swap
         size = size[::-1]
     return yaw % (math.pi / 2), centre, size
 

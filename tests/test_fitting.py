@@ -270,3 +270,18 @@ def test_frame_sizes_and_footprint_match():
     # ... a short sliver, a wide box or a long bench are not.
     for dx, dy in ((0.04, 0.2), (0.9, 0.7), (1.4, 0.4)):
         assert not any(footprint_matches(h, V, 0.06, 0.5) for h in frame_hints(block(dx, dy), band=0.06))
+
+
+@pytest.mark.parametrize("yaw", [-0.01, 0.0, 0.3, 1.5615, 2.0])
+def test_frame_sides_follow_the_frame(yaw):
+    # A 0.6 x 0.3 m rectangle turned by `yaw`: the frame turned the same way carries its
+    # 0.6 m side along x, whichever quarter the footprint's own yaw (in [0, 90) deg) took.
+    from scan_to_cad.addon.reconstruct import frame_hints
+
+    rng = np.random.default_rng(4)
+    local = rng.uniform([-0.3, -0.15, 0.0], [0.3, 0.15, 0.05], (4000, 3))
+    c, s = math.cos(yaw), math.sin(yaw)
+    pts = local @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+    h = min(frame_hints(pts, band=0.06), key=lambda f: yaw_error_deg(f.yaw, yaw, 1))
+    assert yaw_error_deg(h.yaw, yaw, 1) < 1.0
+    assert h.size_x == pytest.approx(0.6, abs=0.03) and h.size_y == pytest.approx(0.3, abs=0.03)
