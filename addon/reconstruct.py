@@ -906,12 +906,6 @@ def is_frame_bound(model) -> bool:
     return not bool(getattr(model, "settings", {}).get("canonical_yaw", True))
 
 
-def footprint(points: np.ndarray, band: float = 0.08) -> tuple[float, np.ndarray]:
-    """(yaw, centre) of footprint_rect."""
-    yaw, centre, _ = footprint_rect(points, band)
-    return yaw, centre
-
-
 def footprint_rect(points: np.ndarray, band: float = 0.08) -> tuple[float, np.ndarray, np.ndarray]:
     """(yaw, centre, size) of the smallest rectangle around the lowest `band` metres of a
     levelled cluster (a base plate, a table's feet): yaw in [0, pi/2) rad by 1 degree

@@ -127,11 +127,11 @@ def _plate_and_arm():
 
 @pytest.mark.parametrize("true_yaw", [0.2, 1.3, 2.9])
 def test_footprint_gives_the_base_frame(true_yaw):
-    from scan_to_cad.addon.reconstruct import footprint, frame_hints
+    from scan_to_cad.addon.reconstruct import footprint_rect, frame_hints
 
     V, F = _plate_and_arm()
     cloud = scan_mesh(V, F, (true_yaw, 0.7, -1.1), seed=3)
-    yaw, centre = footprint(cloud, band=0.06)
+    yaw, centre, _ = footprint_rect(cloud, band=0.06)
     assert yaw_error_deg(yaw, true_yaw, 4) < 1.0
     assert np.hypot(centre[0] - 0.7, centre[1] + 1.1) < 0.02
     hints = frame_hints(cloud, band=0.06)
@@ -220,7 +220,7 @@ def test_footprint_cloud_is_the_base_under_the_turret_not_the_clutter_by_the_arm
     # turret on it, an arm reaching out and down towards a crate whose low rim lies
     # 0.35 m beyond the plate. The crate's low voxels are within footprint_reach of
     # the arm's end; the outline must still be the plate's alone.
-    from scan_to_cad.addon.reconstruct import ReconstructSettings, _footprint_clouds, footprint
+    from scan_to_cad.addon.reconstruct import ReconstructSettings, _footprint_clouds, footprint_rect
 
     s = ReconstructSettings()
     v = s.voxel_size
@@ -245,7 +245,7 @@ def test_footprint_cloud_is_the_base_under_the_turret_not_the_clutter_by_the_arm
     sigma = np.full(len(lev), 0.003)
     (out,) = _footprint_clouds(lev, keep, band, sigma, [cluster], s)
     assert len(out) >= n_p and np.linalg.norm(out[:, :2], axis=1).max() < 0.31  # no crate voxel
-    got, centre = footprint(out, band=s.footprint_band)
+    got, centre, _ = footprint_rect(out, band=s.footprint_band)
     assert yaw_error_deg(got, yaw, 4) < 1.0 and np.hypot(*centre[:2]) < 0.02
 
 
