@@ -431,10 +431,10 @@ def main(argv=None) -> int:
             for ck in (args.furniture, args.baseline, args.robot):
                 if ck:
                     cfg = torch.load(ck, map_location="cpu", weights_only=False)["config"]
-                    data = cfg.get("data")
-                    train_dirs += (data if isinstance(data, list) else [data]) + [cfg.get("val")]
-                    train_dirs += [d for h in cfg.get("data_history", [])
-                                   for d in (h["data"] if isinstance(h["data"], list) else [h["data"]])]
+                    # "data": one directory, or a list of them; data_history: the sets of earlier epochs
+                    for rec in [cfg.get("data")] + [h["data"] for h in cfg.get("data_history", [])]:
+                        train_dirs += rec if isinstance(rec, list) else [rec]
+                    train_dirs.append(cfg.get("val"))
             checked = check_disjoint(d, train_dirs, log)
             layout = layout_for(which)
             samples = load_dataset(d, layout, only_scanned=True)

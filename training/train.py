@@ -130,8 +130,8 @@ def main(argv=None) -> int:
             config["epochs"] = args.epochs
         if data_record(args.data) != config.get("data"):
             log(f"training data changes on resume: {config.get('data')} -> {data_record(args.data)}")
-            config.setdefault("data_history", []).append(
-                {"from_epoch": ckpt["epoch"], "data": data_record(args.data)})
+            # The sets trained on so far stay on record (the test-seed check reads them all).
+            config.setdefault("data_history", []).append({"until_epoch": ckpt["epoch"], "data": config.get("data")})
             config["data"] = data_record(args.data)
         log(f"resuming from {last_path} at epoch {ckpt['epoch']} ({ckpt['elapsed_s'] / 60:.1f} min done)")
     else:

@@ -91,3 +91,21 @@ def test_resume_without_checkpoint_fails(tiny_data, tmp_path):
     data, val = tiny_data
     rc = train.main(["--data", data, "--val", val, "--out", str(tmp_path / "none"), "--resume", *FAST])
     assert rc == 2
+
+
+def test_resume_with_a_second_data_set(tiny_data, tmp_path):
+    # A fresh set added on --resume: both are loaded and the change is recorded.
+    data, val = tiny_data
+    extra = str(tmp_path / "extra")
+    write_synthetic_dataset(extra, layout_for("furniture"), per_class=2, seed=13, n_points=256)
+    out = str(tmp_path / "two")
+    run_train(data, val, out, "smanet", "--epochs", "1", "--limit", "0")
+    rc = train.main(["--data", data, "--data", extra, "--val", val, "--model", "smanet", "--which", "furniture",
+                     "--out", out, *FAST, "--limit", "0", "--epochs", "2", "--resume"])
+    assert rc == 0
+    cfg = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=False)["config"]
+    assert cfg["data"] == [os.path.abspath(data), os.path.abspath(extra)]
+    assert cfg["data_history"] == [{"until_epoch": 1, "data": os.path.abspath(data)}]
+    with open(os.path.join(out, "train.log"), encoding="utf-8") as fh:
+        log = fh.read()
+    assert "training data changes on resume" in log and "60 training samples" in log
