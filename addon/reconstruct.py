@@ -667,13 +667,13 @@ def structural_mask(levelled: np.ndarray, planes: Sequence[Plane], R: np.ndarray
         horizontal = math.sqrt(max(0.0, 1.0 - n[2] ** 2)) < sin_tol
         if not (vertical or horizontal):
             continue
+        height = -d / n[2] if horizontal else math.nan
         if horizontal:
-            height = -d / n[2]
             if settings.low_plane_height < height < settings.max_height:
                 continue
         h = levelled @ n + d
         near = np.abs(h) < (pl.band or settings.plane_distance)
-        if horizontal and -d / n[2] <= settings.low_plane_height:
+        if horizontal and height <= settings.low_plane_height:
             if protect is None:
                 protect = under_objects(levelled, settings)
             near &= ~protect
@@ -1172,12 +1172,12 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             # confidence names the cluster's best guess.
             pred, model_name, _ = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
             c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
-            cands = [(n, p, v, m, hint) for pr, m, hint in per_model
-                     for n, p, v in class_candidates(pr, settings, registry)]
+            per_model_cands = [class_candidates(pr, settings, registry) for pr, _, _ in per_model]
+            cands = [(n, p, v, m, hint) for (_, m, hint), cc in zip(per_model, per_model_cands)
+                     for n, p, v in cc]
             if c.best_class not in registry.by_name:
                 c.reason = "unknown class"
-            elif max(sum(p for _, p, _ in class_candidates(pr, settings, registry)) for pr, _, _ in per_model) \
-                    < settings.confidence_threshold:
+            elif max(sum(p for _, p, _ in cc) for cc in per_model_cands) < settings.confidence_threshold:
                 c.reason = "low confidence"
             elif settings.require_floor_contact and not c.touches_floor:
                 c.reason = "does not touch the floor"
@@ -1246,11 +1246,12 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                     if MeshDistance(V2, F2)(to_template(sub, ref.pose)).mean() < d_before:
                         params, pose, V_fit, F_fit, refined = ref.params, ref.pose, V2, F2, True
                 st.done("refine")
-            d_fit = MeshDistance(V_fit, F_fit)(to_template(p_lev, pose))
+            p_tpl = to_template(p_lev, pose)
+            d_fit = MeshDistance(V_fit, F_fit)(p_tpl)
             rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
             share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
             ext = V_fit.max(axis=0) - V_fit.min(axis=0)
-            covers = covers_template(c.size, to_template(p_lev, pose), ext, settings)
+            covers = covers_template(c.size, p_tpl, ext, settings)
             if share < settings.min_fitness or not covers:
                 # The best fit of the named template leaves much of the cluster far from it,
                 # or the cluster is a small piece of the template's size: not that template
