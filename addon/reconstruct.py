@@ -845,6 +845,18 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
     return out
 
 
+def size_verdict(points: np.ndarray, settings: ReconstructSettings) -> str | None:
+    """Why a cluster (its processing points) is not furniture-sized, or None when it is."""
+    size = points.max(0) - points.min(0)
+    if len(points) < settings.min_cluster_points:
+        return "too_few_points"
+    if size.max() < settings.min_extent:
+        return "too_small"
+    if size[:2].max() > settings.max_extent or size[2] > settings.max_height:
+        return "too_large"
+    return None
+
+
 def _group_indices(labels: np.ndarray) -> dict[int, np.ndarray]:
     """{label: indices} for labels >= 0, vectorised grouping."""
     order = np.argsort(labels, kind="stable")
@@ -1100,16 +1112,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     accepted: list[np.ndarray] = []  # processing voxel indices per kept cluster
     for lab, members in _group_indices(labels).items():
         vidx = cand_idx[members]
-        p = lev[vidx]
-        size = p.max(0) - p.min(0)
-        if len(vidx) < settings.min_cluster_points:
-            dropped["too_few_points"] += 1
-            continue
-        if size.max() < settings.min_extent:
-            dropped["too_small"] += 1
-            continue
-        if size[:2].max() > settings.max_extent or size[2] > settings.max_height:
-            dropped["too_large"] += 1
+        verdict = size_verdict(lev[vidx], settings)
+        if verdict:
+            dropped[verdict] += 1
             continue
         voxel_label[vidx] = len(accepted)
         accepted.append(vidx)
@@ -1289,8 +1294,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             vidx = voxels_of[id(c)]
             for members in _group_indices(split_cluster(lev[vidx], settings)).values():
                 piece = vidx[members]
-                size = lev[piece].max(0) - lev[piece].min(0)
-                if len(piece) >= settings.min_cluster_points and size.max() >= settings.min_extent:
+                if size_verdict(lev[piece], settings) is None:
                     pieces.append(make_cluster(piece))
                     owner.append(id(c))
         st.done("cluster")
