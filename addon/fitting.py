@@ -293,11 +293,17 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         state["n"] += 1
         params, pose = unpack(x)
         key = params.tobytes()
-        if mesh_cache.get("key") != key:  # the pose columns of the Jacobian reuse the mesh
+        # The pose columns of a Jacobian reuse the mesh of the point it is taken at,
+        # evaluated just before (its k parameter columns came between): k + 2 meshes kept.
+        mesh = mesh_cache.pop(key, None)
+        if mesh is None:
             V, F = check_mesh(*evaluate(class_name, params), class_name)
-            mesh_cache.update(key=key, V=V, F=F, dist=MeshDistance(V, F), area=triangle_areas(V, F))
-        V, F, area = mesh_cache["V"], mesh_cache["F"], mesh_cache["area"]
-        d_scan = mesh_cache["dist"](to_template(pts, pose))
+            mesh = {"V": V, "F": F, "dist": MeshDistance(V, F), "area": triangle_areas(V, F)}
+        mesh_cache[key] = mesh  # most recent last
+        while len(mesh_cache) > k + 2:
+            mesh_cache.pop(next(iter(mesh_cache)))
+        V, F, area = mesh["V"], mesh["F"], mesh["area"]
+        d_scan = mesh["dist"](to_template(pts, pose))
         # Samples fixed on the triangles of the first mesh, weighted by how each
         # triangle's area changed: the objective stays continuous in the params.
         if recipe.get("n_faces") != len(F):
