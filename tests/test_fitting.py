@@ -212,6 +212,9 @@ def test_refine_evaluates_the_template_only_when_parameters_change():
                      (0.23, 0.53, 0.28), max_evaluations=60)
     # the 3 pose columns of each finite-difference Jacobian reuse the mesh
     assert len(calls) < ref.n_evaluations - 10
+    # ... also of the point the Jacobian is taken at, evaluated before its k parameter
+    # columns: no parameters are evaluated twice, except by the before/after deviations
+    assert len(calls) - len({c.tobytes() for c in calls}) <= 2
     assert ref.improved
 
 
