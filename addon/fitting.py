@@ -313,7 +313,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         samples = np.einsum("nk,nkd->nd", bary, V[F[tri]])
         w = area[tri] / recipe["area0"]
         lev = pose_matrix(*pose)
-        d_mesh, _ = tree.query(samples @ lev[:3, :3].T + lev[:3, 3], k=1)
+        # Beyond the cap every distance costs the cap: the search stops there (same result).
+        d_mesh, _ = tree.query(samples @ lev[:3, :3].T + lev[:3, 3], k=1, distance_upper_bound=coverage_cap)
         d_mesh = np.minimum(d_mesh, coverage_cap) * np.sqrt(w / w.mean())
         r = np.concatenate([d_scan / math.sqrt(len(pts)),
                             d_mesh * math.sqrt(coverage_weight / len(d_mesh)),

@@ -565,22 +565,27 @@ def _footprint_clouds(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma
     out = [np.zeros((0, 3)) for _ in clusters]
     if len(low) == 0 or not clusters:
         return out
-    tree = cKDTree(lev[low])
-    n_near = np.array([len(v) for v in tree.query_ball_point(lev[low], 1.5 * settings.voxel_size)]) - 1
+    n_near = cKDTree(lev[low]).query_ball_point(lev[low], 1.5 * settings.voxel_size, return_length=True) - 1
     low = low[n_near >= settings.footprint_neighbors]
     if len(low) == 0:
         return out
-    low_tree = cKDTree(lev[low, :2])
+    low_xy = lev[low, :2]
+    reach = settings.footprint_reach
     for i, vidx in enumerate(clusters):
         # Around the cluster's lowest part: an arm stretched over the floor would gather
         # the low voxels of clutter or another object into the outline.
         anchor = vidx[lev[vidx, 2] <= settings.footprint_anchor_height]
         if len(anchor) < 10:
             anchor = vidx
-        near = low_tree.query_ball_point(lev[anchor, :2], settings.footprint_reach)
-        rows = np.unique(np.fromiter((j for lst in near for j in lst), dtype=np.int64))
-        out[i] = _central_piece(lev[low[rows]], np.median(lev[anchor, :2], axis=0),
-                                2.5 * settings.voxel_size)
+        a_xy = lev[anchor, :2]
+        # The low voxels within `reach` of an anchor voxel (those of the anchors' box
+        # grown by reach, asked of a tree of the anchors), in ascending order.
+        box = np.all((low_xy >= a_xy.min(axis=0) - reach) & (low_xy <= a_xy.max(axis=0) + reach), axis=1)
+        rows = np.nonzero(box)[0]
+        if len(rows):
+            d, _ = cKDTree(a_xy).query(low_xy[rows], distance_upper_bound=reach * (1 + 1e-9))
+            rows = rows[np.isfinite(d)]
+        out[i] = _central_piece(lev[low[rows]], np.median(a_xy, axis=0), 2.5 * settings.voxel_size)
     return out
 
 
@@ -970,14 +975,20 @@ def frame_hints(points: np.ndarray, band: float = 0.08) -> list[Frame]:
                   float(size[k % 2]), float(size[(k + 1) % 2])) for k in range(4)]
 
 
-def footprint_matches(frame: Frame, V: np.ndarray, band: float, tolerance: float) -> bool:
-    """Could the cluster's footprint be the template's base (the extents of the mesh's
-    lowest `band` metres, in its own axes)? Its longer side within a factor 1 + tolerance
-    of the base's side along it, its shorter side no longer than 1 + tolerance times
-    the base's: a base seen edge-on shows one side only (a strip), a box or a shelf
-    stands on something of another size."""
+def base_size(V: np.ndarray, band: float) -> np.ndarray:
+    """(2,) extents along the template's x and y of a mesh's lowest `band` metres: its base."""
     low = V[V[:, 2] <= V[:, 2].min() + band]
-    want = np.maximum(low[:, :2].max(axis=0) - low[:, :2].min(axis=0), 1e-3)
+    return np.maximum(low[:, :2].max(axis=0) - low[:, :2].min(axis=0), 1e-3)
+
+
+def footprint_matches(frame: Frame, V: np.ndarray | None, band: float, tolerance: float,
+                      base: np.ndarray | None = None) -> bool:
+    """Could the cluster's footprint be the template's base (the extents of the mesh's
+    lowest `band` metres, in its own axes; or `base`, those extents given)? Its longer side
+    within a factor 1 + tolerance of the base's side along it, its shorter side no longer
+    than 1 + tolerance times the base's: a base seen edge-on shows one side only (a strip),
+    a box or a shelf stands on something of another size."""
+    want = base_size(V, band) if base is None else np.asarray(base, dtype=np.float64)
     got = np.array([frame.size_x, frame.size_y])
     i = int(np.argmax(got))
     r_long = got[i] / want[i]
@@ -995,14 +1006,18 @@ def _turned(cloud: np.ndarray, yaw: float) -> np.ndarray:
 
 
 def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band: float = 0.08,
-                 footprints: list[np.ndarray] | None = None) -> list[list[tuple[Any, str, Any]]]:
+                 footprints: list[np.ndarray] | None = None,
+                 frame_ok: Callable[[str, Frame], bool] | None = None) -> list[list[tuple[Any, str, Any]]]:
     """Every model's predictions per cloud, [(prediction, model name, frame hint)], one
     batched predict call per model. A frame-bound model sees each cloud turned into
     its four candidate template frames (frame_hints) and gives one prediction per frame,
     with that frame (yaw, x, y) as the hint for the placement; other models give one
     prediction (hint None). footprints: per cloud, the points whose outline gives its
     frame (_footprint_clouds); where one has fewer than 20, the cloud's lowest
-    footprint_band metres are used."""
+    footprint_band metres are used. frame_ok(model name, frame): where given, only the
+    frames it accepts are run through the network (the footprint check the placement
+    makes anyway, made before the inference it saves); a cloud with none accepted
+    keeps its first frame, for its report."""
     out: list[list[tuple[Any, str, Any]]] = [[] for _ in clouds]
 
     def hints(i):
@@ -1013,6 +1028,8 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
     for name, model in _model_items(models, selected):
         if is_frame_bound(model):
             frames = [hints(i) for i in range(len(clouds))]
+            if frame_ok is not None:
+                frames = [[h for h in hs if frame_ok(name, h)] or hs[:1] for hs in frames]
             batch = [_turned(c, h[0]) for c, hs in zip(clouds, frames) for h in hs]
             owner = [(i, h) for i, hs in enumerate(frames) for h in hs]
         else:
@@ -1152,6 +1169,21 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     L_inv = np.eye(4)
     L_inv[:3, :3], L_inv[:3, 3] = R.T, -R.T @ t
 
+    # The bases of the frame-bound models' templates (the robot's does not depend on its
+    # angles): a frame whose footprint is unlike all of them is not worth an inference.
+    bases: dict[str, list[np.ndarray]] = {}
+    for name, model in _model_items(models, settings.model):
+        if is_frame_bound(model):
+            bases[name] = [base_size(check_mesh(*evaluate(tc.name, tc.defaults), tc.name)[0],
+                                     settings.footprint_band)
+                           for tc in getattr(model, "classes", []) if tc.name in registry.by_name]
+
+    def frame_ok(name: str, frame: Frame) -> bool:
+        if not bases.get(name):
+            return True
+        return any(footprint_matches(frame, None, settings.footprint_band, settings.footprint_size_tolerance,
+                                     base=b) for b in bases[name])
+
     def identify_and_fit(built, f0, f1):
         """Identify the clusters (one batched call per model), place and refine the
         candidates, keep the best fit: (objects, unidentified)."""
@@ -1166,7 +1198,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         footprints = None
         if any(is_frame_bound(m) for _, m in _model_items(models, settings.model)):
             footprints = _footprint_clouds(lev, keep, band, floor_sigma, [vidx for _, vidx, _ in built], settings)
-        predictions = identify_all(clouds, models, settings.model, settings.footprint_band, footprints)
+        predictions = identify_all(clouds, models, settings.model, settings.footprint_band, footprints,
+                                   frame_ok)
         st.done("identify")
 
         objects: list[FittedObject] = []

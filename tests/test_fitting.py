@@ -288,3 +288,36 @@ def test_frame_sides_follow_the_frame(yaw):
     h = min(frame_hints(pts, band=0.06), key=lambda f: yaw_error_deg(f.yaw, yaw, 1))
     assert yaw_error_deg(h.yaw, yaw, 1) < 1.0
     assert h.size_x == pytest.approx(0.6, abs=0.03) and h.size_y == pytest.approx(0.3, abs=0.03)
+
+
+def test_frames_unlike_the_template_base_are_not_run_through_the_network():
+    from scan_to_cad.addon.reconstruct import base_size, footprint_matches, frame_hints, identify_all
+
+    V, F = _plate_and_arm()
+    seen = []
+
+    class FrameBound:  # a one-class model trained in its template's frame, like the robot's
+        settings = {"canonical_yaw": False}
+
+        def predict(self, clouds):
+            seen.append(len(clouds))
+            return [("Robot", 1.0) for _ in clouds]
+
+    rng = np.random.default_rng(2)
+    plate = scan_mesh(V, F, (0.4, 0.0, 0.0), seed=5)
+    bench = rng.uniform([-0.7, -0.2, 0.0], [0.7, 0.2, 0.45], (3000, 3))
+    base = base_size(V, 0.06)
+    for h in frame_hints(plate, 0.06) + frame_hints(bench, 0.06):  # given base == measured on V
+        assert footprint_matches(h, None, 0.06, 0.5, base=base) == footprint_matches(h, V, 0.06, 0.5)
+
+    def ok(name, frame):
+        return footprint_matches(frame, None, 0.06, 0.5, base=base)
+
+    out = identify_all([plate, bench], {"robot": FrameBound()}, "auto", 0.06, frame_ok=ok)
+    n_plate = sum(ok("robot", h) for h in frame_hints(plate, 0.06))
+    assert n_plate >= 1 and seen == [n_plate + 1]  # the bench keeps one frame, for its report
+    assert len(out[0]) == n_plate and len(out[1]) == 1
+    assert not ok("robot", out[1][0][2])
+    seen.clear()
+    out = identify_all([plate, bench], {"robot": FrameBound()}, "auto", 0.06)
+    assert seen == [8] and [len(o) for o in out] == [4, 4]
