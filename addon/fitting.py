@@ -146,7 +146,8 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
     cluster: (N, 3) levelled points of one object; V, F: template mesh (template space).
     The ICP result is projected back onto yaw + (x, y) translation (objects
     stand on the floor) and scored by true point-to-mesh distances; the best
-    start wins (ICP runs on at most max_points of the cluster). Returns a Placement.
+    start wins (ICP runs on at most max_points of the cluster, the coarse starts on a
+    third of those). Returns a Placement.
     """
     if len(cluster) > max_points:
         rng = np.random.default_rng(seed)
@@ -166,8 +167,11 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
     scoring = cluster if n_score >= len(cluster) else \
         cluster[np.random.default_rng(seed + 1).choice(len(cluster), n_score, replace=False)]
 
-    def run(T, max_d, iters, pts=cluster):
-        T = o3d.pipelines.registration.registration_icp(source, target, max_d, T, est,
+    # The coarse starts also run their ICP on that third: a start is only ranked there.
+    coarse_source = source if scoring is cluster else o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scoring))
+
+    def run(T, max_d, iters, pts=cluster, src=source):
+        T = o3d.pipelines.registration.registration_icp(src, target, max_d, T, est,
                                                         crit(max_iteration=iters)).transformation
         M = np.linalg.inv(T)  # template -> levelled
         pose = (math.atan2(M[1, 0], M[0, 0]), float(M[0, 3]), float(M[1, 3]))
@@ -180,7 +184,7 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
         if cancel is not None and cancel():
             raise Cancelled()
         init = np.linalg.inv(pose_matrix(yaw0, centre[0], centre[1]))  # levelled -> template
-        coarse.append(run(init, coarse_distance, 15, scoring))
+        coarse.append(run(init, coarse_distance, 15, scoring, coarse_source))
     coarse.sort(key=lambda r: r[2][2])
     best: Placement | None = None
     for T, _, _ in coarse[:2]:  # only the two most promising starts are polished
