@@ -763,6 +763,14 @@ def split_cluster(points: np.ndarray, settings: ReconstructSettings) -> np.ndarr
     return sub
 
 
+def split_pieces(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
+    """A poorly fitting cluster's pieces: split_cluster, then merge_fragments. The tighter
+    clustering breaks thin parts as well as bridges (a swivel chair pulled from the table
+    it touched comes out as its star base and, floating over it, its seat); the first
+    pass's fragment rules put such pieces together again. Labels (m,), -1 = noise."""
+    return merge_fragments(points, split_cluster(points, settings), settings)
+
+
 def _tight_dbscan(points: np.ndarray, eps: float, min_pts: int, settings: ReconstructSettings) -> np.ndarray:
     """The re-clustering both splits use: DBSCAN at eps (never below 1.5 voxels), then
     the thin vertical parts it leaves as noise handed back (_reattach_noise)."""
@@ -1325,7 +1333,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         pieces, owner = [], []
         for c in retry:
             vidx = voxels_of[id(c)]
-            for members in _group_indices(split_cluster(lev[vidx], settings)).values():
+            for members in _group_indices(split_pieces(lev[vidx], settings)).values():
                 piece = vidx[members]
                 if size_verdict(lev[piece], settings) is None:
                     pieces.append(make_cluster(piece))

@@ -566,3 +566,31 @@ def test_a_sliver_does_not_cover_its_template():
     assert not covers_template(turned.max(0) - turned.min(0), sliver, mesh_ext, s)
     low = body * np.array([1, 1, 0.3])                  # a third of its height
     assert not covers_template(low.max(0) - low.min(0), low, mesh_ext, s)
+
+
+def test_split_of_a_joined_cluster_keeps_a_floating_seat_with_its_base():
+    """A table and a swivel chair touching it are one cluster; split tighter, the table
+    comes apart from the chair, and so do the chair's star base and its seat (the thin
+    column between them unseen). The seat floats over the base: they stay one piece."""
+    from scan_to_cad.addon.reconstruct import _group_indices, split_cluster, split_pieces
+
+    def box(lo, hi, step=0.02):
+        axes = [np.arange(a, b + 1e-9, step) if b - a > step else np.array([(a + b) / 2]) for a, b in zip(lo, hi)]
+        g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        return g
+
+    table = [box((-0.5, -0.3, 0.72), (0.5, 0.3, 0.74))]
+    table += [box((x - 0.02, y - 0.02, 0.0), (x + 0.02, y + 0.02, 0.72))
+              for x in (-0.46, 0.46) for y in (-0.26, 0.26)]
+    base = box((0.56, -0.25, 0.02), (1.06, 0.25, 0.06))     # 2 cm from the table's legs
+    seat = box((0.6, -0.22, 0.44), (1.02, 0.22, 0.48))      # over the base, no column
+    back = box((1.0, -0.22, 0.5), (1.02, 0.22, 0.9))
+    pts = np.concatenate(table + [base, seat, back])
+    s = ReconstructSettings()
+    n_table = sum(len(t) for t in table)
+    whole = _group_indices(split_cluster(pts, s))
+    assert len(whole) >= 3                                  # table, base, seat + back apart
+    pieces = _group_indices(split_pieces(pts, s))
+    assert len(pieces) == 2
+    chair = max(pieces.values(), key=lambda idx: pts[idx, 0].mean())
+    assert len(chair) == len(pts) - n_table and pts[chair, 0].min() > 0.5
