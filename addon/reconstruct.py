@@ -74,6 +74,10 @@ class ReconstructSettings:
     cluster_min_points: int = 6         # DBSCAN core-point neighbours (a thin leg is a line of voxels)
     merge_gap: float = 0.10             # a small cluster this close (box to box, m) to a larger one joins it
     fragment_points: int = 400          # processing points; clusters below this may be merged as fragments
+    # A cluster that does not reach the floor joins the floor-standing one whose box overlaps
+    # more than this share of the smaller box (horizontally): a seat seen from the side over
+    # its star base overlaps it by 0.4 (0.5 lost one such chair in the 20 tuning rooms).
+    float_merge_overlap: float = 0.3
     min_cluster_points: int = 120       # processing points; fewer = clutter
     min_extent: float = 0.15            # largest side of a cluster's box, below = too small
     max_extent: float = 2.5             # above = too large to be furniture (walls, rooms)
@@ -125,6 +129,8 @@ class ReconstructSettings:
             raise ScanToCADError("Settings class_switch_margin and model_switch_margin must lie in [0, 1)")
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
+        if not 0.0 <= self.float_merge_overlap <= 1.0:
+            raise ScanToCADError("Setting float_merge_overlap must lie in [0, 1]")
         if not isinstance(self.refine_evaluations_by_group, Mapping) or not all(
                 isinstance(v, int) and v >= 1 for v in self.refine_evaluations_by_group.values()):
             raise ScanToCADError("Setting refine_evaluations_by_group must map group names to positive integers")
@@ -828,7 +834,7 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
                     break
         if k not in target:
             anchors.append(k)
-    # A piece that does not reach the floor above (most of) the footprint of one that
+    # A piece that does not reach the floor above (much of) the footprint of one that
     # does is the same object: a table top whose thin legs were cut off it, a seat
     # over its frame. It joins the floor-standing cluster it overlaps most.
     merged = {a: [a] + [k for k, t in target.items() if t == a] for a in anchors}
@@ -839,7 +845,7 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
     for a in anchors:
         if lo2[a][2] < settings.floor_contact:
             continue
-        best, best_share = None, 0.5
+        best, best_share = None, settings.float_merge_overlap
         area_a = np.prod(np.maximum(hi2[a][:2] - lo2[a][:2], 1e-3))
         for b in standing:
             ov = np.prod(np.maximum(np.minimum(hi2[a][:2], hi2[b][:2]) - np.maximum(lo2[a][:2], lo2[b][:2]), 0.0))

@@ -594,3 +594,21 @@ def test_split_of_a_joined_cluster_keeps_a_floating_seat_with_its_base():
     assert len(pieces) == 2
     chair = max(pieces.values(), key=lambda idx: pts[idx, 0].mean())
     assert len(chair) == len(pts) - n_table and pts[chair, 0].min() > 0.5
+
+
+def test_a_seat_seen_off_centre_over_its_base_joins_it():
+    """A swivel chair seen from afar: the seat (its column unseen) floats over a corner of
+    its star base; their boxes overlap by 0.47 of the seat's. It joins the base (the
+    float_merge_overlap rule); a piece beside the base, overlapping it by less, does not."""
+    from scan_to_cad.addon.reconstruct import merge_fragments
+
+    rng = np.random.default_rng(5)
+    base = rng.uniform([0.0, 0.0, 0.0], [0.5, 0.5, 0.08], (600, 3))
+    seat = rng.uniform([0.25, 0.2, 0.45], [0.65, 0.6, 0.85], (600, 3))    # 0.25 x 0.3 of its 0.4 x 0.4 over it
+    other = rng.uniform([0.45, -0.5, 0.45], [0.85, -0.03, 0.85], (600, 3))  # no overlap
+    pts = np.concatenate([base, seat, other])
+    labels = np.repeat(np.arange(3), 600).astype(np.int32)
+    out = merge_fragments(pts, labels, ReconstructSettings())
+    assert len(set(out[:1200])) == 1 and out[1200] != out[0]
+    strict = merge_fragments(pts, labels, ReconstructSettings(float_merge_overlap=0.5))
+    assert len(set(strict[:1200])) == 2
