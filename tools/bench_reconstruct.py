@@ -20,6 +20,8 @@ used in training: object training data uses seeds 0..99 and no rooms).
 (c) Speed: a 1,000,000-point room with 8 objects end to end, per-stage split, and the
     growth 100k -> 1M -> 5M points (subsets / jittered copies of one room's points).
 (d) The real scans in ../shared/realdata: what is found, and docs/real_<name>.png.
+(e) Hold-out: 20 more rooms (seeds 250000..) drawn the same way as (a), never used to
+    choose a change (the tuning rooms 240000.. are), to show how far (a)'s figures carry over.
 Writes docs/results.md between <!-- bench_reconstruct:start/end --> (unless --no-write).
 """
 from __future__ import annotations
@@ -50,6 +52,8 @@ from scan_to_cad.addon.registry import load_registry  # noqa: E402
 REALDATA = os.path.join(os.path.dirname(ROOT), "shared", "realdata")
 DOCS = os.path.join(ROOT, "docs")
 ROOM_SEED = 200000       # accuracy rooms: 200000 + i
+HOLDOUT_SEED = 250000    # (e) hold-out rooms, never used to choose a change
+TUNING_SEED = 240000     # rooms for trying changes on (not reported here)
 ROBOT_SEED = 210000      # robot rooms
 SPEED_SEED = 220000      # the speed room
 MATCH_RADIUS = 0.20      # m, horizontal
@@ -469,7 +473,31 @@ def mark(ok: bool) -> str:
     return "met" if ok else "**missed**"
 
 
-def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after) -> str:
+def rooms_table(a: dict, heading: str, seed0: int) -> list[str]:
+    """Markdown lines of one room set's results (parts a and e)."""
+    return [heading + f" (seeds {seed0}..{seed0 + a['rooms'] - 1}, "
+            f"mean {a['points_mean'] / 1e3:.0f}k points, {a['truth']} furniture instances)", "",
+            "| metric | value | target |", "|---|---|---|",
+            f"| detection recall (fitted object within 20 cm) | {fmt(a['recall'])} ({a['matched']}/{a['truth']}) | >= 0.95, {mark(a['recall'] >= 0.95)} |",
+            f"| detection precision | {fmt(a['precision'])} ({a['matched']}/{a['objects']}) | >= 0.95, {mark(a['precision'] >= 0.95)} |",
+            f"| segmentation (any cluster within 20 cm) | {fmt(a['segmented'])} | - |",
+            f"| class accuracy (matched) | {fmt(a['class_accuracy'])} | >= 0.95, {mark(a['class_accuracy'] >= 0.95)} |",
+            f"| yaw error mean / median / max (deg, mod symmetry) | {fmt(a['yaw_mean'], 1)} / {fmt(a['yaw_median'], 1)} / {fmt(a['yaw_max'], 1)} | mean <= 10, {mark(a['yaw_mean'] <= 10)} |",
+            f"| share of yaw errors <= 10 deg | {fmt(a['yaw_within_10'])} | - |",
+            f"| Erm after refinement | {fmt(a['Erm_after'], 4)} | <= 0.03, {mark(a['Erm_after'] <= 0.03)} |",
+            f"| Erm network only | {fmt(a['Erm_before'], 4)} | - |",
+            f"| mean deviation network-only -> refined (mm) | {fmt(a['mean_dev_before'] * 1000, 2)} -> {fmt(a['mean_dev'] * 1000, 2)} | - |",
+            f"| refinement kept (share of objects) | {fmt(a['refined_share'], 2)} | - |",
+            f"| centre error of matched objects (cm) | {fmt(a['centre_error'] * 100, 1)} | - |",
+            f"| mean reconstruct() time per room (s) | {fmt(a['time_mean'], 1)} | - |", "",
+            f"Missed instances: {', '.join(a['missed']) or 'none'}. False positives (fitted, no truth within 20 cm): "
+            f"{', '.join(a['false_positives']) or 'none'}. Confusions: "
+            f"{', '.join(f'{k} x{v}' for k, v in a['confusions'].items()) or 'none'}.", "",
+            "Erm per class (network only -> refined): " + ", ".join(
+                f"{k} {v[0]:.3f} -> {v[1]:.3f}" for k, v in a["Erm_per_class"].items()) + ".", ""]
+
+
+def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after, e=None) -> str:
     L = ["## Reconstruction (issue 6): quality, robot, speed, real scans", "",
          f"`{cmd}` — run {started} UTC on {machine_info()}; {load_before} at the start, {load_after} "
          "at the end (training runs shared the cores while the load is above 2: timings are then pessimistic).", "",
@@ -485,26 +513,13 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
     if notes:
         L.append("")
     if a:
-        L += [f"### (a) {a['rooms']} synthetic rooms (seeds {ROOM_SEED}..{ROOM_SEED + a['rooms'] - 1}, "
-              f"mean {a['points_mean'] / 1e3:.0f}k points, {a['truth']} furniture instances)", "",
-              "| metric | value | target |", "|---|---|---|",
-              f"| detection recall (fitted object within 20 cm) | {fmt(a['recall'])} ({a['matched']}/{a['truth']}) | >= 0.95, {mark(a['recall'] >= 0.95)} |",
-              f"| detection precision | {fmt(a['precision'])} ({a['matched']}/{a['objects']}) | >= 0.95, {mark(a['precision'] >= 0.95)} |",
-              f"| segmentation (any cluster within 20 cm) | {fmt(a['segmented'])} | - |",
-              f"| class accuracy (matched) | {fmt(a['class_accuracy'])} | >= 0.95, {mark(a['class_accuracy'] >= 0.95)} |",
-              f"| yaw error mean / median / max (deg, mod symmetry) | {fmt(a['yaw_mean'], 1)} / {fmt(a['yaw_median'], 1)} / {fmt(a['yaw_max'], 1)} | mean <= 10, {mark(a['yaw_mean'] <= 10)} |",
-              f"| share of yaw errors <= 10 deg | {fmt(a['yaw_within_10'])} | - |",
-              f"| Erm after refinement | {fmt(a['Erm_after'], 4)} | <= 0.03, {mark(a['Erm_after'] <= 0.03)} |",
-              f"| Erm network only | {fmt(a['Erm_before'], 4)} | - |",
-              f"| mean deviation network-only -> refined (mm) | {fmt(a['mean_dev_before'] * 1000, 2)} -> {fmt(a['mean_dev'] * 1000, 2)} | - |",
-              f"| refinement kept (share of objects) | {fmt(a['refined_share'], 2)} | - |",
-              f"| centre error of matched objects (cm) | {fmt(a['centre_error'] * 100, 1)} | - |",
-              f"| mean reconstruct() time per room (s) | {fmt(a['time_mean'], 1)} | - |", "",
-              f"Missed instances: {', '.join(a['missed']) or 'none'}. False positives (fitted, no truth within 20 cm): "
-              f"{', '.join(a['false_positives']) or 'none'}. Confusions: "
-              f"{', '.join(f'{k} x{v}' for k, v in a['confusions'].items()) or 'none'}.", "",
-              "Erm per class (network only -> refined): " + ", ".join(
-                  f"{k} {v[0]:.3f} -> {v[1]:.3f}" for k, v in a["Erm_per_class"].items()) + ".", ""]
+        L += rooms_table(a, f"### (a) {a['rooms']} synthetic rooms", ROOM_SEED)
+    if e:
+        L += rooms_table(e, f"### (e) Hold-out: {e['rooms']} more synthetic rooms, never looked at while developing", HOLDOUT_SEED)
+        L += ["The rooms of (a) have been the development benchmark since the first reconstruction session "
+              "(changes were checked on them), so their figures may flatter the pipeline. These rooms are drawn "
+              f"the same way from seeds {HOLDOUT_SEED}.. and are not used to choose any change or setting (that is "
+              f"what the tuning rooms, seeds {TUNING_SEED}.., are for): they show how far (a) carries over.", ""]
     if b:
         L += [f"### (b) Robot digital twin: {b['rooms']} robot rooms (seeds {ROBOT_SEED}..)", "",
               f"Detected {b['matched']}/{b['truth']} robots (precision {fmt(b['precision'])}); yaw error mean "
@@ -562,6 +577,24 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
     return "\n".join(L)
 
 
+PART_ORDER = "aebcd"  # the order of the parts in results.md
+
+
+def split_parts(section: str) -> tuple[str, dict]:
+    """(text before the first part, {letter: markdown block}) of a bench_reconstruct section."""
+    import re
+
+    blocks = re.split(r"(?m)^(?=### \()", section)
+    head, out = "", {}
+    for b in blocks:
+        hit = re.match(r"### \(([abcde])\)", b)
+        if hit:
+            out[hit.group(1)] = b
+        elif not out:
+            head += b
+    return head, out
+
+
 def previous_parts(letters) -> dict:
     """{letter: markdown block} of the parts `letters` in the current results.md section,
     so a partial run (e.g. --parts c on a quiet machine) keeps the others."""
@@ -571,13 +604,9 @@ def previous_parts(letters) -> dict:
     section = read_section("bench_reconstruct")
     if section is None:
         return {}
-    blocks = re.split(r"(?m)^(?=### \()", section)
-    out = {}
-    for b in blocks:
-        hit = re.match(r"### \(([abcd])\)", b)
-        if hit and hit.group(1) in letters:
-            out[hit.group(1)] = re.sub(r"\n\(Part \([abcd]\) above is from the previous.*?\)\n", "\n", b, flags=re.S)
-    return out
+    _, blocks = split_parts(section)
+    return {k: re.sub(r"\n\(Part \([abcde]\) above is from the previous.*?\)\n", "\n", b, flags=re.S)
+            for k, b in blocks.items() if k in letters}
 
 
 def main(argv=None) -> int:
@@ -587,7 +616,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="4 rooms, 2 robot rooms, speed 100k and 1M only")
     ap.add_argument("--furniture-model")
     ap.add_argument("--robot-model")
-    ap.add_argument("--parts", default="abcd", help="which parts to run (letters of a, b, c, d)")
+    ap.add_argument("--parts", default="abcde", help="which parts to run (letters of a, b, c, d, e)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
     ap.add_argument("--furniture-only", action="store_true",
                     help="rooms (a) and speed (c) with the furniture model alone; by default every model "
@@ -618,13 +647,17 @@ def main(argv=None) -> int:
         log("note:", n)
     from scan_to_cad.operators.templates import Evaluator
 
-    a = b = c = d = None
+    a = b = c = d = e = None
     room_models = {"furniture": models["furniture"]} if args.furniture_only else models
     with Evaluator(registry) as ev:
         if "a" in args.parts:
             log(f"(a) {n_rooms} furniture rooms")
             a = bench_rooms(ev, room_models, registry, n_rooms, ROOM_SEED, settings)
             log(json.dumps({k: v for k, v in a.items() if k not in ("per_room", "evals")}, indent=1, default=str))
+        if "e" in args.parts:
+            log(f"(e) {n_rooms} hold-out furniture rooms")
+            e = bench_rooms(ev, room_models, registry, n_rooms, HOLDOUT_SEED, settings)
+            log(json.dumps({k: v for k, v in e.items() if k not in ("per_room", "evals")}, indent=1, default=str))
         if "b" in args.parts and "robot" in models:
             log(f"(b) {n_robot} robot rooms")
             b = bench_robot(ev, models, registry, n_robot, settings)
@@ -639,11 +672,14 @@ def main(argv=None) -> int:
             else:
                 notes.append(f"{REALDATA} is absent: real scans skipped")
     load_after = cpu_load()
-    md = markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after)
-    kept = previous_parts(set("abcd") - {k for k, v in zip("abcd", (a, b, c, d)) if v})
-    if kept:
-        md += "\n" + "\n".join(f"{block.rstrip()}\n\n(Part ({k}) above is from the previous full run; this run "
-                                f"did not repeat it.)\n" for k, block in sorted(kept.items()))
+    md = markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after, e)
+    kept = previous_parts(set("abcde") - {k for k, v in zip("abcde", (a, b, c, d, e)) if v})
+    if kept:  # the parts this run did not repeat, from the previous run, in their place
+        head, blocks = split_parts(md)
+        for k, block in kept.items():
+            blocks[k] = (f"{block.rstrip()}\n\n(Part ({k}) above is from the previous full run; this run "
+                         f"did not repeat it.)\n\n")
+        md = head + "".join(blocks[k].rstrip() + "\n\n" for k in PART_ORDER if k in blocks)
     log("\n" + md)
     if not args.no_write:
         update_section("bench_reconstruct", md)
