@@ -50,6 +50,7 @@ class ReconstructSettings:
     up_axis: str = "auto"               # "auto" or one of +z -z +y -y +x -x
     plane_voxel_size: float = 0.05      # coarser grid for RANSAC
     plane_distance: float = 0.025       # RANSAC inlier distance
+    ransac_iterations: int = 1000       # planes tried per RANSAC plane (each scored on 4000 points)
     max_planes: int = 10
     min_plane_fraction: float = 0.02    # stop RANSAC when a plane holds less of the cloud
     wall_min_z: float = 1.2             # walls are searched among the points above this height
@@ -134,6 +135,8 @@ class ReconstructSettings:
         if not isinstance(self.refine_evaluations_by_group, Mapping) or not all(
                 isinstance(v, int) and v >= 1 for v in self.refine_evaluations_by_group.values()):
             raise ScanToCADError("Setting refine_evaluations_by_group must map group names to positive integers")
+        if not isinstance(self.ransac_iterations, int) or self.ransac_iterations < 1:
+            raise ScanToCADError("Setting ransac_iterations must be a positive integer")
         if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
             raise ScanToCADError("cluster_min_points and icp_yaw_starts must be at least 1")
 
@@ -337,23 +340,54 @@ class Plane:
     band: float = 0.0   # inlier distance for removal (0 = settings.plane_distance)
 
 
+def ransac_plane(points: np.ndarray, distance: float, iterations: int, rng: np.random.Generator,
+                 n_score: int = 4000) -> tuple[np.ndarray, float, np.ndarray]:
+    """The plane with the most points within `distance` of it, by RANSAC: `iterations`
+    planes through random point triples, each scored on one fixed random subset of
+    `n_score` points, the best refitted by least squares to its inliers among all points.
+    points (m, 3) -> (unit normal (3,), offset, inlier indices); normal . p + offset = 0.
+
+    Deterministic for a given rng (open3d's segment_plane runs its iterations on
+    several threads and, with the same seed, finds slightly different planes from run
+    to run, and with them different floors, clusters and fits)."""
+    m = len(points)
+    tri = rng.integers(0, m, (iterations, 3))
+    a = points[tri[:, 0]]
+    nrm = np.cross(points[tri[:, 1]] - a, points[tri[:, 2]] - a)
+    length = np.linalg.norm(nrm, axis=1)
+    ok = length > 1e-12
+    if not ok.any():
+        return np.array([0.0, 0.0, 1.0]), 0.0, np.zeros(0, dtype=np.int64)
+    nrm = nrm[ok] / length[ok, None]
+    off = -np.einsum("ij,ij->i", nrm, a[ok])
+    sub = points if m <= n_score else points[rng.choice(m, n_score, replace=False)]
+    best = int(np.argmax((np.abs(sub @ nrm.T + off) < distance).sum(axis=0)))
+    normal, offset = nrm[best], float(off[best])
+    inl = np.nonzero(np.abs(points @ normal + offset) < distance)[0]
+    if len(inl) >= 3:
+        c = points[inl].mean(axis=0)
+        q = points[inl] - c
+        n2 = np.linalg.eigh(q.T @ q)[1][:, 0]  # the direction of least spread
+        normal = n2 if n2 @ normal >= 0 else -n2
+        offset = -float(normal @ c)
+        inl = np.nonzero(np.abs(points @ normal + offset) < distance)[0]
+    return normal, offset, inl
+
+
 def find_planes(points: np.ndarray, settings: ReconstructSettings) -> list[Plane]:
     """Iterative RANSAC planes on a coarse copy of points (m, 3), largest first."""
-    cloud = _pcd(points).voxel_down_sample(settings.plane_voxel_size)
-    n_total = len(cloud.points)
-    o3d.utility.random.seed(int(settings.seed))
+    rest = np.asarray(_pcd(points).voxel_down_sample(settings.plane_voxel_size).points)
+    n_total = len(rest)
+    rng = np.random.default_rng(settings.seed)
     planes: list[Plane] = []
-    rest = cloud
     for _ in range(settings.max_planes):
-        if len(rest.points) < max(50, settings.min_plane_fraction * n_total):
+        if len(rest) < max(50, settings.min_plane_fraction * n_total):
             break
-        model, idx = rest.segment_plane(settings.plane_distance, 3, 300)
+        normal, offset, idx = ransac_plane(rest, settings.plane_distance, settings.ransac_iterations, rng)
         if len(idx) < settings.min_plane_fraction * n_total:
             break
-        n = np.asarray(model[:3], dtype=np.float64)
-        norm = np.linalg.norm(n)
-        planes.append(Plane(n / norm, float(model[3]) / norm, len(idx)))
-        rest = rest.select_by_index(idx, invert=True)
+        planes.append(Plane(normal, offset, len(idx)))
+        rest = np.delete(rest, idx, axis=0)
     return planes
 
 
@@ -372,14 +406,13 @@ def find_walls(levelled: np.ndarray, settings: ReconstructSettings) -> list[Plan
     need = max(50, settings.min_wall_fraction * n_total)
     sin_tol = math.sin(math.radians(settings.plane_axis_tolerance_deg))
     walls: list[Plane] = []
+    rng = np.random.default_rng(settings.seed + 1)
     for _ in range(settings.max_walls):
         if len(rest) < need:
             break
-        model, idx = _pcd(rest).segment_plane(settings.plane_distance, 3, 200)
+        n, _, idx = ransac_plane(rest, settings.plane_distance, settings.ransac_iterations, rng)
         if len(idx) < need:
             break
-        n = np.asarray(model[:3], dtype=np.float64)
-        n /= np.linalg.norm(n)
         if abs(n[2]) >= sin_tol:  # a ceiling or something slanted: not a wall
             rest = np.delete(rest, np.asarray(idx, dtype=np.int64), axis=0)
             continue

@@ -612,3 +612,27 @@ def test_a_seat_seen_off_centre_over_its_base_joins_it():
     assert len(set(out[:1200])) == 1 and out[1200] != out[0]
     strict = merge_fragments(pts, labels, ReconstructSettings(float_merge_overlap=0.5))
     assert len(set(strict[:1200])) == 2
+
+
+def test_ransac_planes_are_found_and_the_same_every_run():
+    """The floor and walls come from our own RANSAC: open3d's segment_plane runs its
+    iterations on several threads and, with one seed, returns different planes from run
+    to run (3 distinct planes in 20 runs on this cloud), and with them different clusters."""
+    from scan_to_cad.addon.reconstruct import find_planes, ransac_plane
+
+    rng = np.random.default_rng(0)
+    tilt = np.array([0.05, -0.03, 1.0]) / np.linalg.norm([0.05, -0.03, 1.0])
+    floor = np.c_[rng.uniform(-3, 3, (60000, 2)), np.zeros(60000)]
+    floor[:, 2] = -(floor[:, :2] @ tilt[:2]) / tilt[2] + rng.normal(0, 0.008, len(floor)) + 0.4
+    wall = np.c_[np.full(20000, 2.5), rng.uniform(-3, 3, 20000), rng.uniform(0, 2.5, 20000)]
+    wall[:, 0] += rng.normal(0, 0.01, len(wall))
+    pts = np.concatenate([floor, wall, rng.uniform(-3, 3, (30000, 3))])
+    n, off, inl = ransac_plane(pts, 0.025, 1000, np.random.default_rng(1))
+    assert abs(n @ tilt) > 0.9995 and abs(abs(off) - 0.4 * tilt[2]) < 0.01
+    assert len(inl) > 0.95 * 60000
+    runs = [find_planes(pts, ReconstructSettings()) for _ in range(3)]
+    assert len(runs[0]) >= 2
+    for r in runs[1:]:
+        assert [(p.n_inliers, p.offset, *p.normal) for p in r] == [(p.n_inliers, p.offset, *p.normal) for p in runs[0]]
+    walls = [p for p in runs[0] if abs(p.normal[0]) > 0.999]
+    assert walls and abs(abs(walls[0].offset) - 2.5) < 0.01
