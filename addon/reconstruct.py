@@ -1363,29 +1363,39 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     # A poor fit of a large cluster is often two pieces of furniture joined (a chair
     # pushed up to a table, a bridge of flying pixels): its voxels are clustered again,
     # tighter, and the pieces identified and fitted; where a piece fits, the pieces
-    # replace the cluster.
+    # replace the cluster. First the pieces after the fragment rules (split_pieces: a
+    # swivel chair's base and seat stay one); for a cluster none of whose pieces fits,
+    # the bare pieces (split_cluster: the fragment rules had joined what stood under a
+    # table to the table).
     voxels_of = {id(c): vidx for c, vidx, _ in built}
     retry = [c for c in unidentified
              if c.reason == "poor fit" and c.size[:2].max() >= settings.split_poor_fit_extent]
-    if retry:
-        st.report(0.9, f"Splitting {len(retry)} poorly fitting cluster(s)")
+    for k, splitter in enumerate((split_pieces, split_cluster)):
+        if not retry:
+            break
+        f0 = 0.9 + 0.045 * k
+        st.report(f0, f"Splitting {len(retry)} poorly fitting cluster(s)")
         pieces, owner = [], []
         for c in retry:
             vidx = voxels_of[id(c)]
-            for members in _group_indices(split_pieces(lev[vidx], settings)).values():
+            for members in _group_indices(splitter(lev[vidx], settings)).values():
+                if len(members) == len(vidx):
+                    continue  # the cluster again, whole
                 piece = vidx[members]
                 if size_verdict(lev[piece], settings) is None:
                     pieces.append(make_cluster(piece))
                     owner.append(id(c))
         st.done("cluster")
-        if pieces:
-            objs2, unid2 = identify_and_fit(pieces, 0.9, 0.99)
-            fitted = {id(o.point_indices) for o in objs2}
-            solved = {ow for (pc, _, _), ow in zip(pieces, owner) if id(pc.point_indices) in fitted}
-            left = {id(u) for u in unid2}
-            objects += objs2
-            unidentified = [c for c in unidentified if id(c) not in solved] + \
-                [pc for (pc, _, _), ow in zip(pieces, owner) if ow in solved and id(pc) in left]
+        if not pieces:
+            continue
+        objs2, unid2 = identify_and_fit(pieces, f0, f0 + 0.045)
+        fitted = {id(o.point_indices) for o in objs2}
+        solved = {ow for (pc, _, _), ow in zip(pieces, owner) if id(pc.point_indices) in fitted}
+        left = {id(u) for u in unid2}
+        objects += objs2
+        unidentified = [c for c in unidentified if id(c) not in solved] + \
+            [pc for (pc, _, _), ow in zip(pieces, owner) if ow in solved and id(pc) in left]
+        retry = [c for c in retry if id(c) not in solved]
     if not objects:
         messages.append("Clusters were found but none was identified above the confidence threshold")
     st.report(1.0, f"Done: {len(objects)} objects, {len(unidentified)} unidentified")

@@ -636,3 +636,32 @@ def test_ransac_planes_are_found_and_the_same_every_run():
         assert [(p.n_inliers, p.offset, *p.normal) for p in r] == [(p.n_inliers, p.offset, *p.normal) for p in runs[0]]
     walls = [p for p in runs[0] if abs(p.normal[0]) > 0.999]
     assert walls and abs(abs(walls[0].offset) - 2.5) < 0.01
+
+
+class FloorOnlyPredictor(HeightPredictor):
+    """HeightPredictor that names a floating cloud (a piece of a split) a doubtful guess."""
+    def predict(self, clouds):
+        out = [None] * len(clouds)
+        standing = [i for i, c in enumerate(clouds) if c[:, 2].min() < 0.1]
+        for i, p in zip(standing, super().predict([clouds[i] for i in standing])):
+            out[i] = p
+        name, params, _ = self.truth[0]
+        return [p if p is not None else Prediction(name, 0.2, params) for p in out]
+
+
+def test_table_comes_free_of_a_box_the_fragment_rules_glued_to_it():
+    """A box held 30 cm above the floor beside a table, partly under its top, joins the
+    table by the floating-piece rule; together they fit poorly. The split's pieces go
+    through the same rule and come out whole again, so the bare pieces are tried too:
+    the table is fitted (the laser table scan of ../shared lost its table this way)."""
+    table = ("Table_3", np.array([0.9, 0.5, 0.72, 0.08]), (0.0, 0.0, 0.0))
+    rng = np.random.default_rng(11)
+    fl = rng.uniform(-2.0, 2.0, (40000, 2))
+    box_v, box_f = _mesh([_box(0.32, 0.72, -0.2, 0.2, 0.3, 0.6)])
+    parts = [np.column_stack([fl, rng.normal(0, 0.002, len(fl))]),
+             scan_mesh(*standin_evaluate(*table[:2]), table[2], seed=3),
+             scan_mesh(box_v, box_f, (0.0, 0.0, 0.0), seed=4)]
+    res = reconstruct(np.concatenate(parts), FloorOnlyPredictor([table]), standin_evaluate,
+                      ReconstructSettings(refine_evaluations=30))
+    assert [o.class_name for o in res.objects] == ["Table_3"]
+    assert np.hypot(*res.objects[0].position[:2]) < 0.05
