@@ -515,7 +515,7 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
     if a:
         L += rooms_table(a, f"### (a) {a['rooms']} synthetic rooms", ROOM_SEED)
     if e:
-        L += rooms_table(e, f"### (e) Hold-out: {e['rooms']} more synthetic rooms, never looked at while developing", HOLDOUT_SEED)
+        L += rooms_table(e, f"### (e) Hold-out: {e['rooms']} more synthetic rooms, not used to choose any change", HOLDOUT_SEED)
         L += ["The rooms of (a) have been the development benchmark since the first reconstruction session "
               "(changes were checked on them), so their figures may flatter the pipeline. These rooms are drawn "
               f"the same way from seeds {HOLDOUT_SEED}.. and are not used to choose any change or setting (that is "
