@@ -8,7 +8,9 @@ levelled transform.
 """
 from __future__ import annotations
 
+import contextlib
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -137,6 +139,21 @@ def yaw_starts(n_starts: int, yaw_symmetry: int) -> np.ndarray:
     return np.arange(n) * period / n
 
 
+@contextlib.contextmanager
+def _open3d_threads(n: int):
+    """open3d's parallel loops limited to n threads inside the block. Its ICP sums its
+    normal equations on several threads in no fixed order: the same input gave 30
+    different transforms in 30 runs (1e-16 apart, but amplified through the iterations
+    into placements and kept or rejected classes that changed from run to run). On
+    one thread it is the same every time."""
+    old = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(n)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(old)
+
+
 def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry: int = 1,
                  n_starts: int = 8, coarse_distance: float = 0.15, fine_distance: float = 0.04,
                  inlier_distance: float = 0.03, n_samples: int = 4000, max_points: int = 1500,
@@ -179,18 +196,23 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
         # Re-derive the levelled -> template transform from the projected pose.
         return np.linalg.inv(pose_matrix(*pose)), pose, fit_quality(d, inlier_distance, 2 * coarse_distance)
 
-    coarse = []
-    for yaw0 in yaw_starts(n_starts, yaw_symmetry):
+    # Each ICP runs on one open3d thread (the same result every time, see _open3d_threads)
+    # and the starts two at a time on Python threads (open3d lets go of the GIL); the
+    # results are taken in start order, so the outcome does not depend on the timing.
+    dist(cluster[:1])  # builds the distance scene before the threads share it
+    if cancel is not None and cancel():
+        raise Cancelled()
+    inits = [np.linalg.inv(pose_matrix(yaw0, centre[0], centre[1]))  # levelled -> template
+             for yaw0 in yaw_starts(n_starts, yaw_symmetry)]
+    with _open3d_threads(1), ThreadPoolExecutor(max_workers=2) as pool:
+        coarse = list(pool.map(lambda T0: run(T0, coarse_distance, 15, scoring, coarse_source), inits))
+        coarse.sort(key=lambda r: r[2][2])
         if cancel is not None and cancel():
             raise Cancelled()
-        init = np.linalg.inv(pose_matrix(yaw0, centre[0], centre[1]))  # levelled -> template
-        coarse.append(run(init, coarse_distance, 15, scoring, coarse_source))
-    coarse.sort(key=lambda r: r[2][2])
+        # only the two most promising starts are polished
+        fine = list(pool.map(lambda r: run(r[0], fine_distance, 25), coarse[:2]))
     best: Placement | None = None
-    for T, _, _ in coarse[:2]:  # only the two most promising starts are polished
-        if cancel is not None and cancel():
-            raise Cancelled()
-        _, pose, (rmse, fitness, score) = run(T, fine_distance, 25)
+    for _, pose, (rmse, fitness, score) in fine:
         if best is None or score < best.score:
             best = Placement(pose[0] % (2 * math.pi), pose[1], pose[2], rmse, fitness, score)
     assert best is not None

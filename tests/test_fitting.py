@@ -118,6 +118,19 @@ def test_icp_recovers_yaw_and_position_of_a_chair(true_yaw):
     assert pl.fitness > 0.95 and pl.rmse < 0.01
 
 
+def test_icp_placement_is_the_same_every_run():
+    # open3d's ICP on its thread pool returned a different transform (in the last bits,
+    # amplified through the iterations) nearly every time; placements, and the classes
+    # kept, then changed from run to run.
+    # (here 4 different placements in 12 runs before).
+    V, F = standin_evaluate("Table_3", np.array([0.9, 0.5, 0.72, 0.08]))
+    cloud = scan_mesh(V, F, (0.7, 0.3, -0.2), noise=0.02, seed=2)
+    clutter = np.random.default_rng(3).uniform([-0.5, -0.8, 0], [1.2, 0.6, 1.0], (800, 3))
+    cloud = np.concatenate([cloud, clutter])
+    runs = {tuple(vars(place_by_icp(cloud, V, F, yaw_symmetry=4, n_starts=8)).values()) for _ in range(12)}
+    assert len(runs) == 1
+
+
 def _plate_and_arm():
     """A square 0.42 m base plate with a column and a one-sided arm: the robot's layout
     (4-fold base, the arm breaking the symmetry)."""
