@@ -802,12 +802,14 @@ def split_cluster(points: np.ndarray, settings: ReconstructSettings) -> np.ndarr
     return sub
 
 
-def split_pieces(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
-    """A poorly fitting cluster's pieces: split_cluster, then merge_fragments. The tighter
-    clustering breaks thin parts as well as bridges (a swivel chair pulled from the table
-    it touched comes out as its star base and, floating over it, its seat); the first
-    pass's fragment rules put such pieces together again. Labels (m,), -1 = noise."""
-    return merge_fragments(points, split_cluster(points, settings), settings)
+def split_pieces(points: np.ndarray, settings: ReconstructSettings,
+                 split: np.ndarray | None = None) -> np.ndarray:
+    """A poorly fitting cluster's pieces: split_cluster (or its labels `split`, where
+    already computed), then merge_fragments. The tighter clustering breaks thin parts as
+    well as bridges (a swivel chair pulled from the table it touched comes out as its
+    star base and, floating over it, its seat); the first pass's fragment rules put such
+    pieces together again. Labels (m,), -1 = noise."""
+    return merge_fragments(points, split_cluster(points, settings) if split is None else split, settings)
 
 
 def _tight_dbscan(points: np.ndarray, eps: float, min_pts: int, settings: ReconstructSettings) -> np.ndarray:
@@ -1370,7 +1372,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     voxels_of = {id(c): vidx for c, vidx, _ in built}
     retry = [c for c in unidentified
              if c.reason == "poor fit" and c.size[:2].max() >= settings.split_poor_fit_extent]
-    for k, splitter in enumerate((split_pieces, split_cluster)):
+    bare: dict[int, np.ndarray] = {}  # split_cluster labels per cluster, for both rounds
+    for k in range(2):
         if not retry:
             break
         f0 = 0.9 + 0.045 * k
@@ -1378,7 +1381,10 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         pieces, owner = [], []
         for c in retry:
             vidx = voxels_of[id(c)]
-            for members in _group_indices(splitter(lev[vidx], settings)).values():
+            if id(c) not in bare:
+                bare[id(c)] = split_cluster(lev[vidx], settings)
+            labels = split_pieces(lev[vidx], settings, bare[id(c)]) if k == 0 else bare[id(c)]
+            for members in _group_indices(labels).values():
                 if len(members) == len(vidx):
                     continue  # the cluster again, whole
                 piece = vidx[members]
