@@ -98,6 +98,9 @@ class ReconstructSettings:
     min_depth_ratio: float = 0.25       # ... or, in the template's axes, spanning less than this of it either way
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
+    # An object whose cluster lies this much (share of its points within reject_distance)
+    # on the mesh of a larger fitted object is a second fit of a piece of that object.
+    duplicate_share: float = 0.5
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
     icp_yaw_starts: int = 6
@@ -899,6 +902,35 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
     return out
 
 
+def drop_duplicates(objects: list, unidentified: list, fit_info: list, settings: ReconstructSettings
+                    ) -> tuple[list, list]:
+    """Objects whose cluster lies (duplicate_share of its points within reject_distance)
+    on the fitted mesh of an object with more points are second fits of a piece of it (a
+    trestle table split in two, its smaller part fitted as a pedestal table beside it):
+    they are reported as unidentified instead. fit_info: per object, in the same order,
+    (its cluster, V, F, pose, levelled points of its cluster)."""
+    info = {id(o): inf for o, inf in zip(objects, fit_info)}
+    radius = {id(o): float(np.linalg.norm(inf[1][:, :2], axis=1).max()) for o, inf in zip(objects, fit_info)}
+    kept: list = []
+    dropped = set()
+    for o in sorted(objects, key=lambda o: -o.n_points):
+        c, _, _, pose, pts = info[id(o)]
+        for k in kept:
+            _, Vk, Fk, pose_k, _ = info[id(k)]
+            if math.hypot(pose[1] - pose_k[1], pose[2] - pose_k[2]) > radius[id(o)] + radius[id(k)]:
+                continue  # too far apart to overlap
+            d = MeshDistance(Vk, Fk)(to_template(pts, pose_k))
+            if float(np.mean(d < settings.reject_distance)) >= settings.duplicate_share:
+                c.reason = f"on the fitted {k.class_name}"
+                c.fit_share = float(np.mean(d < settings.reject_distance))
+                unidentified.append(c)
+                dropped.add(id(o))
+                break
+        else:
+            kept.append(o)
+    return [o for o in objects if id(o) not in dropped], unidentified
+
+
 def size_verdict(points: np.ndarray, settings: ReconstructSettings) -> str | None:
     """Why a cluster (its processing points) is not furniture-sized, or None when it is."""
     size = points.max(0) - points.min(0)
@@ -1233,6 +1265,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         return any(footprint_matches(frame, None, settings.footprint_band, settings.footprint_size_tolerance,
                                      base=b) for b in bases[name])
 
+    fit_info: list = []  # per fitted object, in order: (cluster, V, F, pose, some of its levelled points)
+
     def identify_and_fit(built, f0, f1):
         """Identify the clusters (one batched call per model), place and refine the
         candidates, keep the best fit: (objects, unidentified)."""
@@ -1349,6 +1383,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 st.done("deviations")
                 continue
             M = L_inv @ pose_matrix(*pose)
+            fit_info.append((c, V_fit, F_fit, pose, sub[::max(1, len(sub) // 2000)]))
             objects.append(FittedObject(
                 class_name=tc.name, group=tc.group, confidence=prob, network_class=c.best_class,
                 classes_tried=list(c.tried),
@@ -1402,6 +1437,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         unidentified = [c for c in unidentified if id(c) not in solved] + \
             [pc for (pc, _, _), ow in zip(pieces, owner) if ow in solved and id(pc) in left]
         retry = [c for c in retry if id(c) not in solved]
+    objects, unidentified = drop_duplicates(objects, unidentified, fit_info, settings)
     if not objects:
         messages.append("Clusters were found but none was identified above the confidence threshold")
     st.report(1.0, f"Done: {len(objects)} objects, {len(unidentified)} unidentified")

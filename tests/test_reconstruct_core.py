@@ -665,3 +665,31 @@ def test_table_comes_free_of_a_box_the_fragment_rules_glued_to_it():
                       ReconstructSettings(refine_evaluations=30))
     assert [o.class_name for o in res.objects] == ["Table_3"]
     assert np.hypot(*res.objects[0].position[:2]) < 0.05
+
+
+def test_second_fit_on_a_piece_of_a_fitted_object_is_dropped():
+    """A piece of a table, clustered apart from it, fitted as a table of its own beside it:
+    its points lie on the big table's mesh, so it is reported, not placed twice."""
+    from types import SimpleNamespace
+
+    from scan_to_cad.addon.reconstruct import Cluster, drop_duplicates
+
+    V, F = standin_evaluate("Table_3", np.array([0.9, 0.5, 0.72, 0.08]))
+    big = scan_mesh(V, F, (0.0, 0.0, 0.0), seed=1)
+    piece = big[big[:, 0] > 0.25]                              # its right edge
+    small_V, small_F = standin_evaluate("Table_3", np.array([0.6, 0.4, 0.72, 0.06]))
+    other = scan_mesh(small_V, small_F, (0.0, 2.0, 0.0), seed=2)  # a table of its own, 2 m away
+
+    def obj(n, x, y):
+        return SimpleNamespace(n_points=n, position=np.array([x, y, 0.0]), class_name="Table_3")
+
+    def clus(n):
+        return Cluster(np.zeros(3), np.zeros(3), np.ones(3), n, np.arange(n), True)
+
+    objects = [obj(len(big), 0.0, 0.0), obj(len(piece), 0.45, 0.0), obj(len(other), 2.0, 0.0)]
+    clusters = [clus(len(big)), clus(len(piece)), clus(len(other))]
+    info = [(clusters[0], V, F, (0.0, 0.0, 0.0), big), (clusters[1], small_V, small_F, (0.0, 0.45, 0.0), piece),
+            (clusters[2], small_V, small_F, (0.0, 2.0, 0.0), other)]
+    kept, unid = drop_duplicates(objects, [], info, ReconstructSettings())
+    assert kept == [objects[0], objects[2]]
+    assert unid == [clusters[1]] and clusters[1].reason == "on the fitted Table_3"
