@@ -902,15 +902,15 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
     return out
 
 
-def drop_duplicates(objects: list, unidentified: list, fit_info: list, settings: ReconstructSettings
+def drop_duplicates(objects: list, unidentified: list, fit_info: dict, settings: ReconstructSettings
                     ) -> tuple[list, list]:
     """Objects whose cluster lies (duplicate_share of its points within reject_distance)
     on the fitted mesh of an object with more points are second fits of a piece of it (a
     trestle table split in two, its smaller part fitted as a pedestal table beside it):
-    they are reported as unidentified instead. fit_info: per object, in the same order,
-    (its cluster, V, F, pose, levelled points of its cluster)."""
-    info = {id(o): inf for o, inf in zip(objects, fit_info)}
-    radius = {id(o): float(np.linalg.norm(inf[1][:, :2], axis=1).max()) for o, inf in zip(objects, fit_info)}
+    they are reported as unidentified instead. fit_info: {id(object): (its cluster, V, F,
+    pose, levelled points of its cluster)}."""
+    info = fit_info
+    radius = {id(o): float(np.linalg.norm(info[id(o)][1][:, :2], axis=1).max()) for o in objects}
     kept: list = []
     dropped = set()
     for o in sorted(objects, key=lambda o: -o.n_points):
@@ -919,10 +919,10 @@ def drop_duplicates(objects: list, unidentified: list, fit_info: list, settings:
             _, Vk, Fk, pose_k, _ = info[id(k)]
             if math.hypot(pose[1] - pose_k[1], pose[2] - pose_k[2]) > radius[id(o)] + radius[id(k)]:
                 continue  # too far apart to overlap
-            d = MeshDistance(Vk, Fk)(to_template(pts, pose_k))
-            if float(np.mean(d < settings.reject_distance)) >= settings.duplicate_share:
+            share = float(np.mean(MeshDistance(Vk, Fk)(to_template(pts, pose_k)) < settings.reject_distance))
+            if share >= settings.duplicate_share:
                 c.reason = f"on the fitted {k.class_name}"
-                c.fit_share = float(np.mean(d < settings.reject_distance))
+                c.fit_share = share
                 unidentified.append(c)
                 dropped.add(id(o))
                 break
@@ -1265,7 +1265,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         return any(footprint_matches(frame, None, settings.footprint_band, settings.footprint_size_tolerance,
                                      base=b) for b in bases[name])
 
-    fit_info: list = []  # per fitted object, in order: (cluster, V, F, pose, some of its levelled points)
+    fit_info: dict = {}  # id(fitted object): (cluster, V, F, pose, some of its levelled points)
 
     def identify_and_fit(built, f0, f1):
         """Identify the clusters (one batched call per model), place and refine the
@@ -1383,7 +1383,6 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 st.done("deviations")
                 continue
             M = L_inv @ pose_matrix(*pose)
-            fit_info.append((c, V_fit, F_fit, pose, sub[::max(1, len(sub) // 2000)]))
             objects.append(FittedObject(
                 class_name=tc.name, group=tc.group, confidence=prob, network_class=c.best_class,
                 classes_tried=list(c.tried),
@@ -1393,6 +1392,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 mean_dev_before_refine=float(d_before), refined=refined,
                 n_points=c.n_points, point_indices=c.point_indices, deviations=d_fit.astype(np.float32),
                 network_params=tc.as_dict(params0), model=model_used or "", touches_floor=c.touches_floor))
+            fit_info[id(objects[-1])] = (c, V_fit, F_fit, pose, sub[::max(1, len(sub) // 2000)])
             st.done("deviations")
         return objects, unidentified
 

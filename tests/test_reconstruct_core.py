@@ -690,6 +690,6 @@ def test_second_fit_on_a_piece_of_a_fitted_object_is_dropped():
     clusters = [clus(len(big)), clus(len(piece)), clus(len(other))]
     info = [(clusters[0], V, F, (0.0, 0.0, 0.0), big), (clusters[1], small_V, small_F, (0.0, 0.45, 0.0), piece),
             (clusters[2], small_V, small_F, (0.0, 2.0, 0.0), other)]
-    kept, unid = drop_duplicates(objects, [], info, ReconstructSettings())
+    kept, unid = drop_duplicates(objects, [], {id(o): i for o, i in zip(objects, info)}, ReconstructSettings())
     assert kept == [objects[0], objects[2]]
     assert unid == [clusters[1]] and clusters[1].reason == "on the fitted Table_3"
