@@ -863,12 +863,24 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
     anchors: list[int] = []
     target: dict[int, int] = {}
     g = settings.merge_gap
+    run_lo, run_hi = dict(lo), dict(hi)  # an anchor's box with the fragments it took so far
+
+    def fits(lo_u, hi_u):
+        return (hi_u[:2] - lo_u[:2]).max() <= settings.max_extent and hi_u[2] - lo_u[2] <= settings.max_height
+
     for k in keys:
         if len(groups[k]) < settings.fragment_points:
             for a in anchors:  # largest first
                 gap = np.maximum(lo[k][:2] - hi[a][:2], lo[a][:2] - hi[k][:2]).max()
                 if gap <= g and lo[k][2] <= hi[a][2] + g and lo[a][2] <= hi[k][2] + g:
+                    # A fragment that would make its object too large to be furniture is
+                    # not part of it (floor haze and a box beside a table and the chair
+                    # pushed against it made one 2.7 m cluster, dropped unfitted).
+                    lo_u, hi_u = np.minimum(run_lo[a], lo[k]), np.maximum(run_hi[a], hi[k])
+                    if not fits(lo_u, hi_u) and fits(run_lo[a], run_hi[a]):
+                        continue
                     target[k] = a
+                    run_lo[a], run_hi[a] = lo_u, hi_u
                     break
         if k not in target:
             anchors.append(k)

@@ -313,8 +313,8 @@ def test_real_templates_are_placed_and_refined():
 
 # ---------------------------------------------------------------- segmentation details
 from scan_to_cad.addon.reconstruct import (class_candidates, find_walls, floor_band_map,  # noqa: E402
-                                           merge_fragments, split_oversized, structural_mask,
-                                           Plane)
+                                           merge_fragments, size_verdict, split_oversized,
+                                           structural_mask, Plane)
 
 
 def _slab(rng, lo, hi, n):
@@ -331,6 +331,28 @@ def test_floating_part_and_fragment_join_their_object():
     labels = np.repeat(np.arange(4, dtype=np.int32), [300, 900, 100, 900])
     out = merge_fragments(pts, labels, ReconstructSettings())
     assert len(set(out[:1300])) == 1 and out[1300] != out[0]
+
+
+def test_fragments_never_make_an_object_too_large():
+    """A 2.4 m cluster (a table and the chair pushed against it) takes the fragment 5 cm
+    beside it, but not the one 5 cm beyond that, which would stretch it past max_extent
+    (the 2.7 m result was dropped as too large, losing both pieces of furniture)."""
+    rng = np.random.default_rng(5)
+    s = ReconstructSettings()
+    big = _slab(rng, [0, 0, 0], [2.4, 0.8, 0.8], 9000)
+    near = _slab(rng, [2.45, 0.2, 0.0], [2.48, 0.3, 0.1], 100)   # box stays within 2.5 m
+    far = _slab(rng, [2.49, 0.5, 0.0], [2.6, 0.6, 0.1], 100)      # would stretch it to 2.6 m
+    pts = np.concatenate([big, near, far])
+    labels = np.repeat(np.arange(3, dtype=np.int32), [9000, 100, 100])
+    out = merge_fragments(pts, labels, s)
+    assert out[9000] == out[0] and out[9100] != out[0]
+    assert size_verdict(pts[out == out[0]], s) is None
+    # Before the cap the same fragments joined it and the whole was too large.
+    wide = s.max_extent
+    s.max_extent = 10.0
+    out = merge_fragments(pts, labels, s)
+    s.max_extent = wide
+    assert out[9100] == out[0] and size_verdict(pts[out == out[0]], s) == "too_large"
 
 
 def test_floor_band_grows_with_local_noise():
