@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
@@ -84,12 +84,25 @@ class ReconstructSettings:
     max_extent: float = 2.5             # above = too large to be furniture (walls, rooms)
     max_height: float = 2.0
     floor_contact: float = 0.15         # a cluster whose lowest point is higher is flagged
-    require_floor_contact: bool = True  # flagged clusters are reported, never fitted
+    # Flagged ("floating") clusters are fitted as a template standing on the floor whose
+    # lower part went unseen (a swivel chair's base in the shadow of its seat, a pedestal
+    # table's column behind a chair), its top within float_top_tolerance of the
+    # cluster's; True: they are reported, never fitted.
+    require_floor_contact: bool = False
+    float_top_tolerance: float = 0.08
+    # The network never saw such partial objects in training (it names a swivel chair's
+    # seat and back a pedestal table): every class of the model is tried on a floating
+    # cluster, and its fit must be the closer (fitness, the share of points within
+    # icp_inlier_distance, at least this): the evidence is weaker than for a standing one.
+    float_min_fitness: float = 0.9
     confidence_threshold: float = 0.5  # (summed over the candidate classes)
     max_class_candidates: int = 4       # classes tried by ICP per cluster; the best fit wins
-    # A runner-up class is tried from this probability on (the benchmark rooms with the
-    # 7-epoch model: 0.05 -> recall 0.940, class accuracy 0.857; 0.01 -> 0.955, 0.867).
-    candidate_probability: float = 0.01
+    # A runner-up class is tried from this probability on. With the 7-epoch model 0.01 was
+    # best (benchmark rooms: 0.05 -> recall 0.940, class accuracy 0.857; 0.01 -> 0.955,
+    # 0.867); the shipped model is surer, and on 40 tuning rooms the runners-up below 0.1
+    # that won were 5 clutter fits and 2 wrong classes against 1 right class (0.01 -> 0.1:
+    # precision 0.957 -> 0.969, recall 0.961 = 0.961, class accuracy 0.932 = 0.932).
+    candidate_probability: float = 0.1
     class_switch_margin: float = 0.2    # a runner-up replaces the network's class if its fit is this much better
     # ... and a class of another model (model "auto": the robot for a cluster the furniture
     # network named) if its fit is this much better (a box stack had been placed as a robot)
@@ -632,15 +645,21 @@ def _footprint_clouds(lev: np.ndarray, keep: np.ndarray, band: np.ndarray, sigma
 
 
 def covers_template(cluster_size: np.ndarray, local: np.ndarray, mesh_extent: np.ndarray,
-                    settings: ReconstructSettings) -> bool:
+                    settings: ReconstructSettings, mesh_top: float | None = None) -> bool:
     """Is the cluster big enough for its fitted template? Its box at least
     min_extent_ratio of the template's height and largest width, and in the template's
     own axes (local: the cluster's points in template space) at least min_depth_ratio
     of the template either way: a sliver (a shelf's side, a door frame) that a thin
-    part of a template fits spans it one way only."""
+    part of a template fits spans it one way only. A floating cluster (mesh_top given:
+    the fitted template's highest point, template space) is the template's upper part:
+    instead of the height, its top must lie within float_top_tolerance of the
+    template's."""
     span = np.percentile(local, 99, axis=0) - np.percentile(local, 1, axis=0)
-    return bool(cluster_size[2] >= settings.min_extent_ratio * mesh_extent[2]
-                and cluster_size[:2].max() >= settings.min_extent_ratio * mesh_extent[:2].max()
+    if mesh_top is None:
+        tall = cluster_size[2] >= settings.min_extent_ratio * mesh_extent[2]
+    else:
+        tall = abs(float(np.percentile(local[:, 2], 99)) - mesh_top) <= settings.float_top_tolerance
+    return bool(tall and cluster_size[:2].max() >= settings.min_extent_ratio * mesh_extent[:2].max()
                 and np.all(span[:2] >= settings.min_depth_ratio * mesh_extent[:2]))
 
 
@@ -1250,7 +1269,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     if floating:
         messages.append(f"{floating} cluster(s) do not touch the floor (lowest point above "
                         f"{settings.floor_contact} m)" + (" and are reported as unidentified"
-                                                          if settings.require_floor_contact else ""))
+                                                          if settings.require_floor_contact else
+                                                          "; they are fitted as standing on the floor, "
+                                                          "their lower part unseen"))
     st.done("cluster")
     if not built:
         messages.append("No object-sized clusters were found in the scan")
@@ -1278,6 +1299,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                                      base=b) for b in bases[name])
 
     fit_info: dict = {}  # id(fitted object): (cluster, V, F, pose, some of its levelled points)
+    every_class = replace(settings, candidate_probability=0.0, max_class_candidates=1 << 30)
 
     def identify_and_fit(built, f0, f1):
         """Identify the clusters (one batched call per model), place and refine the
@@ -1306,7 +1328,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             pred, model_name, _ = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
             c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
             per_model_cands = [class_candidates(pr, settings, registry) for pr, _, _ in per_model]
-            cands = [(n, p, v, m, hint) for (_, m, hint), cc in zip(per_model, per_model_cands)
+            try_cands = per_model_cands if c.touches_floor else \
+                [class_candidates(pr, every_class, registry) for pr, _, _ in per_model]
+            cands = [(n, p, v, m, hint) for (_, m, hint), cc in zip(per_model, try_cands)
                      for n, p, v in cc]
             if c.best_class not in registry.by_name:
                 c.reason = "unknown class"
@@ -1384,12 +1408,15 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
             share = float(np.mean(d_fit < settings.reject_distance)) if len(d_fit) else 0.0
             ext = V_fit.max(axis=0) - V_fit.min(axis=0)
-            covers = covers_template(c.size, p_tpl, ext, settings)
-            if share < settings.min_fitness or not covers:
+            covers = covers_template(c.size, p_tpl, ext, settings,
+                                     None if c.touches_floor else float(V_fit[:, 2].max()))
+            poor = share < settings.min_fitness or \
+                (not c.touches_floor and fitness < settings.float_min_fitness)
+            if poor or not covers:
                 # The best fit of the named template leaves much of the cluster far from it,
                 # or the cluster is a small piece of the template's size: not that template
                 # (clutter, or a misidentification); report, do not place.
-                c.reason = "poor fit" if share < settings.min_fitness else "smaller than the template"
+                c.reason = "poor fit" if poor else "smaller than the template"
                 c.fit_share = share
                 unidentified.append(c)
                 st.done("deviations")

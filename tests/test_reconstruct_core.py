@@ -715,3 +715,54 @@ def test_second_fit_on_a_piece_of_a_fitted_object_is_dropped():
     kept, unid = drop_duplicates(objects, [], {id(o): i for o, i in zip(objects, info)}, ReconstructSettings())
     assert kept == [objects[0], objects[2]]
     assert unid == [clusters[1]] and clusters[1].reason == "on the fitted Table_3"
+
+
+class PartialPredictor:
+    """Names every cluster a pedestal table (Table_3, 0.9), the chair a far second, with
+    every class's true parameters: what the network says of a chair's seat and back
+    without the legs under them."""
+    name = "furniture"
+
+    def predict(self, clouds):
+        every = {"Table_3": TRUTH[0][1], "Chair_2": TRUTH[1][1]}
+        return [Prediction("Table_3", 0.9, TRUTH[0][1], np.array([0.9, 0.005]), every) for _ in clouds]
+
+
+def _floating_scene(seed=0, noise=0.002):
+    """Floor, a wall, TRUTH's table standing, its first chair seen only above 0.3 m (the
+    legs in the shadow of the seat) and a 0.3 m box held 0.5 m up (on a wall shelf that
+    was not scanned)."""
+    rng = np.random.default_rng(seed)
+    fl = rng.uniform([-2.5, -2.5], [2.5, 2.5], (60000, 2))
+    wall = rng.uniform([-2.5, 0.0], [2.5, 2.5], (30000, 2))
+    parts = [np.column_stack([fl, rng.normal(0, noise, len(fl))]),
+             np.column_stack([np.full(len(wall), -2.5) + rng.normal(0, noise, len(wall)), wall])]
+    for k, (name, params, pose) in enumerate(TRUTH[:2]):
+        pts = scan_mesh(*standin_evaluate(name, params), pose, seed=seed + k, noise=noise)
+        parts.append(pts if name == "Table_3" else pts[pts[:, 2] > 0.3])
+    V, F = _mesh([_box(-0.15, 0.15, -0.15, 0.15, 0.5, 0.8)])
+    parts.append(scan_mesh(V, F, (0.0, *CLUTTER), seed=seed + 9, noise=noise))
+    return np.concatenate(parts)
+
+
+def test_floating_chair_is_fitted_standing_on_the_floor():
+    """A cluster that does not reach the floor is fitted as a template standing on it whose
+    lower part went unseen: every class is tried (the network calls it a table), the
+    chair's seat and back fit the chair, placed on the floor where it stands. The box
+    held up fits nothing that well and stays unidentified."""
+    pts = _floating_scene()
+    res = reconstruct(pts, PartialPredictor(), standin_evaluate, ReconstructSettings(refine=False))
+    by_class = {o.class_name: o for o in res.objects}
+    assert sorted(by_class) == ["Chair_2", "Table_3"], [(o.class_name, o.position) for o in res.objects]
+    chair, (_, _, pose) = by_class["Chair_2"], TRUTH[1]
+    assert not chair.touches_floor and chair.network_class == "Table_3"
+    assert np.linalg.norm(chair.position - [pose[1], pose[2], 0.0]) < 0.05
+    assert yaw_error_deg(math.radians(chair.yaw_deg), pose[0], 1) < 5.0
+    assert by_class["Table_3"].touches_floor
+    box = [u for u in res.unidentified if np.linalg.norm(u.center[:2] - CLUTTER) < 0.2]
+    assert len(box) == 1 and not box[0].touches_floor and box[0].reason
+    # Asked to fit standing clusters only, the chair is reported, not fitted.
+    res = reconstruct(pts, PartialPredictor(), standin_evaluate,
+                      ReconstructSettings(refine=False, require_floor_contact=True))
+    assert [o.class_name for o in res.objects] == ["Table_3"]
+    assert sum(u.reason == "does not touch the floor" for u in res.unidentified) == 2
