@@ -92,9 +92,11 @@ class ReconstructSettings:
     float_top_tolerance: float = 0.08
     # The network never saw such partial objects in training (it names a swivel chair's
     # seat and back a pedestal table): every class of the model is tried on a floating
-    # cluster, and its fit must be the closer (fitness, the share of points within
-    # icp_inlier_distance, at least this): the evidence is weaker than for a standing one.
-    float_min_fitness: float = 0.9
+    # cluster, and on a standing one that no likely class fits (poor_fit_every_class);
+    # the fit must then be the closer (fitness, the share of points within
+    # icp_inlier_distance, at least this): the network's word is missing.
+    poor_fit_every_class: bool = True
+    every_class_min_fitness: float = 0.9
     confidence_threshold: float = 0.5  # (summed over the candidate classes)
     max_class_candidates: int = 4       # classes tried by ICP per cluster; the best fit wins
     # A runner-up class is tried from this probability on. With the 7-epoch model 0.01 was
@@ -661,6 +663,20 @@ def covers_template(cluster_size: np.ndarray, local: np.ndarray, mesh_extent: np
         tall = abs(float(np.percentile(local[:, 2], 99)) - mesh_top) <= settings.float_top_tolerance
     return bool(tall and cluster_size[:2].max() >= settings.min_extent_ratio * mesh_extent[:2].max()
                 and np.all(span[:2] >= settings.min_depth_ratio * mesh_extent[:2]))
+
+
+def size_compatible(cluster_size: np.ndarray, V: np.ndarray, settings: ReconstructSettings,
+                    standing: bool = True) -> bool:
+    """A quick test before placing a class that the network did not find likely: the
+    template's box (V, at its estimated parameters) against the cluster's box. The
+    lower bounds are covers_template's (a standing cluster at least min_extent_ratio of
+    the template's height and largest width); above, a cluster more than 1.5 x (+ 10
+    cm) the template's height or largest width is not one of it."""
+    ext = V.max(axis=0) - V.min(axis=0)
+    wide, tall = float(cluster_size[:2].max()), float(cluster_size[2])
+    if wide < settings.min_extent_ratio * ext[:2].max() or wide > 1.5 * ext[:2].max() + 0.1:
+        return False
+    return tall <= 1.5 * ext[2] + 0.1 and (not standing or tall >= settings.min_extent_ratio * ext[2])
 
 
 def _central_piece(points: np.ndarray, centre: np.ndarray, link: float) -> np.ndarray:
@@ -1301,9 +1317,12 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     fit_info: dict = {}  # id(fitted object): (cluster, V, F, pose, some of its levelled points)
     every_class = replace(settings, candidate_probability=0.0, max_class_candidates=1 << 30)
 
-    def identify_and_fit(built, f0, f1):
+    def identify_and_fit(built, f0, f1, every: bool = False, prior: dict | None = None):
         """Identify the clusters (one batched call per model), place and refine the
-        candidates, keep the best fit: (objects, unidentified)."""
+        candidates, keep the best fit: (objects, unidentified). every: try every class
+        of each model on every cluster (as on a floating one); prior: {id(cluster):
+        {class: ICP score}} of classes placed on it before, not placed again: a new
+        class must rank ahead of them to win."""
         st.report(f0, f"Identifying {len(built)} clusters")
         clouds = []
         id_extra = _low_parts(lev, keep, band, floor_sigma, inverse, [vidx for _, vidx, _ in built], settings)
@@ -1328,7 +1347,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             pred, model_name, _ = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
             c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
             per_model_cands = [class_candidates(pr, settings, registry) for pr, _, _ in per_model]
-            try_cands = per_model_cands if c.touches_floor else \
+            try_cands = per_model_cands if c.touches_floor and not every else \
                 [class_candidates(pr, every_class, registry) for pr, _, _ in per_model]
             cands = [(n, p, v, m, hint) for (_, m, hint), cc in zip(per_model, try_cands)
                      for n, p, v in cc]
@@ -1348,9 +1367,18 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             proc = lev[vidx]
             # Each candidate class (the network's choice and runners-up it finds likely)
             # with its own estimated parameters, placed by ICP; the best fit wins.
-            best = None
+            best, floor = None, math.inf
+            before = (prior or {}).get(id(c), {})
             for name, prob, p0, model_k, hint in cands:  # the candidates of every model
                 if name not in registry.by_name:
+                    continue
+                # Another class than the network's choice must fit clearly better to win:
+                # similar templates (a sled chair without its runners and a four-legged
+                # one) fit within a few per cent of each other.
+                margin = 0.0 if name == c.best_class else \
+                    settings.class_switch_margin if model_k == c.model else settings.model_switch_margin
+                if name in before:
+                    floor = min(floor, before[name] / (1.0 - margin))
                     continue
                 tc_k = registry.get(name)
                 params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
@@ -1358,6 +1386,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 if hint is not None and not footprint_matches(hint, V_k, settings.footprint_band,
                                                               settings.footprint_size_tolerance):
                     continue  # what it stands on is not the template's base (a sliver, a box)
+                if (every or not c.touches_floor) and \
+                        not size_compatible(c.size, V_k, settings, c.touches_floor):
+                    continue  # covers_template would refuse it, or it cannot hold the cluster
                 if hint is None:
                     pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
                                         inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
@@ -1367,16 +1398,11 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                     pl_k = place_at_yaw(proc, V_k, F_k, hint.yaw, (hint.x, hint.y),
                                         inlier_distance=settings.icp_inlier_distance, seed=settings.seed)
                 c.tried.append((name, prob, pl_k.score))
-                # Another class than the network's choice must fit clearly better to win:
-                # similar templates (a sled chair without its runners and a four-legged
-                # one) fit within a few per cent of each other.
-                margin = 0.0 if name == c.best_class else \
-                    settings.class_switch_margin if model_k == c.model else settings.model_switch_margin
                 rank = pl_k.score / (1.0 - margin)
                 if best is None or rank < best[0]:
                     best = (rank, pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
-            if best is None:
-                c.reason = "footprint unlike the template's"
+            if best is None or best[0] >= floor:
+                c.reason = "footprint unlike the template's" if best is None and not before else "poor fit"
                 unidentified.append(c)
                 st.done("place")
                 continue
@@ -1411,7 +1437,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             covers = covers_template(c.size, p_tpl, ext, settings,
                                      None if c.touches_floor else float(V_fit[:, 2].max()))
             poor = share < settings.min_fitness or \
-                (not c.touches_floor and fitness < settings.float_min_fitness)
+                ((every or not c.touches_floor) and fitness < settings.every_class_min_fitness)
             if poor or not covers:
                 # The best fit of the named template leaves much of the cluster far from it,
                 # or the cluster is a small piece of the template's size: not that template
@@ -1444,6 +1470,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     # the bare pieces (split_cluster: the fragment rules had joined what stood under a
     # table to the table).
     voxels_of = {id(c): vidx for c, vidx, _ in built}
+    entries = {id(c): (vidx, local) for c, vidx, local in built}  # every cluster made
     retry = [c for c in unidentified
              if c.reason == "poor fit" and c.size[:2].max() >= settings.split_poor_fit_extent]
     bare: dict[int, np.ndarray] = {}  # split_cluster labels per cluster, for both rounds
@@ -1465,6 +1492,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 if size_verdict(lev[piece], settings) is None:
                     pieces.append(make_cluster(piece))
                     owner.append(id(c))
+                    entries[id(pieces[-1][0])] = pieces[-1][1:]
         st.done("cluster")
         if not pieces:
             continue
@@ -1476,6 +1504,21 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         unidentified = [c for c in unidentified if id(c) not in solved] + \
             [pc for (pc, _, _), ow in zip(pieces, owner) if ow in solved and id(pc) in left]
         retry = [c for c in retry if id(c) not in solved]
+    # A standing cluster that no likely class fits may be one the network misnamed with
+    # confidence (a swivel chair called a pedestal table): every class is tried on it.
+    # Where one fits, it replaces the unidentified cluster.
+    again = [c for c in unidentified if c.reason == "poor fit" and c.touches_floor and id(c) in entries]
+    if again and settings.poor_fit_every_class:
+        fresh = [make_cluster(*entries[id(c)]) for c in again]
+        prior = {}
+        for c, (pc, _, _) in zip(again, fresh):
+            for name, _, score in c.tried:
+                prior.setdefault(id(pc), {})[name] = min(score, prior.get(id(pc), {}).get(name, math.inf))
+        objs2, _ = identify_and_fit(fresh, 0.985, 0.99, every=True, prior=prior)
+        fitted = {id(o.point_indices) for o in objs2}
+        solved = {id(c) for c, (pc, _, _) in zip(again, fresh) if id(pc.point_indices) in fitted}
+        objects += objs2
+        unidentified = [c for c in unidentified if id(c) not in solved]
     objects, unidentified = drop_duplicates(objects, unidentified, fit_info, settings)
     if not objects:
         messages.append("Clusters were found but none was identified above the confidence threshold")

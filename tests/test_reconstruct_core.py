@@ -441,7 +441,7 @@ class RunnerUpPredictor:
 
     def __init__(self):
         self.reg = load_registry()
-        self.names = [c.name for c in self.reg.subset("furniture")]
+        self.names = ["Table_3", "Chair_2"]  # the classes standin_evaluate can build
 
     def predict(self, clouds):
         out = []
@@ -504,9 +504,11 @@ def test_another_models_class_must_fit_much_better(scene):
     res = reconstruct(scene, models, standin_evaluate, ReconstructSettings(refine=False))
     chairs = [o for o in res.objects if o.class_name == "Chair_2"]
     assert len(chairs) == 2 and all(o.network_class == "Table_3" and o.model == "chairs" for o in chairs)
-    # ... and stays out when asked for a 1000x better fit.
+    # ... and stays out when asked for a 1000x better fit (and the furniture network's
+    # own Chair_2 is not tried on the poor fits either).
     strict = reconstruct(scene, models, standin_evaluate,
-                         ReconstructSettings(refine=False, model_switch_margin=0.999))
+                         ReconstructSettings(refine=False, model_switch_margin=0.999,
+                                             poor_fit_every_class=False))
     assert not [o for o in strict.objects if o.class_name == "Chair_2"]
 
 
@@ -724,8 +726,12 @@ class PartialPredictor:
     name = "furniture"
 
     def predict(self, clouds):
-        every = {"Table_3": TRUTH[0][1], "Chair_2": TRUTH[1][1]}
-        return [Prediction("Table_3", 0.9, TRUTH[0][1], np.array([0.9, 0.005]), every) for _ in clouds]
+        out = []
+        for c in clouds:  # the chair's parameters: those of the chair of that height
+            chair = min(TRUTH[1:], key=lambda t: abs(standin_evaluate(*t[:2])[0][:, 2].max() - c[:, 2].max()))
+            every = {"Table_3": TRUTH[0][1], "Chair_2": chair[1]}
+            out.append(Prediction("Table_3", 0.9, TRUTH[0][1], np.array([0.9, 0.005]), every))
+        return out
 
 
 def _floating_scene(seed=0, noise=0.002):
@@ -766,3 +772,33 @@ def test_floating_chair_is_fitted_standing_on_the_floor():
                       ReconstructSettings(refine=False, require_floor_contact=True))
     assert [o.class_name for o in res.objects] == ["Table_3"]
     assert sum(u.reason == "does not touch the floor" for u in res.unidentified) == 2
+
+
+def test_standing_cluster_no_likely_class_fits_tries_every_class():
+    """The network names the chairs pedestal tables with confidence, the chair below
+    candidate_probability: the table fits them poorly, so every class is tried on them
+    and the chair wins. Without the retry they stay unidentified as poor fits."""
+    pts = make_scene()
+    settings = ReconstructSettings(refine=False)
+    res = reconstruct(pts, PartialPredictor(), standin_evaluate, settings)
+    chairs = [o for o in res.objects if o.class_name == "Chair_2"]
+    assert len(chairs) == 2 and all(o.network_class == "Table_3" for o in chairs)
+    assert all(o.fitness >= settings.every_class_min_fitness for o in chairs)
+    for _, _, pose in TRUTH[1:]:
+        assert min(np.linalg.norm(o.position[:2] - pose[1:]) for o in chairs) < 0.05
+    assert not any(np.linalg.norm(o.position[:2] - CLUTTER) < 0.3 for o in res.objects)
+    settings.poor_fit_every_class = False
+    res = reconstruct(pts, PartialPredictor(), standin_evaluate, settings)
+    assert [o.class_name for o in res.objects] == ["Table_3"]
+
+
+def test_size_compatible_screens_classes_before_placing():
+    from scan_to_cad.addon.reconstruct import size_compatible
+    s = ReconstructSettings()
+    chair = standin_evaluate(*TRUTH[1][:2])[0]           # 0.46 x 0.44 x 0.95 m
+    ext = chair.max(0) - chair.min(0)
+    assert size_compatible(ext.copy(), chair, s)
+    assert not size_compatible(np.array([2.0, 0.8, 0.9]), chair, s)     # far wider
+    assert not size_compatible(np.array([ext[0], ext[1], 0.3]), chair, s)  # too low, standing ...
+    assert size_compatible(np.array([ext[0], ext[1], 0.3]), chair, s, standing=False)  # ... not floating
+    assert not size_compatible(np.array([ext[0], ext[1], 1.8]), chair, s, standing=False)
