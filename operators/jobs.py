@@ -384,6 +384,8 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
             o["s2c_mean_dev_before_refine"] = _finite(fo.mean_dev_before_refine)
             o["s2c_n_points"] = int(fo.n_points)
             o["s2c_model"] = fo.model
+            o["s2c_network_class"] = fo.network_class or fo.class_name  # differs: chosen by its fit
+            o["s2c_touches_floor"] = bool(fo.touches_floor)  # False: fitted to a floating cluster
             o["s2c_index"] = i
         # Per-point results on the scan.
         dev = result.point_deviations()

@@ -438,6 +438,11 @@ class SCAN2CAD_PT_results(_Child, bpy.types.Panel):
                 col.label(text=f"RMSE {o.get('s2c_rmse', 0) * 100:.2f} cm, "
                                f"max {o.get('s2c_max_dev', 0) * 100:.1f} cm")
                 col.label(text=f"{it.n_points:,} points, model {o.get('s2c_model', '')}")
+                named = o.get("s2c_network_class", it.class_name)
+                if named != it.class_name:
+                    col.label(text=f"Chosen by its fit; the network said {named}", icon="INFO")
+                if not o.get("s2c_touches_floor", True):
+                    col.label(text="Lower part unseen: placed standing on the floor", icon="INFO")
             else:
                 col.label(text=f"{it.n_points:,} points, best guess {it.class_name or '-'} "
                                f"at {it.confidence:.2f}")

@@ -130,6 +130,8 @@ def test_job_creates_collection_with_live_templates(files):
         for key in ("s2c_confidence", "s2c_rmse", "s2c_mean_dev", "s2c_max_dev"):
             assert isinstance(o[key], float)
         assert o["s2c_mean_dev"] == pytest.approx(fo.mean_dev)
+        assert o["s2c_network_class"] == (fo.network_class or fo.class_name)
+        assert bool(o["s2c_touches_floor"]) == fo.touches_floor
         expect = np.array(scan.matrix_world) @ fo.matrix
         np.testing.assert_allclose(np.array(o.matrix_world), expect, atol=1e-5)
         assert len(o.evaluated_get(depsgraph).data.vertices) > 0  # the modifier is live
