@@ -1510,10 +1510,11 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     again = [c for c in unidentified if c.reason == "poor fit" and c.touches_floor and id(c) in entries]
     if again and settings.poor_fit_every_class:
         fresh = [make_cluster(*entries[id(c)]) for c in again]
-        prior = {}
+        prior: dict[int, dict[str, float]] = {}  # the best score of each class placed on it
         for c, (pc, _, _) in zip(again, fresh):
+            scores = prior.setdefault(id(pc), {})
             for name, _, score in c.tried:
-                prior.setdefault(id(pc), {})[name] = min(score, prior.get(id(pc), {}).get(name, math.inf))
+                scores[name] = min(score, scores.get(name, math.inf))
         objs2, _ = identify_and_fit(fresh, 0.985, 0.99, every=True, prior=prior)
         fitted = {id(o.point_indices) for o in objs2}
         solved = {id(c) for c, (pc, _, _) in zip(again, fresh) if id(pc.point_indices) in fitted}
