@@ -113,6 +113,10 @@ class ReconstructSettings:
     min_depth_ratio: float = 0.25       # ... or, in the template's axes, spanning less than this of it either way
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
+    # ... as is one with fewer than this within icp_inlier_distance (fitness): on 80 tuning
+    # rooms the fits below 0.82 were 5 of the 13 false positives (clutter as chairs, a
+    # robot) and 2 of the 462 true ones (far chairs of about 1000 points).
+    min_inlier_fitness: float = 0.82
     # An object whose cluster lies this much (share of its points within reject_distance)
     # on the mesh of a larger fitted object is a second fit of a piece of that object.
     duplicate_share: float = 0.5
@@ -148,8 +152,11 @@ class ReconstructSettings:
             raise ScanToCADError("Settings class_switch_margin and model_switch_margin must lie in [0, 1)")
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
-        if not 0.0 <= self.float_merge_overlap <= 1.0:
-            raise ScanToCADError("Setting float_merge_overlap must lie in [0, 1]")
+        for name in ("float_merge_overlap", "min_fitness", "min_inlier_fitness", "every_class_min_fitness",
+                     "duplicate_share", "candidate_probability"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ScanToCADError(f"Setting {name} must lie in [0, 1], got {v!r}")
         if not isinstance(self.refine_evaluations_by_group, Mapping) or not all(
                 isinstance(v, int) and v >= 1 for v in self.refine_evaluations_by_group.values()):
             raise ScanToCADError("Setting refine_evaluations_by_group must map group names to positive integers")
@@ -1436,7 +1443,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             ext = V_fit.max(axis=0) - V_fit.min(axis=0)
             covers = covers_template(c.size, p_tpl, ext, settings,
                                      None if c.touches_floor else float(V_fit[:, 2].max()))
-            poor = share < settings.min_fitness or \
+            poor = share < settings.min_fitness or fitness < settings.min_inlier_fitness or \
                 ((every or not c.touches_floor) and fitness < settings.every_class_min_fitness)
             if poor or not covers:
                 # The best fit of the named template leaves much of the cluster far from it,

@@ -228,7 +228,8 @@ def test_bad_input_is_a_clear_error(bad):
 
 
 @pytest.mark.parametrize("field,value", [("voxel_size", 0.0), ("cluster_eps", -1.0),
-                                         ("up_axis", "sideways"), ("confidence_threshold", 2.0)])
+                                         ("up_axis", "sideways"), ("confidence_threshold", 2.0),
+                                         ("min_inlier_fitness", 1.5), ("every_class_min_fitness", -0.1)])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
@@ -451,6 +452,7 @@ class RunnerUpPredictor:
             probs = np.full(len(self.names), 0.005)  # below candidate_probability
             every = {n: self.reg.get(n).defaults for n in self.names}
             every.update({n: p for n, p, _ in TRUTH})
+            every[truth[0]] = truth[1]  # the chair of that height's parameters
             if truth[0] == "Chair_2":
                 probs[self.names.index("Table_3")], probs[self.names.index("Chair_2")] = 0.55, 0.35
                 top = "Table_3"
