@@ -113,10 +113,11 @@ class ReconstructSettings:
     min_depth_ratio: float = 0.25       # ... or, in the template's axes, spanning less than this of it either way
     reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
     min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
-    # ... as is one with fewer than this within icp_inlier_distance (fitness): on 80 tuning
-    # rooms the fits below 0.82 were 5 of the 13 false positives (clutter as chairs, a
-    # robot) and 2 of the 462 true ones (far chairs of about 1000 points).
-    min_inlier_fitness: float = 0.82
+    # ... as is one with fewer than this within icp_inlier_distance (fitness). Off (0): on 80
+    # tuning rooms 0.82 took 5 of the 13 false positives and 2 of the 462 true fits, but it
+    # also rejected the real Kinect scan's right Chair_4 (fitness below 0.82 at 20 mm noise)
+    # and sent more clusters into the retries (1M-point room 8.6 -> 11.3 s end to end).
+    min_inlier_fitness: float = 0.0
     # An object whose cluster lies this much (share of its points within reject_distance)
     # on the mesh of a larger fitted object is a second fit of a piece of that object.
     duplicate_share: float = 0.5
