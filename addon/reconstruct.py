@@ -821,7 +821,7 @@ def split_oversized(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
         for lab, idx in _group_indices(out).items():
             p = points[idx]
             size = p.max(0) - p.min(0)
-            if size[:2].max() <= settings.max_extent and size[2] <= settings.max_height:
+            if within_max_size(size, settings):
                 continue
             sub = _tight_dbscan(p, eps, min_pts, settings)
             if sub.max() < 1:
@@ -907,10 +907,6 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
     target: dict[int, int] = {}
     g = settings.merge_gap
     run_lo, run_hi = dict(lo), dict(hi)  # an anchor's box with the fragments it took so far
-
-    def fits(lo_u, hi_u):
-        return (hi_u[:2] - lo_u[:2]).max() <= settings.max_extent and hi_u[2] - lo_u[2] <= settings.max_height
-
     for k in keys:
         if len(groups[k]) < settings.fragment_points:
             for a in anchors:  # largest first
@@ -920,7 +916,8 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
                     # not part of it (floor haze and a box beside a table and the chair
                     # pushed against it made one 2.7 m cluster, dropped unfitted).
                     lo_u, hi_u = np.minimum(run_lo[a], lo[k]), np.maximum(run_hi[a], hi[k])
-                    if not fits(lo_u, hi_u) and fits(run_lo[a], run_hi[a]):
+                    if not within_max_size(hi_u - lo_u, settings) and \
+                            within_max_size(run_hi[a] - run_lo[a], settings):
                         continue
                     target[k] = a
                     run_lo[a], run_hi[a] = lo_u, hi_u
@@ -944,7 +941,7 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
             ov = np.prod(np.maximum(np.minimum(hi2[a][:2], hi2[b][:2]) - np.maximum(lo2[a][:2], lo2[b][:2]), 0.0))
             share = ov / min(area_a, np.prod(np.maximum(hi2[b][:2] - lo2[b][:2], 1e-3)))
             union = np.maximum(hi2[a], hi2[b]) - np.minimum(lo2[a], lo2[b])
-            if share > best_share and union[:2].max() <= settings.max_extent and union[2] <= settings.max_height:
+            if share > best_share and within_max_size(union, settings):
                 best, best_share = b, share
         if best is not None:
             for k in merged[a]:
@@ -964,14 +961,13 @@ def drop_duplicates(objects: list, unidentified: list, fit_info: dict, settings:
     trestle table split in two, its smaller part fitted as a pedestal table beside it):
     they are reported as unidentified instead. fit_info: {id(object): (its cluster, V, F,
     pose, levelled points of its cluster)}."""
-    info = fit_info
-    radius = {id(o): float(np.linalg.norm(info[id(o)][1][:, :2], axis=1).max()) for o in objects}
+    radius = {id(o): float(np.linalg.norm(fit_info[id(o)][1][:, :2], axis=1).max()) for o in objects}
     kept: list = []
     dropped = set()
     for o in sorted(objects, key=lambda o: -o.n_points):
-        c, _, _, pose, pts = info[id(o)]
+        c, _, _, pose, pts = fit_info[id(o)]
         for k in kept:
-            _, Vk, Fk, pose_k, _ = info[id(k)]
+            _, Vk, Fk, pose_k, _ = fit_info[id(k)]
             if math.hypot(pose[1] - pose_k[1], pose[2] - pose_k[2]) > radius[id(o)] + radius[id(k)]:
                 continue  # too far apart to overlap
             share = float(np.mean(MeshDistance(Vk, Fk)(to_template(pts, pose_k)) < settings.reject_distance))
@@ -986,6 +982,11 @@ def drop_duplicates(objects: list, unidentified: list, fit_info: dict, settings:
     return [o for o in objects if id(o) not in dropped], unidentified
 
 
+def within_max_size(extent: np.ndarray, settings: ReconstructSettings) -> bool:
+    """Is a box of this extent (3,) no wider than max_extent and no taller than max_height?"""
+    return bool(extent[:2].max() <= settings.max_extent and extent[2] <= settings.max_height)
+
+
 def size_verdict(points: np.ndarray, settings: ReconstructSettings) -> str | None:
     """Why a cluster (its processing points) is not furniture-sized, or None when it is."""
     size = points.max(0) - points.min(0)
@@ -993,7 +994,7 @@ def size_verdict(points: np.ndarray, settings: ReconstructSettings) -> str | Non
         return "too_few_points"
     if size.max() < settings.min_extent:
         return "too_small"
-    if size[:2].max() > settings.max_extent or size[2] > settings.max_height:
+    if not within_max_size(size, settings):
         return "too_large"
     return None
 
@@ -1355,8 +1356,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             pred, model_name, _ = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
             c.best_class, c.best_confidence, c.model = str(pred.class_name), float(pred.confidence), model_name
             per_model_cands = [class_candidates(pr, settings, registry) for pr, _, _ in per_model]
-            try_cands = per_model_cands if c.touches_floor and not every else \
-                [class_candidates(pr, every_class, registry) for pr, _, _ in per_model]
+            try_cands = [class_candidates(pr, every_class, registry) for pr, _, _ in per_model] \
+                if every or not c.touches_floor else per_model_cands
             cands = [(n, p, v, m, hint) for (_, m, hint), cc in zip(per_model, try_cands)
                      for n, p, v in cc]
             if c.best_class not in registry.by_name:
@@ -1373,6 +1374,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             frac = f0 + 0.1 + (f1 - f0 - 0.1) * k / len(todo)
             st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
             proc = lev[vidx]
+            any_class = every or not c.touches_floor  # every class tried: the network's word is missing
             # Each candidate class (the network's choice and runners-up it finds likely)
             # with its own estimated parameters, placed by ICP; the best fit wins.
             best, floor = None, math.inf
@@ -1394,8 +1396,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 if hint is not None and not footprint_matches(hint, V_k, settings.footprint_band,
                                                               settings.footprint_size_tolerance):
                     continue  # what it stands on is not the template's base (a sliver, a box)
-                if (every or not c.touches_floor) and \
-                        not size_compatible(c.size, V_k, settings, c.touches_floor):
+                if any_class and not size_compatible(c.size, V_k, settings, c.touches_floor):
                     continue  # covers_template would refuse it, or it cannot hold the cluster
                 if hint is None:
                     pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
@@ -1445,7 +1446,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             covers = covers_template(c.size, p_tpl, ext, settings,
                                      None if c.touches_floor else float(V_fit[:, 2].max()))
             poor = share < settings.min_fitness or fitness < settings.min_inlier_fitness or \
-                ((every or not c.touches_floor) and fitness < settings.every_class_min_fitness)
+                (any_class and fitness < settings.every_class_min_fitness)
             if poor or not covers:
                 # The best fit of the named template leaves much of the cluster far from it,
                 # or the cluster is a small piece of the template's size: not that template
@@ -1477,7 +1478,6 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     # swivel chair's base and seat stay one); for a cluster none of whose pieces fits,
     # the bare pieces (split_cluster: the fragment rules had joined what stood under a
     # table to the table).
-    voxels_of = {id(c): vidx for c, vidx, _ in built}
     entries = {id(c): (vidx, local) for c, vidx, local in built}  # every cluster made
     retry = [c for c in unidentified
              if c.reason == "poor fit" and c.size[:2].max() >= settings.split_poor_fit_extent]
@@ -1489,7 +1489,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         st.report(f0, f"Splitting {len(retry)} poorly fitting cluster(s)")
         pieces, owner = [], []
         for c in retry:
-            vidx = voxels_of[id(c)]
+            vidx = entries[id(c)][0]
             if id(c) not in bare:
                 bare[id(c)] = split_cluster(lev[vidx], settings)
             labels = split_pieces(lev[vidx], settings, bare[id(c)]) if k == 0 else bare[id(c)]
@@ -1515,8 +1515,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     # A standing cluster that no likely class fits may be one the network misnamed with
     # confidence (a swivel chair called a pedestal table): every class is tried on it.
     # Where one fits, it replaces the unidentified cluster.
-    again = [c for c in unidentified if c.reason == "poor fit" and c.touches_floor and id(c) in entries]
-    if again and settings.poor_fit_every_class:
+    again = [c for c in unidentified if c.reason == "poor fit" and c.touches_floor] \
+        if settings.poor_fit_every_class else []
+    if again:
         fresh = [make_cluster(*entries[id(c)]) for c in again]
         prior: dict[int, dict[str, float]] = {}  # the best score of each class placed on it
         for c, (pc, _, _) in zip(again, fresh):

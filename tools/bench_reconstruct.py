@@ -53,7 +53,7 @@ REALDATA = os.path.join(os.path.dirname(ROOT), "shared", "realdata")
 DOCS = os.path.join(ROOT, "docs")
 ROOM_SEED = 200000       # accuracy rooms: 200000 + i
 HOLDOUT_SEED = 250000    # (e) hold-out rooms, never used to choose a change
-TUNING_SEED = 240000     # rooms for trying changes on (not reported here)
+TUNING_SEEDS = (240000, 260000, 270000, 280000)  # 20 rooms each, for trying changes on (not reported here)
 ROBOT_SEED = 210000      # robot rooms
 SPEED_SEED = 220000      # the speed room
 MATCH_RADIUS = 0.20      # m, horizontal
@@ -519,7 +519,8 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
         L += ["The rooms of (a) have been the development benchmark since the first reconstruction session "
               "(changes were checked on them), so their figures may flatter the pipeline. These rooms are drawn "
               f"the same way from seeds {HOLDOUT_SEED}.. and are not used to choose any change or setting (that is "
-              f"what the tuning rooms, seeds {TUNING_SEED}.., are for): they show how far (a) carries over.", ""]
+              f"what the tuning rooms, seeds {', '.join(f'{t}..' for t in TUNING_SEEDS)}, are for): they show how far "
+              "(a) carries over.", ""]
     if b:
         L += [f"### (b) Robot digital twin: {b['rooms']} robot rooms (seeds {ROBOT_SEED}..)", "",
               f"Detected {b['matched']}/{b['truth']} robots (precision {fmt(b['precision'])}); yaw error mean "
