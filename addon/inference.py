@@ -13,8 +13,9 @@ from typing import Sequence
 
 import numpy as np
 
+from .detail import DetailStage, load_detail
 from .errors import ScanToCADError
-from .preprocess import preprocess_batch, preprocess_points, resolve_settings
+from .preprocess import preprocess, preprocess_points, resolve_settings, stack_prepared
 from .registry import PACKAGE_ROOT, Registry, TemplateClass, load_registry
 
 ONNX_DIR = os.path.join(PACKAGE_ROOT, "onnx")
@@ -79,8 +80,10 @@ def check_metadata(meta: dict, registry: Registry, source: str) -> list[Template
 class Model:
     """A loaded model. `predict` runs ONE batched onnxruntime call for all clouds."""
 
-    def __init__(self, path: str, meta: dict, classes: list[TemplateClass], session):
+    def __init__(self, path: str, meta: dict, classes: list[TemplateClass], session,
+                 detail: DetailStage | None = None):
         self.path, self.meta, self.classes, self.session = path, meta, classes, session
+        self.detail = detail  # addon/detail.py: splits a confused pair by measured details
         self.settings = resolve_settings(meta.get("preprocess"))
         self.input = meta.get("input", "voxels")
         self.n_points = int(meta.get("n_points", 1024))
@@ -94,11 +97,18 @@ class Model:
 
     def inputs(self, clouds: Sequence[np.ndarray]) -> dict:
         """The network inputs for these clouds (preprocessing only)."""
+        return self._prepare(clouds)[0]
+
+    def _prepare(self, clouds: Sequence[np.ndarray]) -> tuple[dict, list | None]:
+        """(network inputs, each cloud's cleaned canonical points or None for a point model)."""
         if self.input == "points":
             outs = [preprocess_points(c, self.n_points, self.settings) for c in clouds]
-            return {"points": np.stack([o[0] for o in outs]), "size": np.stack([o[1] for o in outs])}
-        voxels, size = preprocess_batch(clouds, self.settings)
-        return {"voxels": voxels, "size": size}
+            return {"points": np.stack([o[0] for o in outs]), "size": np.stack([o[1] for o in outs])}, None
+        if len(clouds) == 0:
+            raise ScanToCADError("No point clouds to preprocess")
+        preps = [preprocess(c, self.settings) for c in clouds]
+        voxels, size = stack_prepared(preps)
+        return {"voxels": voxels, "size": size}, [p.local for p in preps]
 
     def run(self, feeds: dict) -> tuple[np.ndarray, np.ndarray]:
         """Raw outputs: logits (B, n_classes), params (B, P_total) normalised."""
@@ -108,12 +118,21 @@ class Model:
             raise ScanToCADError(f"The model {self.path} failed to run: {exc}") from exc
         return logits, params
 
+    def classify(self, clouds: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Class probabilities (B, n_classes) float64 and normalised params (B, P_total):
+        the network's softmax, then the detail stage where the model has one."""
+        feeds, locals_ = self._prepare(clouds)
+        logits, params = self.run(feeds)
+        probs = _softmax(logits.astype(np.float64))
+        if self.detail is not None and locals_ is not None:
+            probs = self.detail.apply(locals_, logits, probs)
+        return probs, params
+
     def predict(self, clouds: Sequence[np.ndarray]) -> list[Prediction]:
         """clouds: list of (N_i, 3) levelled point arrays in metres -> one Prediction each."""
         if len(clouds) == 0:
             return []
-        logits, params = self.run(self.inputs(clouds))
-        probs = _softmax(logits.astype(np.float64))
+        probs, params = self.classify(clouds)
         raw = self.lows + np.clip(params.astype(np.float64), 0.0, 1.0) * (self.highs - self.lows)
         out = []
         for b in range(len(clouds)):
@@ -164,4 +183,4 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
     if out_shapes["logits"][-1] != len(classes) or out_shapes["params"][-1] != p_total:
         raise ScanToCADError(f"Model {path} outputs {out_shapes} do not match its metadata "
                              f"({len(classes)} classes, {p_total} parameters)")
-    return Model(path, meta, classes, session)
+    return Model(path, meta, classes, session, load_detail(path, [c.name for c in classes]))

@@ -51,12 +51,15 @@ class Prepared:
     center: (3,) float64, the offset subtracted from the input points.
     rotation: (3, 3) float64, canonical = (points - center) @ rotation.T.
     scale: float, metres per unit grid side (the largest extent).
+    local: (N, 3) float64, the cleaned points in that canonical frame (metres; z from
+        the floor), what the detail stage (addon/detail.py) measures.
     """
     voxels: np.ndarray
     size: np.ndarray
     center: np.ndarray
     rotation: np.ndarray
     scale: float
+    local: np.ndarray | None = None
 
 
 def resolve_settings(settings: Mapping | None = None) -> dict:
@@ -203,7 +206,7 @@ def preprocess(points: np.ndarray, settings: Mapping | None = None) -> Prepared:
             sums = np.bincount(flat, weights=frac, minlength=g ** 3)
             chans.append(np.where(occupied, sums / np.maximum(counts, 1), 0.0).astype(np.float32))
     voxels = np.stack(chans).reshape(len(chans), g, g, g)
-    return Prepared(voxels=voxels, size=size, center=center, rotation=rot, scale=extent)
+    return Prepared(voxels=voxels, size=size, center=center, rotation=rot, scale=extent, local=local)
 
 
 def preprocess_batch(clouds: Sequence[np.ndarray], settings: Mapping | None = None
@@ -211,6 +214,10 @@ def preprocess_batch(clouds: Sequence[np.ndarray], settings: Mapping | None = No
     """Preprocess several clouds -> voxels (B, C, G, G, G) float32, size (B, 7) float32."""
     if len(clouds) == 0:
         raise ScanToCADError("No point clouds to preprocess")
-    preps = [preprocess(c, settings) for c in clouds]
+    return stack_prepared([preprocess(c, settings) for c in clouds])
+
+
+def stack_prepared(preps: Sequence[Prepared]) -> tuple[np.ndarray, np.ndarray]:
+    """Prepared clouds -> the network's batch: voxels (B, C, G, G, G), size (B, 7), float32."""
     return (np.stack([p.voxels for p in preps]).astype(np.float32, copy=False),
             np.stack([p.size for p in preps]).astype(np.float32, copy=False))

@@ -29,12 +29,14 @@ THREADS = 2
 SEED = 888000
 
 
-def bench_clouds(which: str, per_class: int, seed: int) -> list[np.ndarray]:
+def bench_clouds(which: str, per_class: int, seed: int) -> tuple[list[np.ndarray], list[str]]:
+    """Fresh as-scanned clouds and their true class names."""
     with tempfile.TemporaryDirectory() as tmp:
-        generate_dataset(which, per_class, tmp, seed=seed, mode="as-scanned", n_points=2048, workers=1,
-                         sensor="kinect")
-        pts = [load_shard(p)["points"] for p in sorted(glob.glob(os.path.join(tmp, "shard_*.npz")))]
-    return [c for block in pts for c in block]
+        m = generate_dataset(which, per_class, tmp, seed=seed, mode="as-scanned", n_points=2048, workers=1,
+                             sensor="kinect")
+        shards = [load_shard(p) for p in sorted(glob.glob(os.path.join(tmp, "shard_*.npz")))]
+    return ([c for s in shards for c in s["points"]],
+            [m["classes"][int(i)] for s in shards for i in s["class_index"]])
 
 
 def per_call_ms(fn, items: list, calls: int) -> np.ndarray:
@@ -51,11 +53,14 @@ def per_call_ms(fn, items: list, calls: int) -> np.ndarray:
 def bench_model(name: str, onnx_dir: str, calls: int) -> dict:
     model = load_model(os.path.join(onnx_dir, f"{name}.onnx"), threads=THREADS)
     per_class = max(2, 48 // len(model.classes))
-    clouds = bench_clouds(name, per_class, SEED + (name == "robot"))
+    clouds, truth = bench_clouds(name, per_class, SEED + (name == "robot"))
     feeds = [model.inputs([c]) for c in clouds]
     pre = per_call_ms(lambda c: model.inputs([c]), clouds, calls)
     ort_ms = per_call_ms(model.run, feeds, calls)
     total = per_call_ms(lambda c: model.predict([c]), clouds, calls)
+    # The detail stage runs only where the top class is one of its pair: its worst case.
+    pair = [c for c, t in zip(clouds, truth) if model.detail is not None and t in model.detail.pair]
+    pair_total = per_call_ms(lambda c: model.predict([c]), pair, calls) if pair else None
     batches = [clouds[i:i + 16] for i in range(0, len(clouds) - 15, 16)] or [clouds[:16]]
     bfeeds = [model.inputs(b) for b in batches]
     n_rep = max(1, calls // 16)
@@ -67,6 +72,8 @@ def bench_model(name: str, onnx_dir: str, calls: int) -> dict:
     return {"name": name, "input": model.input, "classes": len(model.classes), "clouds": len(clouds),
             "grid": model.settings["grid"], "preprocess": stat(pre), "onnxruntime": stat(ort_ms),
             "predict": stat(total), "batch": bs,
+            "detail_pair": list(model.detail.pair) if pair else None,
+            "predict_pair": stat(pair_total) if pair else None,
             "batch16_hz": float(bs / np.median(b_total) * 1e3),
             "batch16_onnxruntime_hz": float(bs / np.median(b_ort) * 1e3)}
 
@@ -87,6 +94,13 @@ def report(results: list[dict], calls: int, cmd: str) -> str:
         out.append(f"| {r['name']} ({r['input']}, grid {r['grid']}) | {f(r['preprocess'])} | {f(r['onnxruntime'])} "
                    f"| {f(r['predict'])} | {'**met**' if ok else '**missed**'} | {r['batch16_hz']:.0f} "
                    f"| {r['batch16_onnxruntime_hz']:.0f} |")
+    for r in results:
+        if r.get("predict_pair"):
+            ok = r["predict_pair"]["median_ms"] <= TARGET_MS
+            out += ["", f"{r['name']}: Model.predict at batch 1 on the {' and '.join(r['detail_pair'])} clouds "
+                    f"alone, where the detail stage (addon/detail.py) runs after the network: "
+                    f"{r['predict_pair']['median_ms']:.2f} ms median ({r['predict_pair']['p90_ms']:.2f} ms "
+                    f"90th percentile), {'within' if ok else '**over**'} the {TARGET_MS:.0f} ms target."]
     return "\n".join(out) + "\n"
 
 
@@ -109,7 +123,8 @@ def main(argv=None) -> int:
               f"{r['onnxruntime']['median_ms']:.2f} ms, predict {r['predict']['median_ms']:.2f} ms per object "
               f"at batch 1 (target <= {TARGET_MS:.0f} ms: "
               f"{'PASS' if r['predict']['median_ms'] <= TARGET_MS else 'MISS'}); batch 16: "
-              f"{r['batch16_hz']:.0f} objects/s ({r['batch16_onnxruntime_hz']:.0f} onnxruntime only)")
+              f"{r['batch16_hz']:.0f} objects/s ({r['batch16_onnxruntime_hz']:.0f} onnxruntime only)"
+              + (f"; detail-stage pair clouds {r['predict_pair']['median_ms']:.2f} ms" if r.get("predict_pair") else ""))
     if not results:
         print("no model to benchmark")
         return 1

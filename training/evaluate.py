@@ -132,6 +132,17 @@ def run_onnx(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, n
     return np.concatenate(logits), np.concatenate(params)
 
 
+def classify(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Class probabilities and params through Model.classify (the network, then the
+    model's detail stage where it has one: what Model.predict uses)."""
+    probs, params = [], []
+    for i in range(0, len(clouds), batch):
+        pr, pa = model.classify(clouds[i:i + batch])
+        probs.append(pr)
+        params.append(pa)
+    return np.concatenate(probs), np.concatenate(params)
+
+
 def speed_hz(model: Model, clouds: list, batch: int, n: int) -> float:
     """Objects per second through Model.predict (preprocessing + onnxruntime + decoding)."""
     n = min(n, len(clouds))
@@ -146,10 +157,10 @@ def speeds(model: Model, clouds: list) -> dict:
     return {"batch1_hz": speed_hz(model, clouds, 1, 100), "batch16_hz": speed_hz(model, clouds, 16, 320)}
 
 
-def check_predict_consistent(model: Model, clouds: list, logits: np.ndarray) -> None:
-    """Model.predict must pick the same classes as the raw outputs used for the metrics."""
+def check_predict_consistent(model: Model, clouds: list, scores: np.ndarray) -> None:
+    """Model.predict must pick the same classes as the outputs used for the metrics."""
     preds = model.predict(clouds[:16])
-    names = [model.class_names[i] for i in logits[:16].argmax(1)]
+    names = [model.class_names[i] for i in scores[:16].argmax(1)]
     if [p.class_name for p in preds] != names:
         raise RuntimeError("Model.predict disagrees with Model.run on the test clouds")
 
@@ -191,9 +202,15 @@ def evaluate_onnx(path: str, samples: Samples, layout: Layout, log=print) -> tup
         raise ScanToCADError(f"{path} has classes {model.class_names}, expected {layout.names}")
     t = time.perf_counter()
     logits, params = run_onnx(model, samples.points)
+    probs, _ = classify(model, samples.points) if model.detail is not None else (logits, params)
     log(f"{os.path.basename(path)}: {len(samples.points)} clouds in {time.perf_counter() - t:.1f} s")
-    check_predict_consistent(model, samples.points, logits)
-    m = compute_metrics(samples.cls, logits, params, samples.raw, layout)
+    check_predict_consistent(model, samples.points, probs)
+    m = compute_metrics(samples.cls, probs, params, samples.raw, layout)
+    if model.detail is not None:
+        alone = compute_metrics(samples.cls, logits, params, samples.raw, layout)
+        m["network_only"] = {"accuracy": alone["accuracy"], "confusion": alone["confusion"],
+                             "detail_stage": os.path.basename(model.detail.source),
+                             "pair": list(model.detail.pair)}
     m["speed"] = speeds(model, samples.points)
     m["abs_err"] = _abs_err(params, samples, layout)
     return m, model
@@ -283,6 +300,16 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
     for name, m in cols:
         out += [f"Confusion matrix, {name} (rows: true class, columns: predicted; C = Chair_, T = Table_):", "",
                 confusion_md(m["confusion"], layout.names), ""]
+    alone = (sma or {}).get("network_only")
+    if alone:
+        a, b = alone["pair"]
+        out += [f"The SMA-Net column includes the detail stage (`addon/detail.py`, `onnx/{alone['detail_stage']}`, "
+                f"trained by `python -m training.train_detail`): where the network's top class is {a} or {b}, "
+                "their summed probability is split by a boosted-tree classifier on measured details (corner "
+                "rounding of the top, leg widths low and high, rail depth, leg set-back) and the network's "
+                "logit difference. The network alone, on the same clouds: accuracy "
+                f"{_fmt_pct(alone['accuracy'])}, confusion matrix:", "",
+                confusion_md(alone["confusion"], layout.names), ""]
     floors = relative_floor(layout)
     out.append("Per class: accuracy and, per parameter, Er_avg / Ea_avg (Eq. 13; Ea in mm, or deg for angles). "
                "Parameters marked * can be 0, so their Er denominator is floored (see below).")
@@ -350,10 +377,17 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
     for which, info in sets.items():
         out.append(f"- Test set {which}: {info['n']} as-scanned clouds ({info['per_class']} per class, "
                    f"kinect, {N_POINTS} points, seed {info['seed']}, `{info['dir']}`); per-sample seeds "
-                   f"disjoint from {', '.join(info['checked']) or 'no training set found'}.")
-    out += ["- SMA-Net: the shipped ONNX model through `addon.inference` (Model.inputs / Model.run, i.e. "
-            "Model.predict), onnxruntime CPU, 2 threads. Baseline: torch checkpoint on the same clouds; its "
-            "speed through a temporary ONNX export on the same path.",
+                   f"disjoint from {', '.join(info['checked']) or 'no training set found'}."
+                   + (f" Not on this machine, so not checked in this run: {', '.join(info['absent'])} (the "
+                      "model's own training sets; their per-sample seeds derive from seeds below 777000)."
+                      if info.get("absent") else ""))
+    base_line = ("Baseline: torch checkpoint on the same clouds; its speed through a temporary ONNX export on "
+                 "the same path." if base else
+                 "Baseline: no checkpoint given to this run; its figures are those of the run named in the "
+                 "targets table, on the same test set (same seed, count and generator).")
+    out += ["- SMA-Net: the shipped ONNX model through `addon.inference` (Model.classify: preprocessing, "
+            "onnxruntime, then the detail stage where the model has one; i.e. Model.predict), onnxruntime "
+            "CPU, 2 threads. " + base_line,
             "- Er = |p_pred - p_true| / max(|p_true|, 0.1 max(|min|, |max|)) per sample, with the true "
             "class's parameter slice (estimation judged apart from identification); Er_avg/Ea_avg = mean "
             "over the class's test samples (Eq. 13); Erm/Eam = mean over classes of the mean over that "
@@ -365,11 +399,17 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
         tgt.append(f"| furniture accuracy >= 99% | {_fmt_pct(furn['accuracy'])} | "
                    f"{_met(furn['accuracy'] >= TARGETS['accuracy'])} |")
         tgt.append(f"| furniture Erm <= 0.02 | {furn['Erm']:.4f} | {_met(furn['Erm'] <= TARGETS['Erm'])} |")
-        if base:
-            ahead = furn["accuracy"] >= base["accuracy"] and furn["Erm"] < base["Erm"]
+        cmp_base = base or furn.get("earlier_baseline")
+        if cmp_base:
+            ahead = furn["accuracy"] >= cmp_base["accuracy"] and furn["Erm"] < cmp_base["Erm"]
+            when = "" if base else f" (baseline from the run of {cmp_base['date']}, same test set)"
             tgt.append(f"| SMA-Net ahead of the baseline (accuracy and Erm) | acc {_fmt_pct(furn['accuracy'])} "
-                       f"vs {_fmt_pct(base['accuracy'])}; Erm {furn['Erm']:.4f} vs {base['Erm']:.4f} | "
-                       f"{_met(ahead)} |")
+                       f"vs {_fmt_pct(cmp_base['accuracy'])}; Erm {furn['Erm']:.4f} vs {cmp_base['Erm']:.4f}"
+                       f"{when} | {_met(ahead)} |")
+        alone = furn.get("network_only")
+        if alone:
+            tgt.append(f"| (furniture accuracy of the network alone, without the detail stage "
+                       f"`{alone['detail_stage']}`) | {_fmt_pct(alone['accuracy'])} | - |")
     if robot:
         tgt.append(f"| robot mean absolute angle error <= 2 deg | {robot['mean_mae_deg']:.2f} deg | "
                    f"{_met(robot['mean_mae_deg'] <= TARGETS['robot_mae_deg'])} |")
@@ -382,12 +422,39 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
 
 
 def evaluation_entry(m: dict, sets_info: dict, base: dict | None = None) -> dict:
-    keep = {k: v for k, v in m.items() if k not in ("abs_err",)}
+    keep = {k: v for k, v in m.items() if k not in ("abs_err", "earlier_baseline")}
     entry = {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "test_set": sets_info,
              "metrics": keep, "targets": TARGETS}
     if base is not None:
         entry["baseline"] = {k: base[k] for k in ("architecture", "accuracy", "Erm", "Eam", "speed", "training")}
+    elif m.get("earlier_baseline"):
+        entry["baseline"] = m["earlier_baseline"]
     return entry
+
+
+def absent_training_sets(meta_path: str) -> list[str]:
+    """The training / validation sets a model's metadata names that are not on this machine
+    (their seeds cannot be checked against the test set here)."""
+    try:
+        with open(meta_path, encoding="utf-8") as fh:
+            t = json.load(fh).get("training", {})
+    except (OSError, json.JSONDecodeError):
+        return []
+    named = []
+    for rec in [t.get("data")] + [h.get("data") for h in t.get("data_history", [])] + [t.get("val")]:
+        named += rec if isinstance(rec, list) else [rec] if rec else []
+    return sorted({os.path.relpath(d, REPO) if d.startswith(REPO) else d for d in named if not os.path.isdir(d)})
+
+
+def earlier_baseline(meta: dict, test_info: dict) -> dict | None:
+    """The baseline summary of the model's last evaluation, if it was run on the same
+    test set (seed, count, mode, points): shown, with its date, when no --baseline is given."""
+    ev = meta.get("evaluation") or {}
+    base, ts = ev.get("baseline"), ev.get("test_set") or {}
+    same = all(ts.get(k) == test_info.get(k) for k in ("seed", "per_class", "n", "mode", "sensor", "n_points"))
+    if not base or not same:
+        return None
+    return dict(base, date=base.get("date", ev.get("date")))
 
 
 # --------------------------------------------------------------------------- main
@@ -436,11 +503,12 @@ def main(argv=None) -> int:
                         train_dirs += rec if isinstance(rec, list) else [rec]
                     train_dirs.append(cfg.get("val"))
             checked = check_disjoint(d, train_dirs, log)
+            absent = absent_training_sets(os.path.join(args.onnx_dir, f"{which}.json"))
             layout = layout_for(which)
             samples = load_dataset(d, layout, only_scanned=True)
             sets[which] = {"dir": os.path.relpath(d, REPO) if d.startswith(REPO) else d, "seed": seed,
                            "per_class": args.test_count, "n": len(samples.points), "checked": checked,
-                           "mode": "as-scanned", "sensor": SENSOR, "n_points": N_POINTS}
+                           "mode": "as-scanned", "sensor": SENSOR, "n_points": N_POINTS, "absent": absent}
             results[which] = samples
         if do_f:
             samples = results["furniture"]
@@ -455,6 +523,12 @@ def main(argv=None) -> int:
                 log(f"baseline furniture: accuracy {base['accuracy']:.4f} Erm {base['Erm']:.4f} "
                     f"Eam {base['Eam']:.2f} speed {base['speed']['batch1_hz']:.0f}/"
                     f"{base['speed']['batch16_hz']:.0f} Hz")
+            elif furn_meta:
+                earlier = earlier_baseline(furn_meta, sets["furniture"])
+                if earlier:
+                    log(f"baseline furniture: no checkpoint given; its figures from the run of "
+                        f"{earlier['date']} on the same test set")
+                    furn["earlier_baseline"] = earlier
         if do_r:
             layout_r = layout_for("robot")
             m, model = evaluate_onnx(paths["robot"], results["robot"], layout_r, log)

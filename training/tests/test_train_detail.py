@@ -1,0 +1,45 @@
+"""The detail stage's training (.venv-train): the exported trees evaluate in numpy
+exactly as scikit-learn does, and a tiny end-to-end run writes a stage file that
+the add-on loads beside the model."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+from sklearn.ensemble import HistGradientBoostingClassifier
+
+from scan_to_cad.addon.detail import FEATURE_NAMES, Trees, load_detail
+from scan_to_cad.addon.inference import ONNX_DIR, load_model
+
+from training import train_detail
+
+
+def test_exported_trees_match_sklearn():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(400, 6))
+    X[rng.random(X.shape) < 0.05] = np.nan  # missing values take the learnt side
+    y = (np.nan_to_num(X[:, 0]) + 0.5 * np.nan_to_num(X[:, 3]) ** 2 > 0.3).astype(int)
+    clf = HistGradientBoostingClassifier(max_iter=30, random_state=0).fit(X, y)
+    baseline, trees = train_detail.export_trees(clf)
+    Xt = rng.normal(size=(200, 6))
+    Xt[rng.random(Xt.shape) < 0.05] = np.nan
+    np.testing.assert_allclose(Trees(baseline, trees).proba(Xt), clf.predict_proba(Xt)[:, 1], atol=1e-12)
+
+
+def test_tiny_training_writes_a_loadable_stage(tmp_path):
+    onnx_dir = tmp_path / "onnx"
+    onnx_dir.mkdir()
+    for ext in (".onnx", ".json"):
+        shutil.copyfile(os.path.join(ONNX_DIR, "furniture" + ext), str(onnx_dir / ("furniture" + ext)))
+    model = str(onnx_dir / "furniture.onnx")
+    rc = train_detail.main(["--model", model, "--count", "12", "--val-count", "4", "--seed", "900200",
+                            "--val-seed", "900201", "--data-dir", str(tmp_path / "data"), "--workers", "1"])
+    assert rc == 0
+    meta = json.load(open(onnx_dir / "furniture.detail.json"))
+    assert meta["features"] == list(FEATURE_NAMES) and meta["pair"] == ["Table_1", "Table_5"]
+    assert meta["validation"]["n"] == 8 and meta["validation"]["max_abs_diff_numpy_vs_sklearn"] < 1e-9
+    stage = load_detail(model, load_model(model).class_names)
+    assert stage is not None and len(stage.trees.trees) == train_detail.HPARAMS["max_iter"]
+    assert load_model(model).detail is not None
