@@ -118,6 +118,14 @@ class ReconstructSettings:
     # also rejected the real Kinect scan's right Chair_4 (fitness below 0.82 at 20 mm noise)
     # and sent more clusters into the retries (1M-point room 8.6 -> 11.3 s end to end).
     min_inlier_fitness: float = 0.0
+    # After every retry: a fitted object with fewer than doubtful_fitness of its points
+    # within icp_inlier_distance is reported unidentified ("doubtful fit") unless it is the
+    # network's own first choice at trusted_confidence or more. On the 80 tuning rooms
+    # (0.83, 0.9) took 4 of the 13 false positives and 2 of the 462 true fits (both poor:
+    # fitness 0.67 and 0.72), while the real Kinect Chair_4 (fitness 0.76, the network's
+    # choice at 1.00) stays. Applied at the end, it sends nothing into the retries.
+    doubtful_fitness: float = 0.83
+    trusted_confidence: float = 0.9
     # An object whose cluster lies this much (share of its points within reject_distance)
     # on the mesh of a larger fitted object is a second fit of a piece of that object.
     duplicate_share: float = 0.5
@@ -154,7 +162,7 @@ class ReconstructSettings:
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
         for name in ("float_merge_overlap", "min_fitness", "min_inlier_fitness", "every_class_min_fitness",
-                     "duplicate_share", "candidate_probability"):
+                     "duplicate_share", "candidate_probability", "doubtful_fitness", "trusted_confidence"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
                 raise ScanToCADError(f"Setting {name} must lie in [0, 1], got {v!r}")
@@ -982,6 +990,26 @@ def drop_duplicates(objects: list, unidentified: list, fit_info: dict, settings:
     return [o for o in objects if id(o) not in dropped], unidentified
 
 
+def drop_doubtful(objects: list, unidentified: list, fit_info: dict, settings: ReconstructSettings
+                  ) -> tuple[list, list]:
+    """Objects whose fit leaves fewer than doubtful_fitness of their points within
+    icp_inlier_distance, and that are not the network's own first choice at
+    trusted_confidence or more (a runner-up, a class chosen by its fit, another model's
+    template), are reported as unidentified ("doubtful fit"): clutter that some template
+    fits roughly. fit_info as for drop_duplicates."""
+    kept = []
+    for o in objects:
+        trusted = o.class_name == (o.network_class or o.class_name) and o.confidence >= settings.trusted_confidence
+        if o.fitness < settings.doubtful_fitness and not trusted:
+            c = fit_info[id(o)][0]
+            c.reason = "doubtful fit"
+            c.fit_share = float(np.mean(o.deviations < settings.reject_distance)) if len(o.deviations) else 0.0
+            unidentified.append(c)
+        else:
+            kept.append(o)
+    return kept, unidentified
+
+
 def within_max_size(extent: np.ndarray, settings: ReconstructSettings) -> bool:
     """Is a box of this extent (3,) no wider than max_extent and no taller than max_height?"""
     return bool(extent[:2].max() <= settings.max_extent and extent[2] <= settings.max_height)
@@ -1530,6 +1558,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         objects += objs2
         unidentified = [c for c in unidentified if id(c) not in solved]
     objects, unidentified = drop_duplicates(objects, unidentified, fit_info, settings)
+    objects, unidentified = drop_doubtful(objects, unidentified, fit_info, settings)
     if not objects:
         messages.append("Clusters were found but none was identified above the confidence threshold")
     st.report(1.0, f"Done: {len(objects)} objects, {len(unidentified)} unidentified")

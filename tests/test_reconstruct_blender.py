@@ -35,7 +35,7 @@ LAYOUT = [("Table_1", (0.3, 0.9, 0.5)), ("Chair_1", (2.0, -0.8, -0.5))]
 
 
 # The tiny model's templates fit badly: keep them instead of rejecting them as poor fits.
-LENIENT = {"min_fitness": 0.0, "min_inlier_fitness": 0.0}
+LENIENT = {"min_fitness": 0.0, "min_inlier_fitness": 0.0, "doubtful_fitness": 0.0}
 
 
 def fast(**kw) -> ReconstructSettings:

@@ -229,7 +229,8 @@ def test_bad_input_is_a_clear_error(bad):
 
 @pytest.mark.parametrize("field,value", [("voxel_size", 0.0), ("cluster_eps", -1.0),
                                          ("up_axis", "sideways"), ("confidence_threshold", 2.0),
-                                         ("min_inlier_fitness", 1.5), ("every_class_min_fitness", -0.1)])
+                                         ("min_inlier_fitness", 1.5), ("every_class_min_fitness", -0.1),
+                                         ("doubtful_fitness", 1.2), ("trusted_confidence", -0.5)])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
@@ -719,6 +720,34 @@ def test_second_fit_on_a_piece_of_a_fitted_object_is_dropped():
     kept, unid = drop_duplicates(objects, [], {id(o): i for o, i in zip(objects, info)}, ReconstructSettings())
     assert kept == [objects[0], objects[2]]
     assert unid == [clusters[1]] and clusters[1].reason == "on the fitted Table_3"
+
+
+def test_doubtful_fits_are_reported_unless_the_network_chose_them_confidently():
+    """A rough fit (few points within icp_inlier_distance) of a class the network did
+    not name with confidence is clutter that some template happens to fit: reported,
+    not placed. The network's own confident choice stays even when it fits roughly (a
+    real Kinect chair at 20 mm noise)."""
+    from types import SimpleNamespace
+
+    from scan_to_cad.addon.reconstruct import Cluster, drop_doubtful
+
+    def obj(fitness, cls, net, conf):
+        return SimpleNamespace(fitness=fitness, class_name=cls, network_class=net, confidence=conf,
+                               deviations=np.array([0.01, 0.02, 0.04, 0.08], np.float32))
+
+    objects = [obj(0.78, "Chair_4", "Table_5", 0.12),   # chosen by its fit over the network's word
+               obj(0.76, "Chair_4", "Chair_4", 1.00),   # the network's confident choice
+               obj(0.95, "Chair_2", "Chair_1", 0.30),   # a runner-up, but a close fit
+               obj(0.70, "Chair_2", "Chair_2", 0.55),   # the network's choice, unsure
+               obj(0.80, "Robot", "Chair_2", 1.00)]     # another model's template
+    clusters = [Cluster(np.zeros(3), np.zeros(3), np.ones(3), 4, np.arange(4), True) for _ in objects]
+    info = {id(o): (c, None, None, None, None) for o, c in zip(objects, clusters)}
+    kept, unid = drop_doubtful(objects, [], info, ReconstructSettings())
+    assert kept == [objects[1], objects[2]]
+    assert unid == [clusters[0], clusters[3], clusters[4]]
+    assert all(c.reason == "doubtful fit" and c.fit_share == 0.75 for c in unid)
+    kept, unid = drop_doubtful(objects, [], info, ReconstructSettings(doubtful_fitness=0.0))
+    assert kept == objects and unid == []
 
 
 class PartialPredictor:
