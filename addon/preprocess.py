@@ -120,7 +120,9 @@ def _valid_points(points: np.ndarray, s: dict) -> np.ndarray:
         pts = pts[finite]
     if len(pts) < int(s["min_points"]):
         raise ScanToCADError(f"A cluster has {len(pts)} valid points; at least {s['min_points']} are needed")
-    return remove_outliers(pts, int(s["outlier_neighbors"]), float(s["outlier_std_ratio"]))
+    kept = remove_outliers(pts, int(s["outlier_neighbors"]), float(s["outlier_std_ratio"]))
+    # A degenerate cloud (every point the same: zero spread) can lose all its points.
+    return kept if len(kept) >= int(s["min_points"]) else pts
 
 
 def remove_outliers(pts: np.ndarray, k: int, std_ratio: float) -> np.ndarray:

@@ -54,6 +54,15 @@ def test_features_use_a_deterministic_subset_of_dense_clouds():
     np.testing.assert_allclose(detail.features_local(preprocess(pts).local), f, atol=1e-9)
 
 
+@pytest.mark.parametrize("kind", ["sparse", "flat", "one point repeated"])
+def test_features_of_degenerate_clouds_are_finite(kind):
+    rng = np.random.default_rng(0)
+    pts = {"sparse": rng.uniform(0, 1, (17, 3)), "flat": np.c_[rng.uniform(0, 1, (100, 2)), np.full(100, 0.7)],
+           "one point repeated": np.zeros((30, 3)) + [0.2, 0.1, 0.5]}[kind]
+    assert np.isfinite(detail.features(pts)).all()
+    assert np.isfinite(detail.features_local(preprocess(pts).local)).all()
+
+
 def tiny_trees():
     """Two stumps by hand: feature 0 <= 1 -> -2 else +2, feature 1 missing -> left."""
     stump = lambda f, thr, lo, hi: {"feature": [f, 0, 0], "threshold": [thr, 0, 0], "missing_left": [1, 0, 0],
