@@ -22,6 +22,8 @@ used in training: object training data uses seeds 0..99 and no rooms).
 (d) The real scans in ../shared/realdata: what is found, and docs/real_<name>.png.
 (e) Hold-out: 20 more rooms (seeds 250000..) drawn the same way as (a), never used to
     choose a change (the tuning rooms 240000.. are), to show how far (a)'s figures carry over.
+(f) A second hold-out (seeds 290000..), the same way: (e)'s figures had been looked at
+    after several changes, so (f) is the set no decision has seen.
 Writes docs/results.md between <!-- bench_reconstruct:start/end --> (unless --no-write).
 """
 from __future__ import annotations
@@ -53,6 +55,7 @@ REALDATA = os.path.join(os.path.dirname(ROOT), "shared", "realdata")
 DOCS = os.path.join(ROOT, "docs")
 ROOM_SEED = 200000       # accuracy rooms: 200000 + i
 HOLDOUT_SEED = 250000    # (e) hold-out rooms, never used to choose a change
+HOLDOUT2_SEED = 290000   # (f) a second hold-out, first measured 2026-12-15 (after (e) had been seen 6 times)
 TUNING_SEEDS = (240000, 260000, 270000, 280000)  # 20 rooms each, for trying changes on (not reported here)
 ROBOT_SEED = 210000      # robot rooms
 SPEED_SEED = 220000      # the speed room
@@ -497,7 +500,8 @@ def rooms_table(a: dict, heading: str, seed0: int) -> list[str]:
                 f"{k} {v[0]:.3f} -> {v[1]:.3f}" for k, v in a["Erm_per_class"].items()) + ".", ""]
 
 
-def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after, e=None) -> str:
+def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after, e=None,
+             f=None) -> str:
     L = ["## Reconstruction (issue 6): quality, robot, speed, real scans", "",
          f"`{cmd}` — run {started} UTC on {machine_info()}; {load_before} at the start, {load_after} "
          "at the end (training runs shared the cores while the load is above 2: timings are then pessimistic).", "",
@@ -521,6 +525,11 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
               f"the same way from seeds {HOLDOUT_SEED}.. and are not used to choose any change or setting (that is "
               f"what the tuning rooms, seeds {', '.join(f'{t}..' for t in TUNING_SEEDS)}, are for): they show how far "
               "(a) carries over.", ""]
+    if f:
+        L += rooms_table(f, f"### (f) Second hold-out: {f['rooms']} more synthetic rooms", HOLDOUT2_SEED)
+        L += [f"Drawn the same way from seeds {HOLDOUT2_SEED}.. and first measured on 2026-12-15, after the "
+              "hold-out (e) had been looked at several times (its aggregate figures, and which classes its false "
+              "positives were): (f) is the set that no decision has seen.", ""]
     if b:
         L += [f"### (b) Robot digital twin: {b['rooms']} robot rooms (seeds {ROBOT_SEED}..)", "",
               f"Detected {b['matched']}/{b['truth']} robots (precision {fmt(b['precision'])}); yaw error mean "
@@ -578,7 +587,7 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
     return "\n".join(L)
 
 
-PART_ORDER = "aebcd"  # the order of the parts in results.md
+PART_ORDER = "aefbcd"  # the order of the parts in results.md
 
 
 def split_parts(section: str) -> tuple[str, dict]:
@@ -588,7 +597,7 @@ def split_parts(section: str) -> tuple[str, dict]:
     blocks = re.split(r"(?m)^(?=### \()", section)
     head, out = "", {}
     for b in blocks:
-        hit = re.match(r"### \(([abcde])\)", b)
+        hit = re.match(r"### \(([abcdef])\)", b)
         if hit:
             out[hit.group(1)] = b
         elif not out:
@@ -606,7 +615,7 @@ def previous_parts(letters) -> dict:
     if section is None:
         return {}
     _, blocks = split_parts(section)
-    return {k: re.sub(r"\n\(Part \([abcde]\) above is from the previous.*?\)\n", "\n", b, flags=re.S)
+    return {k: re.sub(r"\n\(Part \([abcdef]\) above is from the previous.*?\)\n", "\n", b, flags=re.S)
             for k, b in blocks.items() if k in letters}
 
 
@@ -617,7 +626,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="4 rooms, 2 robot rooms, speed 100k and 1M only")
     ap.add_argument("--furniture-model")
     ap.add_argument("--robot-model")
-    ap.add_argument("--parts", default="abcde", help="which parts to run (letters of a, b, c, d, e)")
+    ap.add_argument("--parts", default="abcdef", help="which parts to run (letters of a, b, c, d, e, f)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
     ap.add_argument("--furniture-only", action="store_true",
                     help="rooms (a) and speed (c) with the furniture model alone; by default every model "
@@ -648,7 +657,7 @@ def main(argv=None) -> int:
         log("note:", n)
     from scan_to_cad.operators.templates import Evaluator
 
-    a = b = c = d = e = None
+    a = b = c = d = e = f = None
     room_models = {"furniture": models["furniture"]} if args.furniture_only else models
     with Evaluator(registry) as ev:
         if "a" in args.parts:
@@ -659,6 +668,10 @@ def main(argv=None) -> int:
             log(f"(e) {n_rooms} hold-out furniture rooms")
             e = bench_rooms(ev, room_models, registry, n_rooms, HOLDOUT_SEED, settings)
             log(json.dumps({k: v for k, v in e.items() if k not in ("per_room", "evals")}, indent=1, default=str))
+        if "f" in args.parts:
+            log(f"(f) {n_rooms} second hold-out furniture rooms")
+            f = bench_rooms(ev, room_models, registry, n_rooms, HOLDOUT2_SEED, settings)
+            log(json.dumps({k: v for k, v in f.items() if k not in ("per_room", "evals")}, indent=1, default=str))
         if "b" in args.parts and "robot" in models:
             log(f"(b) {n_robot} robot rooms")
             b = bench_robot(ev, models, registry, n_robot, settings)
@@ -673,8 +686,8 @@ def main(argv=None) -> int:
             else:
                 notes.append(f"{REALDATA} is absent: real scans skipped")
     load_after = cpu_load()
-    md = markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after, e)
-    kept = previous_parts(set("abcde") - {k for k, v in zip("abcde", (a, b, c, d, e)) if v})
+    md = markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before, load_after, e, f)
+    kept = previous_parts(set("abcdef") - {k for k, v in zip("abcdef", (a, b, c, d, e, f)) if v})
     if kept:  # the parts this run did not repeat, from the previous run, in their place
         head, blocks = split_parts(md)
         for k, block in kept.items():
