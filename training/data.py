@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scan_to_cad.addon.errors import ScanToCADError
-from scan_to_cad.addon.preprocess import preprocess, preprocess_points
+from scan_to_cad.addon.preprocess import preprocess_batch, preprocess_points
 from scan_to_cad.addon.registry import Registry, TemplateClass, load_registry
 
 
@@ -191,8 +191,7 @@ def make_inputs(clouds: list, kind: str, settings: dict, n_points: int = 1024):
     """Network inputs for a list of clouds: ("voxels" (B,C,G,G,G), size (B,7)) for
     SMA-Net, ("points" (B,n,3), size) for the point baseline."""
     if kind == "smanet":
-        preps = [preprocess(c, settings) for c in clouds]
-        return (np.stack([p.voxels for p in preps]), np.stack([p.size for p in preps]))
+        return preprocess_batch(clouds, settings)
     outs = [preprocess_points(c, n_points, settings) for c in clouds]
     return np.stack([o[0] for o in outs]), np.stack([o[1] for o in outs])
 
