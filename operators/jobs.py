@@ -471,6 +471,7 @@ def _fill_results_list(obj, result: ReconstructResult, made) -> None:
         it.confidence = c.best_confidence
         it.mean_dev = it.max_dev = -1.0
         it.n_points = c.n_points
+        it.reason = c.reason
         it.identified = False
     obj.s2c_results_index = -1
 

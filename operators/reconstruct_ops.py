@@ -124,6 +124,7 @@ class SCAN2CAD_PG_result(bpy.types.PropertyGroup):
     max_dev: FloatProperty(name="Max Deviation", unit="LENGTH", precision=4)
     n_points: IntProperty(name="Points")
     identified: BoolProperty(name="Identified")
+    reason: StringProperty(name="Reason", description="Why an unidentified cluster was not fitted")
     object: PointerProperty(name="Object", type=bpy.types.Object)
 
 
@@ -446,6 +447,8 @@ class SCAN2CAD_PT_results(_Child, bpy.types.Panel):
             else:
                 col.label(text=f"{it.n_points:,} points, best guess {it.class_name or '-'} "
                                f"at {it.confidence:.2f}")
+                if it.reason:
+                    col.label(text=f"Not fitted: {it.reason}", icon="INFO")
 
 
 class SCAN2CAD_PT_deviations(_Child, bpy.types.Panel):

@@ -306,6 +306,11 @@ def test_operator_results_list_and_colours(files, registered_addon):
     assert node.attribute_name == bridge.COLOR_ATTRIBUTE
     assert bpy.ops.scan_to_cad.deviation_colors(show=True, deviation_range=0.2) == {"FINISHED"}
     assert node.attribute_name == jobs.DEVIATION_COLOR_ATTRIBUTE and scan["s2c_deviation_range"] == pytest.approx(0.2)
+    # With the default fit checks the tiny model's fits are rejected: each row says why.
+    assert bpy.ops.scan_to_cad.reconstruct(confidence_threshold=0.0, refine=False,
+                                           model_file=files["model"]) == {"FINISHED"}
+    unid = [r for r in scan.s2c_results if not r.identified]
+    assert unid and all(r.reason for r in unid), [(r.class_name, r.reason) for r in unid]
     # A failing run through the operator: reported, scene unchanged.
     before = scene_snapshot()
     bpy.context.view_layer.objects.active = scan
