@@ -252,4 +252,20 @@ def load_detail(model_path: str, class_names: list[str]) -> DetailStage | None:
         raise ScanToCADError(f"Detail-stage file {path} is unreadable: {exc}") from exc
     if not isinstance(meta, dict):
         raise ScanToCADError(f"Detail-stage file {path} is not a JSON object")
+    # The trees read the network's logits: a stage trained beside another network
+    # would split the pair wrongly without a sign, so it must name this model file.
+    if meta.get("model_sha256") != model_sha256(model_path):
+        raise ScanToCADError(f"Detail-stage file {path} was trained for another {os.path.basename(model_path)}; "
+                             "retrain it (python -m training.train_detail) or remove it")
     return DetailStage(meta, class_names, path)
+
+
+def model_sha256(model_path: str) -> str | None:
+    """SHA-256 of a model file (hex), or None when it cannot be read."""
+    import hashlib
+
+    try:
+        with open(model_path, "rb") as fh:
+            return hashlib.sha256(fh.read()).hexdigest()
+    except OSError:
+        return None

@@ -145,10 +145,12 @@ class Model:
         return out
 
 
-def load_model(name_or_path: str, registry: Registry | None = None, threads: int = 2) -> Model:
+def load_model(name_or_path: str, registry: Registry | None = None, threads: int = 2,
+               detail: bool = True) -> Model:
     """Load a model by name ("furniture", "robot") or .onnx path and check its
-    metadata (<same path>.json) against the registry. Raises ScanToCADError for a
-    missing, corrupt or mismatched model."""
+    metadata (<same path>.json) against the registry; with `detail`, its detail
+    stage (<same path>.detail.json) too, where there is one. Raises ScanToCADError
+    for a missing, corrupt or mismatched model or stage."""
     import onnxruntime as ort
 
     path = resolve_model_path(name_or_path)
@@ -183,4 +185,5 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
     if out_shapes["logits"][-1] != len(classes) or out_shapes["params"][-1] != p_total:
         raise ScanToCADError(f"Model {path} outputs {out_shapes} do not match its metadata "
                              f"({len(classes)} classes, {p_total} parameters)")
-    return Model(path, meta, classes, session, load_detail(path, [c.name for c in classes]))
+    stage = load_detail(path, [c.name for c in classes]) if detail else None
+    return Model(path, meta, classes, session, stage)

@@ -131,6 +131,19 @@ def test_load_model_refuses_a_broken_shipped_stage(tmp_path):
         load_model(str(tmp_path / "furniture.onnx"))
 
 
+def test_stage_trained_for_another_model_is_refused(tmp_path):
+    if not os.path.exists(SHIPPED):
+        pytest.skip("no detail stage shipped")
+    for ext in (".onnx", ".json"):
+        shutil.copyfile(os.path.join(ONNX_DIR, "furniture" + ext), str(tmp_path / ("furniture" + ext)))
+    meta = json.load(open(SHIPPED, encoding="utf-8"))
+    (tmp_path / "furniture.detail.json").write_text(json.dumps(meta))
+    assert load_model(str(tmp_path / "furniture.onnx")).detail is not None  # the same model file: accepted
+    (tmp_path / "furniture.detail.json").write_text(json.dumps(dict(meta, model_sha256="0" * 64)))
+    with pytest.raises(ScanToCADError, match="trained for another furniture.onnx"):
+        load_model(str(tmp_path / "furniture.onnx"))
+
+
 def test_shipped_stage_beats_the_network_on_fresh_tables(tmp_path):
     if not os.path.exists(SHIPPED):
         pytest.skip("no detail stage shipped")

@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="default: <model>.detail.json beside the model")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    model = load_model(args.model)
+    model = load_model(args.model, detail=False)  # the network alone: its logits are the stage's input
     tr = dataset(os.path.join(args.data_dir, f"detail_train_s{args.seed}_n{args.count}"), args.count,
                  args.seed, args.workers)
     va = dataset(os.path.join(args.data_dir, f"detail_val_s{args.val_seed}_n{args.val_count}"), args.val_count,
@@ -153,6 +153,7 @@ def main(argv=None) -> int:
     out = args.out or detail_path(resolve_model_path(args.model))
     meta = {"format": FORMAT, "pair": list(PAIR), "features": list(FEATURE_NAMES), "uses_logit_difference": True,
             "model": os.path.basename(resolve_model_path(args.model)),
+            "model_sha256": detail_mod.model_sha256(model.path),
             "registry_fingerprint": load_registry().fingerprint(list(PAIR)),
             "baseline": baseline, "trees": trees,
             "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": HPARAMS,
