@@ -119,12 +119,18 @@ def test_bad_stage_files_refused(tmp_path):
     assert detail.load_detail(str(tmp_path / "other.onnx"), names) is None
 
 
-def test_load_model_refuses_a_broken_shipped_stage(tmp_path):
+def shipped_copy(tmp_path) -> dict:
+    """The shipped furniture model copied into tmp_path (without its stage); returns the stage's JSON."""
     if not os.path.exists(SHIPPED):
         pytest.skip("no detail stage shipped")
     for ext in (".onnx", ".json"):
         shutil.copyfile(os.path.join(ONNX_DIR, "furniture" + ext), str(tmp_path / ("furniture" + ext)))
-    meta = json.load(open(SHIPPED, encoding="utf-8"))
+    with open(SHIPPED, encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def test_load_model_refuses_a_broken_shipped_stage(tmp_path):
+    meta = shipped_copy(tmp_path)
     meta["features"] = meta["features"][:-1]
     (tmp_path / "furniture.detail.json").write_text(json.dumps(meta))
     with pytest.raises(ScanToCADError, match="other features"):
@@ -132,11 +138,7 @@ def test_load_model_refuses_a_broken_shipped_stage(tmp_path):
 
 
 def test_stage_trained_for_another_model_is_refused(tmp_path):
-    if not os.path.exists(SHIPPED):
-        pytest.skip("no detail stage shipped")
-    for ext in (".onnx", ".json"):
-        shutil.copyfile(os.path.join(ONNX_DIR, "furniture" + ext), str(tmp_path / ("furniture" + ext)))
-    meta = json.load(open(SHIPPED, encoding="utf-8"))
+    meta = shipped_copy(tmp_path)
     (tmp_path / "furniture.detail.json").write_text(json.dumps(meta))
     assert load_model(str(tmp_path / "furniture.onnx")).detail is not None  # the same model file: accepted
     (tmp_path / "furniture.detail.json").write_text(json.dumps(dict(meta, model_sha256="0" * 64)))
