@@ -166,7 +166,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     stages = ", ".join(f"{k} {v:.2f}" for k, v in {**job.timings, **r.timings}.items())
     print(f"{jobs.summary(job)}; stages (s): {stages}")
     for fo in r.objects:
-        how = "" if fo.class_name == (fo.network_class or fo.class_name) else \
+        how = "" if fo.named_by_network else \
             f"  (chosen by its fit over the network's {fo.network_class}: fitness {fo.fitness:.2f})"
         print(f"  {fo.class_name:10s} conf {fo.confidence:.2f}  at ({fo.position[0]:+.2f}, {fo.position[1]:+.2f},"
               f" {fo.position[2]:+.2f})  yaw {fo.yaw_deg:6.1f}  mean dev {fo.mean_dev * 100:.2f} cm{how}")

@@ -153,7 +153,6 @@ class Trees:
         self.right = np.zeros(shape, np.int64)
         self.is_leaf = np.ones(shape, bool)
         self.value = np.zeros(shape)
-        self.depth = 0
         for i, t in enumerate(self.trees):
             k = len(t["is_leaf"])
             self.feature[i, :k] = t["feature"]

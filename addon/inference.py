@@ -118,14 +118,20 @@ class Model:
             raise ScanToCADError(f"The model {self.path} failed to run: {exc}") from exc
         return logits, params
 
-    def classify(self, clouds: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Class probabilities (B, n_classes) float64 and normalised params (B, P_total):
-        the network's softmax, then the detail stage where the model has one."""
+    def outputs(self, clouds: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(network logits (B, n_classes), class probabilities (B, n_classes) float64,
+        normalised params (B, P_total)): the probabilities are the network's softmax,
+        then the detail stage where the model has one."""
         feeds, locals_ = self._prepare(clouds)
         logits, params = self.run(feeds)
         probs = _softmax(logits.astype(np.float64))
         if self.detail is not None and locals_ is not None:
             probs = self.detail.apply(locals_, logits, probs)
+        return logits, probs, params
+
+    def classify(self, clouds: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Class probabilities (B, n_classes) float64 and normalised params (B, P_total)."""
+        _, probs, params = self.outputs(clouds)
         return probs, params
 
     def predict(self, clouds: Sequence[np.ndarray]) -> list[Prediction]:

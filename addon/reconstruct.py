@@ -228,6 +228,12 @@ class FittedObject:
     network_class: str = ""       # the network's first choice (class_name may be a runner-up that fits better)
     classes_tried: list = field(default_factory=list)  # [(class, probability, ICP score m)]
 
+    @property
+    def named_by_network(self) -> bool:
+        """Is the class the network's own first choice (not a runner-up or another model's
+        template chosen by its fit)?"""
+        return self.class_name == (self.network_class or self.class_name)
+
     def to_report_dict(self) -> dict:
         return {"class": self.class_name, "group": self.group, "model": self.model,
                 "confidence": round(float(self.confidence), 4),
@@ -999,7 +1005,7 @@ def drop_doubtful(objects: list, unidentified: list, fit_info: dict, settings: R
     fits roughly. fit_info as for drop_duplicates."""
     kept = []
     for o in objects:
-        trusted = o.class_name == (o.network_class or o.class_name) and o.confidence >= settings.trusted_confidence
+        trusted = o.named_by_network and o.confidence >= settings.trusted_confidence
         if o.fitness < settings.doubtful_fitness and not trusted:
             c = fit_info[id(o)][0]
             c.reason = "doubtful fit"

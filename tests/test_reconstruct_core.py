@@ -729,11 +729,13 @@ def test_doubtful_fits_are_reported_unless_the_network_chose_them_confidently():
     real Kinect chair at 20 mm noise)."""
     from types import SimpleNamespace
 
-    from scan_to_cad.addon.reconstruct import Cluster, drop_doubtful
+    from scan_to_cad.addon.reconstruct import Cluster, FittedObject, drop_doubtful
 
     def obj(fitness, cls, net, conf):
-        return SimpleNamespace(fitness=fitness, class_name=cls, network_class=net, confidence=conf,
-                               deviations=np.array([0.01, 0.02, 0.04, 0.08], np.float32))
+        o = SimpleNamespace(fitness=fitness, class_name=cls, network_class=net, confidence=conf,
+                            deviations=np.array([0.01, 0.02, 0.04, 0.08], np.float32))
+        o.named_by_network = FittedObject.named_by_network.fget(o)  # the real predicate
+        return o
 
     objects = [obj(0.78, "Chair_4", "Table_5", 0.12),   # chosen by its fit over the network's word
                obj(0.76, "Chair_4", "Chair_4", 1.00),   # the network's confident choice

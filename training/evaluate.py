@@ -132,15 +132,11 @@ def run_onnx(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, n
     return np.concatenate(logits), np.concatenate(params)
 
 
-def classify(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """Class probabilities and params through Model.classify (the network, then the
-    model's detail stage where it has one: what Model.predict uses)."""
-    probs, params = [], []
-    for i in range(0, len(clouds), batch):
-        pr, pa = model.classify(clouds[i:i + batch])
-        probs.append(pr)
-        params.append(pa)
-    return np.concatenate(probs), np.concatenate(params)
+def model_outputs(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Network logits, class probabilities and params through Model.outputs (the network,
+    then the model's detail stage where it has one: what Model.predict uses), in one pass."""
+    out = [model.outputs(clouds[i:i + batch]) for i in range(0, len(clouds), batch)]
+    return tuple(np.concatenate([o[k] for o in out]) for k in range(3))
 
 
 def speed_hz(model: Model, clouds: list, batch: int, n: int) -> float:
@@ -201,8 +197,7 @@ def evaluate_onnx(path: str, samples: Samples, layout: Layout, log=print) -> tup
     if model.class_names != layout.names:
         raise ScanToCADError(f"{path} has classes {model.class_names}, expected {layout.names}")
     t = time.perf_counter()
-    logits, params = run_onnx(model, samples.points)
-    probs, _ = classify(model, samples.points) if model.detail is not None else (logits, params)
+    logits, probs, params = model_outputs(model, samples.points)
     log(f"{os.path.basename(path)}: {len(samples.points)} clouds in {time.perf_counter() - t:.1f} s")
     check_predict_consistent(model, samples.points, probs)
     m = compute_metrics(samples.cls, probs, params, samples.raw, layout)
@@ -440,10 +435,19 @@ def absent_training_sets(meta_path: str) -> list[str]:
             t = json.load(fh).get("training", {})
     except (OSError, json.JSONDecodeError):
         return []
+    return sorted({os.path.relpath(d, REPO) if d.startswith(REPO) else d
+                   for d in named_data_sets(t) if not os.path.isdir(d)})
+
+
+def named_data_sets(training: dict) -> list[str]:
+    """The training and validation directories a training record (a checkpoint's config or
+    a model's metadata "training") names: "data" is one directory or a list of them,
+    data_history the sets of earlier epochs, "val" the validation set."""
     named = []
-    for rec in [t.get("data")] + [h.get("data") for h in t.get("data_history", [])] + [t.get("val")]:
+    for rec in [training.get("data")] + [h.get("data") for h in training.get("data_history", [])] \
+            + [training.get("val")]:
         named += rec if isinstance(rec, list) else [rec] if rec else []
-    return sorted({os.path.relpath(d, REPO) if d.startswith(REPO) else d for d in named if not os.path.isdir(d)})
+    return named
 
 
 def earlier_baseline(meta: dict, test_info: dict) -> dict | None:
@@ -498,10 +502,7 @@ def main(argv=None) -> int:
             for ck in (args.furniture, args.baseline, args.robot):
                 if ck:
                     cfg = torch.load(ck, map_location="cpu", weights_only=False)["config"]
-                    # "data": one directory, or a list of them; data_history: the sets of earlier epochs
-                    for rec in [cfg.get("data")] + [h["data"] for h in cfg.get("data_history", [])]:
-                        train_dirs += rec if isinstance(rec, list) else [rec]
-                    train_dirs.append(cfg.get("val"))
+                    train_dirs += named_data_sets(cfg)
             checked = check_disjoint(d, train_dirs, log)
             absent = absent_training_sets(os.path.join(args.onnx_dir, f"{which}.json"))
             layout = layout_for(which)
