@@ -187,6 +187,19 @@ def augment_for(which: str) -> Augment:
     return Augment()
 
 
+def dataset_is_current(directory: str, classes: list[str], settings: dict, registry: Registry) -> bool:
+    """Does `directory` hold a complete generated data set (addon.datagen manifest and
+    every shard) of these classes, with these generation settings, for this registry?"""
+    try:
+        with open(os.path.join(directory, "manifest.json"), encoding="utf-8") as fh:
+            m = json.load(fh)
+        return (all(m["settings"].get(k) == v for k, v in settings.items()) and m["classes"] == list(classes)
+                and m.get("registry_fingerprint") == registry.fingerprint(list(classes))
+                and all(os.path.exists(os.path.join(directory, s["file"])) for s in m["shards"]))
+    except (OSError, KeyError, TypeError, json.JSONDecodeError):
+        return False
+
+
 def make_inputs(clouds: list, kind: str, settings: dict, n_points: int = 1024):
     """Network inputs for a list of clouds: ("voxels" (B,C,G,G,G), size (B,7)) for
     SMA-Net, ("points" (B,n,3), size) for the point baseline."""

@@ -42,7 +42,7 @@ from scan_to_cad.addon.registry import load_registry
 from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, update_section as write_section
 
 from . import export as export_mod
-from .data import Layout, Samples, layout_for, load_dataset, make_inputs
+from .data import Layout, Samples, dataset_is_current, layout_for, load_dataset, make_inputs
 from .metrics import compute_metrics, relative_floor
 from .train import build_model, predict
 
@@ -75,15 +75,7 @@ def test_set(which: str, count: int, seed: int, cache_dir: str, workers: int = 1
     names = [c.name for c in reg.subset(which)]
     d = os.path.join(cache_dir, f"{which}_as-scanned_s{seed}_n{count}_p{N_POINTS}")
     want = {"seed": seed, "mode": "as-scanned", "n_points": N_POINTS, "sensor": SENSOR, "count_per_class": count}
-    try:
-        with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
-            m = json.load(fh)
-        ok = (all(m["settings"].get(k) == v for k, v in want.items()) and m["classes"] == names
-              and m.get("registry_fingerprint") == reg.fingerprint(names)
-              and all(os.path.exists(os.path.join(d, s["file"])) for s in m["shards"]))
-    except (OSError, KeyError, TypeError, json.JSONDecodeError):
-        ok = False
-    if ok:
+    if dataset_is_current(d, names, want, reg):
         log(f"test set {which}: reusing {d}")
         return d
     log(f"test set {which}: generating {count} as-scanned clouds per class (seed {seed}) into {d}")

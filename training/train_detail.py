@@ -28,6 +28,8 @@ from scan_to_cad.addon.detail import FEATURE_NAMES, FORMAT, Trees, detail_path, 
 from scan_to_cad.addon.inference import load_model, resolve_model_path
 from scan_to_cad.addon.registry import load_registry
 
+from .data import dataset_is_current
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAIR = ("Table_1", "Table_5")
 N_POINTS = 2048
@@ -38,15 +40,9 @@ HPARAMS = {"max_iter": 400, "learning_rate": 0.05, "max_leaf_nodes": 31, "l2_reg
 def dataset(out_dir: str, count: int, seed: int, workers: int, log=print) -> str:
     reg = load_registry()
     want = {"seed": seed, "mode": "as-scanned", "n_points": N_POINTS, "sensor": "kinect", "count_per_class": count}
-    try:
-        with open(os.path.join(out_dir, "manifest.json"), encoding="utf-8") as fh:
-            m = json.load(fh)
-        if all(m["settings"].get(k) == v for k, v in want.items()) and m["classes"] == list(PAIR) \
-                and m.get("registry_fingerprint") == reg.fingerprint(list(PAIR)):
-            log(f"reusing {out_dir}")
-            return out_dir
-    except (OSError, KeyError, TypeError, json.JSONDecodeError):
-        pass
+    if dataset_is_current(out_dir, list(PAIR), want, reg):
+        log(f"reusing {out_dir}")
+        return out_dir
     log(f"generating {count} as-scanned clouds per class of {', '.join(PAIR)} (seed {seed}) into {out_dir}")
     generate_dataset(",".join(PAIR), count, out_dir, seed=seed, mode="as-scanned", n_points=N_POINTS,
                      workers=workers, registry=reg)
