@@ -1,4 +1,13 @@
-"""Detail stage: tells apart two classes the voxel network confuses (numpy only).
+"""Detail stages: measured details the voxel network cannot resolve (numpy only).
+
+Two stages read the points themselves, beside the network's output:
+
+* the pair stage (`DetailStage`, `onnx/<model>.detail.json`) tells apart two
+  classes the network confuses;
+* the parameter stage (`ParamStage`, `onnx/<model>.params.npz`) corrects the
+  network's parameter estimate of the identified class.
+
+The pair stage:
 
 The furniture network sees a cloud on a 24^3 grid, about 8 cm a voxel for a 2 m
 table. Table_1 (tapered round legs, rails of 6-15 cm) and Table_5 (rounded
@@ -18,6 +27,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 
 import numpy as np
 
@@ -43,6 +53,79 @@ FEATURE_NAMES = (
 )
 
 
+SHAPE_FEATURE_NAMES = (
+    ("height", "length", "width", "z_low", "point_share")
+    + tuple(f"z_hist_{i:02d}" for i in range(24))
+    + tuple(f"band{b}_{k}" for b in range(8) for k in
+            ("share", "ax_p50", "ax_p90", "ax_p99", "ay_p50", "ay_p90", "ay_p99", "r_p10", "r_p50", "r_p90"))
+    + tuple(f"{view}_{i}_{j}" for view in ("top_xy", "below_xy", "side_xz", "side_yz")
+            for i in range(8) for j in range(8)))
+_Q_AXIS = np.array([0.5, 0.9, 0.99])
+_Q_RADIAL = np.array([0.1, 0.5, 0.9])
+
+
+def _quantiles(v: np.ndarray, qs: np.ndarray) -> np.ndarray:
+    """Nearest-rank quantiles (one sort; cheaper than np.percentile on small arrays)."""
+    v = np.sort(v)
+    return v[np.round(qs * (len(v) - 1)).astype(np.int64)]
+
+
+def _subset(local: np.ndarray) -> np.ndarray:
+    local = np.asarray(local, dtype=np.float64)
+    if len(local) > N_POINTS:
+        local = local[np.random.default_rng(0).permutation(len(local))[:N_POINTS]]
+    return local
+
+
+def shape_features(local: np.ndarray) -> np.ndarray:
+    """Generic shape measurements of a cleaned canonical cloud (`Prepared.local`), finer than
+    the network's voxels: overall size, a 24-bin height histogram, per height band (eighths of
+    the height) the spread of |x|, |y| and the radius, and 8 x 8 occupancy maps of the top
+    slab and of the rest seen from above and of the two side views (each normalised to the
+    cloud's extent). (len(SHAPE_FEATURE_NAMES),) float64; at most N_POINTS points are used."""
+    local = _subset(local)
+    x, y, z = local[:, 0], local[:, 1], local[:, 2]
+    n = len(local)
+    H = max(float(_quantiles(z, np.array([0.995]))[0]), 1e-3)
+    x0, x1 = _quantiles(x, np.array([0.005, 0.995]))
+    y0, y1 = _quantiles(y, np.array([0.005, 0.995]))
+    hx, hy = max((x1 - x0) / 2, 1e-3), max((y1 - y0) / 2, 1e-3)
+    f = [H, 2 * hx, 2 * hy, float(_quantiles(z, np.array([0.005]))[0]), n / N_POINTS]
+    zn = z / H
+    f += list(np.bincount(np.clip((zn * (24 / 1.02)).astype(np.int64), 0, 23), minlength=24) / n)
+    band = np.clip((zn * 8).astype(np.int64), 0, 7)
+    ax, ay, r = np.abs(x), np.abs(y), np.hypot(x, y)
+    counts = np.bincount(band, minlength=8)
+    order = np.argsort(band, kind="stable")
+    start = 0
+    for b in range(8):
+        idx = order[start:start + counts[b]]
+        start += counts[b]
+        f.append(counts[b] / n)
+        if counts[b] >= 4:
+            f += list(_quantiles(ax[idx], _Q_AXIS)) + list(_quantiles(ay[idx], _Q_AXIS)) \
+                + list(_quantiles(r[idx], _Q_RADIAL))
+        else:
+            f += [-1.0] * 9
+    xi = np.clip(((x / hx + 1.02) * (8 / 2.04)).astype(np.int64), 0, 7)
+    yi = np.clip(((y / hy + 1.02) * (8 / 2.04)).astype(np.int64), 0, 7)
+    zi = np.clip((zn * (8 / 1.02)).astype(np.int64), 0, 7)
+    top = zn > 1 - 0.05 / H
+    for m in (top, ~top):
+        f += list(np.bincount(xi[m] * 8 + yi[m], minlength=64) / max(int(m.sum()), 1))
+    f += list(np.bincount(xi * 8 + zi, minlength=64) / n)
+    f += list(np.bincount(yi * 8 + zi, minlength=64) / n)
+    out = np.asarray(f, dtype=np.float64)
+    assert len(out) == len(SHAPE_FEATURE_NAMES)
+    return out
+
+
+def measure(local: np.ndarray) -> np.ndarray:
+    """Everything the stages read from one cloud: shape_features then features_local
+    (len(MEASURED_NAMES),). The one function training and inference both call."""
+    return np.concatenate([shape_features(local), features_local(local)])
+
+
 def features(points: np.ndarray, settings=None) -> np.ndarray:
     """(N, 3) levelled cloud, metres, z up (floor at z = 0) -> (len(FEATURE_NAMES),) float64.
 
@@ -56,9 +139,7 @@ def features_local(local: np.ndarray) -> np.ndarray:
     """Features of a cleaned cloud in the preprocessing's canonical frame
     (`Prepared.local`: metres, major axis along x, z from the floor). At most
     N_POINTS of its points are used (a fixed subset); missing measurements are -1."""
-    local = np.asarray(local, dtype=np.float64)
-    if len(local) > N_POINTS:
-        local = local[np.random.default_rng(0).permutation(len(local))[:N_POINTS]]
+    local = _subset(local)
     z = local[:, 2]
     H = float(np.percentile(z, 99.5))
     top = local[z > H - 0.045]
@@ -72,39 +153,35 @@ def features_local(local: np.ndarray) -> np.ndarray:
     corners = [(cx, sx, cy, sy) for cx, sx in ((tx0, 1), (tx1, -1)) for cy, sy in ((ty0, 1), (ty1, -1))]
     # Corner rounding: points in a d x d square at each corner against the mean of
     # the two squares beside it along the edges (1 for a sharp corner).
+    # (4 corners, points): each top point's offsets from each corner, inwards.
+    U = (top[:, 0][None, :] - np.array([c[0] for c in corners])[:, None]) * np.array([c[1] for c in corners])[:, None]
+    V = (top[:, 1][None, :] - np.array([c[2] for c in corners])[:, None]) * np.array([c[3] for c in corners])[:, None]
     for d in (0.03, 0.06, 0.10):
-        ratios = []
-        for cx, sx, cy, sy in corners:
-            u, v = (top[:, 0] - cx) * sx, (top[:, 1] - cy) * sy
-            corner = np.sum((u >= 0) & (u < d) & (v >= 0) & (v < d))
-            ref = 0.5 * (np.sum((u >= 2 * d) & (u < 3 * d) & (v >= 0) & (v < d))
-                         + np.sum((u >= 0) & (u < d) & (v >= 2 * d) & (v < 3 * d)))
-            if ref >= 3:
-                ratios.append(corner / ref)
+        in_v, in_u = (V >= 0) & (V < d), (U >= 0) & (U < d)
+        corner = np.sum(in_u & in_v, axis=1)
+        ref = 0.5 * (np.sum((U >= 2 * d) & (U < 3 * d) & in_v, axis=1) + np.sum(in_u & (V >= 2 * d) & (V < 3 * d), axis=1))
+        ratios = [corner[i] / ref[i] for i in range(4) if ref[i] >= 3]
         f += [np.mean(ratios) if ratios else -1.0, np.min(ratios) if ratios else -1.0, len(ratios)]
     # Corner gap: distance from the corner of the top's box to its nearest top point,
     # in units of the point spacing, where both edges near that corner were seen.
-    gaps = []
-    for cx, sx, cy, sy in corners:
-        u, v = (top[:, 0] - cx) * sx, (top[:, 1] - cy) * sy
-        near_u = np.sum((u < 0.03) & (v > 0.15) & (v < 0.3))
-        near_v = np.sum((v < 0.03) & (u > 0.15) & (u < 0.3))
-        if near_u >= 2 and near_v >= 2:
-            gaps.append(float(np.min(np.hypot(np.maximum(u, 0), np.maximum(v, 0)))) / spacing)
+    near_u = np.sum((U < 0.03) & (V > 0.15) & (V < 0.3), axis=1)
+    near_v = np.sum((V < 0.03) & (U > 0.15) & (U < 0.3), axis=1)
+    gaps = [float(np.min(np.hypot(np.maximum(U[i], 0), np.maximum(V[i], 0)))) / spacing
+            for i in range(4) if near_u[i] >= 2 and near_v[i] >= 2]
     f += [np.mean(gaps) if gaps else -1.0, np.max(gaps) if gaps else -1.0, len(gaps)]
     # Legs: horizontal spread of each quadrant's points in a low and a high band.
     below = local[(z > 0.02) & (z < H - 0.2)]
     lows, highs, ratios = [], [], []
+    bsx, bsy, bz = np.sign(below[:, 0]), np.sign(below[:, 1]), below[:, 2]
+    bands = [(bz >= z0) & (bz < z1) for z0, z1 in ((0.02, 0.2), (H - 0.4, H - 0.2))]
     for qx in (-1, 1):
         for qy in (-1, 1):
-            q = below[(np.sign(below[:, 0]) == qx) & (np.sign(below[:, 1]) == qy)]
+            quad = (bsx == qx) & (bsy == qy)
             res = []
-            for z0, z1 in ((0.02, 0.2), (H - 0.4, H - 0.2)):
-                b = q[(q[:, 2] >= z0) & (q[:, 2] < z1)]
+            for in_band in bands:
+                b = below[quad & in_band]
                 if len(b) >= 6:
-                    c = b[:, :2] - np.median(b[:, :2], axis=0)
-                    ev = np.linalg.eigvalsh(np.cov(c.T))
-                    res.append((float(np.sqrt(max(ev[1], 0))), float(np.sqrt(max(ev[0], 0)))))
+                    res.append(_principal_spreads(b[:, :2]))
                 else:
                     res.append(None)
             if res[0] is not None:
@@ -113,8 +190,8 @@ def features_local(local: np.ndarray) -> np.ndarray:
                 highs.append(res[1])
             if res[0] is not None and res[1] is not None:
                 ratios.append(res[0][0] / max(res[1][0], 1e-4))
-    f += [np.median([a[0] for a in lows]) if lows else -1.0, np.median([a[1] for a in lows]) if lows else -1.0,
-          np.median([a[0] for a in highs]) if highs else -1.0, np.median(ratios) if ratios else -1.0,
+    f += [_median([a[0] for a in lows]) if lows else -1.0, _median([a[1] for a in lows]) if lows else -1.0,
+          _median([a[0] for a in highs]) if highs else -1.0, _median(ratios) if ratios else -1.0,
           len(lows), len(ratios)]
     if len(below) > 10:
         f += [L / 2 - np.percentile(np.abs(below[:, 0]), 90), W / 2 - np.percentile(np.abs(below[:, 1]), 90)]
@@ -133,59 +210,139 @@ def features_local(local: np.ndarray) -> np.ndarray:
     return out
 
 
+def _principal_spreads(xy: np.ndarray) -> tuple[float, float]:
+    """Standard deviations along the two principal axes of (n, 2) points (the square
+    roots of the sample covariance's eigenvalues, major first), in closed form."""
+    d = xy - xy.mean(axis=0)
+    n1 = len(d) - 1
+    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]) / n1, float(d[:, 1] @ d[:, 1]) / n1, float(d[:, 0] @ d[:, 1]) / n1
+    mid, half = (sxx + syy) / 2, float(np.hypot((sxx - syy) / 2, sxy))
+    return float(np.sqrt(max(mid + half, 0.0))), float(np.sqrt(max(mid - half, 0.0)))
+
+
+def _median(values: list) -> float:
+    v = sorted(values)
+    k = len(v) // 2
+    return float(v[k]) if len(v) % 2 else (v[k - 1] + v[k]) / 2
+
+
+MEASURED_NAMES = SHAPE_FEATURE_NAMES + FEATURE_NAMES
+_N_SHAPE = len(SHAPE_FEATURE_NAMES)
+
+
 # --------------------------------------------------------------------------- classifier
 
 class Trees:
-    """A boosted-tree binary classifier stored as node arrays: P(first class) = sigmoid(raw).
+    """Boosted regression trees stored as node arrays, for one or several outputs.
 
-    The trees are packed into (n_trees, max_nodes) arrays and walked level by
-    level for all trees at once, so one cloud costs a few dozen numpy calls."""
+    raw(X) = baseline[output] + the sum of the leaf values of that output's trees;
+    for the binary classifier (one output) P(first class) = sigmoid(raw). The trees are
+    packed into (n_trees, max_nodes) arrays and walked level by level for all trees at
+    once, so one cloud costs a few dozen numpy calls."""
 
-    def __init__(self, baseline: float, trees: list[dict]):
-        self.baseline = float(baseline)
-        self.trees = [{k: np.asarray(v) for k, v in t.items()} for t in trees]
-        n = max((len(t["is_leaf"]) for t in self.trees), default=1)
-        shape = (len(self.trees), n)
-        self.feature = np.zeros(shape, np.int64)
-        self.threshold = np.zeros(shape)
-        self.missing_left = np.zeros(shape, bool)
-        self.left = np.zeros(shape, np.int64)
-        self.right = np.zeros(shape, np.int64)
-        self.is_leaf = np.ones(shape, bool)
-        self.value = np.zeros(shape)
-        for i, t in enumerate(self.trees):
+    def __init__(self, baseline, trees: list[dict], output=None, n_outputs: int = 1):
+        trees = [{k: np.asarray(v) for k, v in t.items()} for t in trees]
+        n = max((len(t["is_leaf"]) for t in trees), default=1)
+        shape = (len(trees), n)
+        packed = {"feature": np.zeros(shape, np.int64), "threshold": np.zeros(shape),
+                  "missing_left": np.zeros(shape, bool), "left": np.zeros(shape, np.int64),
+                  "right": np.zeros(shape, np.int64), "is_leaf": np.ones(shape, bool), "value": np.zeros(shape)}
+        for i, t in enumerate(trees):
             k = len(t["is_leaf"])
-            self.feature[i, :k] = t["feature"]
-            self.threshold[i, :k] = t["threshold"]
-            self.missing_left[i, :k] = np.asarray(t["missing_left"]).astype(bool)
-            self.left[i, :k] = t["left"]
-            self.right[i, :k] = t["right"]
-            self.is_leaf[i, :k] = np.asarray(t["is_leaf"]).astype(bool)
-            self.value[i, :k] = t["value"]
-        # Longest root-to-leaf path bounds the walk (each step moves every unfinished tree one level).
-        self.depth = max((self._tree_depth(i) for i in range(len(self.trees))), default=0)
+            for key, arr in packed.items():
+                arr[i, :k] = t[key].astype(arr.dtype)
+        self._setup(baseline, packed, np.zeros(len(trees), np.int64) if output is None else output, n_outputs)
 
-    def _tree_depth(self, i: int) -> int:
-        depth, frontier = 0, [0]
+    @classmethod
+    def from_packed(cls, baseline, packed: dict, output, n_outputs: int) -> "Trees":
+        """From the (n_trees, max_nodes) arrays themselves (the parameter stage's file)."""
+        self = cls.__new__(cls)
+        self._setup(baseline, packed, output, n_outputs)
+        return self
+
+    def _setup(self, baseline, packed: dict, output, n_outputs: int) -> None:
+        self.baseline = np.broadcast_to(np.asarray(baseline, np.float64), (n_outputs,)).copy()
+        self.feature = np.asarray(packed["feature"], np.int64)
+        self.threshold = np.asarray(packed["threshold"], np.float64)
+        self.missing_left = np.asarray(packed["missing_left"]).astype(bool)
+        self.left = np.asarray(packed["left"], np.int64)
+        self.right = np.asarray(packed["right"], np.int64)
+        self.is_leaf = np.asarray(packed["is_leaf"]).astype(bool)
+        self.value = np.asarray(packed["value"], np.float64)
+        self.output = np.asarray(output, np.int64)
+        T, n = self.is_leaf.shape
+        for name in ("feature", "threshold", "missing_left", "left", "right", "value"):
+            if getattr(self, name).shape != (T, n):
+                raise ValueError(f"tree array {name} has shape {getattr(self, name).shape}, expected {(T, n)}")
+        inner = ~self.is_leaf
+        if (self.output.shape != (T,) or (T and (self.output.min() < 0 or self.output.max() >= n_outputs))
+                or (inner & ((self.left <= 0) | (self.left >= n) | (self.right <= 0) | (self.right >= n)
+                             | (self.feature < 0))).any()):
+            raise ValueError("tree arrays are inconsistent (child, feature or output index out of range)")
+        self.n_features = int(self.feature[inner].max()) + 1 if inner.any() else 0
+        # Per output, a (n_trees, n_outputs) 0/1 matrix sums each output's leaf values.
+        self._onehot = np.zeros((T, n_outputs))
+        self._onehot[np.arange(T), self.output] = 1.0
+        # Longest root-to-leaf path bounds the walk (each step moves every unfinished tree one level).
+        self.depth = self._max_depth()
+        self._flatten()
+
+    def _max_depth(self) -> int:
+        """Levels of the deepest tree, walking each tree's set of nodes level by level."""
+        T, n = self.is_leaf.shape
+        level = np.zeros((T, n), bool)
+        level[:, 0] = True
+        depth = 0
         while True:
-            inner = [n for n in frontier if not self.is_leaf[i, n]]
-            if not inner:
+            inner = level & ~self.is_leaf
+            if not inner.any():
                 return depth
-            frontier = [c for n in inner for c in (self.left[i, n], self.right[i, n])]
+            if depth >= n:
+                raise ValueError("tree arrays are inconsistent (a cycle)")
+            t, k = np.nonzero(inner)
+            level = np.zeros((T, n), bool)
+            level[t, self.left[t, k]] = True
+            level[t, self.right[t, k]] = True
             depth += 1
 
-    def raw(self, X: np.ndarray) -> np.ndarray:
+    def _flatten(self) -> None:
+        """Flat (n_trees * max_nodes) arrays with global node indices; a leaf is its own
+        child with an infinite threshold, so the walk needs no leaf test per level."""
+        T, n = self.is_leaf.shape
+        base = (np.arange(T) * n)[:, None]
+        leaf = self.is_leaf
+        self._f_feature = np.where(leaf, 0, self.feature).ravel()
+        self._f_threshold = np.where(leaf, np.inf, self.threshold).ravel()
+        self._f_left = np.where(leaf, np.arange(n)[None, :], self.left).ravel() + np.repeat(base.ravel(), n)
+        self._f_right = np.where(leaf, np.arange(n)[None, :], self.right).ravel() + np.repeat(base.ravel(), n)
+        self._f_missing_left = (self.missing_left & ~leaf).ravel() | leaf.ravel()
+        self._f_value = self.value.ravel()
+        self._roots = base.ravel()
+
+    def _leaf_values(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))
-        B, T = len(X), len(self.trees)
-        trees = np.arange(T)[None, :]
-        node = np.zeros((B, T), np.int64)
-        rows = np.arange(B)[:, None]
+        if X.shape[1] < self.n_features:
+            raise ValueError(f"the trees read {self.n_features} features, got {X.shape[1]}")
+        B = len(X)
+        node = np.broadcast_to(self._roots, (B, len(self._roots)))
+        rows = np.arange(B)[:, None] * X.shape[1]
+        flat_x = X.ravel()
+        missing = bool(np.isnan(flat_x).any())
         for _ in range(self.depth):
-            x = X[rows, self.feature[trees, node]]
-            go_left = np.where(np.isnan(x), self.missing_left[trees, node], x <= self.threshold[trees, node])
-            nxt = np.where(go_left, self.left[trees, node], self.right[trees, node])
-            node = np.where(self.is_leaf[trees, node], node, nxt)
-        return self.baseline + self.value[trees, node].sum(axis=1)
+            x = flat_x[rows + self._f_feature[node]]
+            go_left = x <= self._f_threshold[node]
+            if missing:
+                go_left = np.where(np.isnan(x), self._f_missing_left[node], go_left)
+            node = np.where(go_left, self._f_left[node], self._f_right[node])
+        return self._f_value[node]
+
+    def raw_outputs(self, X: np.ndarray) -> np.ndarray:
+        """(B, n_outputs)."""
+        return self.baseline + self._leaf_values(X) @ self._onehot
+
+    def raw(self, X: np.ndarray) -> np.ndarray:
+        """(B,) of the first output (the classifier's only one)."""
+        return self.raw_outputs(X)[:, 0]
 
     def proba(self, X: np.ndarray) -> np.ndarray:
         return 1.0 / (1.0 + np.exp(-self.raw(X)))
@@ -211,28 +368,111 @@ class DetailStage:
             raise ScanToCADError(f"Detail-stage file {source} is incomplete or does not fit the model: {exc}") from None
         self.meta, self.source = meta, source
 
-    def inputs(self, local: np.ndarray, logits: np.ndarray) -> np.ndarray:
-        """The classifier's input for one cloud: `features_local(local)` (+ the pair's logit difference)."""
-        f = features_local(local)
+    def inputs(self, local: np.ndarray, logits: np.ndarray, measured: np.ndarray | None = None) -> np.ndarray:
+        """The classifier's input for one cloud: `features_local(local)` (+ the pair's logit
+        difference); `measured` (that cloud's `measure(local)`) saves measuring it again."""
+        f = features_local(local) if measured is None else measured[_N_SHAPE:]
         if self.uses_logit:
             f = np.append(f, float(logits[self.index[0]] - logits[self.index[1]]))
         return f
 
-    def apply(self, locals_, logits: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    def apply(self, locals_, logits: np.ndarray, probs: np.ndarray, measured: list | None = None) -> np.ndarray:
         """locals_: each cloud's `Prepared.local`; probs (B, C) -> a copy where, for clouds
         whose top class is one of the pair, the pair's summed probability is split by
-        the trees' P(first)."""
+        the trees' P(first). measured: each cloud's `measure(local)` where already known."""
         out = probs.copy()
         a, b = self.index
         todo = [i for i in range(len(probs)) if int(probs[i].argmax()) in (a, b)]
         if not todo:
             return out
-        X = np.stack([self.inputs(locals_[i], logits[i]) for i in todo])
+        X = np.stack([self.inputs(locals_[i], logits[i], None if measured is None else measured[i]) for i in todo])
         p = self.trees.proba(X)
         for i, pa in zip(todo, p):
             total = probs[i, a] + probs[i, b]
             out[i, a], out[i, b] = total * pa, total * (1.0 - pa)
         return out
+
+
+PARAMS_FORMAT = "scan_to_cad.params/1"
+_TREE_KEYS = ("feature", "threshold", "missing_left", "left", "right", "is_leaf", "value", "output", "baseline")
+
+
+class ParamStage:
+    """Corrects the network's parameter estimate of each cloud's identified class.
+
+    Per class, boosted regression trees (one output per parameter) read the measured
+    features (`measure`), the network's normalised estimate of that class's parameters
+    and its logit for the class, and give a correction in normalised units (0..1 over
+    the registry range); the result is clipped to [0, 1]. Trained by
+    `training.train_detail --params` on virtual scans the network never saw."""
+
+    def __init__(self, meta: dict, arrays, class_names: list[str], slices: list[tuple[int, int]], source: str):
+        try:
+            if meta.get("format") != PARAMS_FORMAT:
+                raise ScanToCADError(f"{source} is not a parameter-stage file ({meta.get('format')!r})")
+            if list(meta["features"]) != list(MEASURED_NAMES):
+                raise ScanToCADError(f"{source} was trained on other features than this add-on computes; "
+                                     "retrain it (python -m training.train_detail --params)")
+            self.trees: dict[int, Trees] = {}
+            for name, k in meta["classes"].items():
+                ci = class_names.index(name)
+                if slices[ci][1] - slices[ci][0] != int(k):
+                    raise ValueError(f"{name} has {slices[ci][1] - slices[ci][0]} parameters, the stage {k}")
+                arr = {key: arrays[f"{name}/{key}"] for key in _TREE_KEYS}
+                trees = Trees.from_packed(arr["baseline"], arr, arr["output"], int(k))
+                if trees.n_features > len(MEASURED_NAMES) + int(k) + 1:
+                    raise ValueError(f"{name}'s trees read feature {trees.n_features - 1}, beyond the inputs")
+                self.trees[ci] = trees
+        except ScanToCADError:
+            raise
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise ScanToCADError(f"Parameter-stage file {source} is incomplete or does not fit the model: "
+                                 f"{exc}") from None
+        self.slices, self.meta, self.source = slices, meta, source
+
+    @staticmethod
+    def inputs(measured: np.ndarray, net_params: np.ndarray, logit: float) -> np.ndarray:
+        """One cloud's input row for a class: measure(local), the network's normalised estimate
+        of the class's parameters (clipped to [0, 1]) and its logit for the class."""
+        return np.concatenate([measured, np.clip(np.asarray(net_params, np.float64), 0.0, 1.0), [float(logit)]])
+
+    def apply(self, measured: list, logits: np.ndarray, params: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        """params (B, P_total) normalised -> a copy in which each cloud's slice of its class
+        `classes[b]` (where the stage has trees for it) is corrected; other slices unchanged."""
+        out = np.array(params, dtype=np.float64, copy=True)
+        for ci, trees in self.trees.items():
+            rows = np.nonzero(np.asarray(classes) == ci)[0]
+            if not len(rows):
+                continue
+            a, b = self.slices[ci]
+            X = np.stack([self.inputs(measured[r], params[r, a:b], logits[r, ci]) for r in rows])
+            out[rows, a:b] = np.clip(X[:, len(MEASURED_NAMES):len(MEASURED_NAMES) + b - a]
+                                     + trees.raw_outputs(X), 0.0, 1.0)
+        return out
+
+
+def params_path(model_path: str) -> str:
+    return os.path.splitext(model_path)[0] + ".params.npz"
+
+
+def load_params_stage(model_path: str, class_names: list[str], slices: list[tuple[int, int]]) -> ParamStage | None:
+    """The parameter stage beside a model (`<model>.params.npz`: node arrays plus a JSON
+    "meta" entry, read without pickle), or None when there is none."""
+    path = params_path(model_path)
+    if not os.path.isfile(path):
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays.pop("meta")))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as exc:
+        raise ScanToCADError(f"Parameter-stage file {path} is unreadable: {exc}") from None
+    if not isinstance(meta, dict):
+        raise ScanToCADError(f"Parameter-stage file {path} has no metadata object")
+    if meta.get("model_sha256") != model_sha256(model_path):
+        raise ScanToCADError(f"Parameter-stage file {path} was trained for another {os.path.basename(model_path)}; "
+                             "retrain it (python -m training.train_detail --params) or remove it")
+    return ParamStage(meta, arrays, class_names, slices, path)
 
 
 def detail_path(model_path: str) -> str:

@@ -9,11 +9,11 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from .detail import DetailStage, load_detail
+from .detail import DetailStage, ParamStage, load_detail, load_params_stage, measure
 from .errors import ScanToCADError
 from .preprocess import preprocess, preprocess_points, resolve_settings, stack_prepared
 from .registry import PACKAGE_ROOT, Registry, TemplateClass, load_registry
@@ -34,6 +34,16 @@ class Prediction:
     # the reconstruction tries the runner-up classes' own parameters when it verifies
     # the identification geometrically.
     all_params: dict | None = None
+
+
+class Outputs(NamedTuple):
+    """One batched pass: network logits (B, n_classes); class probabilities (B, n_classes)
+    float64 after the pair stage; normalised params (B, P_total) after the parameter stage
+    (each cloud's identified class only); the network's own normalised params."""
+    logits: np.ndarray
+    probs: np.ndarray
+    params: np.ndarray
+    network_params: np.ndarray
 
 
 def _softmax(x: np.ndarray) -> np.ndarray:
@@ -81,9 +91,10 @@ class Model:
     """A loaded model. `predict` runs ONE batched onnxruntime call for all clouds."""
 
     def __init__(self, path: str, meta: dict, classes: list[TemplateClass], session,
-                 detail: DetailStage | None = None):
+                 detail: DetailStage | None = None, params_stage: ParamStage | None = None):
         self.path, self.meta, self.classes, self.session = path, meta, classes, session
         self.detail = detail  # addon/detail.py: splits a confused pair by measured details
+        self.params_stage = params_stage  # addon/detail.py: corrects the parameters by measured details
         self.settings = resolve_settings(meta.get("preprocess"))
         self.input = meta.get("input", "voxels")
         self.n_points = int(meta.get("n_points", 1024))
@@ -118,21 +129,26 @@ class Model:
             raise ScanToCADError(f"The model {self.path} failed to run: {exc}") from exc
         return logits, params
 
-    def outputs(self, clouds: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(network logits (B, n_classes), class probabilities (B, n_classes) float64,
-        normalised params (B, P_total)): the probabilities are the network's softmax,
-        then the detail stage where the model has one."""
+    def outputs(self, clouds: Sequence[np.ndarray]) -> Outputs:
+        """The network, then the model's detail stages where it has them: the pair stage
+        splits a confused pair's probability, the parameter stage corrects the estimate
+        of each cloud's identified class. The points are measured once for both."""
         feeds, locals_ = self._prepare(clouds)
-        logits, params = self.run(feeds)
+        logits, net_params = self.run(feeds)
         probs = _softmax(logits.astype(np.float64))
-        if self.detail is not None and locals_ is not None:
-            probs = self.detail.apply(locals_, logits, probs)
-        return logits, probs, params
+        params = net_params
+        if locals_ is not None:
+            measured = [measure(p) for p in locals_] if self.params_stage is not None else None
+            if self.detail is not None:
+                probs = self.detail.apply(locals_, logits, probs, measured)
+            if self.params_stage is not None:
+                params = self.params_stage.apply(measured, logits, net_params, probs.argmax(1))
+        return Outputs(logits, probs, params, net_params)
 
     def classify(self, clouds: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Class probabilities (B, n_classes) float64 and normalised params (B, P_total)."""
-        _, probs, params = self.outputs(clouds)
-        return probs, params
+        out = self.outputs(clouds)
+        return out.probs, out.params
 
     def predict(self, clouds: Sequence[np.ndarray]) -> list[Prediction]:
         """clouds: list of (N_i, 3) levelled point arrays in metres -> one Prediction each."""
@@ -155,8 +171,9 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
                detail: bool = True) -> Model:
     """Load a model by name ("furniture", "robot") or .onnx path and check its
     metadata (<same path>.json) against the registry; with `detail`, its detail
-    stage (<same path>.detail.json) too, where there is one. Raises ScanToCADError
-    for a missing, corrupt or mismatched model or stage."""
+    stages too, where it has them (<same path>.detail.json: the pair stage;
+    <same path>.params.npz: the parameter stage). Raises ScanToCADError for a
+    missing, corrupt or mismatched model or stage."""
     import onnxruntime as ort
 
     path = resolve_model_path(name_or_path)
@@ -191,5 +208,8 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
     if out_shapes["logits"][-1] != len(classes) or out_shapes["params"][-1] != p_total:
         raise ScanToCADError(f"Model {path} outputs {out_shapes} do not match its metadata "
                              f"({len(classes)} classes, {p_total} parameters)")
-    stage = load_detail(path, [c.name for c in classes]) if detail else None
-    return Model(path, meta, classes, session, stage)
+    names = [c.name for c in classes]
+    if not detail:
+        return Model(path, meta, classes, session)
+    slices = [tuple(meta["param_slices"][c.name]) for c in classes]
+    return Model(path, meta, classes, session, load_detail(path, names), load_params_stage(path, names, slices))

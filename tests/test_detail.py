@@ -63,34 +63,32 @@ def test_features_of_degenerate_clouds_are_finite(kind):
     assert np.isfinite(detail.features_local(preprocess(pts).local)).all()
 
 
-def tiny_trees():
-    """Two stumps by hand: feature 0 <= 1 -> -2 else +2, feature 1 missing -> left."""
-    stump = lambda f, thr, lo, hi: {"feature": [f, 0, 0], "threshold": [thr, 0, 0], "missing_left": [1, 0, 0],
-                                    "left": [1, 0, 0], "right": [2, 0, 0], "is_leaf": [0, 1, 1],
-                                    "value": [0.0, lo, hi]}
-    return detail.Trees(0.5, [stump(0, 1.0, -2.0, 2.0), stump(1, 0.0, 1.0, -1.0)])
+def stump(f, thr, lo, hi) -> dict:
+    return {"feature": [f, 0, 0], "threshold": [thr, 0, 0], "missing_left": [1, 0, 0],
+            "left": [1, 0, 0], "right": [2, 0, 0], "is_leaf": [0, 1, 1], "value": [0.0, lo, hi]}
+
+
+#: Two stumps by hand: feature 0 <= 1 -> -2 else +2, feature 1 missing -> left.
+TINY = [stump(0, 1.0, -2.0, 2.0), stump(1, 0.0, 1.0, -1.0)]
 
 
 def test_trees_evaluate_node_arrays():
-    t = tiny_trees()
+    t = detail.Trees(0.5, TINY)
     X = np.array([[0.0, -1.0], [2.0, 1.0], [1.0, np.nan]])
     np.testing.assert_allclose(t.raw(X), [0.5 - 2 + 1, 0.5 + 2 - 1, 0.5 - 2 + 1])
     p = t.proba(X)
     assert ((p > 0) & (p < 1)).all()
 
 
-def stage_meta(trees: detail.Trees, pair=("Table_1", "Table_5")) -> dict:
+def stage_meta(baseline: float, trees: list[dict], pair=("Table_1", "Table_5")) -> dict:
     return {"format": detail.FORMAT, "pair": list(pair), "features": list(detail.FEATURE_NAMES),
-            "uses_logit_difference": False, "baseline": trees.baseline,
-            "trees": [{k: v.tolist() for k, v in t.items()} for t in trees.trees]}
+            "uses_logit_difference": False, "baseline": baseline, "trees": trees}
 
 
 def test_apply_splits_only_the_pair():
     names = ["Chair_1", "Table_1", "Table_5"]
     # A stump on top_length (feature 0): long tops are Table_5 here.
-    t = detail.Trees(0.0, [{"feature": [0, 0, 0], "threshold": [1.0, 0, 0], "missing_left": [1, 0, 0],
-                            "left": [1, 0, 0], "right": [2, 0, 0], "is_leaf": [0, 1, 1], "value": [0.0, 3.0, -3.0]}])
-    stage = detail.DetailStage(stage_meta(t), names, "test")
+    stage = detail.DetailStage(stage_meta(0.0, [stump(0, 1.0, 3.0, -3.0)]), names, "test")
     clouds = [preprocess(table_cloud(k)).local for k in (1, 2, 3)]
     logits = np.array([[0.0, 2.0, 1.0], [5.0, 0.0, 0.0], [0.0, 1.0, 3.0]])
     probs = _softmax(logits)
@@ -105,7 +103,7 @@ def test_apply_splits_only_the_pair():
 
 def test_bad_stage_files_refused(tmp_path):
     names = ["Table_1", "Table_5"]
-    meta = stage_meta(tiny_trees())
+    meta = stage_meta(0.5, TINY)
     with pytest.raises(ScanToCADError, match="other features"):
         detail.DetailStage(dict(meta, features=["x"]), names, "f")
     with pytest.raises(ScanToCADError, match="not a detail-stage file"):
@@ -164,3 +162,129 @@ def test_shipped_stage_beats_the_network_on_fresh_tables(tmp_path):
     # Measured at training (400 + 400 validation clouds): about 0.93 alone, 0.98 with the stage.
     assert acc >= 0.93, f"accuracy with the detail stage {acc:.3f} (network alone {acc_alone:.3f})"
     assert acc >= acc_alone, f"the detail stage made it worse: {acc:.3f} < {acc_alone:.3f}"
+
+
+# --------------------------------------------------------------------------- parameter stage
+
+SHIPPED_PARAMS = detail.params_path(os.path.join(ONNX_DIR, "furniture.onnx"))
+
+
+def test_measure_is_pose_invariant_and_leaves_the_points_alone():
+    pts = table_cloud()
+    local = preprocess(pts).local
+    before = local.copy()
+    m = detail.measure(local)
+    assert m.shape == (len(detail.MEASURED_NAMES),) and np.isfinite(m).all()
+    np.testing.assert_array_equal(local, before)
+    np.testing.assert_allclose(m[len(detail.SHAPE_FEATURE_NAMES):], detail.features_local(local))
+    assert abs(m[0] - 0.72) < 0.01 and abs(m[1] - 1.2) < 0.05 and abs(m[2] - 0.8) < 0.05  # height, length, width
+    a = np.deg2rad(-61.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    np.testing.assert_allclose(detail.measure(preprocess(pts @ rot.T + [1.0, 2.0, 0.0]).local), m, atol=1e-6)
+    for kind in ("sparse", "flat"):
+        rng = np.random.default_rng(1)
+        odd = {"sparse": rng.uniform(0, 1, (17, 3)),
+               "flat": np.c_[rng.uniform(0, 1, (100, 2)), np.full(100, 0.7)]}[kind]
+        assert np.isfinite(detail.measure(preprocess(odd).local)).all()
+
+
+def test_multi_output_trees_sum_per_output():
+    t = detail.Trees([0.5, -1.0], TINY + [stump(0, 0.0, 10.0, 20.0)], output=[0, 0, 1], n_outputs=2)
+    X = np.array([[0.0, -1.0], [2.0, 1.0]])
+    np.testing.assert_allclose(t.raw_outputs(X), [[0.5 - 2 + 1, -1 + 10], [0.5 + 2 - 1, -1 + 20]])
+    bad = dict(TINY[0], left=[5, 0, 0])  # a child beyond the node array
+    with pytest.raises(ValueError, match="inconsistent"):
+        detail.Trees(0.0, [bad])
+    cyc = dict(TINY[0], left=[1, 0, 0], right=[1, 0, 0], is_leaf=[0, 0, 1])  # node 1 points to itself
+    cyc["left"], cyc["right"] = [1, 1, 0], [2, 1, 0]
+    with pytest.raises(ValueError, match="inconsistent"):
+        detail.Trees(0.0, [cyc])
+
+
+def tiny_param_stage(names, slices, k):
+    """A stage for names[1] only: every parameter's correction is +0.25, or +0.9 where
+    the first measured feature (the height) is above 1 m."""
+    arrays = {}
+    packed = [stump(0, 1.0, 0.25, 0.9) for _ in range(k)]
+    t = detail.Trees(np.zeros(k), packed, output=list(range(k)), n_outputs=k)
+    for key in ("feature", "threshold", "missing_left", "left", "right", "is_leaf", "value", "output"):
+        arrays[f"{names[1]}/{key}"] = getattr(t, key)
+    arrays[f"{names[1]}/baseline"] = np.zeros(k)
+    meta = {"format": detail.PARAMS_FORMAT, "features": list(detail.MEASURED_NAMES), "classes": {names[1]: k}}
+    return meta, arrays
+
+
+def test_param_stage_corrects_only_the_identified_class_and_clips():
+    names, slices = ["Chair_1", "Table_1"], [(0, 2), (2, 5)]
+    meta, arrays = tiny_param_stage(names, slices, 3)
+    stage = detail.ParamStage(meta, arrays, names, slices, "test")
+    low = detail.measure(preprocess(table_cloud(1)).local)
+    high = low.copy()
+    high[0] = 1.5
+    params = np.full((3, 5), 0.5)
+    logits = np.zeros((3, 2))
+    out = stage.apply([low, high, low], logits, params, np.array([1, 1, 0]))
+    np.testing.assert_allclose(out[0], [0.5, 0.5, 0.75, 0.75, 0.75])
+    np.testing.assert_allclose(out[1], [0.5, 0.5, 1.0, 1.0, 1.0])  # 0.5 + 0.9, clipped to the range
+    np.testing.assert_allclose(out[2], params[2])  # Chair_1: no trees for it, untouched
+    np.testing.assert_allclose(params, 0.5)  # the input is not modified
+
+
+def test_bad_param_stage_files_refused(tmp_path):
+    names, slices = ["Chair_1", "Table_1"], [(0, 2), (2, 5)]
+    meta, arrays = tiny_param_stage(names, slices, 3)
+    with pytest.raises(ScanToCADError, match="other features"):
+        detail.ParamStage(dict(meta, features=["x"]), arrays, names, slices, "f")
+    with pytest.raises(ScanToCADError, match="not a parameter-stage file"):
+        detail.ParamStage(dict(meta, format="x"), arrays, names, slices, "f")
+    with pytest.raises(ScanToCADError, match="does not fit the model"):
+        detail.ParamStage(meta, arrays, names, [(0, 2), (2, 6)], "f")  # Table_1 has 4 parameters there
+    missing = {k: v for k, v in arrays.items() if not k.endswith("/value")}
+    with pytest.raises(ScanToCADError, match="does not fit the model"):
+        detail.ParamStage(meta, missing, names, slices, "f")
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"not really a model")
+    (tmp_path / "m.params.npz").write_bytes(b"PK\x03\x04 broken")
+    with pytest.raises(ScanToCADError, match="unreadable"):
+        detail.load_params_stage(str(model), names, slices)
+    np.savez(str(tmp_path / "m.params.npz"), meta=np.array(json.dumps(dict(meta, model_sha256="0" * 64))), **arrays)
+    with pytest.raises(ScanToCADError, match="trained for another m.onnx"):
+        detail.load_params_stage(str(model), names, slices)
+    np.savez(str(tmp_path / "m.params.npz"), meta=np.array(json.dumps(dict(meta, model_sha256=detail.model_sha256(
+        str(model))))), **arrays)
+    assert detail.load_params_stage(str(model), names, slices) is not None
+    assert detail.load_params_stage(str(tmp_path / "other.onnx"), names, slices) is None
+
+
+def test_shipped_param_stage_beats_the_network_on_fresh_clouds(tmp_path):
+    if not os.path.exists(SHIPPED_PARAMS):
+        pytest.skip("no parameter stage shipped")
+    d = str(tmp_path / "fresh")
+    generate_dataset("furniture", 20, d, seed=FRESH_SEED + 1, mode="as-scanned", n_points=2048, workers=1)
+    with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
+        classes = json.load(fh)["classes"]
+    shards = [load_shard(os.path.join(d, f)) for f in sorted(os.listdir(d)) if f.startswith("shard_")]
+    pts = [c for s in shards for c in s["points"]]
+    cls = np.array([classes[i] for s in shards for i in s["class_index"]])
+    true = np.concatenate([s["params"] for s in shards]).astype(np.float64)
+    model = load_model("furniture")
+    assert model.params_stage is not None
+    out = model.outputs(pts)
+    names = model.class_names
+    er = {"network": [], "stage": []}
+    for ci, c in enumerate(model.classes):
+        rows = (cls == c.name) & (out.probs.argmax(1) == ci)
+        a, b = model.slices[ci]
+        floor = 0.1 * np.maximum(np.abs(c.lows), np.abs(c.highs))
+        for key, p in (("network", out.network_params), ("stage", out.params)):
+            raw = c.lows + np.clip(p[rows, a:b], 0, 1) * (c.highs - c.lows)
+            t = true[rows, :b - a]
+            er[key].append(float((np.abs(raw - t) / np.maximum(np.abs(t), floor)).mean()))
+    net, staged = np.mean(er["network"]), np.mean(er["stage"])
+    assert staged < 0.9 * net, f"Erm with the parameter stage {staged:.4f}, network alone {net:.4f} ({names})"
+    # Model.predict reports the corrected values.
+    p0 = model.predict(pts[:1])[0]
+    ci = names.index(p0.class_name)
+    a, b = model.slices[ci]
+    c = model.classes[ci]
+    np.testing.assert_allclose(p0.params, c.lows + np.clip(out.params[0, a:b], 0, 1) * (c.highs - c.lows), rtol=1e-5)

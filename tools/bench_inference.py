@@ -61,6 +61,9 @@ def bench_model(name: str, onnx_dir: str, calls: int) -> dict:
     # The detail stage runs only where the top class is one of its pair: its worst case.
     pair = [c for c, t in zip(clouds, truth) if model.detail is not None and t in model.detail.pair]
     pair_total = per_call_ms(lambda c: model.predict([c]), pair, calls) if pair else None
+    stages = [n for n, st in (("pair stage", model.detail), ("parameter stage", model.params_stage)) if st]
+    alone = load_model(os.path.join(onnx_dir, f"{name}.onnx"), threads=THREADS, detail=False) if stages else None
+    alone_total = per_call_ms(lambda c: alone.predict([c]), clouds, calls) if alone else None
     batches = [clouds[i:i + 16] for i in range(0, len(clouds) - 15, 16)] or [clouds[:16]]
     bfeeds = [model.inputs(b) for b in batches]
     n_rep = max(1, calls // 16)
@@ -74,6 +77,7 @@ def bench_model(name: str, onnx_dir: str, calls: int) -> dict:
             "predict": stat(total), "batch": bs,
             "detail_pair": list(model.detail.pair) if pair else None,
             "predict_pair": stat(pair_total) if pair else None,
+            "stages": stages, "predict_network_only": stat(alone_total) if alone else None,
             "batch16_hz": float(bs / np.median(b_total) * 1e3),
             "batch16_onnxruntime_hz": float(bs / np.median(b_ort) * 1e3)}
 
@@ -95,6 +99,11 @@ def report(results: list[dict], calls: int, cmd: str) -> str:
                    f"| {f(r['predict'])} | {'**met**' if ok else '**missed**'} | {r['batch16_hz']:.0f} "
                    f"| {r['batch16_onnxruntime_hz']:.0f} |")
     for r in results:
+        if r.get("predict_network_only"):
+            out += ["", f"{r['name']}: Model.predict includes the detail stages ({' and '.join(r['stages'])}, "
+                    f"addon/detail.py; the parameter stage measures every cloud); the network alone "
+                    f"(load_model(..., detail=False)) takes {r['predict_network_only']['median_ms']:.2f} ms "
+                    f"median ({r['predict_network_only']['p90_ms']:.2f} ms 90th percentile) at batch 1."]
         if r.get("predict_pair"):
             ok = r["predict_pair"]["median_ms"] <= TARGET_MS
             out += ["", f"{r['name']}: Model.predict at batch 1 on the {' and '.join(r['detail_pair'])} clouds "

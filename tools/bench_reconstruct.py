@@ -15,7 +15,8 @@ used in training: object training data uses seeds 0..99 and no rooms).
     accuracy over matched pairs, yaw error modulo 360/yaw_symmetry (round classes
     skipped), Erm as in training/metrics.py (|p - p_true| / max(|p_true|, 10% of the
     largest |bound|), mean over a class's parameters, then over classes) over matched
-    pairs of the right class, after refinement and network-only.
+    pairs of the right class, after refinement and before it (the estimate of the network
+    and its detail stages).
 (b) Robot rooms (classes="robot"): angle errors A1-A4 (deg).
 (c) Speed: a 1,000,000-point room with 8 objects end to end, per-stage split, and the
     growth 100k -> 1M -> 5M points (subsets / jittered copies of one room's points).
@@ -488,15 +489,15 @@ def rooms_table(a: dict, heading: str, seed0: int) -> list[str]:
             f"| yaw error mean / median / max (deg, mod symmetry) | {fmt(a['yaw_mean'], 1)} / {fmt(a['yaw_median'], 1)} / {fmt(a['yaw_max'], 1)} | mean <= 10, {mark(a['yaw_mean'] <= 10)} |",
             f"| share of yaw errors <= 10 deg | {fmt(a['yaw_within_10'])} | - |",
             f"| Erm after refinement | {fmt(a['Erm_after'], 4)} | <= 0.03, {mark(a['Erm_after'] <= 0.03)} |",
-            f"| Erm network only | {fmt(a['Erm_before'], 4)} | - |",
-            f"| mean deviation network-only -> refined (mm) | {fmt(a['mean_dev_before'] * 1000, 2)} -> {fmt(a['mean_dev'] * 1000, 2)} | - |",
+            f"| Erm before refinement (network + detail stages) | {fmt(a['Erm_before'], 4)} | - |",
+            f"| mean deviation before -> after refinement (mm) | {fmt(a['mean_dev_before'] * 1000, 2)} -> {fmt(a['mean_dev'] * 1000, 2)} | - |",
             f"| refinement kept (share of objects) | {fmt(a['refined_share'], 2)} | - |",
             f"| centre error of matched objects (cm) | {fmt(a['centre_error'] * 100, 1)} | - |",
             f"| mean reconstruct() time per room (s) | {fmt(a['time_mean'], 1)} | - |", "",
             f"Missed instances: {', '.join(a['missed']) or 'none'}. False positives (fitted, no truth within 20 cm): "
             f"{', '.join(a['false_positives']) or 'none'}. Confusions: "
             f"{', '.join(f'{k} x{v}' for k, v in a['confusions'].items()) or 'none'}.", "",
-            "Erm per class (network only -> refined): " + ", ".join(
+            "Erm per class (before -> after refinement): " + ", ".join(
                 f"{k} {v[0]:.3f} -> {v[1]:.3f}" for k, v in a["Erm_per_class"].items()) + ".", ""]
 
 

@@ -37,7 +37,7 @@ import torch
 
 from scan_to_cad.addon.datagen import generate_dataset
 from scan_to_cad.addon.errors import ScanToCADError
-from scan_to_cad.addon.inference import Model, load_model
+from scan_to_cad.addon.inference import Model, Outputs, load_model
 from scan_to_cad.addon.registry import load_registry
 from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, update_section as write_section
 
@@ -124,11 +124,11 @@ def run_onnx(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, n
     return np.concatenate(logits), np.concatenate(params)
 
 
-def model_outputs(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Network logits, class probabilities and params through Model.outputs (the network,
-    then the model's detail stage where it has one: what Model.predict uses), in one pass."""
+def model_outputs(model: Model, clouds: list, batch: int = 64) -> Outputs:
+    """Model.outputs over all clouds (the network, then the model's detail stages where
+    it has them: what Model.predict uses), in one pass."""
     out = [model.outputs(clouds[i:i + batch]) for i in range(0, len(clouds), batch)]
-    return tuple(np.concatenate([o[k] for o in out]) for k in range(3))
+    return Outputs(*(np.concatenate([o[k] for o in out]) for k in range(len(Outputs._fields))))
 
 
 def speed_hz(model: Model, clouds: list, batch: int, n: int) -> float:
@@ -189,15 +189,20 @@ def evaluate_onnx(path: str, samples: Samples, layout: Layout, log=print) -> tup
     if model.class_names != layout.names:
         raise ScanToCADError(f"{path} has classes {model.class_names}, expected {layout.names}")
     t = time.perf_counter()
-    logits, probs, params = model_outputs(model, samples.points)
+    out = model_outputs(model, samples.points)
+    params = out.params
     log(f"{os.path.basename(path)}: {len(samples.points)} clouds in {time.perf_counter() - t:.1f} s")
-    check_predict_consistent(model, samples.points, probs)
-    m = compute_metrics(samples.cls, probs, params, samples.raw, layout)
-    if model.detail is not None:
-        alone = compute_metrics(samples.cls, logits, params, samples.raw, layout)
+    check_predict_consistent(model, samples.points, out.probs)
+    m = compute_metrics(samples.cls, out.probs, params, samples.raw, layout)
+    if model.detail is not None or model.params_stage is not None:
+        alone = compute_metrics(samples.cls, out.logits, out.network_params, samples.raw, layout)
         m["network_only"] = {"accuracy": alone["accuracy"], "confusion": alone["confusion"],
-                             "detail_stage": os.path.basename(model.detail.source),
-                             "pair": list(model.detail.pair)}
+                             "Erm": alone["Erm"], "Eam": alone["Eam"],
+                             "Er_avg": {c: v["Er_avg"] for c, v in alone["per_class"].items()},
+                             "detail_stage": os.path.basename(model.detail.source) if model.detail else None,
+                             "pair": list(model.detail.pair) if model.detail else None,
+                             "params_stage": (os.path.basename(model.params_stage.source)
+                                              if model.params_stage else None)}
     m["speed"] = speeds(model, samples.points)
     m["abs_err"] = _abs_err(params, samples, layout)
     return m, model
@@ -288,25 +293,35 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
         out += [f"Confusion matrix, {name} (rows: true class, columns: predicted; C = Chair_, T = Table_):", "",
                 confusion_md(m["confusion"], layout.names), ""]
     alone = (sma or {}).get("network_only")
-    if alone:
+    if alone and alone.get("pair"):
         a, b = alone["pair"]
-        out += [f"The SMA-Net column includes the detail stage (`addon/detail.py`, `onnx/{alone['detail_stage']}`, "
+        out += [f"The SMA-Net column includes the pair stage (`addon/detail.py`, `onnx/{alone['detail_stage']}`, "
                 f"trained by `python -m training.train_detail`): where the network's top class is {a} or {b}, "
                 "their summed probability is split by a boosted-tree classifier on measured details (corner "
                 "rounding of the top, leg widths low and high, rail depth, leg set-back) and the network's "
                 "logit difference. The network alone, on the same clouds: accuracy "
                 f"{_fmt_pct(alone['accuracy'])}, confusion matrix:", "",
                 confusion_md(alone["confusion"], layout.names), ""]
+    if alone and alone.get("params_stage") and "Erm" in alone:
+        out += [f"The SMA-Net parameters include the parameter stage (`addon/detail.py`, "
+                f"`onnx/{alone['params_stage']}`, trained by `python -m training.train_detail --params`): per "
+                "class, boosted regression trees correct the network's estimate of the identified class from "
+                "measured shape features (height histogram, per-height spreads, occupancy maps finer than the "
+                "voxels, the pair stage's details), the network's estimate and its logit. The network alone, on "
+                f"the same clouds: Erm {alone['Erm']:.4f}, Eam {alone['Eam']:.2f} (per parameter below: "
+                "\"network Er\").", ""]
+    net_er = (alone or {}).get("Er_avg") if alone and alone.get("params_stage") else None
     floors = relative_floor(layout)
     out.append("Per class: accuracy and, per parameter, Er_avg / Ea_avg (Eq. 13; Ea in mm, or deg for angles). "
                "Parameters marked * can be 0, so their Er denominator is floored (see below).")
     out.append("")
-    hdr = "| class | parameter | " + " | ".join(f"{n} Er / Ea" for n, _ in cols) + " |"
-    out += [hdr, "|---|---|" + "---:|" * len(cols)]
+    hdr = "| class | parameter | " + " | ".join(f"{n} Er / Ea" for n, _ in cols) + (
+        " | network Er |" if net_er else " |")
+    out += [hdr, "|---|---|" + "---:|" * (len(cols) + bool(net_er))]
     for ci, c in enumerate(layout.classes):
         accs = " | ".join(f"acc {_fmt_pct(m['per_class'][c.name]['accuracy'])} (n={m['per_class'][c.name]['n']})"
                           if c.name in m["per_class"] else "n/a" for _, m in cols)
-        out.append(f"| **{c.name}** | | {accs} |")
+        out.append(f"| **{c.name}** | | {accs} |" + (" |" if net_er else ""))
         a, _ = layout.slices[ci]
         for k, p in enumerate(c.params):
             star = "*" if p.min < floors[a + k] else ""
@@ -314,6 +329,8 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
             for _, m in cols:
                 pc = m["per_class"].get(c.name)
                 cells.append(f"{pc['Er_avg'][p.name]:.3f} / {pc['Ea_avg'][p.name]:.2f}" if pc else "n/a")
+            if net_er:
+                cells.append(f"{net_er[c.name][p.name]:.3f}" if c.name in net_er else "n/a")
             unit = "mm" if p.unit == "m" else "deg"
             out.append(f"| | {p.name}{star} ({unit}) | " + " | ".join(cells) + " |")
     out.append("")
@@ -394,9 +411,12 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
                        f"vs {_fmt_pct(cmp_base['accuracy'])}; Erm {furn['Erm']:.4f} vs {cmp_base['Erm']:.4f}"
                        f"{when} | {_met(ahead)} |")
         alone = furn.get("network_only")
-        if alone:
-            tgt.append(f"| (furniture accuracy of the network alone, without the detail stage "
+        if alone and alone.get("detail_stage"):
+            tgt.append(f"| (furniture accuracy of the network alone, without the pair stage "
                        f"`{alone['detail_stage']}`) | {_fmt_pct(alone['accuracy'])} | - |")
+        if alone and alone.get("params_stage") and "Erm" in alone:
+            tgt.append(f"| (furniture Erm of the network alone, without the parameter stage "
+                       f"`{alone['params_stage']}`) | {alone['Erm']:.4f} | - |")
     if robot:
         tgt.append(f"| robot mean absolute angle error <= 2 deg | {robot['mean_mae_deg']:.2f} deg | "
                    f"{_met(robot['mean_mae_deg'] <= TARGETS['robot_mae_deg'])} |")

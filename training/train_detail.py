@@ -1,7 +1,10 @@
-"""Train the detail stage (addon/detail.py) that separates Table_1 from Table_5.
+"""Train the detail stages (addon/detail.py): the pair stage that separates Table_1
+from Table_5, and (--params) the parameter stage that corrects the network's estimates.
 
     python -m training.train_detail [--model onnx/furniture.onnx] [--count 10000] \\
         [--val-count 400] [--seed 41] [--val-seed 42] [--data-dir data] [--workers 2]
+    python -m training.train_detail --params [--count 5000] [--val-count 300] \\
+        [--seed 47] [--val-seed 48]
 
 Generates (or reuses) as-scanned virtual scans of the two classes (kinect, 2048
 points, like the test set), computes `addon.detail.features` and the shipped
@@ -10,6 +13,13 @@ HistGradientBoosting; its fit is the only training, a few seconds), checks
 that the add-on's numpy evaluation of the exported trees agrees with
 scikit-learn on the validation clouds, and writes <model>.detail.json beside
 the model with the training settings and the validation figures.
+
+--params: as-scanned clouds of every class of the model; per class and parameter a
+boosted-tree regressor (absolute error, the training clouds drawn with weights
+1/|true value| so that the loss is the paper's relative error Er) learns the
+correction of the network's normalised estimate from `addon.detail.measure`, that
+estimate and the class's logit; written to <model>.params.npz (node arrays and a
+JSON "meta" entry), checked against scikit-learn the same way.
 """
 from __future__ import annotations
 
@@ -24,7 +34,7 @@ import numpy as np
 
 from scan_to_cad.addon import detail as detail_mod, preprocess as preprocess_mod
 from scan_to_cad.addon.datagen import generate_dataset, load_shard
-from scan_to_cad.addon.detail import FEATURE_NAMES, FORMAT, Trees, detail_path, features
+from scan_to_cad.addon.detail import FEATURE_NAMES, FORMAT, ParamStage, Trees, detail_path, features
 from scan_to_cad.addon.inference import load_model, resolve_model_path
 from scan_to_cad.addon.registry import load_registry
 
@@ -37,26 +47,35 @@ HPARAMS = {"max_iter": 400, "learning_rate": 0.05, "max_leaf_nodes": 31, "l2_reg
            "early_stopping": False, "random_state": 0}
 
 
-def dataset(out_dir: str, count: int, seed: int, workers: int, log=print) -> str:
+PARAM_HPARAMS = {"loss": "absolute_error", "max_iter": 200, "learning_rate": 0.1, "max_leaf_nodes": 15,
+                 "early_stopping": False, "random_state": 0}
+
+
+def dataset(out_dir: str, count: int, seed: int, workers: int, classes=PAIR, log=print) -> str:
     reg = load_registry()
     want = {"seed": seed, "mode": "as-scanned", "n_points": N_POINTS, "sensor": "kinect", "count_per_class": count}
-    if dataset_is_current(out_dir, list(PAIR), want, reg):
+    if dataset_is_current(out_dir, list(classes), want, reg):
         log(f"reusing {out_dir}")
         return out_dir
-    log(f"generating {count} as-scanned clouds per class of {', '.join(PAIR)} (seed {seed}) into {out_dir}")
-    generate_dataset(",".join(PAIR), count, out_dir, seed=seed, mode="as-scanned", n_points=N_POINTS,
+    log(f"generating {count} as-scanned clouds per class of {', '.join(classes)} (seed {seed}) into {out_dir}")
+    generate_dataset(",".join(classes), count, out_dir, seed=seed, mode="as-scanned", n_points=N_POINTS,
                      workers=workers, registry=reg)
     return out_dir
 
 
-def load_clouds(d: str) -> tuple[list[np.ndarray], np.ndarray]:
+def load_clouds(d: str, with_params: bool = False):
+    """(clouds, class names) of a generated data set; with_params: also the true
+    parameters (M, K) raw units, NaN beyond each sample's class."""
     with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
         m = json.load(fh)
-    clouds, labels = [], []
+    clouds, labels, params = [], [], []
     for s in m["shards"]:
         z = load_shard(os.path.join(d, s["file"]))
         clouds += list(z["points"])
         labels += [m["classes"][int(i)] for i in z["class_index"]]
+        params.append(z["params"])
+    if with_params:
+        return clouds, np.array(labels), np.concatenate(params).astype(np.float64)
     return clouds, np.array(labels)
 
 
@@ -96,6 +115,165 @@ def cached_design_matrix(model, d: str, workers: int) -> tuple[np.ndarray, np.nd
     return X, logits, labels
 
 
+def _measure_chunk(chunk):
+    from scan_to_cad.addon.preprocess import preprocess
+
+    return np.stack([detail_mod.measure(preprocess(c).local) for c in chunk])
+
+
+def cached_param_inputs(model, d: str, workers: int) -> dict:
+    """Per cloud of a data set: measure(local) (M, F), network logits and normalised params,
+    class names, true raw params; cached in it as params_inputs.npz, keyed like the pair
+    stage's cache (model file, addon/detail.py, addon/preprocess.py)."""
+    h = hashlib.sha256()
+    for path in (model.path, detail_mod.__file__, preprocess_mod.__file__):
+        with open(path, "rb") as fh:
+            h.update(fh.read())
+    key = h.hexdigest()
+    path = os.path.join(d, "params_inputs.npz")
+    if os.path.exists(path):
+        with np.load(path) as z:
+            if str(z["key"]) == key:
+                return {k: z[k] for k in z.files}
+    clouds, labels, true = load_clouds(d, with_params=True)
+    outs = [model.run(model.inputs(clouds[i:i + 64])) for i in range(0, len(clouds), 64)]
+    chunks = [clouds[i:i + 250] for i in range(0, len(clouds), 250)]
+    if workers > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            F = np.concatenate(pool.map(_measure_chunk, chunks))
+    else:
+        F = np.concatenate([_measure_chunk(c) for c in chunks])
+    z = {"key": np.array(key), "measured": F, "logits": np.concatenate([o[0] for o in outs]),
+         "params": np.concatenate([o[1] for o in outs]), "labels": labels, "true": true}
+    np.savez(path, **z)
+    return z
+
+
+def export_regressor_trees(reg) -> tuple[float, list[dict]]:
+    """HistGradientBoostingRegressor -> (baseline, node arrays per tree)."""
+    baseline = float(np.asarray(reg._baseline_prediction).ravel()[0])
+    return baseline, [_node_arrays(pred) for (pred,) in reg._predictors]
+
+
+def _node_arrays(pred) -> dict:
+    n = pred.nodes
+    return {"feature": n["feature_idx"].astype(int), "threshold": n["num_threshold"].astype(float),
+            "missing_left": n["missing_go_to_left"].astype(bool), "left": n["left"].astype(int),
+            "right": n["right"].astype(int), "is_leaf": n["is_leaf"].astype(bool), "value": n["value"].astype(float)}
+
+
+def pack(baselines: list[float], tree_lists: list[list[dict]]) -> dict:
+    """One class's regressors (one per parameter) -> the (n_trees, max_nodes) arrays of
+    the parameter-stage file, with each tree's output index and the baselines."""
+    flat = [(j, t) for j, trees in enumerate(tree_lists) for t in trees]
+    n = max(len(t["is_leaf"]) for _, t in flat)
+    out = {"feature": np.zeros((len(flat), n), np.int16), "threshold": np.zeros((len(flat), n)),
+           "missing_left": np.zeros((len(flat), n), bool), "left": np.zeros((len(flat), n), np.int16),
+           "right": np.zeros((len(flat), n), np.int16), "is_leaf": np.ones((len(flat), n), bool),
+           "value": np.zeros((len(flat), n))}
+    for i, (_, t) in enumerate(flat):
+        k = len(t["is_leaf"])
+        for key, arr in out.items():
+            arr[i, :k] = t[key]
+    out["output"] = np.array([j for j, _ in flat], np.int16)
+    out["baseline"] = np.asarray(baselines, np.float64)
+    return out
+
+
+def relative_error(model, ci: int, norm: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Er (training.metrics) of normalised estimates of class ci against true raw values."""
+    c = model.classes[ci]
+    floor = 0.1 * np.maximum(np.abs(c.lows), np.abs(c.highs))
+    raw = c.lows + np.clip(norm, 0.0, 1.0) * (c.highs - c.lows)
+    return np.abs(raw - true) / np.maximum(np.abs(true), floor)
+
+
+def train_params(args) -> int:
+    """--params: fit, check and write the parameter stage."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    t0 = time.perf_counter()
+    model = load_model(args.model, detail=False)
+    names = model.class_names
+    count, val_count = args.count or 5000, args.val_count or 300
+    seed, val_seed = args.seed if args.seed is not None else 47, args.val_seed if args.val_seed is not None else 48
+    tr = dataset(os.path.join(args.data_dir, f"params_train_s{seed}_n{count}"), count, seed, args.workers, names)
+    va = dataset(os.path.join(args.data_dir, f"params_val_s{val_seed}_n{val_count}"), val_count, val_seed,
+                 args.workers, names)
+    t_data = time.perf_counter() - t0
+    T, V = cached_param_inputs(model, tr, args.workers), cached_param_inputs(model, va, args.workers)
+    t_feat = time.perf_counter() - t0 - t_data
+    arrays, classes, validation, fit_s, max_diff = {}, {}, {}, 0.0, 0.0
+    n_meas = len(detail_mod.MEASURED_NAMES)
+    stage_trees = {}
+    for ci, c in enumerate(model.classes):
+        a, b = model.slices[ci]
+        k = b - a
+
+        def rows(z):
+            s = z["labels"] == c.name
+            net = np.clip(z["params"][s, a:b].astype(np.float64), 0.0, 1.0)
+            X = np.stack([ParamStage.inputs(f, p, l) for f, p, l in
+                          zip(z["measured"][s], net, z["logits"][s, ci])])
+            return X, net, z["true"][s, :k]
+        Xt, nt, yt = rows(T)
+        Xv, nv, yv = rows(V)
+        target = (yt - c.lows) / (c.highs - c.lows) - nt
+        floor = 0.1 * np.maximum(np.abs(c.lows), np.abs(c.highs))
+        baselines, tree_lists, sk = [], [], np.zeros_like(nv)
+        t = time.perf_counter()
+        for j in range(k):
+            # Drawing the training rows with weight 1/max(|true|, floor) makes the absolute
+            # error the relative error Er (scikit-learn's own sample_weight is ~80x slower here).
+            w = 1.0 / np.maximum(np.abs(yt[:, j]), floor[j])
+            idx = np.random.default_rng(1000 * ci + j).choice(len(w), len(w), p=w / w.sum())
+            reg = HistGradientBoostingRegressor(**PARAM_HPARAMS).fit(Xt[idx], target[idx, j])
+            base, trees = export_regressor_trees(reg)
+            baselines.append(base)
+            tree_lists.append(trees)
+            sk[:, j] = reg.predict(Xv)
+        fit_s += time.perf_counter() - t
+        packed = pack(baselines, tree_lists)
+        ours = Trees.from_packed(packed["baseline"], packed, packed["output"], k).raw_outputs(Xv)
+        max_diff = max(max_diff, float(np.abs(ours - sk).max()))
+        refined = np.clip(nv + ours, 0.0, 1.0)
+        er_net, er_new = relative_error(model, ci, nv, yv), relative_error(model, ci, refined, yv)
+        validation[c.name] = {"n": int(len(yv)), "Er_network": dict(zip(c.param_names, er_net.mean(0).round(5).tolist())),
+                              "Er_stage": dict(zip(c.param_names, er_new.mean(0).round(5).tolist())),
+                              "Erm_network": float(er_net.mean()), "Erm_stage": float(er_new.mean())}
+        print(f"{c.name}: validation Er {er_net.mean():.4f} -> {er_new.mean():.4f} "
+              f"({time.perf_counter() - t:.0f} s)", flush=True)
+        arrays.update({f"{c.name}/{key}": v for key, v in packed.items()})
+        classes[c.name] = k
+        stage_trees[c.name] = len(packed["output"])
+    if max_diff > 1e-9:
+        raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {max_diff:g}")
+    erm_net = float(np.mean([v["Erm_network"] for v in validation.values()]))
+    erm_new = float(np.mean([v["Erm_stage"] for v in validation.values()]))
+    out = args.out or detail_mod.params_path(resolve_model_path(args.model))
+    meta = {"format": detail_mod.PARAMS_FORMAT, "features": list(detail_mod.MEASURED_NAMES),
+            "inputs": f"measure(local) ({n_meas}), the class's normalised network estimate (clipped), its logit",
+            "classes": classes, "model": os.path.basename(resolve_model_path(args.model)),
+            "model_sha256": detail_mod.model_sha256(model.path),
+            "registry_fingerprint": load_registry().fingerprint(names),
+            "training": {"regressor": "sklearn HistGradientBoostingRegressor, one per parameter",
+                         "hparams": PARAM_HPARAMS, "weighting": "rows drawn with p ~ 1/max(|true|, floor)",
+                         "train": {"seed": seed, "count_per_class": count, "mode": "as-scanned", "sensor": "kinect",
+                                   "n_points": N_POINTS, "dir": os.path.relpath(tr, REPO)},
+                         "val": {"seed": val_seed, "count_per_class": val_count, "dir": os.path.relpath(va, REPO)},
+                         "trees": stage_trees, "fit_s": round(fit_s, 1), "data_s": round(t_data, 1),
+                         "features_s": round(t_feat, 1), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+            "validation": {"per_class": validation, "Erm_network": erm_net, "Erm_stage": erm_new,
+                           "max_abs_diff_numpy_vs_sklearn": max_diff}}
+    tmp = out + ".tmp.npz"
+    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
+    os.replace(tmp, out)
+    print(f"fit {fit_s:.0f} s; validation Erm (true class, {sum(v['n'] for v in validation.values())} clouds): "
+          f"network {erm_net:.4f}, with the parameter stage {erm_new:.4f}; numpy vs sklearn max diff "
+          f"{max_diff:.1e}; wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB) in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
 def export_trees(clf) -> tuple[float, list[dict]]:
     """HistGradientBoostingClassifier (binary) -> (baseline, node arrays per tree)."""
     baseline = float(np.asarray(clf._baseline_prediction).ravel()[0])
@@ -116,14 +294,20 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m training.train_detail", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="furniture")
-    ap.add_argument("--count", type=int, default=10000, help="training clouds per class")
-    ap.add_argument("--val-count", type=int, default=400)
-    ap.add_argument("--seed", type=int, default=41)
-    ap.add_argument("--val-seed", type=int, default=42)
+    ap.add_argument("--params", action="store_true", help="train the parameter stage instead of the pair stage")
+    ap.add_argument("--count", type=int, default=None, help="training clouds per class (10000; --params 5000)")
+    ap.add_argument("--val-count", type=int, default=None, help="(400; --params 300)")
+    ap.add_argument("--seed", type=int, default=None, help="(41; --params 47)")
+    ap.add_argument("--val-seed", type=int, default=None, help="(42; --params 48)")
     ap.add_argument("--data-dir", default=os.path.join(REPO, "data"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="default: <model>.detail.json beside the model")
     args = ap.parse_args(argv)
+    if args.params:
+        return train_params(args)
+    args.count, args.val_count = args.count or 10000, args.val_count or 400
+    args.seed = 41 if args.seed is None else args.seed
+    args.val_seed = 42 if args.val_seed is None else args.val_seed
     t0 = time.perf_counter()
     model = load_model(args.model, detail=False)  # the network alone: its logits are the stage's input
     tr = dataset(os.path.join(args.data_dir, f"detail_train_s{args.seed}_n{args.count}"), args.count,
