@@ -205,6 +205,8 @@ def evaluate_onnx(path: str, samples: Samples, layout: Layout, log=print) -> tup
                                               if model.params_stage else None)}
     m["speed"] = speeds(model, samples.points)
     m["abs_err"] = _abs_err(params, samples, layout)
+    if model.params_stage is not None:
+        m["abs_err_network"] = _abs_err(out.network_params, samples, layout)
     return m, model
 
 
@@ -353,9 +355,15 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
 def robot_summary(m: dict, layout: Layout) -> dict:
     c = layout.classes[0]
     err = m["abs_err"][:, layout.slices[0][0]:layout.slices[0][1]]
-    return {"mae_deg": {p.name: float(err[:, k].mean()) for k, p in enumerate(c.params)},
-            "p95_deg": {p.name: float(np.percentile(err[:, k], 95)) for k, p in enumerate(c.params)},
-            "mean_mae_deg": float(err.mean()), "Erm": m["Erm"], "n": m["n"], "speed": m["speed"]}
+    out = {"mae_deg": {p.name: float(err[:, k].mean()) for k, p in enumerate(c.params)},
+           "p95_deg": {p.name: float(np.percentile(err[:, k], 95)) for k, p in enumerate(c.params)},
+           "mean_mae_deg": float(err.mean()), "Erm": m["Erm"], "n": m["n"], "speed": m["speed"]}
+    if "abs_err_network" in m:
+        net = m["abs_err_network"][:, layout.slices[0][0]:layout.slices[0][1]]
+        out["network_only"] = {"mae_deg": {p.name: float(net[:, k].mean()) for k, p in enumerate(c.params)},
+                               "mean_mae_deg": float(net.mean()),
+                               "params_stage": m.get("network_only", {}).get("params_stage")}
+    return out
 
 
 def robot_md(r: dict, meta: dict | None) -> list[str]:
@@ -363,10 +371,19 @@ def robot_md(r: dict, meta: dict | None) -> list[str]:
     out = ["| | " + " | ".join(names) + " | mean |", "|---|" + "---:|" * (len(names) + 1),
            "| mean absolute error (deg) | " + " | ".join(f"{r['mae_deg'][n]:.2f}" for n in names)
            + f" | **{r['mean_mae_deg']:.2f}** |",
-           "| 95th percentile (deg) | " + " | ".join(f"{r['p95_deg'][n]:.2f}" for n in names) + " | |", "",
+           "| 95th percentile (deg) | " + " | ".join(f"{r['p95_deg'][n]:.2f}" for n in names) + " | |"]
+    if r.get("network_only"):
+        net = r["network_only"]
+        out.append("| the network alone, without the parameter stage (deg) | "
+                   + " | ".join(f"{net['mae_deg'][n]:.2f}" for n in names) + f" | {net['mean_mae_deg']:.2f} |")
+    out += ["",
            f"Speed: {r['speed']['batch1_hz']:.0f} Hz at batch 1, {r['speed']['batch16_hz']:.0f} Hz at batch 16. "
            f"Training: {training_summary(meta) if meta else '?'}. Paper (Sect. 5.2): about 0.7 deg on A1, "
            f"0.6 deg on A2, 3.1 deg on A4.", ""]
+    if r.get("network_only"):
+        out += [f"The robot's angles include its parameter stage (`onnx/{r['network_only']['params_stage']}`, "
+                "`python -m training.train_detail --params --model robot --seed 49 --val-seed 50 --weighting "
+                "absolute`), trained like the furniture's on its absolute angle errors.", ""]
     return out
 
 
@@ -429,7 +446,7 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
 
 
 def evaluation_entry(m: dict, sets_info: dict, base: dict | None = None) -> dict:
-    keep = {k: v for k, v in m.items() if k not in ("abs_err", "earlier_baseline")}
+    keep = {k: v for k, v in m.items() if k not in ("abs_err", "abs_err_network", "earlier_baseline")}
     entry = {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "test_set": sets_info,
              "metrics": keep, "targets": TARGETS}
     if base is not None:

@@ -197,9 +197,12 @@ def train_params(args) -> int:
     names = model.class_names
     count, val_count = args.count or 5000, args.val_count or 300
     seed, val_seed = args.seed if args.seed is not None else 47, args.val_seed if args.val_seed is not None else 48
-    tr = dataset(os.path.join(args.data_dir, f"params_train_s{seed}_n{count}"), count, seed, args.workers, names)
-    va = dataset(os.path.join(args.data_dir, f"params_val_s{val_seed}_n{val_count}"), val_count, val_seed,
+    which = os.path.splitext(os.path.basename(resolve_model_path(args.model)))[0]
+    tr = dataset(os.path.join(args.data_dir, f"params_{which}_train_s{seed}_n{count}"), count, seed, args.workers,
+                 names)
+    va = dataset(os.path.join(args.data_dir, f"params_{which}_val_s{val_seed}_n{val_count}"), val_count, val_seed,
                  args.workers, names)
+    relative = args.weighting == "relative"
     t_data = time.perf_counter() - t0
     T, V = cached_param_inputs(model, tr, args.workers), cached_param_inputs(model, va, args.workers)
     t_feat = time.perf_counter() - t0 - t_data
@@ -224,8 +227,9 @@ def train_params(args) -> int:
         t = time.perf_counter()
         for j in range(k):
             # Drawing the training rows with weight 1/max(|true|, floor) makes the absolute
-            # error the relative error Er (scikit-learn's own sample_weight is ~80x slower here).
-            w = 1.0 / np.maximum(np.abs(yt[:, j]), floor[j])
+            # error the relative error Er (scikit-learn's own sample_weight is ~80x slower here);
+            # --weighting absolute (the robot, judged by its angle errors) draws them uniformly.
+            w = 1.0 / np.maximum(np.abs(yt[:, j]), floor[j]) if relative else np.ones(len(yt))
             idx = np.random.default_rng(1000 * ci + j).choice(len(w), len(w), p=w / w.sum())
             reg = HistGradientBoostingRegressor(**PARAM_HPARAMS).fit(Xt[idx], target[idx, j])
             base, trees = export_regressor_trees(reg)
@@ -238,11 +242,17 @@ def train_params(args) -> int:
         max_diff = max(max_diff, float(np.abs(ours - sk).max()))
         refined = np.clip(nv + ours, 0.0, 1.0)
         er_net, er_new = relative_error(model, ci, nv, yv), relative_error(model, ci, refined, yv)
+        span = c.highs - c.lows
+        truth = (yv - c.lows) / span
+        ea_net, ea_new = np.abs(nv - truth) * span, np.abs(refined - truth) * span
         validation[c.name] = {"n": int(len(yv)), "Er_network": dict(zip(c.param_names, er_net.mean(0).round(5).tolist())),
                               "Er_stage": dict(zip(c.param_names, er_new.mean(0).round(5).tolist())),
+                              "Ea_network": dict(zip(c.param_names, ea_net.mean(0).round(5).tolist())),
+                              "Ea_stage": dict(zip(c.param_names, ea_new.mean(0).round(5).tolist())),
                               "Erm_network": float(er_net.mean()), "Erm_stage": float(er_new.mean())}
-        print(f"{c.name}: validation Er {er_net.mean():.4f} -> {er_new.mean():.4f} "
-              f"({time.perf_counter() - t:.0f} s)", flush=True)
+        print(f"{c.name}: validation Er {er_net.mean():.4f} -> {er_new.mean():.4f}; mean abs error (raw units) "
+              + ", ".join(f"{p} {x:.4g} -> {y:.4g}" for p, x, y in zip(c.param_names, ea_net.mean(0), ea_new.mean(0)))
+              + f" ({time.perf_counter() - t:.0f} s)", flush=True)
         arrays.update({f"{c.name}/{key}": v for key, v in packed.items()})
         classes[c.name] = k
         stage_trees[c.name] = len(packed["output"])
@@ -257,7 +267,8 @@ def train_params(args) -> int:
             "model_sha256": detail_mod.model_sha256(model.path),
             "registry_fingerprint": load_registry().fingerprint(names),
             "training": {"regressor": "sklearn HistGradientBoostingRegressor, one per parameter",
-                         "hparams": PARAM_HPARAMS, "weighting": "rows drawn with p ~ 1/max(|true|, floor)",
+                         "hparams": PARAM_HPARAMS,
+                         "weighting": ("rows drawn with p ~ 1/max(|true|, floor)" if relative else "rows drawn uniformly"),
                          "train": {"seed": seed, "count_per_class": count, "mode": "as-scanned", "sensor": "kinect",
                                    "n_points": N_POINTS, "dir": os.path.relpath(tr, REPO)},
                          "val": {"seed": val_seed, "count_per_class": val_count, "dir": os.path.relpath(va, REPO)},
@@ -299,6 +310,8 @@ def main(argv=None) -> int:
     ap.add_argument("--val-count", type=int, default=None, help="(400; --params 300)")
     ap.add_argument("--seed", type=int, default=None, help="(41; --params 47)")
     ap.add_argument("--val-seed", type=int, default=None, help="(42; --params 48)")
+    ap.add_argument("--weighting", choices=("relative", "absolute"), default="relative",
+                    help="--params: fit the relative error Er (furniture) or the absolute error (the robot's angles)")
     ap.add_argument("--data-dir", default=os.path.join(REPO, "data"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="default: <model>.detail.json beside the model")
