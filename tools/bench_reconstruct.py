@@ -535,7 +535,7 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
         L += [f"### (b) Robot digital twin: {b['rooms']} robot rooms (seeds {ROBOT_SEED}..)", "",
               f"Detected {b['matched']}/{b['truth']} robots (precision {fmt(b['precision'])}); yaw error mean "
               f"{fmt(b['yaw_mean'], 1)} deg (mod 90, the base's symmetry).", "",
-              "| angle | mean abs error network only (deg) | after refinement (deg) | max after (deg) |", "|---|---|---|---|"]
+              "| angle | mean abs error before refinement (deg) | after refinement (deg) | max after (deg) |", "|---|---|---|---|"]
         for k in b.get("angles_after", {}):
             L.append(f"| {k} | {b['angles_before'][k]:.2f} | {b['angles_after'][k]:.2f} | {b['angles_max_after'][k]:.2f} |")
         L.append("")

@@ -1,6 +1,6 @@
-"""The detail stage's training (.venv-train): the exported trees evaluate in numpy
-exactly as scikit-learn does, and a tiny end-to-end run writes a stage file that
-the add-on loads beside the model."""
+"""The detail stages' training (.venv-train): the exported trees evaluate in numpy
+exactly as scikit-learn does, and tiny end-to-end runs write stage files that the
+add-on loads beside the model."""
 from __future__ import annotations
 
 import json
@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 from sklearn.ensemble import HistGradientBoostingClassifier
 
-from scan_to_cad.addon.detail import FEATURE_NAMES, Trees, load_detail
+from scan_to_cad.addon.detail import FEATURE_NAMES, MEASURED_NAMES, Trees, load_detail, params_path
 from scan_to_cad.addon.inference import ONNX_DIR, load_model
 
 from training import train_detail
@@ -41,5 +41,39 @@ def test_tiny_training_writes_a_loadable_stage(tmp_path):
     assert meta["features"] == list(FEATURE_NAMES) and meta["pair"] == ["Table_1", "Table_5"]
     assert meta["validation"]["n"] == 8 and meta["validation"]["max_abs_diff_numpy_vs_sklearn"] < 1e-9
     stage = load_detail(model, load_model(model).class_names)
-    assert stage is not None and len(stage.trees.trees) == train_detail.HPARAMS["max_iter"]
+    assert stage is not None and len(stage.trees.is_leaf) == train_detail.HPARAMS["max_iter"]
     assert load_model(model).detail is not None
+
+
+def test_exported_regressor_trees_match_sklearn():
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(600, 5))
+    y = np.sin(X[:, 0]) + 0.3 * X[:, 2]
+    regs = [HistGradientBoostingRegressor(**dict(train_detail.PARAM_HPARAMS, max_iter=25)).fit(X, y * k)
+            for k in (1.0, -2.0)]
+    exported = [train_detail.export_regressor_trees(r) for r in regs]
+    packed = train_detail.pack([b for b, _ in exported], [t for _, t in exported])
+    trees = Trees.from_packed(packed["baseline"], packed, packed["output"], 2)
+    Xt = rng.normal(size=(50, 5))
+    np.testing.assert_allclose(trees.raw_outputs(Xt), np.stack([r.predict(Xt) for r in regs], 1), atol=1e-12)
+
+
+def test_tiny_params_training_writes_a_loadable_stage(tmp_path):
+    onnx_dir = tmp_path / "onnx"
+    onnx_dir.mkdir()
+    for ext in (".onnx", ".json"):
+        shutil.copyfile(os.path.join(ONNX_DIR, "furniture" + ext), str(onnx_dir / ("furniture" + ext)))
+    model = str(onnx_dir / "furniture.onnx")
+    rc = train_detail.main(["--params", "--model", model, "--count", "24", "--val-count", "3", "--seed", "900210",
+                            "--val-seed", "900211", "--data-dir", str(tmp_path / "data"), "--workers", "1"])
+    assert rc == 0
+    path = params_path(model)
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+    assert meta["features"] == list(MEASURED_NAMES) and meta["validation"]["max_abs_diff_numpy_vs_sklearn"] < 1e-9
+    loaded = load_model(model)
+    assert loaded.params_stage is not None and set(meta["classes"]) == set(loaded.class_names)
+    out = loaded.outputs([np.random.default_rng(0).uniform(0, 1, (500, 3))])
+    assert out.params.shape == out.network_params.shape and np.isfinite(out.params).all()
