@@ -348,16 +348,21 @@ class Trees:
         return 1.0 / (1.0 + np.exp(-self.raw(X)))
 
 
+def _check_stage(meta: dict, fmt: str, kind: str, names: tuple, source: str, retrain: str) -> None:
+    """A stage file's format and feature list must be those this add-on computes."""
+    if meta.get("format") != fmt:
+        raise ScanToCADError(f"{source} is not a {kind} file ({meta.get('format')!r})")
+    if list(meta["features"]) != list(names):
+        raise ScanToCADError(f"{source} was trained on other features than this add-on computes; "
+                             f"retrain it ({retrain})")
+
+
 class DetailStage:
     """Splits the network's probability of `pair` (first, second) by the trees' verdict."""
 
     def __init__(self, meta: dict, class_names: list[str], source: str):
         try:
-            if meta.get("format") != FORMAT:
-                raise ScanToCADError(f"{source} is not a detail-stage file ({meta.get('format')!r})")
-            if list(meta["features"]) != list(FEATURE_NAMES):
-                raise ScanToCADError(f"{source} was trained on other features than this add-on computes; "
-                                     "retrain it (python -m training.train_detail)")
+            _check_stage(meta, FORMAT, "detail-stage", FEATURE_NAMES, source, "python -m training.train_detail")
             self.pair = tuple(meta["pair"])
             self.index = tuple(class_names.index(c) for c in self.pair)
             self.uses_logit = bool(meta.get("uses_logit_difference", True))
@@ -408,11 +413,8 @@ class ParamStage:
 
     def __init__(self, meta: dict, arrays, class_names: list[str], slices: list[tuple[int, int]], source: str):
         try:
-            if meta.get("format") != PARAMS_FORMAT:
-                raise ScanToCADError(f"{source} is not a parameter-stage file ({meta.get('format')!r})")
-            if list(meta["features"]) != list(MEASURED_NAMES):
-                raise ScanToCADError(f"{source} was trained on other features than this add-on computes; "
-                                     "retrain it (python -m training.train_detail --params)")
+            _check_stage(meta, PARAMS_FORMAT, "parameter-stage", MEASURED_NAMES, source,
+                         "python -m training.train_detail --params")
             self.trees: dict[int, Trees] = {}
             for name, k in meta["classes"].items():
                 ci = class_names.index(name)

@@ -87,23 +87,32 @@ def design_matrix(model, clouds, workers: int) -> np.ndarray:
     names = model.class_names
     a, b = names.index(PAIR[0]), names.index(PAIR[1])
     logits = np.concatenate([model.run(model.inputs(clouds[i:i + 64]))[0] for i in range(0, len(clouds), 64)])
-    chunks = [clouds[i:i + 200] for i in range(0, len(clouds), 200)]
+    F = map_chunks(_features_chunk, [clouds[i:i + 200] for i in range(0, len(clouds), 200)], workers)
+    return np.hstack([F, (logits[:, a] - logits[:, b])[:, None]]), logits[:, [a, b]]
+
+
+def cache_key(model) -> str:
+    """What a cache of network outputs and measured features depends on: the model file
+    and the feature code (addon/detail.py, addon/preprocess.py), as one SHA-256."""
+    h = hashlib.sha256()
+    for path in (model.path, detail_mod.__file__, preprocess_mod.__file__):
+        with open(path, "rb") as fh:
+            h.update(fh.read())
+    return h.hexdigest()
+
+
+def map_chunks(fn, chunks: list, workers: int) -> np.ndarray:
+    """fn over chunks of clouds, in `workers` spawned processes when more than one; rows stacked."""
     if workers > 1:
         with mp.get_context("spawn").Pool(workers) as pool:
-            F = np.concatenate(pool.map(_features_chunk, chunks))
-    else:
-        F = np.concatenate([_features_chunk(c) for c in chunks])
-    return np.hstack([F, (logits[:, a] - logits[:, b])[:, None]]), logits[:, [a, b]]
+            return np.concatenate(pool.map(fn, chunks))
+    return np.concatenate([fn(c) for c in chunks])
 
 
 def cached_design_matrix(model, d: str, workers: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(X, network logits of the pair, labels) of a dataset; cached in it as detail_features.npz,
     keyed by the model file and the feature code (addon/detail.py, addon/preprocess.py)."""
-    h = hashlib.sha256()
-    for path in (model.path, detail_mod.__file__, preprocess_mod.__file__):
-        with open(path, "rb") as fh:
-            h.update(fh.read())
-    key = h.hexdigest()
+    key = cache_key(model)
     path = os.path.join(d, "detail_features.npz")
     if os.path.exists(path):
         with np.load(path) as z:
@@ -125,11 +134,7 @@ def cached_param_inputs(model, d: str, workers: int) -> dict:
     """Per cloud of a data set: measure(local) (M, F), network logits and normalised params,
     class names, true raw params; cached in it as params_inputs.npz, keyed like the pair
     stage's cache (model file, addon/detail.py, addon/preprocess.py)."""
-    h = hashlib.sha256()
-    for path in (model.path, detail_mod.__file__, preprocess_mod.__file__):
-        with open(path, "rb") as fh:
-            h.update(fh.read())
-    key = h.hexdigest()
+    key = cache_key(model)
     path = os.path.join(d, "params_inputs.npz")
     if os.path.exists(path):
         with np.load(path) as z:
@@ -137,12 +142,7 @@ def cached_param_inputs(model, d: str, workers: int) -> dict:
                 return {k: z[k] for k in z.files}
     clouds, labels, true = load_clouds(d, with_params=True)
     outs = [model.run(model.inputs(clouds[i:i + 64])) for i in range(0, len(clouds), 64)]
-    chunks = [clouds[i:i + 250] for i in range(0, len(clouds), 250)]
-    if workers > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            F = np.concatenate(pool.map(_measure_chunk, chunks))
-    else:
-        F = np.concatenate([_measure_chunk(c) for c in chunks])
+    F = map_chunks(_measure_chunk, [clouds[i:i + 250] for i in range(0, len(clouds), 250)], workers)
     z = {"key": np.array(key), "measured": F, "logits": np.concatenate([o[0] for o in outs]),
          "params": np.concatenate([o[1] for o in outs]), "labels": labels, "true": true}
     np.savez(path, **z)

@@ -28,16 +28,21 @@ def test_exported_trees_match_sklearn():
     np.testing.assert_allclose(Trees(baseline, trees).proba(Xt), clf.predict_proba(Xt)[:, 1], atol=1e-12)
 
 
-def test_tiny_training_writes_a_loadable_stage(tmp_path):
+def model_copy(tmp_path) -> str:
+    """The shipped furniture network (without its stages) copied into tmp_path/onnx."""
     onnx_dir = tmp_path / "onnx"
     onnx_dir.mkdir()
     for ext in (".onnx", ".json"):
         shutil.copyfile(os.path.join(ONNX_DIR, "furniture" + ext), str(onnx_dir / ("furniture" + ext)))
-    model = str(onnx_dir / "furniture.onnx")
+    return str(onnx_dir / "furniture.onnx")
+
+
+def test_tiny_training_writes_a_loadable_stage(tmp_path):
+    model = model_copy(tmp_path)
     rc = train_detail.main(["--model", model, "--count", "12", "--val-count", "4", "--seed", "900200",
                             "--val-seed", "900201", "--data-dir", str(tmp_path / "data"), "--workers", "1"])
     assert rc == 0
-    meta = json.load(open(onnx_dir / "furniture.detail.json"))
+    meta = json.load(open(os.path.join(os.path.dirname(model), "furniture.detail.json")))
     assert meta["features"] == list(FEATURE_NAMES) and meta["pair"] == ["Table_1", "Table_5"]
     assert meta["validation"]["n"] == 8 and meta["validation"]["max_abs_diff_numpy_vs_sklearn"] < 1e-9
     stage = load_detail(model, load_model(model).class_names)
@@ -61,11 +66,7 @@ def test_exported_regressor_trees_match_sklearn():
 
 
 def test_tiny_params_training_writes_a_loadable_stage(tmp_path):
-    onnx_dir = tmp_path / "onnx"
-    onnx_dir.mkdir()
-    for ext in (".onnx", ".json"):
-        shutil.copyfile(os.path.join(ONNX_DIR, "furniture" + ext), str(onnx_dir / ("furniture" + ext)))
-    model = str(onnx_dir / "furniture.onnx")
+    model = model_copy(tmp_path)
     rc = train_detail.main(["--params", "--model", model, "--count", "24", "--val-count", "3", "--seed", "900210",
                             "--val-seed", "900211", "--data-dir", str(tmp_path / "data"), "--workers", "1"])
     assert rc == 0
