@@ -196,15 +196,19 @@ def train_params(args) -> int:
     model = load_model(args.model, detail=False)
     names = model.class_names
     count, val_count = args.count or 5000, args.val_count or 300
-    seed, val_seed = args.seed if args.seed is not None else 47, args.val_seed if args.val_seed is not None else 48
+    seeds = list(args.seed or [47])
+    val_seed = args.val_seed if args.val_seed is not None else 48
     which = os.path.splitext(os.path.basename(resolve_model_path(args.model)))[0]
-    tr = dataset(os.path.join(args.data_dir, f"params_{which}_train_s{seed}_n{count}"), count, seed, args.workers,
-                 names)
+    # One data set per training seed (a second seed adds data without regenerating the first).
+    trs = [dataset(os.path.join(args.data_dir, f"params_{which}_train_s{seed}_n{count}"), count, seed, args.workers,
+                   names) for seed in seeds]
     va = dataset(os.path.join(args.data_dir, f"params_{which}_val_s{val_seed}_n{val_count}"), val_count, val_seed,
                  args.workers, names)
     relative = args.weighting == "relative"
     t_data = time.perf_counter() - t0
-    T, V = cached_param_inputs(model, tr, args.workers), cached_param_inputs(model, va, args.workers)
+    parts = [cached_param_inputs(model, tr, args.workers) for tr in trs]
+    T = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "key"}
+    V = cached_param_inputs(model, va, args.workers)
     t_feat = time.perf_counter() - t0 - t_data
     arrays, classes, validation, fit_s, max_diff = {}, {}, {}, 0.0, 0.0
     n_meas = len(detail_mod.MEASURED_NAMES)
@@ -269,8 +273,9 @@ def train_params(args) -> int:
             "training": {"regressor": "sklearn HistGradientBoostingRegressor, one per parameter",
                          "hparams": PARAM_HPARAMS,
                          "weighting": ("rows drawn with p ~ 1/max(|true|, floor)" if relative else "rows drawn uniformly"),
-                         "train": {"seed": seed, "count_per_class": count, "mode": "as-scanned", "sensor": "kinect",
-                                   "n_points": N_POINTS, "dir": os.path.relpath(tr, REPO)},
+                         "train": {"seeds": seeds, "count_per_class": count * len(seeds), "mode": "as-scanned",
+                                   "sensor": "kinect", "n_points": N_POINTS,
+                                   "dirs": [os.path.relpath(tr, REPO) for tr in trs]},
                          "val": {"seed": val_seed, "count_per_class": val_count, "dir": os.path.relpath(va, REPO)},
                          "trees": stage_trees, "fit_s": round(fit_s, 1), "data_s": round(t_data, 1),
                          "features_s": round(t_feat, 1), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
@@ -308,7 +313,8 @@ def main(argv=None) -> int:
     ap.add_argument("--params", action="store_true", help="train the parameter stage instead of the pair stage")
     ap.add_argument("--count", type=int, default=None, help="training clouds per class (10000; --params 5000)")
     ap.add_argument("--val-count", type=int, default=None, help="(400; --params 300)")
-    ap.add_argument("--seed", type=int, default=None, help="(41; --params 47)")
+    ap.add_argument("--seed", type=int, action="append", default=None,
+                    help="(41; --params 47; --params takes it more than once: one data set of --count per seed)")
     ap.add_argument("--val-seed", type=int, default=None, help="(42; --params 48)")
     ap.add_argument("--weighting", choices=("relative", "absolute"), default="relative",
                     help="--params: fit the relative error Er (furniture) or the absolute error (the robot's angles)")
@@ -319,7 +325,9 @@ def main(argv=None) -> int:
     if args.params:
         return train_params(args)
     args.count, args.val_count = args.count or 10000, args.val_count or 400
-    args.seed = 41 if args.seed is None else args.seed
+    if args.seed and len(args.seed) > 1:
+        raise SystemExit("the pair stage takes one --seed")
+    args.seed = 41 if not args.seed else args.seed[0]
     args.val_seed = 42 if args.val_seed is None else args.val_seed
     t0 = time.perf_counter()
     model = load_model(args.model, detail=False)  # the network alone: its logits are the stage's input
