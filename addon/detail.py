@@ -469,11 +469,7 @@ def load_params_stage(model_path: str, class_names: list[str], slices: list[tupl
         meta = json.loads(str(arrays.pop("meta")))
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as exc:
         raise ScanToCADError(f"Parameter-stage file {path} is unreadable: {exc}") from None
-    if not isinstance(meta, dict):
-        raise ScanToCADError(f"Parameter-stage file {path} has no metadata object")
-    if meta.get("model_sha256") != model_sha256(model_path):
-        raise ScanToCADError(f"Parameter-stage file {path} was trained for another {os.path.basename(model_path)}; "
-                             "retrain it (python -m training.train_detail --params) or remove it")
+    _check_owner(meta, "Parameter-stage", path, model_path, "python -m training.train_detail --params")
     return ParamStage(meta, arrays, class_names, slices, path)
 
 
@@ -491,14 +487,19 @@ def load_detail(model_path: str, class_names: list[str]) -> DetailStage | None:
             meta = json.load(fh)
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ScanToCADError(f"Detail-stage file {path} is unreadable: {exc}") from exc
-    if not isinstance(meta, dict):
-        raise ScanToCADError(f"Detail-stage file {path} is not a JSON object")
-    # The trees read the network's logits: a stage trained beside another network
-    # would split the pair wrongly without a sign, so it must name this model file.
-    if meta.get("model_sha256") != model_sha256(model_path):
-        raise ScanToCADError(f"Detail-stage file {path} was trained for another {os.path.basename(model_path)}; "
-                             "retrain it (python -m training.train_detail) or remove it")
+    _check_owner(meta, "Detail-stage", path, model_path, "python -m training.train_detail")
     return DetailStage(meta, class_names, path)
+
+
+def _check_owner(meta, kind: str, path: str, model_path: str, retrain: str) -> None:
+    """A stage's metadata must be an object naming the model file beside it: the trees read
+    that network's outputs, so a stage trained beside another network would be wrong
+    without a sign."""
+    if not isinstance(meta, dict):
+        raise ScanToCADError(f"{kind} file {path} is not a JSON object")
+    if meta.get("model_sha256") != model_sha256(model_path):
+        raise ScanToCADError(f"{kind} file {path} was trained for another {os.path.basename(model_path)}; "
+                             f"retrain it ({retrain}) or remove it")
 
 
 def model_sha256(model_path: str) -> str | None:
