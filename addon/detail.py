@@ -25,6 +25,8 @@ and for inference (`features`).
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import os
 import zipfile
@@ -503,11 +505,19 @@ def _check_owner(meta, kind: str, path: str, model_path: str, retrain: str) -> N
 
 
 def model_sha256(model_path: str) -> str | None:
-    """SHA-256 of a model file (hex), or None when it cannot be read."""
-    import hashlib
-
+    """SHA-256 of a model file (hex), or None when it cannot be read. Remembered per
+    (path, modification time, size), so the two stages beside one model hash it once."""
     try:
-        with open(model_path, "rb") as fh:
+        st = os.stat(model_path)
+    except OSError:
+        return None
+    return _file_sha256(os.path.abspath(model_path), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _file_sha256(path: str, _mtime_ns: int, _size: int) -> str | None:
+    try:
+        with open(path, "rb") as fh:
             return hashlib.sha256(fh.read()).hexdigest()
     except OSError:
         return None

@@ -15,7 +15,7 @@ import numpy as np
 
 from .detail import DetailStage, ParamStage, load_detail, load_params_stage, measure
 from .errors import ScanToCADError
-from .preprocess import preprocess, preprocess_points, resolve_settings, stack_prepared
+from .preprocess import preprocess_all, preprocess_points, resolve_settings, stack_prepared
 from .registry import PACKAGE_ROOT, Registry, TemplateClass, load_registry
 
 ONNX_DIR = os.path.join(PACKAGE_ROOT, "onnx")
@@ -115,9 +115,7 @@ class Model:
         if self.input == "points":
             outs = [preprocess_points(c, self.n_points, self.settings) for c in clouds]
             return {"points": np.stack([o[0] for o in outs]), "size": np.stack([o[1] for o in outs])}, None
-        if len(clouds) == 0:
-            raise ScanToCADError("No point clouds to preprocess")
-        preps = [preprocess(c, self.settings) for c in clouds]
+        preps = preprocess_all(clouds, self.settings)
         voxels, size = stack_prepared(preps)
         return {"voxels": voxels, "size": size}, [p.local for p in preps]
 
@@ -208,8 +206,8 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
     if out_shapes["logits"][-1] != len(classes) or out_shapes["params"][-1] != p_total:
         raise ScanToCADError(f"Model {path} outputs {out_shapes} do not match its metadata "
                              f"({len(classes)} classes, {p_total} parameters)")
-    names = [c.name for c in classes]
-    if not detail:
-        return Model(path, meta, classes, session)
-    slices = [tuple(meta["param_slices"][c.name]) for c in classes]
-    return Model(path, meta, classes, session, load_detail(path, names), load_params_stage(path, names, slices))
+    model = Model(path, meta, classes, session)
+    if detail:
+        model.detail = load_detail(path, model.class_names)
+        model.params_stage = load_params_stage(path, model.class_names, model.slices)
+    return model

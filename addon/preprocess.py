@@ -214,9 +214,14 @@ def preprocess(points: np.ndarray, settings: Mapping | None = None) -> Prepared:
 def preprocess_batch(clouds: Sequence[np.ndarray], settings: Mapping | None = None
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Preprocess several clouds -> voxels (B, C, G, G, G) float32, size (B, 7) float32."""
+    return stack_prepared(preprocess_all(clouds, settings))
+
+
+def preprocess_all(clouds: Sequence[np.ndarray], settings: Mapping | None = None) -> list[Prepared]:
+    """`preprocess` of each cloud; ScanToCADError for an empty list."""
     if len(clouds) == 0:
         raise ScanToCADError("No point clouds to preprocess")
-    return stack_prepared([preprocess(c, settings) for c in clouds])
+    return [preprocess(c, settings) for c in clouds]
 
 
 def stack_prepared(preps: Sequence[Prepared]) -> tuple[np.ndarray, np.ndarray]:

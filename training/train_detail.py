@@ -149,17 +149,18 @@ def cached_param_inputs(model, d: str, workers: int) -> dict:
     return z
 
 
-def export_regressor_trees(reg) -> tuple[float, list[dict]]:
-    """HistGradientBoostingRegressor -> (baseline, node arrays per tree)."""
-    baseline = float(np.asarray(reg._baseline_prediction).ravel()[0])
-    return baseline, [_node_arrays(pred) for (pred,) in reg._predictors]
+def export_trees(est) -> tuple[float, list[dict]]:
+    """A fitted HistGradientBoosting binary classifier or regressor -> (baseline, node
+    arrays per tree, as detail.Trees reads them)."""
+    baseline = float(np.asarray(est._baseline_prediction).ravel()[0])
+    return baseline, [_node_arrays(pred) for (pred,) in est._predictors]
 
 
 def _node_arrays(pred) -> dict:
     n = pred.nodes
     return {"feature": n["feature_idx"].astype(int), "threshold": n["num_threshold"].astype(float),
-            "missing_left": n["missing_go_to_left"].astype(bool), "left": n["left"].astype(int),
-            "right": n["right"].astype(int), "is_leaf": n["is_leaf"].astype(bool), "value": n["value"].astype(float)}
+            "missing_left": n["missing_go_to_left"].astype(int), "left": n["left"].astype(int),
+            "right": n["right"].astype(int), "is_leaf": n["is_leaf"].astype(int), "value": n["value"].astype(float)}
 
 
 def pack(baselines: list[float], tree_lists: list[list[dict]]) -> dict:
@@ -180,12 +181,16 @@ def pack(baselines: list[float], tree_lists: list[list[dict]]) -> dict:
     return out
 
 
+def er_floor(c) -> np.ndarray:
+    """Er's denominator floor of a class's parameters (training.metrics.relative_floor)."""
+    return 0.1 * np.maximum(np.abs(c.lows), np.abs(c.highs))
+
+
 def relative_error(model, ci: int, norm: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Er (training.metrics) of normalised estimates of class ci against true raw values."""
     c = model.classes[ci]
-    floor = 0.1 * np.maximum(np.abs(c.lows), np.abs(c.highs))
     raw = c.lows + np.clip(norm, 0.0, 1.0) * (c.highs - c.lows)
-    return np.abs(raw - true) / np.maximum(np.abs(true), floor)
+    return np.abs(raw - true) / np.maximum(np.abs(true), er_floor(c))
 
 
 def train_params(args) -> int:
@@ -226,7 +231,7 @@ def train_params(args) -> int:
         Xt, nt, yt = rows(T)
         Xv, nv, yv = rows(V)
         target = (yt - c.lows) / (c.highs - c.lows) - nt
-        floor = 0.1 * np.maximum(np.abs(c.lows), np.abs(c.highs))
+        floor = er_floor(c)
         baselines, tree_lists, sk = [], [], np.zeros_like(nv)
         t = time.perf_counter()
         for j in range(k):
@@ -236,7 +241,7 @@ def train_params(args) -> int:
             w = 1.0 / np.maximum(np.abs(yt[:, j]), floor[j]) if relative else np.ones(len(yt))
             idx = np.random.default_rng(1000 * ci + j).choice(len(w), len(w), p=w / w.sum())
             reg = HistGradientBoostingRegressor(**PARAM_HPARAMS).fit(Xt[idx], target[idx, j])
-            base, trees = export_regressor_trees(reg)
+            base, trees = export_trees(reg)
             baselines.append(base)
             tree_lists.append(trees)
             sk[:, j] = reg.predict(Xv)
@@ -290,21 +295,6 @@ def train_params(args) -> int:
     return 0
 
 
-def export_trees(clf) -> tuple[float, list[dict]]:
-    """HistGradientBoostingClassifier (binary) -> (baseline, node arrays per tree)."""
-    baseline = float(np.asarray(clf._baseline_prediction).ravel()[0])
-    trees = []
-    for (pred,) in clf._predictors:
-        n = pred.nodes
-        trees.append({"feature": n["feature_idx"].astype(int).tolist(),
-                      "threshold": n["num_threshold"].astype(float).tolist(),
-                      "missing_left": n["missing_go_to_left"].astype(int).tolist(),
-                      "left": n["left"].astype(int).tolist(), "right": n["right"].astype(int).tolist(),
-                      "is_leaf": n["is_leaf"].astype(int).tolist(),
-                      "value": n["value"].astype(float).tolist()})
-    return baseline, trees
-
-
 def main(argv=None) -> int:
     from sklearn.ensemble import HistGradientBoostingClassifier
 
@@ -356,7 +346,7 @@ def main(argv=None) -> int:
             "model": os.path.basename(resolve_model_path(args.model)),
             "model_sha256": detail_mod.model_sha256(model.path),
             "registry_fingerprint": load_registry().fingerprint(list(PAIR)),
-            "baseline": baseline, "trees": trees,
+            "baseline": baseline, "trees": [{k: v.tolist() for k, v in t.items()} for t in trees],
             "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": HPARAMS,
                          "train": {"seed": args.seed, "count_per_class": args.count, "mode": "as-scanned",
                                    "sensor": "kinect", "n_points": N_POINTS},

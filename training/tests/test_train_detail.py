@@ -58,7 +58,7 @@ def test_exported_regressor_trees_match_sklearn():
     y = np.sin(X[:, 0]) + 0.3 * X[:, 2]
     regs = [HistGradientBoostingRegressor(**dict(train_detail.PARAM_HPARAMS, max_iter=25)).fit(X, y * k)
             for k in (1.0, -2.0)]
-    exported = [train_detail.export_regressor_trees(r) for r in regs]
+    exported = [train_detail.export_trees(r) for r in regs]
     packed = train_detail.pack([b for b, _ in exported], [t for _, t in exported])
     trees = Trees.from_packed(packed["baseline"], packed, packed["output"], 2)
     Xt = rng.normal(size=(50, 5))
