@@ -277,7 +277,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                robust_scale: float = 0.02, coverage_weight: float = 0.3, coverage_cap: float = 0.05,
                prior_weight: float = 0.05, seed: int = 0,
                cancel: Callable[[], bool] | None = None,
-               yaw_tolerance: float | None = None) -> RefineResult:
+               yaw_tolerance: float | None = None,
+               fixed: Sequence[int] = ()) -> RefineResult:
     """Adjust template parameters and pose to minimise the point-to-mesh distance.
 
     Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
@@ -286,7 +287,9 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     cost a constant, which stops the model from shrinking into the points),
     plus a weak pull towards the network's values (unobservable parameters stay
     where the network put them). Parameters stay inside [lows, highs]; with
-    yaw_tolerance (rad) the yaw stays within that of pose0's.
+    yaw_tolerance (rad) the yaw stays within that of pose0's. The parameters whose indices
+    are in `fixed` keep their params0 values (ones the objective is known to pull the wrong
+    way: ReconstructSettings.refine_fixed).
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
@@ -297,8 +300,9 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     u0 = np.clip((params0 - lows) / span, 0.0, 1.0)
     # Pose unknowns scaled so that one unit is 10 degrees / 0.1 m.
     pose_scale = np.array([math.radians(10.0), 0.1, 0.1])
-    x0 = np.concatenate([u0, np.asarray(pose0, dtype=np.float64) / pose_scale])
-    k = len(u0)
+    free = np.array([i for i in range(len(u0)) if i not in set(int(j) for j in fixed)], dtype=np.int64)
+    x0 = np.concatenate([u0[free], np.asarray(pose0, dtype=np.float64) / pose_scale])
+    k = len(free)
     lo = np.concatenate([np.zeros(k), np.full(3, -np.inf)])
     hi = np.concatenate([np.ones(k), np.full(3, np.inf)])
     if yaw_tolerance is not None:
@@ -307,7 +311,9 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     mesh_cache: dict = {}
 
     def unpack(x):
-        params = lows + np.clip(x[:k], 0, 1) * span
+        u = u0.copy()
+        u[free] = np.clip(x[:k], 0, 1)
+        params = lows + u * span
         pose = tuple(float(v) for v in x[k:] * pose_scale)
         return params, pose
 
@@ -344,7 +350,7 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         d_mesh = np.minimum(d_mesh, coverage_cap) * np.sqrt(w / w.mean())
         r = np.concatenate([d_scan / math.sqrt(len(pts)),
                             d_mesh * math.sqrt(coverage_weight / len(d_mesh)),
-                            (x[:k] - u0) * math.sqrt(prior_weight) * robust_scale])
+                            (x[:k] - u0[free]) * math.sqrt(prior_weight) * robust_scale])
         cost = float(np.sum(robust_scale ** 2 * 2 * (np.sqrt(1 + (r * math.sqrt(len(pts)) / robust_scale) ** 2) - 1)))
         if cost < state["best_cost"]:
             state["best_cost"], state["best"] = cost, x.copy()

@@ -41,6 +41,27 @@ _UP_PRIORS = {"+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0), "+y": (0.0, 1.0, 0.
               "-y": (0.0, -1.0, 0.0), "+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0)}
 
 
+# Parameters the refinement's objective moved the wrong way on average on the 80 tuning rooms
+# (seeds 240000.., 260000.., 270000.., 280000..: mean relative error before -> after, in
+# both halves of them): parts under a top or seat that a scan sees in part.
+REFINE_FIXED = {
+    "Chair_4": ("rail_seat",),                 # 0.153 -> 0.200
+    "Table_3": ("downLength",),                # 0.088 -> 0.145
+    "Table_4": ("u_len", "u_dia"),             # 0.091 -> 0.112, 0.115 -> 0.132
+    "Table_6": ("leg_angle",),                 # 0.054 -> 0.067
+}
+
+
+def fixed_indices(tc, settings: "ReconstructSettings") -> list[int]:
+    """Indices of tc's parameters that settings.refine_fixed keeps at the estimate."""
+    names = settings.refine_fixed.get(tc.name, ())
+    unknown = [n for n in names if n not in tc.param_names]
+    if unknown:
+        raise ScanToCADError(f"Setting refine_fixed names {unknown} for {tc.name}, which has the "
+                             f"parameters {tc.param_names}")
+    return [tc.param_names.index(n) for n in names]
+
+
 @dataclass
 class ReconstructSettings:
     """Everything the pipeline can be told. Distances in metres."""
@@ -129,6 +150,11 @@ class ReconstructSettings:
     # An object whose cluster lies this much (share of its points within reject_distance)
     # on the mesh of a larger fitted object is a second fit of a piece of that object.
     duplicate_share: float = 0.5
+    # Two pieces of the same group (two tables, two chairs) cannot stand in one place: of two
+    # fits whose footprints (the xy box of the fitted mesh) overlap by this share of the
+    # smaller one's, the one with fewer points is reported unidentified. A chair under a table
+    # is another group and stays.
+    same_group_overlap: float = 0.5
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
     icp_yaw_starts: int = 6
@@ -145,6 +171,11 @@ class ReconstructSettings:
     # Articulated templates need more (the robot: 200 finds 70% of robots in clutter, 80 finds 50%).
     refine_evaluations_by_group: dict = field(default_factory=lambda: {"robot": 200})
     refine_points: int = 800            # cluster points in the refinement's objective
+    # Parameters the refinement leaves at the estimate, by class: on the 80 tuning rooms its
+    # objective moved each of these the wrong way on average (relative error before -> after,
+    # 2026-12-16; a table's base under its top, a seat rail under the seat). Classes the
+    # registry lacks are ignored; an unknown parameter name of a known class is an error.
+    refine_fixed: dict = field(default_factory=lambda: {k: list(v) for k, v in REFINE_FIXED.items()})
     min_fitness_to_refine: float = 0.0  # placed fits with fewer points within reject_distance are not refined (0: all)
     compare_points: int = 20000         # points for the before/after mean deviation
     seed: int = 0
@@ -162,13 +193,18 @@ class ReconstructSettings:
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
         for name in ("float_merge_overlap", "min_fitness", "min_inlier_fitness", "every_class_min_fitness",
-                     "duplicate_share", "candidate_probability", "doubtful_fitness", "trusted_confidence"):
+                     "duplicate_share", "same_group_overlap", "candidate_probability", "doubtful_fitness",
+                     "trusted_confidence"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
                 raise ScanToCADError(f"Setting {name} must lie in [0, 1], got {v!r}")
         if not isinstance(self.refine_evaluations_by_group, Mapping) or not all(
                 isinstance(v, int) and v >= 1 for v in self.refine_evaluations_by_group.values()):
             raise ScanToCADError("Setting refine_evaluations_by_group must map group names to positive integers")
+        if not isinstance(self.refine_fixed, Mapping) or not all(
+                isinstance(v, (list, tuple)) and all(isinstance(n, str) for n in v)
+                for v in self.refine_fixed.values()):
+            raise ScanToCADError("Setting refine_fixed must map class names to lists of parameter names")
         if not isinstance(self.ransac_iterations, int) or self.ransac_iterations < 1:
             raise ScanToCADError("Setting ransac_iterations must be a positive integer")
         if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
@@ -968,25 +1004,42 @@ def merge_fragments(points: np.ndarray, labels: np.ndarray, settings: Reconstruc
     return out
 
 
+def footprint_overlap(V: np.ndarray, pose, V_other: np.ndarray, pose_other, n: int = 16) -> float:
+    """Share of a fit's footprint (the xy box of its mesh V, template frame, placed at pose
+    (yaw, tx, ty) in the levelled frame) that lies in another fit's footprint (n x n grid)."""
+    lo, hi = V[:, :2].min(axis=0), V[:, :2].max(axis=0)
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+    grid = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(n * n), np.ones(n * n)])
+    levelled = (grid @ pose_matrix(*pose).T)[:, :3]
+    inside = to_template(levelled, pose_other)[:, :2]
+    lo_o, hi_o = V_other[:, :2].min(axis=0), V_other[:, :2].max(axis=0)
+    return float(np.mean(np.all((inside >= lo_o) & (inside <= hi_o), axis=1)))
+
+
 def drop_duplicates(objects: list, unidentified: list, fit_info: dict, settings: ReconstructSettings
                     ) -> tuple[list, list]:
     """Objects whose cluster lies (duplicate_share of its points within reject_distance)
     on the fitted mesh of an object with more points are second fits of a piece of it (a
-    trestle table split in two, its smaller part fitted as a pedestal table beside it):
-    they are reported as unidentified instead. fit_info: {id(object): (its cluster, V, F,
-    pose, levelled points of its cluster)}."""
+    trestle table split in two, its smaller part fitted as a pedestal table beside it);
+    so are objects whose footprint lies (same_group_overlap of it) in the footprint of an
+    object of the same group with more points (a table's base fitted as a second, smaller
+    table in its place). They are reported as unidentified instead. fit_info: {id(object):
+    (its cluster, V, F, pose, levelled points of its cluster)}."""
     radius = {id(o): float(np.linalg.norm(fit_info[id(o)][1][:, :2], axis=1).max()) for o in objects}
     kept: list = []
     dropped = set()
     for o in sorted(objects, key=lambda o: -o.n_points):
-        c, _, _, pose, pts = fit_info[id(o)]
+        c, V, _, pose, pts = fit_info[id(o)]
         for k in kept:
             _, Vk, Fk, pose_k, _ = fit_info[id(k)]
             if math.hypot(pose[1] - pose_k[1], pose[2] - pose_k[2]) > radius[id(o)] + radius[id(k)]:
                 continue  # too far apart to overlap
             share = float(np.mean(MeshDistance(Vk, Fk)(to_template(pts, pose_k)) < settings.reject_distance))
-            if share >= settings.duplicate_share:
-                c.reason = f"on the fitted {k.class_name}"
+            same_place = k.group == o.group and \
+                footprint_overlap(V, pose, Vk, pose_k) >= settings.same_group_overlap
+            if share >= settings.duplicate_share or same_place:
+                c.reason = f"on the fitted {k.class_name}" if share >= settings.duplicate_share else \
+                    f"in the place of the fitted {k.class_name}"
                 c.fit_share = share
                 unidentified.append(c)
                 dropped.add(id(o))
@@ -1249,6 +1302,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     settings = settings or ReconstructSettings()
     settings.validate()
     registry = registry or load_registry()
+    for name in settings.refine_fixed:  # an unknown parameter name fails before any work
+        if name in registry.names:
+            fixed_indices(registry.get(name), settings)
     st = _Stages(progress, cancel)
     messages: list[str] = []
     st.report(0.0, "Preprocessing the scan")
@@ -1465,7 +1521,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 ref = refine_fit(sub, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
                                  max_evaluations=int(settings.refine_evaluations_by_group.get(
                                      tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
-                                 seed=settings.seed, cancel=st.check,
+                                 seed=settings.seed, cancel=st.check, fixed=fixed_indices(tc, settings),
                                  yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg))
                 if ref.improved:
                     V2, F2 = check_mesh(*evaluate(tc.name, ref.params), tc.name)

@@ -190,6 +190,20 @@ def test_refine_reduces_deviation_and_stays_in_range():
     assert np.abs(ref.params - true)[[0, 2]].max() < np.abs(start - true)[[0, 2]].max()
 
 
+def test_refine_leaves_fixed_parameters_at_the_start():
+    tc = load_registry().get("Table_3")
+    true = np.array([0.9, 0.5, 0.72, 0.08])
+    V, F = standin_evaluate("Table_3", true)
+    cloud = scan_mesh(V, F, (0.2, 0.5, 0.3), n_per_m2=3000, seed=2)
+    start = np.array([0.8, 0.56, 0.68, 0.06])
+    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start,
+                     (0.23, 0.53, 0.28), max_evaluations=150, fixed=[1, 3])
+    assert ref.improved
+    assert ref.params[1] == start[1] and ref.params[3] == start[3]
+    # ... while the free ones still move towards the truth
+    assert np.abs(ref.params - true)[[0, 2]].max() < np.abs(start - true)[[0, 2]].max()
+
+
 def test_refine_keeps_a_perfect_start():
     tc = load_registry().get("Table_3")
     true = np.array([0.9, 0.5, 0.72, 0.08])

@@ -230,7 +230,9 @@ def test_bad_input_is_a_clear_error(bad):
 @pytest.mark.parametrize("field,value", [("voxel_size", 0.0), ("cluster_eps", -1.0),
                                          ("up_axis", "sideways"), ("confidence_threshold", 2.0),
                                          ("min_inlier_fitness", 1.5), ("every_class_min_fitness", -0.1),
-                                         ("doubtful_fitness", 1.2), ("trusted_confidence", -0.5)])
+                                         ("doubtful_fitness", 1.2), ("trusted_confidence", -0.5),
+                                         ("refine_fixed", {"Table_3": "legDia"}),
+                                         ("refine_fixed", {"Table_3": ["no_such_parameter"]})])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
@@ -708,7 +710,7 @@ def test_second_fit_on_a_piece_of_a_fitted_object_is_dropped():
     other = scan_mesh(small_V, small_F, (0.0, 2.0, 0.0), seed=2)  # a table of its own, 2 m away
 
     def obj(n, x, y):
-        return SimpleNamespace(n_points=n, position=np.array([x, y, 0.0]), class_name="Table_3")
+        return SimpleNamespace(n_points=n, position=np.array([x, y, 0.0]), class_name="Table_3", group="tables")
 
     def clus(n):
         return Cluster(np.zeros(3), np.zeros(3), np.ones(3), n, np.arange(n), True)
@@ -720,6 +722,43 @@ def test_second_fit_on_a_piece_of_a_fitted_object_is_dropped():
     kept, unid = drop_duplicates(objects, [], {id(o): i for o, i in zip(objects, info)}, ReconstructSettings())
     assert kept == [objects[0], objects[2]]
     assert unid == [clusters[1]] and clusters[1].reason == "on the fitted Table_3"
+
+
+def test_second_piece_of_a_group_in_the_place_of_another_is_dropped_a_chair_under_a_table_stays():
+    """Two tables cannot stand in one place: a small table fitted at the centre of a fitted
+    big one (its base clustered apart, fitted as a table of its own; its points are not on
+    the big table's mesh, which put the legs elsewhere) is reported; a chair standing under
+    the big table is another group and stays, as does a table half a metre beside it."""
+    from types import SimpleNamespace
+
+    from scan_to_cad.addon.reconstruct import Cluster, drop_duplicates, footprint_overlap
+
+    big_V, big_F = standin_evaluate("Table_3", np.array([1.4, 1.3, 0.75, 0.08]))
+    big = scan_mesh(big_V, big_F, (0.0, 0.0, 0.0), seed=1)
+    small_V, small_F = standin_evaluate("Table_3", np.array([0.6, 0.5, 0.55, 0.06]))
+    base = scan_mesh(small_V, small_F, (0.3, 0.02, 0.01), seed=2)
+    chair_V, chair_F = standin_evaluate("Chair_2", load_registry().get("Chair_2").defaults)
+    chair = scan_mesh(chair_V, chair_F, (0.0, 0.1, 0.0), seed=3)
+    beside = scan_mesh(small_V, small_F, (0.0, 1.3, 0.0), seed=4)
+    assert footprint_overlap(small_V, (0.3, 0.02, 0.01), big_V, (0.0, 0.0, 0.0)) == 1.0
+    assert footprint_overlap(small_V, (0.0, 1.3, 0.0), big_V, (0.0, 0.0, 0.0)) < 0.5
+
+    def obj(n, x, y, name, group):
+        return SimpleNamespace(n_points=n, position=np.array([x, y, 0.0]), class_name=name, group=group)
+
+    def clus(n):
+        return Cluster(np.zeros(3), np.zeros(3), np.ones(3), n, np.arange(n), True)
+
+    objects = [obj(len(big), 0, 0, "Table_3", "tables"), obj(len(base), 0.02, 0.01, "Table_3", "tables"),
+               obj(len(chair), 0.1, 0, "Chair_2", "chairs"), obj(len(beside), 1.3, 0, "Table_3", "tables")]
+    clusters = [clus(o.n_points) for o in objects]
+    info = [(clusters[0], big_V, big_F, (0.0, 0.0, 0.0), big),
+            (clusters[1], small_V, small_F, (0.3, 0.02, 0.01), base),
+            (clusters[2], chair_V, chair_F, (0.0, 0.1, 0.0), chair),
+            (clusters[3], small_V, small_F, (0.0, 1.3, 0.0), beside)]
+    kept, unid = drop_duplicates(objects, [], {id(o): i for o, i in zip(objects, info)}, ReconstructSettings())
+    assert kept == [objects[0], objects[2], objects[3]]
+    assert unid == [clusters[1]] and clusters[1].reason == "in the place of the fitted Table_3"
 
 
 def test_doubtful_fits_are_reported_unless_the_network_chose_them_confidently():
