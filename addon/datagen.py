@@ -258,14 +258,22 @@ def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: in
                 if cancel is not None and cancel():
                     pool.terminate()
                     raise Cancelled()
+    return write_manifest(out_dir, classes, reg, settings,
+                          [{"file": os.path.basename(p), "count": len(s)} for p, s in zip(paths, shards)])
+
+
+def write_manifest(out_dir: str, classes: Sequence[TemplateClass], reg: Registry, settings: dict,
+                   shards: list[dict]) -> dict:
+    """Write a data set's manifest.json (docs/DESIGN.md): classes, their parameters and
+    ranges, the registry fingerprint, the generation settings, the shards
+    ([{"file", "count"}]); returns it."""
+    names = [c.name for c in classes]
     manifest = {"format": "scan_to_cad.dataset/1", "classes": names,
                 "groups": [c.group for c in classes],
                 "params": {c.name: c.param_names for c in classes},
                 "ranges": {c.name: [[p.min, p.max] for p in c.params] for c in classes},
                 "registry_fingerprint": reg.fingerprint(names),
-                "settings": settings,
-                "shards": [{"file": os.path.basename(p), "count": len(s)} for p, s in zip(paths, shards)],
-                "count": total}
+                "settings": settings, "shards": shards, "count": int(sum(s["count"] for s in shards))}
     with open(os.path.join(out_dir, "manifest.json"), "w", encoding="utf-8") as fh:
         json.dump(manifest, fh, indent=1, sort_keys=True)
     return manifest

@@ -231,7 +231,7 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("up_axis", "sideways"), ("confidence_threshold", 2.0),
                                          ("min_inlier_fitness", 1.5), ("every_class_min_fitness", -0.1),
                                          ("doubtful_fitness", 1.2), ("trusted_confidence", -0.5),
-                                         ("refine_fixed", {"Table_3": "legDia"}),
+                                         ("same_group_overlap", 1.5), ("refine_fixed", {"Table_3": "legDia"}),
                                          ("refine_fixed", {"Table_3": ["no_such_parameter"]})])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})

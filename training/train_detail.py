@@ -36,7 +36,7 @@ from scan_to_cad.addon import detail as detail_mod, preprocess as preprocess_mod
 from scan_to_cad.addon.datagen import generate_dataset, load_shard
 from scan_to_cad.addon.detail import FEATURE_NAMES, FORMAT, ParamStage, Trees, detail_path, features
 from scan_to_cad.addon.inference import load_model, resolve_model_path
-from scan_to_cad.addon.registry import load_registry
+from scan_to_cad.addon.registry import MODEL_GROUPS, load_registry
 
 from .data import dataset_is_current
 
@@ -193,6 +193,28 @@ def relative_error(model, ci: int, norm: np.ndarray, true: np.ndarray) -> np.nda
     return np.abs(raw - true) / np.maximum(np.abs(true), er_floor(c))
 
 
+def room_data_dirs(args, which: str) -> dict:
+    """--room-seed S (repeatable) / --room-val-seed: room-cloud data sets
+    (training.room_clusters, --rooms rooms each), generated where missing."""
+    from . import room_clusters
+
+    reg = load_registry()
+
+    def one(seed, n_rooms):
+        d = os.path.join(args.data_dir, f"params_rooms_s{seed}_r{n_rooms}")
+        want = {"seed": seed, "rooms": n_rooms, "mode": room_clusters.FORMAT_SETTINGS["mode"], "n_points": N_POINTS}
+        names = [c.name for c in reg.classes if c.group in MODEL_GROUPS["furniture"]]
+        if dataset_is_current(d, names, want, reg):
+            print(f"reusing {d}")
+        else:
+            room_clusters.generate(d, seed, n_rooms, N_POINTS)
+        return d
+    if (args.room_seed or args.room_val_seed is not None) and which != "furniture":
+        raise SystemExit("room clouds are furniture rooms: --room-seed is for the furniture model")
+    return {"train": [one(s, args.rooms) for s in (args.room_seed or [])],
+            "val": one(args.room_val_seed, args.room_val_rooms) if args.room_val_seed is not None else None}
+
+
 def train_params(args) -> int:
     """--params: fit, check and write the parameter stage."""
     from sklearn.ensemble import HistGradientBoostingRegressor
@@ -209,11 +231,18 @@ def train_params(args) -> int:
                    names) for seed in seeds]
     va = dataset(os.path.join(args.data_dir, f"params_{which}_val_s{val_seed}_n{val_count}"), val_count, val_seed,
                  args.workers, names)
+    room_dirs = room_data_dirs(args, which)
     relative = args.weighting == "relative"
     t_data = time.perf_counter() - t0
     parts = [cached_param_inputs(model, tr, args.workers) for tr in trs]
+    # Room clouds (training.room_clusters) beside the isolated ones, their rows drawn
+    # --room-weight times as often.
+    parts += [dict(cached_param_inputs(model, d, args.workers)) for d in room_dirs["train"]]
+    for i, p in enumerate(parts):
+        p["domain_weight"] = np.full(len(p["labels"]), 1.0 if i < len(trs) else args.room_weight)
     T = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "key"}
     V = cached_param_inputs(model, va, args.workers)
+    VR = cached_param_inputs(model, room_dirs["val"], args.workers) if room_dirs["val"] else None
     t_feat = time.perf_counter() - t0 - t_data
     arrays, classes, validation, fit_s, max_diff = {}, {}, {}, 0.0, 0.0
     n_meas = len(detail_mod.MEASURED_NAMES)
@@ -229,6 +258,7 @@ def train_params(args) -> int:
                           zip(z["measured"][s], net, z["logits"][s, ci])])
             return X, net, z["true"][s, :k]
         Xt, nt, yt = rows(T)
+        dw = T["domain_weight"][T["labels"] == c.name]
         Xv, nv, yv = rows(V)
         target = (yt - c.lows) / (c.highs - c.lows) - nt
         floor = er_floor(c)
@@ -238,7 +268,7 @@ def train_params(args) -> int:
             # Drawing the training rows with weight 1/max(|true|, floor) makes the absolute
             # error the relative error Er (scikit-learn's own sample_weight is ~80x slower here);
             # --weighting absolute (the robot, judged by its angle errors) draws them uniformly.
-            w = 1.0 / np.maximum(np.abs(yt[:, j]), floor[j]) if relative else np.ones(len(yt))
+            w = (1.0 / np.maximum(np.abs(yt[:, j]), floor[j]) if relative else np.ones(len(yt))) * dw
             idx = np.random.default_rng(1000 * ci + j).choice(len(w), len(w), p=w / w.sum())
             reg = HistGradientBoostingRegressor(**PARAM_HPARAMS).fit(Xt[idx], target[idx, j])
             base, trees = export_trees(reg)
@@ -259,6 +289,14 @@ def train_params(args) -> int:
                               "Ea_network": dict(zip(c.param_names, ea_net.mean(0).round(5).tolist())),
                               "Ea_stage": dict(zip(c.param_names, ea_new.mean(0).round(5).tolist())),
                               "Erm_network": float(er_net.mean()), "Erm_stage": float(er_new.mean())}
+        if VR is not None and (VR["labels"] == c.name).any():  # the room clouds' validation set
+            Xr, nr, yr = rows(VR)
+            r_ours = Trees.from_packed(packed["baseline"], packed, packed["output"], k).raw_outputs(Xr)
+            er_rnet = relative_error(model, ci, nr, yr)
+            er_rnew = relative_error(model, ci, np.clip(nr + r_ours, 0.0, 1.0), yr)
+            validation[c.name].update({"rooms_n": int(len(yr)), "rooms_Erm_network": float(er_rnet.mean()),
+                                       "rooms_Erm_stage": float(er_rnew.mean())})
+            print(f"{c.name}: room clouds ({len(yr)}) Er {er_rnet.mean():.4f} -> {er_rnew.mean():.4f}")
         print(f"{c.name}: validation Er {er_net.mean():.4f} -> {er_new.mean():.4f}; mean abs error (raw units) "
               + ", ".join(f"{p} {x:.4g} -> {y:.4g}" for p, x, y in zip(c.param_names, ea_net.mean(0), ea_new.mean(0)))
               + f" ({time.perf_counter() - t:.0f} s)", flush=True)
@@ -269,6 +307,14 @@ def train_params(args) -> int:
         raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {max_diff:g}")
     erm_net = float(np.mean([v["Erm_network"] for v in validation.values()]))
     erm_new = float(np.mean([v["Erm_stage"] for v in validation.values()]))
+    rooms_val = None
+    if VR is not None:
+        seen = [v for v in validation.values() if "rooms_Erm_stage" in v]
+        rooms_val = {"Erm_network": float(np.mean([v["rooms_Erm_network"] for v in seen])),
+                     "Erm_stage": float(np.mean([v["rooms_Erm_stage"] for v in seen])), "classes": len(seen),
+                     "dir": os.path.relpath(room_dirs["val"], REPO)}
+        print(f"room clouds validation Erm: network {rooms_val['Erm_network']:.4f}, "
+              f"with the parameter stage {rooms_val['Erm_stage']:.4f}")
     out = args.out or detail_mod.params_path(resolve_model_path(args.model))
     meta = {"format": detail_mod.PARAMS_FORMAT, "features": list(detail_mod.MEASURED_NAMES),
             "inputs": f"measure(local) ({n_meas}), the class's normalised network estimate (clipped), its logit",
@@ -282,6 +328,9 @@ def train_params(args) -> int:
                                    "sensor": "kinect", "n_points": N_POINTS,
                                    "dirs": [os.path.relpath(tr, REPO) for tr in trs]},
                          "val": {"seed": val_seed, "count_per_class": val_count, "dir": os.path.relpath(va, REPO)},
+                         "rooms": {"dirs": [os.path.relpath(d, REPO) for d in room_dirs["train"]],
+                                   "count": int(sum(len(p["labels"]) for p in parts[len(trs):])),
+                                   "weight": args.room_weight, "validation": rooms_val},
                          "trees": stage_trees, "fit_s": round(fit_s, 1), "data_s": round(t_data, 1),
                          "features_s": round(t_feat, 1), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
             "validation": {"per_class": validation, "Erm_network": erm_net, "Erm_stage": erm_new,
@@ -308,6 +357,13 @@ def main(argv=None) -> int:
     ap.add_argument("--val-seed", type=int, default=None, help="(42; --params 48)")
     ap.add_argument("--weighting", choices=("relative", "absolute"), default="relative",
                     help="--params: fit the relative error Er (furniture) or the absolute error (the robot's angles)")
+    ap.add_argument("--room-seed", type=int, action="append", default=None,
+                    help="--params: add room clouds (training.room_clusters, --rooms rooms from this seed; repeatable)")
+    ap.add_argument("--room-val-seed", type=int, default=None, help="--params: room clouds to validate on")
+    ap.add_argument("--rooms", type=int, default=800, help="rooms per --room-seed data set (800)")
+    ap.add_argument("--room-val-rooms", type=int, default=150, help="rooms of the --room-val-seed data set (150)")
+    ap.add_argument("--room-weight", type=float, default=1.0,
+                    help="--params: room clouds' rows are drawn this many times as often as isolated ones")
     ap.add_argument("--data-dir", default=os.path.join(REPO, "data"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="default: <model>.detail.json beside the model")

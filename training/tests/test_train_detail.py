@@ -78,3 +78,35 @@ def test_tiny_params_training_writes_a_loadable_stage(tmp_path):
     assert loaded.params_stage is not None and set(meta["classes"]) == set(loaded.class_names)
     out = loaded.outputs([np.random.default_rng(0).uniform(0, 1, (500, 3))])
     assert out.params.shape == out.network_params.shape and np.isfinite(out.params).all()
+
+
+def test_room_clouds_are_a_data_set_of_the_rooms_instances(tmp_path):
+    from scan_to_cad.addon.registry import load_registry
+
+    from training import room_clusters
+
+    m = room_clusters.generate(str(tmp_path / "rooms"), 910000, 2, n_points=512, log=lambda *a, **k: None)
+    clouds, labels, true = train_detail.load_clouds(str(tmp_path / "rooms"), with_params=True)
+    assert m["count"] == len(clouds) == len(labels) > 0
+    reg = load_registry()
+    for cloud, name, p in zip(clouds, labels, true):
+        tc = reg.get(name)
+        assert cloud.shape == (512, 3) and np.isfinite(cloud).all()
+        assert cloud[:, 2].min() > -0.05  # stands on the room's floor
+        k = len(tc.params)
+        assert np.all(p[:k] >= tc.lows - 1e-6) and np.all(p[:k] <= tc.highs + 1e-6) and np.isnan(p[k:]).all()
+
+
+def test_tiny_params_training_with_room_clouds(tmp_path):
+    model = model_copy(tmp_path)
+    rc = train_detail.main(["--params", "--model", model, "--count", "24", "--val-count", "3", "--seed", "900220",
+                            "--val-seed", "900221", "--room-seed", "910100", "--rooms", "3",
+                            "--room-val-seed", "910200", "--room-val-rooms", "2", "--room-weight", "2",
+                            "--data-dir", str(tmp_path / "data"), "--workers", "1"])
+    assert rc == 0
+    with np.load(params_path(model), allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+    rooms = meta["training"]["rooms"]
+    assert rooms["count"] > 0 and rooms["weight"] == 2.0 and len(rooms["dirs"]) == 1
+    assert rooms["validation"]["classes"] >= 1 and np.isfinite(rooms["validation"]["Erm_stage"])
+    assert load_model(model).params_stage is not None

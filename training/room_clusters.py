@@ -1,0 +1,118 @@
+"""Training data from synthetic rooms: each furniture instance's scan points, as the
+reconstruction hands a cluster to the network (voxel-downsampled at the processing voxel
+size), in the data-set format of addon.datagen (shards + manifest), so the parameter
+stage can learn from clouds seen in a room (several views, occlusion by other pieces,
+a floor under them) beside the isolated as-scanned clouds.
+
+    .venv-train/bin/python -m training.room_clusters OUT_DIR --seed 300000 --rooms 600
+
+Rooms come from addon.rooms.make_room (seeds 300000.. by default: the benchmarks use
+200000..299999). An instance is segmented by the room's ground-truth labels, not by the
+pipeline's clustering, so the cost is the room's generation alone (about 1 s a room).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if REPO not in sys.path:
+    sys.path.insert(0, os.path.dirname(REPO))
+
+from scan_to_cad.addon import rooms, scanner  # noqa: E402
+from scan_to_cad.addon.datagen import write_manifest, write_npz  # noqa: E402
+from scan_to_cad.addon.reconstruct import ReconstructSettings, voxel_downsample  # noqa: E402
+from scan_to_cad.addon.registry import MODEL_GROUPS, load_registry  # noqa: E402
+
+FORMAT_SETTINGS = {"mode": "room-instances", "sensor": "kinect"}
+
+
+def instance_clouds(room, voxel: float, n_points: int, min_points: int, rng) -> list[tuple[int, np.ndarray]]:
+    """(instance index, (n_points, 3) float32 cloud) of each instance with at least
+    min_points points after voxel downsampling."""
+    out = []
+    for j in range(len(room.instances)):
+        pts = room.points[room.labels == j].astype(np.float64)
+        if len(pts) == 0:
+            continue
+        vox, _ = voxel_downsample(pts, voxel)
+        if len(vox) < min_points:
+            continue
+        cloud, _ = scanner.resample(vox, n_points, rng)
+        out.append((j, cloud.astype(np.float32)))
+    return out
+
+
+def generate(out_dir: str, seed: int, n_rooms: int, n_points: int = 2048, shard_size: int = 256,
+             voxel: float | None = None, min_points: int | None = None, log=print) -> dict:
+    from scan_to_cad.operators.templates import Evaluator
+
+    reg = load_registry()
+    classes = [c for c in reg.classes if c.group in MODEL_GROUPS["furniture"]]
+    names = [c.name for c in classes]
+    K = max(len(c.params) for c in classes)
+    s = ReconstructSettings()
+    voxel = s.voxel_size if voxel is None else voxel
+    min_points = s.min_cluster_points if min_points is None else min_points
+    os.makedirs(out_dir, exist_ok=True)
+    rng = np.random.default_rng([seed, 1])
+    buf: dict[str, list] = {"points": [], "class_index": [], "params": [], "room_seed": []}
+    shards, total, t0 = [], 0, time.perf_counter()
+
+    def flush():
+        nonlocal buf
+        if not buf["points"]:
+            return
+        m = len(buf["points"])
+        params = np.full((m, K), np.nan, np.float32)
+        for i, p in enumerate(buf["params"]):
+            params[i, :len(p)] = p
+        path = os.path.join(out_dir, f"shard_{len(shards):05d}.npz")
+        write_npz(path, {"points": np.stack(buf["points"]), "class_index": np.array(buf["class_index"], np.int16),
+                         "params": params, "as_scanned": np.ones(m, bool),
+                         "room_seed": np.array(buf["room_seed"], np.int64)})
+        shards.append({"file": os.path.basename(path), "count": m})
+        buf = {k: [] for k in buf}
+
+    with Evaluator(reg) as ev:
+        for i in range(n_rooms):
+            room = rooms.make_room(seed + i, ev, classes="furniture", registry=reg)
+            for j, cloud in instance_clouds(room, voxel, n_points, min_points, rng):
+                inst = room.instances[j]
+                buf["points"].append(cloud)
+                buf["class_index"].append(names.index(inst.class_name))
+                buf["params"].append(np.asarray(inst.params, np.float32))
+                buf["room_seed"].append(seed + i)
+                total += 1
+                if len(buf["points"]) >= shard_size:
+                    flush()
+            if (i + 1) % 50 == 0:
+                el = time.perf_counter() - t0
+                log(f"  {i + 1}/{n_rooms} rooms, {total} clouds, {el:.0f} s, ETA {el / (i + 1) * (n_rooms - i - 1):.0f} s",
+                    flush=True)
+    flush()
+    manifest = write_manifest(out_dir, classes, reg,
+                              dict(FORMAT_SETTINGS, seed=int(seed), rooms=int(n_rooms), n_points=int(n_points),
+                                   voxel=float(voxel), min_points=int(min_points), shard_size=int(shard_size)),
+                              shards)
+    log(f"wrote {total} clouds from {n_rooms} rooms into {out_dir} in {time.perf_counter() - t0:.0f} s")
+    return manifest
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("out_dir")
+    ap.add_argument("--seed", type=int, default=300000)
+    ap.add_argument("--rooms", type=int, default=600)
+    ap.add_argument("--n-points", type=int, default=2048)
+    a = ap.parse_args(argv)
+    generate(a.out_dir, a.seed, a.rooms, a.n_points)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
