@@ -5,8 +5,9 @@ digital twin, speed, and the real scans.
         [--furniture-model onnx/furniture.onnx] [--robot-model onnx/robot.onnx]
 
 Runs on the bpy module (.venv): templates are evaluated through
-operators.templates.Evaluator, rooms come from addon.rooms (seeds >= 200000, never
-used in training: object training data uses seeds 0..99 and no rooms).
+operators.templates.Evaluator, rooms come from addon.rooms (seeds 200000..299999, never
+used in training: object training data uses seeds below 200000, and the parameter
+stage's room clouds (training.room_clusters) rooms 300000.. and up).
 
 (a) Rooms: every room through reconstruct() with the shipped furniture model.
     A truth instance is detected when a fitted object's origin (footprint centre on

@@ -102,6 +102,9 @@ def check_disjoint(test_dir: str, training_dirs: list[str], log=print) -> list[s
     for d in dict.fromkeys(os.path.abspath(x) for x in training_dirs if x):
         if not os.path.isfile(os.path.join(d, "manifest.json")):
             continue
+        with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
+            if json.load(fh).get("settings", {}).get("mode") == "room-instances":
+                continue  # clouds cut out of rooms (training.room_clusters): room seeds, no per-sample seeds
         common = np.intersect1d(test_seeds, _shard_seeds(d))
         if len(common):
             raise ScanToCADError(f"{len(common)} test samples of {test_dir} share their seed with {d}; "
