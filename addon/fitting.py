@@ -265,6 +265,8 @@ class RefineResult:
     mean_after: float
     n_evaluations: int
     improved: bool
+    V: np.ndarray | None = None  # the result's mesh where improved (saves evaluating it again)
+    F: np.ndarray | None = None
 
 
 class _BudgetSpent(Exception):
@@ -278,7 +280,7 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                prior_weight: float = 0.05, seed: int = 0,
                cancel: Callable[[], bool] | None = None,
                yaw_tolerance: float | None = None,
-               fixed: Sequence[int] = ()) -> RefineResult:
+               fixed: Sequence[int] = (), mean_before: float | None = None) -> RefineResult:
     """Adjust template parameters and pose to minimise the point-to-mesh distance.
 
     Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
@@ -289,7 +291,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     where the network put them). Parameters stay inside [lows, highs]; with
     yaw_tolerance (rad) the yaw stays within that of pose0's. The parameters whose indices
     are in `fixed` keep their params0 values (ones the objective is known to pull the wrong
-    way: ReconstructSettings.refine_fixed).
+    way: ReconstructSettings.refine_fixed). mean_before: the start's mean deviation over
+    `cluster`, where the caller has it (else it is computed).
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
@@ -358,9 +361,9 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
 
     def mean_dev(params, pose):
         V, F = check_mesh(*evaluate(class_name, params), class_name)
-        return float(MeshDistance(V, F)(to_template(cluster, pose)).mean())
+        return float(MeshDistance(V, F)(to_template(cluster, pose)).mean()), V, F
 
-    before = mean_dev(lows + u0 * span, tuple(pose0))
+    before = mean_dev(lows + u0 * span, tuple(pose0))[0] if mean_before is None else float(mean_before)
     try:
         least_squares(residuals, x0, bounds=(lo, hi), method="trf", loss="soft_l1",
                       f_scale=robust_scale / math.sqrt(len(pts)), diff_step=0.02,
@@ -369,8 +372,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         pass
     x_best = state["best"] if state["best"] is not None else x0
     params, pose = unpack(x_best)
-    after = mean_dev(params, pose)
-    n = state["n"] + 2
+    after, V, F = mean_dev(params, pose)
+    n = state["n"] + (1 if mean_before is not None else 2)
     if after < before:
-        return RefineResult(params, (pose[0] % (2 * math.pi), pose[1], pose[2]), before, after, n, True)
+        return RefineResult(params, (pose[0] % (2 * math.pi), pose[1], pose[2]), before, after, n, True, V, F)
     return RefineResult(lows + u0 * span, tuple(pose0), before, before, n, False)

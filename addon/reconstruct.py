@@ -1522,11 +1522,10 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                                  max_evaluations=int(settings.refine_evaluations_by_group.get(
                                      tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
                                  seed=settings.seed, cancel=st.check, fixed=fixed_indices(tc, settings),
-                                 yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg))
-                if ref.improved:
-                    V2, F2 = check_mesh(*evaluate(tc.name, ref.params), tc.name)
-                    if MeshDistance(V2, F2)(to_template(sub, ref.pose)).mean() < d_before:
-                        params, pose, V_fit, F_fit, refined = ref.params, ref.pose, V2, F2, True
+                                 yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg),
+                                 mean_before=d_before)
+                if ref.improved:  # its mean deviation over `sub` is below d_before
+                    params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True
                 st.done("refine")
             p_tpl = to_template(p_lev, pose)
             d_fit = MeshDistance(V_fit, F_fit)(p_tpl)

@@ -204,6 +204,24 @@ def test_refine_leaves_fixed_parameters_at_the_start():
     assert np.abs(ref.params - true)[[0, 2]].max() < np.abs(start - true)[[0, 2]].max()
 
 
+def test_refine_with_the_callers_start_deviation_is_the_same_and_returns_its_mesh():
+    tc = load_registry().get("Table_3")
+    true = np.array([0.9, 0.5, 0.72, 0.08])
+    V, F = standin_evaluate("Table_3", true)
+    cloud = scan_mesh(V, F, (0.2, 0.5, 0.3), n_per_m2=2000, seed=4)
+    start, pose0 = np.array([0.8, 0.56, 0.68, 0.06]), (0.23, 0.53, 0.28)
+    own = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=60)
+    V0, F0 = standin_evaluate("Table_3", start)
+    given = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=60,
+                       mean_before=float(MeshDistance(V0, F0)(to_template(cloud, pose0)).mean()))
+    assert given.improved and own.improved
+    assert np.array_equal(given.params, own.params) and given.pose == own.pose
+    assert given.mean_before == pytest.approx(own.mean_before) and given.mean_after == own.mean_after
+    V1, F1 = standin_evaluate("Table_3", given.params)
+    assert np.array_equal(given.V, V1) and np.array_equal(given.F, F1)
+    assert given.mean_after == pytest.approx(float(MeshDistance(V1, F1)(to_template(cloud, given.pose)).mean()))
+
+
 def test_refine_keeps_a_perfect_start():
     tc = load_registry().get("Table_3")
     true = np.array([0.9, 0.5, 0.72, 0.08])
