@@ -1035,11 +1035,11 @@ def drop_duplicates(objects: list, unidentified: list, fit_info: dict, settings:
             if math.hypot(pose[1] - pose_k[1], pose[2] - pose_k[2]) > radius[id(o)] + radius[id(k)]:
                 continue  # too far apart to overlap
             share = float(np.mean(MeshDistance(Vk, Fk)(to_template(pts, pose_k)) < settings.reject_distance))
-            same_place = k.group == o.group and \
+            on_mesh = share >= settings.duplicate_share
+            in_place = not on_mesh and k.group == o.group and \
                 footprint_overlap(V, pose, Vk, pose_k) >= settings.same_group_overlap
-            if share >= settings.duplicate_share or same_place:
-                c.reason = f"on the fitted {k.class_name}" if share >= settings.duplicate_share else \
-                    f"in the place of the fitted {k.class_name}"
+            if on_mesh or in_place:
+                c.reason = f"on the fitted {k.class_name}" if on_mesh else f"in the place of the fitted {k.class_name}"
                 c.fit_share = share
                 unidentified.append(c)
                 dropped.add(id(o))

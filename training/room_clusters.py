@@ -31,6 +31,11 @@ from scan_to_cad.addon.registry import MODEL_GROUPS, load_registry  # noqa: E402
 FORMAT_SETTINGS = {"mode": "room-instances", "sensor": "kinect"}
 
 
+def room_classes(reg) -> list:
+    """The classes a room-cloud data set holds: the furniture model's, in registry order."""
+    return [c for c in reg.classes if c.group in MODEL_GROUPS["furniture"]]
+
+
 def instance_clouds(room, voxel: float, n_points: int, min_points: int, rng) -> list[tuple[int, np.ndarray]]:
     """(instance index, (n_points, 3) float32 cloud) of each instance with at least
     min_points points after voxel downsampling."""
@@ -52,7 +57,7 @@ def generate(out_dir: str, seed: int, n_rooms: int, n_points: int = 2048, shard_
     from scan_to_cad.operators.templates import Evaluator
 
     reg = load_registry()
-    classes = [c for c in reg.classes if c.group in MODEL_GROUPS["furniture"]]
+    classes = room_classes(reg)
     names = [c.name for c in classes]
     K = max(len(c.params) for c in classes)
     s = ReconstructSettings()

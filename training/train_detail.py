@@ -36,7 +36,7 @@ from scan_to_cad.addon import detail as detail_mod, preprocess as preprocess_mod
 from scan_to_cad.addon.datagen import generate_dataset, load_shard
 from scan_to_cad.addon.detail import FEATURE_NAMES, FORMAT, ParamStage, Trees, detail_path, features
 from scan_to_cad.addon.inference import load_model, resolve_model_path
-from scan_to_cad.addon.registry import MODEL_GROUPS, load_registry
+from scan_to_cad.addon.registry import load_registry
 
 from .data import dataset_is_current
 
@@ -203,7 +203,7 @@ def room_data_dirs(args, which: str) -> dict:
     def one(seed, n_rooms):
         d = os.path.join(args.data_dir, f"params_rooms_s{seed}_r{n_rooms}")
         want = {"seed": seed, "rooms": n_rooms, "mode": room_clusters.FORMAT_SETTINGS["mode"], "n_points": N_POINTS}
-        names = [c.name for c in reg.classes if c.group in MODEL_GROUPS["furniture"]]
+        names = [c.name for c in room_clusters.room_classes(reg)]
         if dataset_is_current(d, names, want, reg):
             print(f"reusing {d}")
         else:
@@ -237,7 +237,7 @@ def train_params(args) -> int:
     parts = [cached_param_inputs(model, tr, args.workers) for tr in trs]
     # Room clouds (training.room_clusters) beside the isolated ones, their rows drawn
     # --room-weight times as often.
-    parts += [dict(cached_param_inputs(model, d, args.workers)) for d in room_dirs["train"]]
+    parts += [cached_param_inputs(model, d, args.workers) for d in room_dirs["train"]]
     for i, p in enumerate(parts):
         p["domain_weight"] = np.full(len(p["labels"]), 1.0 if i < len(trs) else args.room_weight)
     T = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "key"}
