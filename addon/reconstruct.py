@@ -1298,15 +1298,76 @@ def _single_thread_blas():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _reconstruct(points, models, evaluate, settings, progress, cancel, registry) -> ReconstructResult:
+@dataclass
+class Segmentation:
+    """The scan cut into object clusters (the first half of the pipeline, before any model).
+
+    pts: (n_valid, 3) finite input points, valid_idx: their rows in the input; vox:
+    processing voxels, inverse: the voxel of each of pts, keep: voxels left by the outlier
+    filter; R, t: scan -> levelled (``R @ p + t``), lev: the voxels levelled; band,
+    floor_sigma: the floor band's height and the floor noise per voxel; built: per kept
+    cluster (Cluster, its voxel indices, its rows of pts)."""
+    pts: np.ndarray
+    valid_idx: np.ndarray
+    vox: np.ndarray
+    inverse: np.ndarray
+    keep: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    floor_height: float
+    floor_found: bool
+    lev: np.ndarray
+    band: np.ndarray
+    floor_sigma: np.ndarray
+    built: list
+    dropped: dict
+    messages: list
+    settings: "ReconstructSettings"
+
+    def make_cluster(self, vidx: np.ndarray, local: np.ndarray | None = None):
+        """(Cluster, its processing voxels, its rows of pts)."""
+        settings, R, t = self.settings, self.R, self.t
+        if local is None:
+            member = np.zeros(len(self.vox), dtype=bool)
+            member[vidx] = True
+            local = np.nonzero(member[self.inverse])[0]
+        p_lev = self.pts[local] @ R.T + t
+        lo, hi = p_lev.min(0), p_lev.max(0)
+        c_lev = 0.5 * (lo + hi)
+        c = Cluster(center=R.T @ (c_lev - t), center_levelled=c_lev, size=hi - lo,
+                    n_points=len(local), point_indices=self.valid_idx[local],
+                    touches_floor=bool(lo[2] < settings.floor_contact))
+        return c, vidx, local
+
+
+def segment(points: np.ndarray, settings: ReconstructSettings | None = None,
+            progress: Progress | None = None, cancel: Cancel | None = None) -> Segmentation:
+    """The first half of `reconstruct` alone: preprocess, level, remove floor and walls,
+    cluster (no model, no template). What reconstruct() runs; also used to make
+    training clouds the way the pipeline cuts them (training.room_clusters --pipeline)."""
     settings = settings or ReconstructSettings()
     settings.validate()
-    registry = registry or load_registry()
-    for name in settings.refine_fixed:  # an unknown parameter name fails before any work
-        if name in registry.names:
-            fixed_indices(registry.get(name), settings)
-    st = _Stages(progress, cancel)
-    messages: list[str] = []
+    return _segment(points, settings, _Stages(progress, cancel), [])
+
+
+def network_clouds(seg: Segmentation, built: list, rng: np.random.Generator) -> tuple[list, list]:
+    """The levelled clouds handed to the networks for clusters `built` (their points and
+    the floor-band points under them, at most max_points_per_cluster, drawn from rng),
+    and each cloud's rows of seg.pts."""
+    settings = seg.settings
+    id_extra = _low_parts(seg.lev, seg.keep, seg.band, seg.floor_sigma, seg.inverse,
+                          [vidx for _, vidx, _ in built], settings)
+    clouds, rows = [], []
+    for ci, (_, _, local) in enumerate(built):
+        idx = local if ci not in id_extra else np.concatenate([local, id_extra[ci]])
+        if len(idx) > settings.max_points_per_cluster:
+            idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
+        clouds.append(seg.pts[idx] @ seg.R.T + seg.t)
+        rows.append(idx)
+    return clouds, rows
+
+
+def _segment(points, settings: ReconstructSettings, st: _Stages, messages: list) -> Segmentation:
     st.report(0.0, "Preprocessing the scan")
     n_input = int(np.asarray(points).shape[0]) if np.ndim(points) == 2 else 0
     pts, valid_idx = validate_points(points)
@@ -1365,21 +1426,10 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     point_cluster = voxel_label[inverse]  # (n_valid,)
     groups = _group_indices(point_cluster)
 
-    def make_cluster(vidx, local=None):
-        """(Cluster, its processing voxels, its rows of pts)."""
-        if local is None:
-            member = np.zeros(len(vox), dtype=bool)
-            member[vidx] = True
-            local = np.nonzero(member[inverse])[0]
-        p_lev = pts[local] @ R.T + t
-        lo, hi = p_lev.min(0), p_lev.max(0)
-        c_lev = 0.5 * (lo + hi)
-        c = Cluster(center=R.T @ (c_lev - t), center_levelled=c_lev, size=hi - lo,
-                    n_points=len(local), point_indices=valid_idx[local],
-                    touches_floor=bool(lo[2] < settings.floor_contact))
-        return c, vidx, local
-
-    built = [make_cluster(vidx, groups.get(ci, np.zeros(0, dtype=np.int64))) for ci, vidx in enumerate(accepted)]
+    seg = Segmentation(pts, valid_idx, vox, inverse, keep, R, t, floor_height, floor_found, lev, band,
+                       floor_sigma, [], dropped, messages, settings)
+    seg.built = built = [seg.make_cluster(vidx, groups.get(ci, np.zeros(0, dtype=np.int64)))
+                         for ci, vidx in enumerate(accepted)]
     floating = sum(not c.touches_floor for c, _, _ in built)
     if floating:
         messages.append(f"{floating} cluster(s) do not touch the floor (lowest point above "
@@ -1388,6 +1438,23 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                                                           "; they are fitted as standing on the floor, "
                                                           "their lower part unseen"))
     st.done("cluster")
+    return seg
+
+
+def _reconstruct(points, models, evaluate, settings, progress, cancel, registry) -> ReconstructResult:
+    settings = settings or ReconstructSettings()
+    settings.validate()
+    registry = registry or load_registry()
+    for name in settings.refine_fixed:  # an unknown parameter name fails before any work
+        if name in registry.names:
+            fixed_indices(registry.get(name), settings)
+    st = _Stages(progress, cancel)
+    messages: list[str] = []
+    seg = _segment(points, settings, st, messages)
+    pts, keep, R, t, lev, band, floor_sigma = seg.pts, seg.keep, seg.R, seg.t, seg.lev, seg.band, seg.floor_sigma
+    floor_height, floor_found, built, dropped, make_cluster = \
+        seg.floor_height, seg.floor_found, seg.built, seg.dropped, seg.make_cluster
+    n_input = int(np.asarray(points).shape[0]) if np.ndim(points) == 2 else 0
     if not built:
         messages.append("No object-sized clusters were found in the scan")
         st.total()
@@ -1423,13 +1490,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         {class: ICP score}} of classes placed on it before, not placed again: a new
         class must rank ahead of them to win."""
         st.report(f0, f"Identifying {len(built)} clusters")
-        clouds = []
-        id_extra = _low_parts(lev, keep, band, floor_sigma, inverse, [vidx for _, vidx, _ in built], settings)
-        for ci, (_, _, local) in enumerate(built):
-            idx = local if ci not in id_extra else np.concatenate([local, id_extra[ci]])
-            if len(idx) > settings.max_points_per_cluster:
-                idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
-            clouds.append(pts[idx] @ R.T + t)
+        clouds, _ = network_clouds(seg, built, rng)
         footprints = None
         if any(is_frame_bound(m) for _, m in _model_items(models, settings.model)):
             footprints = _footprint_clouds(lev, keep, band, floor_sigma, [vidx for _, vidx, _ in built], settings)

@@ -18,7 +18,7 @@ import open3d as o3d
 import pytest
 
 from scan_to_cad.addon.errors import Cancelled, ScanToCADError
-from scan_to_cad.addon.reconstruct import ReconstructSettings, reconstruct, up_prior
+from scan_to_cad.addon.reconstruct import ReconstructSettings, network_clouds, reconstruct, segment, up_prior
 from scan_to_cad.addon.registry import load_registry
 
 from test_fitting import _box, _mesh, scan_mesh, standin_evaluate, yaw_error_deg
@@ -874,3 +874,31 @@ def test_size_compatible_screens_classes_before_placing():
     assert not size_compatible(np.array([ext[0], ext[1], 0.3]), chair, s)  # too low, standing ...
     assert size_compatible(np.array([ext[0], ext[1], 0.3]), chair, s, standing=False)  # ... not floating
     assert not size_compatible(np.array([ext[0], ext[1], 1.8]), chair, s, standing=False)
+
+
+def test_segment_is_the_first_half_of_reconstruct(scene):
+    """segment() cuts the scene into the clusters reconstruct() fits, and network_clouds()
+    gives the very clouds the network is handed, with their rows of the points."""
+    pts = scene.copy()
+    settings = ReconstructSettings()
+    seg = segment(pts, settings)
+    assert np.array_equal(pts, scene)  # the points are left alone
+    seen = []
+
+    class Recorder:
+        name = "furniture"
+
+        def predict(self, clouds):
+            seen.extend(clouds)
+            return [Prediction("Table_3", 0.01, np.array([0.8, 0.5, 0.7, 0.1])) for _ in clouds]
+
+    res = reconstruct(pts, Recorder(), standin_evaluate, settings)
+    assert len(seg.built) == len(TRUTH) + 1  # two objects and the clutter box
+    clouds, rows = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
+    assert len(clouds) == len(rows) == len(seg.built) and len(seen) >= len(clouds)
+    for c, r, s, (cl, _, local) in zip(clouds, rows, seen, seg.built):
+        assert np.array_equal(c, s)                                   # what reconstruct() handed on
+        assert np.allclose(c, pts[seg.valid_idx[r]] @ seg.R.T + seg.t)  # levelled rows of the input
+        assert len(c) <= settings.max_points_per_cluster
+        assert np.array_equal(cl.point_indices, seg.valid_idx[local])
+    assert res.timings.keys() >= {"preprocess", "floor", "planes", "cluster"}

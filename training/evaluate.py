@@ -44,6 +44,7 @@ from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, update_section 
 from . import export as export_mod
 from .data import Layout, Samples, dataset_is_current, layout_for, load_dataset, make_inputs
 from .metrics import compute_metrics, relative_floor
+from .room_clusters import ROOM_MODES
 from .train import build_model, predict
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -103,7 +104,7 @@ def check_disjoint(test_dir: str, training_dirs: list[str], log=print) -> list[s
         if not os.path.isfile(os.path.join(d, "manifest.json")):
             continue
         with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
-            if json.load(fh).get("settings", {}).get("mode") == "room-instances":
+            if json.load(fh).get("settings", {}).get("mode") in ROOM_MODES:
                 continue  # clouds cut out of rooms (training.room_clusters): room seeds, no per-sample seeds
         common = np.intersect1d(test_seeds, _shard_seeds(d))
         if len(common):

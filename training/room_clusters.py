@@ -1,14 +1,24 @@
-"""Training data from synthetic rooms: each furniture instance's scan points, as the
-reconstruction hands a cluster to the network (voxel-downsampled at the processing voxel
-size), in the data-set format of addon.datagen (shards + manifest), so the parameter
-stage can learn from clouds seen in a room (several views, occlusion by other pieces,
-a floor under them) beside the isolated as-scanned clouds.
+"""Training data from synthetic rooms: each furniture instance's scan points, in the
+data-set format of addon.datagen (shards + manifest), so the parameter stage can learn
+from clouds seen in a room (several views, occlusion by other pieces, a floor under
+them) beside the isolated as-scanned clouds.
 
-    .venv-train/bin/python -m training.room_clusters OUT_DIR --seed 300000 --rooms 600
+    .venv-train/bin/python -m training.room_clusters OUT_DIR --seed 300000 --rooms 600 [--pipeline]
 
 Rooms come from addon.rooms.make_room (seeds 300000.. by default: the benchmarks use
-200000..299999). An instance is segmented by the room's ground-truth labels, not by the
-pipeline's clustering, so the cost is the room's generation alone (about 1 s a room).
+200000..299999). Two sources:
+- truth (default, mode "room-instances"): an instance is cut out by the room's
+  ground-truth labels and voxel-downsampled at the processing voxel size (about 1 s a
+  room, the room's generation);
+- pipeline (mode "room-pipeline"): the reconstruction's own first half
+  (addon.reconstruct.segment) cuts the room into clusters, and each cluster's network
+  cloud (addon.reconstruct.network_clouds: its points and the floor-band points under
+  it, at most max_points_per_cluster) is kept where one instance holds at least
+  PIPELINE_MIN_SHARE of its points and the cluster at least PIPELINE_MIN_COVER of the
+  instance's. Segmentation errors (a leg cut off, clutter or a neighbour's edge
+  joined) are then in the data as the reconstruction meets them. Clouds hold up to
+  max_points_per_cluster points, the rest of the row NaN (the preprocessing skips
+  non-finite rows). About 2-3 s a room.
 """
 from __future__ import annotations
 
@@ -25,10 +35,14 @@ if REPO not in sys.path:
 
 from scan_to_cad.addon import rooms, scanner  # noqa: E402
 from scan_to_cad.addon.datagen import write_manifest, write_npz  # noqa: E402
-from scan_to_cad.addon.reconstruct import ReconstructSettings, voxel_downsample  # noqa: E402
+from scan_to_cad.addon.reconstruct import ReconstructSettings, network_clouds, segment, voxel_downsample  # noqa: E402
 from scan_to_cad.addon.registry import MODEL_GROUPS, load_registry  # noqa: E402
 
 FORMAT_SETTINGS = {"mode": "room-instances", "sensor": "kinect"}
+PIPELINE_MODE = "room-pipeline"
+ROOM_MODES = (FORMAT_SETTINGS["mode"], PIPELINE_MODE)
+PIPELINE_MIN_SHARE = 0.8   # of the cluster's points on one instance
+PIPELINE_MIN_COVER = 0.5   # of that instance's points in the cluster
 
 
 def room_classes(reg) -> list:
@@ -52,8 +66,32 @@ def instance_clouds(room, voxel: float, n_points: int, min_points: int, rng) -> 
     return out
 
 
+def pipeline_clouds(room, settings: ReconstructSettings, n_points: int) -> list[tuple[int, np.ndarray]]:
+    """(instance index, (n_points, 3) float32 cloud, NaN rows after its points) of each
+    cluster the reconstruction cuts out of `room` that is mostly one instance (see the
+    module's docstring); the cloud is the levelled one the network gets."""
+    seg = segment(room.points, settings)
+    clouds, _ = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
+    labels = np.asarray(room.labels)
+    n_inst = np.bincount(labels[labels >= 0], minlength=len(room.instances))
+    out = []
+    for (_, _, local), cloud in zip(seg.built, clouds):
+        # Judged on the cluster's own points (the floor-band points under it are floor).
+        lab = labels[seg.valid_idx[local]]
+        counts = np.bincount(lab[lab >= 0], minlength=len(room.instances))
+        j = int(np.argmax(counts))
+        if len(cloud) > n_points or counts[j] < PIPELINE_MIN_SHARE * len(local) or \
+                counts[j] < PIPELINE_MIN_COVER * n_inst[j]:
+            continue
+        row = np.full((n_points, 3), np.nan, np.float32)
+        row[:len(cloud)] = cloud
+        out.append((j, row))
+    return out
+
+
 def generate(out_dir: str, seed: int, n_rooms: int, n_points: int = 2048, shard_size: int = 256,
-             voxel: float | None = None, min_points: int | None = None, log=print) -> dict:
+             voxel: float | None = None, min_points: int | None = None, log=print,
+             pipeline: bool = False) -> dict:
     from scan_to_cad.operators.templates import Evaluator
 
     reg = load_registry()
@@ -86,7 +124,9 @@ def generate(out_dir: str, seed: int, n_rooms: int, n_points: int = 2048, shard_
     with Evaluator(reg) as ev:
         for i in range(n_rooms):
             room = rooms.make_room(seed + i, ev, classes="furniture", registry=reg)
-            for j, cloud in instance_clouds(room, voxel, n_points, min_points, rng):
+            cut = pipeline_clouds(room, s, n_points) if pipeline else \
+                instance_clouds(room, voxel, n_points, min_points, rng)
+            for j, cloud in cut:
                 inst = room.instances[j]
                 buf["points"].append(cloud)
                 buf["class_index"].append(names.index(inst.class_name))
@@ -102,7 +142,9 @@ def generate(out_dir: str, seed: int, n_rooms: int, n_points: int = 2048, shard_
     flush()
     manifest = write_manifest(out_dir, classes, reg,
                               dict(FORMAT_SETTINGS, seed=int(seed), rooms=int(n_rooms), n_points=int(n_points),
-                                   voxel=float(voxel), min_points=int(min_points), shard_size=int(shard_size)),
+                                   voxel=float(voxel), min_points=int(min_points), shard_size=int(shard_size),
+                                   **({"mode": PIPELINE_MODE, "min_share": PIPELINE_MIN_SHARE,
+                                       "min_cover": PIPELINE_MIN_COVER} if pipeline else {})),
                               shards)
     log(f"wrote {total} clouds from {n_rooms} rooms into {out_dir} in {time.perf_counter() - t0:.0f} s")
     return manifest
@@ -113,9 +155,12 @@ def main(argv=None) -> int:
     ap.add_argument("out_dir")
     ap.add_argument("--seed", type=int, default=300000)
     ap.add_argument("--rooms", type=int, default=600)
-    ap.add_argument("--n-points", type=int, default=2048)
+    ap.add_argument("--n-points", type=int, default=None,
+                    help="points per cloud (2048; --pipeline: the reconstruction's max_points_per_cluster)")
+    ap.add_argument("--pipeline", action="store_true", help="clusters cut by the reconstruction, not by the truth")
     a = ap.parse_args(argv)
-    generate(a.out_dir, a.seed, a.rooms, a.n_points)
+    n_points = a.n_points or (ReconstructSettings().max_points_per_cluster if a.pipeline else 2048)
+    generate(a.out_dir, a.seed, a.rooms, n_points, pipeline=a.pipeline)
     return 0
 
 

@@ -194,25 +194,40 @@ def relative_error(model, ci: int, norm: np.ndarray, true: np.ndarray) -> np.nda
 
 
 def room_data_dirs(args, which: str) -> dict:
-    """--room-seed S (repeatable) / --room-val-seed: room-cloud data sets
-    (training.room_clusters, --rooms rooms each), generated where missing."""
+    """--room-seed S (repeatable) / --room-val-seed: room-cloud data sets cut by the truth,
+    --pipeline-room-seed / --pipeline-room-val-seed: cut by the reconstruction
+    (training.room_clusters, --rooms / --room-val-rooms rooms each), generated where missing."""
+    from scan_to_cad.addon.reconstruct import ReconstructSettings
+
     from . import room_clusters
 
     reg = load_registry()
+    names = [c.name for c in room_clusters.room_classes(reg)]
 
-    def one(seed, n_rooms):
-        d = os.path.join(args.data_dir, f"params_rooms_s{seed}_r{n_rooms}")
-        want = {"seed": seed, "rooms": n_rooms, "mode": room_clusters.FORMAT_SETTINGS["mode"], "n_points": N_POINTS}
-        names = [c.name for c in room_clusters.room_classes(reg)]
+    def one(seed, n_rooms, pipeline=False):
+        if pipeline:
+            n_points = ReconstructSettings().max_points_per_cluster
+            d = os.path.join(args.data_dir, f"params_rooms_pipeline_s{seed}_r{n_rooms}")
+            want = {"seed": seed, "rooms": n_rooms, "mode": room_clusters.PIPELINE_MODE, "n_points": n_points,
+                    "min_share": room_clusters.PIPELINE_MIN_SHARE, "min_cover": room_clusters.PIPELINE_MIN_COVER}
+        else:
+            n_points = N_POINTS
+            d = os.path.join(args.data_dir, f"params_rooms_s{seed}_r{n_rooms}")
+            want = {"seed": seed, "rooms": n_rooms, "mode": room_clusters.FORMAT_SETTINGS["mode"], "n_points": n_points}
         if dataset_is_current(d, names, want, reg):
             print(f"reusing {d}")
         else:
-            room_clusters.generate(d, seed, n_rooms, N_POINTS)
+            room_clusters.generate(d, seed, n_rooms, n_points, pipeline=pipeline)
         return d
-    if (args.room_seed or args.room_val_seed is not None) and which != "furniture":
+    given = args.room_seed or args.room_val_seed is not None or args.pipeline_room_seed or \
+        args.pipeline_room_val_seed is not None
+    if given and which != "furniture":
         raise SystemExit("room clouds are furniture rooms: --room-seed is for the furniture model")
-    return {"train": [one(s, args.rooms) for s in (args.room_seed or [])],
-            "val": one(args.room_val_seed, args.room_val_rooms) if args.room_val_seed is not None else None}
+    return {"train": [one(s, args.rooms) for s in (args.room_seed or [])]
+            + [one(s, args.rooms, True) for s in (args.pipeline_room_seed or [])],
+            "val": one(args.room_val_seed, args.room_val_rooms) if args.room_val_seed is not None else None,
+            "pipeline_val": (one(args.pipeline_room_val_seed, args.room_val_rooms, True)
+                             if args.pipeline_room_val_seed is not None else None)}
 
 
 def train_params(args) -> int:
@@ -242,7 +257,8 @@ def train_params(args) -> int:
         p["domain_weight"] = np.full(len(p["labels"]), 1.0 if i < len(trs) else args.room_weight)
     T = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "key"}
     V = cached_param_inputs(model, va, args.workers)
-    VR = cached_param_inputs(model, room_dirs["val"], args.workers) if room_dirs["val"] else None
+    room_vals = {key: cached_param_inputs(model, room_dirs[key], args.workers)
+                 for key in ("val", "pipeline_val") if room_dirs[key]}  # rooms_* / pipeline_rooms_*
     t_feat = time.perf_counter() - t0 - t_data
     arrays, classes, validation, fit_s, max_diff = {}, {}, {}, 0.0, 0.0
     n_meas = len(detail_mod.MEASURED_NAMES)
@@ -289,14 +305,18 @@ def train_params(args) -> int:
                               "Ea_network": dict(zip(c.param_names, ea_net.mean(0).round(5).tolist())),
                               "Ea_stage": dict(zip(c.param_names, ea_new.mean(0).round(5).tolist())),
                               "Erm_network": float(er_net.mean()), "Erm_stage": float(er_new.mean())}
-        if VR is not None and (VR["labels"] == c.name).any():  # the room clouds' validation set
+        for key, VR in room_vals.items():  # the room clouds' validation sets
+            if not (VR["labels"] == c.name).any():
+                continue
+            pre = "rooms_" if key == "val" else "pipeline_rooms_"
             Xr, nr, yr = rows(VR)
             r_ours = Trees.from_packed(packed["baseline"], packed, packed["output"], k).raw_outputs(Xr)
             er_rnet = relative_error(model, ci, nr, yr)
             er_rnew = relative_error(model, ci, np.clip(nr + r_ours, 0.0, 1.0), yr)
-            validation[c.name].update({"rooms_n": int(len(yr)), "rooms_Erm_network": float(er_rnet.mean()),
-                                       "rooms_Erm_stage": float(er_rnew.mean())})
-            print(f"{c.name}: room clouds ({len(yr)}) Er {er_rnet.mean():.4f} -> {er_rnew.mean():.4f}")
+            validation[c.name].update({pre + "n": int(len(yr)), pre + "Erm_network": float(er_rnet.mean()),
+                                       pre + "Erm_stage": float(er_rnew.mean())})
+            print(f"{c.name}: {pre[:-1].replace('_', ' ')} clouds ({len(yr)}) Er {er_rnet.mean():.4f} -> "
+                  f"{er_rnew.mean():.4f}")
         print(f"{c.name}: validation Er {er_net.mean():.4f} -> {er_new.mean():.4f}; mean abs error (raw units) "
               + ", ".join(f"{p} {x:.4g} -> {y:.4g}" for p, x, y in zip(c.param_names, ea_net.mean(0), ea_new.mean(0)))
               + f" ({time.perf_counter() - t:.0f} s)", flush=True)
@@ -307,14 +327,15 @@ def train_params(args) -> int:
         raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {max_diff:g}")
     erm_net = float(np.mean([v["Erm_network"] for v in validation.values()]))
     erm_new = float(np.mean([v["Erm_stage"] for v in validation.values()]))
-    rooms_val = None
-    if VR is not None:
-        seen = [v for v in validation.values() if "rooms_Erm_stage" in v]
-        rooms_val = {"Erm_network": float(np.mean([v["rooms_Erm_network"] for v in seen])),
-                     "Erm_stage": float(np.mean([v["rooms_Erm_stage"] for v in seen])), "classes": len(seen),
-                     "dir": os.path.relpath(room_dirs["val"], REPO)}
-        print(f"room clouds validation Erm: network {rooms_val['Erm_network']:.4f}, "
-              f"with the parameter stage {rooms_val['Erm_stage']:.4f}")
+    rooms_vals = {}
+    for key in room_vals:
+        pre = "rooms_" if key == "val" else "pipeline_rooms_"
+        seen = [v for v in validation.values() if pre + "Erm_stage" in v]
+        rooms_vals[key] = {"Erm_network": float(np.mean([v[pre + "Erm_network"] for v in seen])),
+                           "Erm_stage": float(np.mean([v[pre + "Erm_stage"] for v in seen])), "classes": len(seen),
+                           "dir": os.path.relpath(room_dirs[key], REPO)}
+        print(f"{pre[:-1].replace('_', ' ')} clouds validation Erm: network {rooms_vals[key]['Erm_network']:.4f}, "
+              f"with the parameter stage {rooms_vals[key]['Erm_stage']:.4f}")
     out = args.out or detail_mod.params_path(resolve_model_path(args.model))
     meta = {"format": detail_mod.PARAMS_FORMAT, "features": list(detail_mod.MEASURED_NAMES),
             "inputs": f"measure(local) ({n_meas}), the class's normalised network estimate (clipped), its logit",
@@ -330,7 +351,8 @@ def train_params(args) -> int:
                          "val": {"seed": val_seed, "count_per_class": val_count, "dir": os.path.relpath(va, REPO)},
                          "rooms": {"dirs": [os.path.relpath(d, REPO) for d in room_dirs["train"]],
                                    "count": int(sum(len(p["labels"]) for p in parts[len(trs):])),
-                                   "weight": args.room_weight, "validation": rooms_val},
+                                   "weight": args.room_weight, "validation": rooms_vals.get("val"),
+                                   "pipeline_validation": rooms_vals.get("pipeline_val")},
                          "trees": stage_trees, "fit_s": round(fit_s, 1), "data_s": round(t_data, 1),
                          "features_s": round(t_feat, 1), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
             "validation": {"per_class": validation, "Erm_network": erm_net, "Erm_stage": erm_new,
@@ -360,6 +382,10 @@ def main(argv=None) -> int:
     ap.add_argument("--room-seed", type=int, action="append", default=None,
                     help="--params: add room clouds (training.room_clusters, --rooms rooms from this seed; repeatable)")
     ap.add_argument("--room-val-seed", type=int, default=None, help="--params: room clouds to validate on")
+    ap.add_argument("--pipeline-room-seed", type=int, action="append", default=None,
+                    help="--params: add room clouds cut by the reconstruction (room_clusters --pipeline; repeatable)")
+    ap.add_argument("--pipeline-room-val-seed", type=int, default=None,
+                    help="--params: room clouds cut by the reconstruction to validate on")
     ap.add_argument("--rooms", type=int, default=800, help="rooms per --room-seed data set (800)")
     ap.add_argument("--room-val-rooms", type=int, default=150, help="rooms of the --room-val-seed data set (150)")
     ap.add_argument("--room-weight", type=float, default=1.0,

@@ -97,16 +97,49 @@ def test_room_clouds_are_a_data_set_of_the_rooms_instances(tmp_path):
         assert np.all(p[:k] >= tc.lows - 1e-6) and np.all(p[:k] <= tc.highs + 1e-6) and np.isnan(p[k:]).all()
 
 
+def test_pipeline_room_clouds_are_the_reconstructions_clusters_of_one_instance(tmp_path):
+    from scan_to_cad.addon import rooms
+    from scan_to_cad.addon.reconstruct import ReconstructSettings
+    from scan_to_cad.addon.registry import load_registry
+    from scan_to_cad.operators.templates import Evaluator
+
+    from training import room_clusters
+
+    reg, s = load_registry(), ReconstructSettings()
+    with Evaluator(reg) as ev:
+        room = rooms.make_room(910300, ev, classes="furniture", registry=reg)
+    got = room_clusters.pipeline_clouds(room, s, s.max_points_per_cluster)
+    assert len(got) >= 1  # a cluster of several instances joined (this room has one) is left out
+    assert len({j for j, _ in got}) == len(got)  # one cloud per instance at most
+    for j, cloud in got:
+        finite = np.isfinite(cloud).all(axis=1)
+        n = int(finite.sum())
+        assert cloud.shape == (s.max_points_per_cluster, 3) and finite[:n].all() and not finite[n:].any()
+        pts = cloud[:n]
+        centre = 0.5 * (pts[:, :2].min(0) + pts[:, :2].max(0))
+        assert np.linalg.norm(centre - room.instances[j].position[:2]) < 0.25  # on its instance
+        assert pts[:, 2].min() > -0.05 and n >= s.min_cluster_points
+    m = room_clusters.generate(str(tmp_path / "pipe"), 910300, 1, s.max_points_per_cluster, pipeline=True,
+                               log=lambda *a, **k: None)
+    assert m["settings"]["mode"] == room_clusters.PIPELINE_MODE and m["count"] == len(got)
+    clouds, labels, _ = train_detail.load_clouds(str(tmp_path / "pipe"), with_params=True)
+    assert [room.instances[j].class_name for j, _ in got] == list(labels)
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(clouds, [c for _, c in got]))
+
+
 def test_tiny_params_training_with_room_clouds(tmp_path):
     model = model_copy(tmp_path)
     rc = train_detail.main(["--params", "--model", model, "--count", "24", "--val-count", "3", "--seed", "900220",
                             "--val-seed", "900221", "--room-seed", "910100", "--rooms", "3",
                             "--room-val-seed", "910200", "--room-val-rooms", "2", "--room-weight", "2",
+                            "--pipeline-room-seed", "910100", "--pipeline-room-val-seed", "910200",
                             "--data-dir", str(tmp_path / "data"), "--workers", "1"])
     assert rc == 0
     with np.load(params_path(model), allow_pickle=False) as z:
         meta = json.loads(str(z["meta"]))
     rooms = meta["training"]["rooms"]
-    assert rooms["count"] > 0 and rooms["weight"] == 2.0 and len(rooms["dirs"]) == 1
-    assert rooms["validation"]["classes"] >= 1 and np.isfinite(rooms["validation"]["Erm_stage"])
+    assert rooms["count"] > 0 and rooms["weight"] == 2.0 and len(rooms["dirs"]) == 2
+    assert any("pipeline" in d for d in rooms["dirs"])
+    for key in ("validation", "pipeline_validation"):
+        assert rooms[key]["classes"] >= 1 and np.isfinite(rooms[key]["Erm_stage"])
     assert load_model(model).params_stage is not None
