@@ -19,7 +19,10 @@ boosted-tree regressor (absolute error, the training clouds drawn with weights
 1/|true value| so that the loss is the paper's relative error Er) learns the
 correction of the network's normalised estimate from `addon.detail.measure`, that
 estimate and the class's logit; written to <model>.params.npz (node arrays and a
-JSON "meta" entry), checked against scikit-learn the same way.
+JSON "meta" entry), checked against scikit-learn the same way. --room-seed /
+--pipeline-room-seed add clouds cut out of synthetic rooms (training.room_clusters: by
+the rooms' truth / by the reconstruction's own segmentation), --room-val-seed /
+--pipeline-room-val-seed validate on such clouds.
 """
 from __future__ import annotations
 

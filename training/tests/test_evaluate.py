@@ -81,3 +81,21 @@ def test_seed_rules(tmp_path, capsys):
     assert ">= 777000" in capsys.readouterr().err
     assert evaluate.main(["--onnx-dir", str(tmp_path / "empty")]) == 2
     assert "Nothing to evaluate" in capsys.readouterr().err
+
+
+def test_seed_check_skips_room_cloud_sets_and_catches_a_shared_seed(tmp_path):
+    from training.room_clusters import ROOM_MODES
+
+    test = str(tmp_path / "test")
+    write_synthetic_dataset(test, layout_for("furniture"), per_class=2, seed=5, n_points=64)
+    same = str(tmp_path / "same")
+    write_synthetic_dataset(same, layout_for("furniture"), per_class=2, seed=5, n_points=64)
+    with pytest.raises(evaluate.ScanToCADError, match="share their seed"):
+        evaluate.check_disjoint(test, [same], log=lambda *a: None)
+    for mode in ROOM_MODES:  # room clouds carry room seeds, not per-sample ones: not compared
+        with open(os.path.join(same, "manifest.json"), encoding="utf-8") as fh:
+            m = json.load(fh)
+        m["settings"]["mode"] = mode
+        with open(os.path.join(same, "manifest.json"), "w", encoding="utf-8") as fh:
+            json.dump(m, fh)
+        assert evaluate.check_disjoint(test, [same], log=lambda *a: None) == []
