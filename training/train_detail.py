@@ -196,6 +196,9 @@ def relative_error(model, ci: int, norm: np.ndarray, true: np.ndarray) -> np.nda
     return np.abs(raw - true) / np.maximum(np.abs(true), er_floor(c))
 
 
+ROOM_VAL_NAMES = {"val": "room clouds", "pipeline_val": "pipeline room clouds"}
+
+
 def room_data_dirs(args, which: str) -> dict:
     """--room-seed S (repeatable) / --room-val-seed: room-cloud data sets cut by the truth,
     --pipeline-room-seed / --pipeline-room-val-seed: cut by the reconstruction
@@ -318,7 +321,7 @@ def train_params(args) -> int:
             er_rnew = relative_error(model, ci, np.clip(nr + r_ours, 0.0, 1.0), yr)
             validation[c.name].update({pre + "n": int(len(yr)), pre + "Erm_network": float(er_rnet.mean()),
                                        pre + "Erm_stage": float(er_rnew.mean())})
-            print(f"{c.name}: {pre[:-1].replace('_', ' ')} clouds ({len(yr)}) Er {er_rnet.mean():.4f} -> "
+            print(f"{c.name}: {ROOM_VAL_NAMES[key]} ({len(yr)}) Er {er_rnet.mean():.4f} -> "
                   f"{er_rnew.mean():.4f}")
         print(f"{c.name}: validation Er {er_net.mean():.4f} -> {er_new.mean():.4f}; mean abs error (raw units) "
               + ", ".join(f"{p} {x:.4g} -> {y:.4g}" for p, x, y in zip(c.param_names, ea_net.mean(0), ea_new.mean(0)))
@@ -337,7 +340,7 @@ def train_params(args) -> int:
         rooms_vals[key] = {"Erm_network": float(np.mean([v[pre + "Erm_network"] for v in seen])),
                            "Erm_stage": float(np.mean([v[pre + "Erm_stage"] for v in seen])), "classes": len(seen),
                            "dir": os.path.relpath(room_dirs[key], REPO)}
-        print(f"{pre[:-1].replace('_', ' ')} clouds validation Erm: network {rooms_vals[key]['Erm_network']:.4f}, "
+        print(f"{ROOM_VAL_NAMES[key]} validation Erm: network {rooms_vals[key]['Erm_network']:.4f}, "
               f"with the parameter stage {rooms_vals[key]['Erm_stage']:.4f}")
     out = args.out or detail_mod.params_path(resolve_model_path(args.model))
     meta = {"format": detail_mod.PARAMS_FORMAT, "features": list(detail_mod.MEASURED_NAMES),
