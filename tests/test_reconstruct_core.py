@@ -531,6 +531,18 @@ def test_confident_wrong_template_is_a_poor_fit():
     assert all("reason" in c for c in res.to_report_dict()["unidentified"])
 
 
+class _Recorder:
+    """A furniture model that keeps the clouds it is handed and calls each a doubtful Table_3."""
+    name = "furniture"
+
+    def __init__(self):
+        self.seen = []
+
+    def predict(self, clouds):
+        self.seen.extend(clouds)
+        return [Prediction("Table_3", 0.01, np.array([0.8, 0.5, 0.7, 0.1])) for _ in clouds]
+
+
 def test_network_sees_the_low_parts_the_floor_band_cut():
     """A runner lying on the floor (2.5 cm tall) is cut by the floor band, but the
     identification cloud gets it back; the floor around it stays out."""
@@ -539,17 +551,9 @@ def test_network_sees_the_low_parts_the_floor_band_cut():
     runner = np.column_stack([rng.uniform(-0.2, 0.2, 3000), rng.uniform(-0.02, 0.02, 3000), rng.uniform(0.0, 0.025, 3000)])
     body = _slab(rng, [-0.2, -0.2, 0.03], [0.2, 0.2, 0.8], 20000)
     pts = np.concatenate([floor, runner, body])
-    seen = []
-
-    class Recorder:
-        name = "furniture"
-
-        def predict(self, clouds):
-            seen.extend(clouds)
-            return [Prediction("Table_3", 0.01, np.array([0.8, 0.5, 0.7, 0.1])) for _ in clouds]
-
-    reconstruct(pts, Recorder(), standin_evaluate, ReconstructSettings(max_points_per_cluster=100000))
-    c = max(seen, key=len)
+    rec = _Recorder()
+    reconstruct(pts, rec, standin_evaluate, ReconstructSettings(max_points_per_cluster=100000))
+    c = max(rec.seen, key=len)
     low = c[c[:, 2] < 0.03]
     assert len(low) > 500                          # the runner's top is back
     assert np.abs(low[:, 0]).max() < 0.35         # and nothing of the floor far from the object
@@ -883,20 +887,12 @@ def test_segment_is_the_first_half_of_reconstruct(scene):
     settings = ReconstructSettings()
     seg = segment(pts, settings)
     assert np.array_equal(pts, scene)  # the points are left alone
-    seen = []
-
-    class Recorder:
-        name = "furniture"
-
-        def predict(self, clouds):
-            seen.extend(clouds)
-            return [Prediction("Table_3", 0.01, np.array([0.8, 0.5, 0.7, 0.1])) for _ in clouds]
-
-    res = reconstruct(pts, Recorder(), standin_evaluate, settings)
+    rec = _Recorder()
+    res = reconstruct(pts, rec, standin_evaluate, settings)
     assert len(seg.built) == len(TRUTH) + 1  # two objects and the clutter box
     clouds, rows = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
-    assert len(clouds) == len(rows) == len(seg.built) and len(seen) >= len(clouds)
-    for c, r, s, (cl, _, local) in zip(clouds, rows, seen, seg.built):
+    assert len(clouds) == len(rows) == len(seg.built) and len(rec.seen) >= len(clouds)
+    for c, r, s, (cl, _, local) in zip(clouds, rows, rec.seen, seg.built):
         assert np.array_equal(c, s)                                   # what reconstruct() handed on
         assert np.allclose(c, pts[seg.valid_idx[r]] @ seg.R.T + seg.t)  # levelled rows of the input
         assert len(c) <= settings.max_points_per_cluster
