@@ -303,7 +303,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     u0 = np.clip((params0 - lows) / span, 0.0, 1.0)
     # Pose unknowns scaled so that one unit is 10 degrees / 0.1 m.
     pose_scale = np.array([math.radians(10.0), 0.1, 0.1])
-    free = np.array([i for i in range(len(u0)) if i not in set(int(j) for j in fixed)], dtype=np.int64)
+    held = {int(j) for j in fixed}
+    free = np.array([i for i in range(len(u0)) if i not in held], dtype=np.int64)
     x0 = np.concatenate([u0[free], np.asarray(pose0, dtype=np.float64) / pose_scale])
     k = len(free)
     lo = np.concatenate([np.zeros(k), np.full(3, -np.inf)])

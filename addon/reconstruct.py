@@ -1306,7 +1306,7 @@ class Segmentation:
     processing voxels, inverse: the voxel of each of pts, keep: voxels left by the outlier
     filter; R, t: scan -> levelled (``R @ p + t``), lev: the voxels levelled; band,
     floor_sigma: the floor band's height and the floor noise per voxel; built: per kept
-    cluster (Cluster, its voxel indices, its rows of pts)."""
+    cluster (Cluster, its voxel indices, its rows of pts); n_input: rows of the input."""
     pts: np.ndarray
     valid_idx: np.ndarray
     vox: np.ndarray
@@ -1323,6 +1323,7 @@ class Segmentation:
     dropped: dict
     messages: list
     settings: "ReconstructSettings"
+    n_input: int
 
     def make_cluster(self, vidx: np.ndarray, local: np.ndarray | None = None):
         """(Cluster, its processing voxels, its rows of pts)."""
@@ -1427,7 +1428,7 @@ def _segment(points, settings: ReconstructSettings, st: _Stages, messages: list)
     groups = _group_indices(point_cluster)
 
     seg = Segmentation(pts, valid_idx, vox, inverse, keep, R, t, floor_height, floor_found, lev, band,
-                       floor_sigma, [], dropped, messages, settings)
+                       floor_sigma, [], dropped, messages, settings, n_input)
     seg.built = built = [seg.make_cluster(vidx, groups.get(ci, np.zeros(0, dtype=np.int64)))
                          for ci, vidx in enumerate(accepted)]
     floating = sum(not c.touches_floor for c, _, _ in built)
@@ -1454,7 +1455,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     pts, keep, R, t, lev, band, floor_sigma = seg.pts, seg.keep, seg.R, seg.t, seg.lev, seg.band, seg.floor_sigma
     floor_height, floor_found, built, dropped, make_cluster = \
         seg.floor_height, seg.floor_found, seg.built, seg.dropped, seg.make_cluster
-    n_input = int(np.asarray(points).shape[0]) if np.ndim(points) == 2 else 0
+    n_input = seg.n_input
     if not built:
         messages.append("No object-sized clusters were found in the scan")
         st.total()

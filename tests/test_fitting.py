@@ -174,15 +174,19 @@ def test_refine_yaw_tolerance_holds_the_yaw():
     assert abs(ref.pose[0] - 0.3) <= math.radians(3.0) + 1e-9
 
 
-def test_refine_reduces_deviation_and_stays_in_range():
+def _offset_table(n_per_m2: int, seed: int):
+    """A Table_3 stand-in scanned at pose (0.2, 0.5, 0.3), and a start off in params and pose:
+    (class, true params, cloud, start params, start pose)."""
     tc = load_registry().get("Table_3")
     true = np.array([0.9, 0.5, 0.72, 0.08])
     V, F = standin_evaluate("Table_3", true)
-    pose = (0.2, 0.5, 0.3)
-    cloud = scan_mesh(V, F, pose, n_per_m2=3000, seed=2)
-    start = np.array([0.8, 0.56, 0.68, 0.06])
-    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start,
-                     (0.23, 0.53, 0.28), max_evaluations=150)
+    cloud = scan_mesh(V, F, (0.2, 0.5, 0.3), n_per_m2=n_per_m2, seed=seed)
+    return tc, true, cloud, np.array([0.8, 0.56, 0.68, 0.06]), (0.23, 0.53, 0.28)
+
+
+def test_refine_reduces_deviation_and_stays_in_range():
+    tc, true, cloud, start, pose0 = _offset_table(3000, 2)
+    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=150)
     assert ref.improved and ref.mean_after < 0.5 * ref.mean_before
     assert ref.n_evaluations <= 152
     assert np.all(ref.params >= tc.lows) and np.all(ref.params <= tc.highs)
@@ -191,13 +195,9 @@ def test_refine_reduces_deviation_and_stays_in_range():
 
 
 def test_refine_leaves_fixed_parameters_at_the_start():
-    tc = load_registry().get("Table_3")
-    true = np.array([0.9, 0.5, 0.72, 0.08])
-    V, F = standin_evaluate("Table_3", true)
-    cloud = scan_mesh(V, F, (0.2, 0.5, 0.3), n_per_m2=3000, seed=2)
-    start = np.array([0.8, 0.56, 0.68, 0.06])
-    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start,
-                     (0.23, 0.53, 0.28), max_evaluations=150, fixed=[1, 3])
+    tc, true, cloud, start, pose0 = _offset_table(3000, 2)
+    ref = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=150,
+                     fixed=[1, 3])
     assert ref.improved
     assert ref.params[1] == start[1] and ref.params[3] == start[3]
     # ... while the free ones still move towards the truth
@@ -205,11 +205,7 @@ def test_refine_leaves_fixed_parameters_at_the_start():
 
 
 def test_refine_with_the_callers_start_deviation_is_the_same_and_returns_its_mesh():
-    tc = load_registry().get("Table_3")
-    true = np.array([0.9, 0.5, 0.72, 0.08])
-    V, F = standin_evaluate("Table_3", true)
-    cloud = scan_mesh(V, F, (0.2, 0.5, 0.3), n_per_m2=2000, seed=4)
-    start, pose0 = np.array([0.8, 0.56, 0.68, 0.06]), (0.23, 0.53, 0.28)
+    tc, _, cloud, start, pose0 = _offset_table(2000, 4)
     own = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=60)
     V0, F0 = standin_evaluate("Table_3", start)
     given = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=60,

@@ -45,6 +45,21 @@ PIPELINE_MIN_SHARE = 0.8   # of the cluster's points on one instance
 PIPELINE_MIN_COVER = 0.5   # of that instance's points in the cluster
 
 
+def default_n_points(pipeline: bool) -> int:
+    """Points per cloud: 2048 as the isolated clouds; a pipeline cloud as many as the
+    reconstruction hands the network (max_points_per_cluster)."""
+    return ReconstructSettings().max_points_per_cluster if pipeline else 2048
+
+
+def set_settings(seed: int, n_rooms: int, n_points: int, pipeline: bool) -> dict:
+    """The manifest settings that tell one room-cloud data set from another (written by
+    generate, compared by train_detail before it reuses a set)."""
+    out = dict(FORMAT_SETTINGS, seed=int(seed), rooms=int(n_rooms), n_points=int(n_points))
+    if pipeline:
+        out.update(mode=PIPELINE_MODE, min_share=PIPELINE_MIN_SHARE, min_cover=PIPELINE_MIN_COVER)
+    return out
+
+
 def room_classes(reg) -> list:
     """The classes a room-cloud data set holds: the furniture model's, in registry order."""
     return [c for c in reg.classes if c.group in MODEL_GROUPS["furniture"]]
@@ -141,10 +156,8 @@ def generate(out_dir: str, seed: int, n_rooms: int, n_points: int = 2048, shard_
                     flush=True)
     flush()
     manifest = write_manifest(out_dir, classes, reg,
-                              dict(FORMAT_SETTINGS, seed=int(seed), rooms=int(n_rooms), n_points=int(n_points),
-                                   voxel=float(voxel), min_points=int(min_points), shard_size=int(shard_size),
-                                   **({"mode": PIPELINE_MODE, "min_share": PIPELINE_MIN_SHARE,
-                                       "min_cover": PIPELINE_MIN_COVER} if pipeline else {})),
+                              dict(set_settings(seed, n_rooms, n_points, pipeline), voxel=float(voxel),
+                                   min_points=int(min_points), shard_size=int(shard_size)),
                               shards)
     log(f"wrote {total} clouds from {n_rooms} rooms into {out_dir} in {time.perf_counter() - t0:.0f} s")
     return manifest
@@ -159,8 +172,7 @@ def main(argv=None) -> int:
                     help="points per cloud (2048; --pipeline: the reconstruction's max_points_per_cluster)")
     ap.add_argument("--pipeline", action="store_true", help="clusters cut by the reconstruction, not by the truth")
     a = ap.parse_args(argv)
-    n_points = a.n_points or (ReconstructSettings().max_points_per_cluster if a.pipeline else 2048)
-    generate(a.out_dir, a.seed, a.rooms, n_points, pipeline=a.pipeline)
+    generate(a.out_dir, a.seed, a.rooms, a.n_points or default_n_points(a.pipeline), pipeline=a.pipeline)
     return 0
 
 

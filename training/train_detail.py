@@ -196,31 +196,23 @@ def relative_error(model, ci: int, norm: np.ndarray, true: np.ndarray) -> np.nda
     return np.abs(raw - true) / np.maximum(np.abs(true), er_floor(c))
 
 
-ROOM_VAL_NAMES = {"val": "room clouds", "pipeline_val": "pipeline room clouds"}
+# Room-cloud validation sets: (key prefix in the validation record, name in the log).
+ROOM_VALS = {"val": ("rooms_", "room clouds"), "pipeline_val": ("pipeline_rooms_", "pipeline room clouds")}
 
 
 def room_data_dirs(args, which: str) -> dict:
     """--room-seed S (repeatable) / --room-val-seed: room-cloud data sets cut by the truth,
     --pipeline-room-seed / --pipeline-room-val-seed: cut by the reconstruction
     (training.room_clusters, --rooms / --room-val-rooms rooms each), generated where missing."""
-    from scan_to_cad.addon.reconstruct import ReconstructSettings
-
     from . import room_clusters
 
     reg = load_registry()
     names = [c.name for c in room_clusters.room_classes(reg)]
 
     def one(seed, n_rooms, pipeline=False):
-        if pipeline:
-            n_points = ReconstructSettings().max_points_per_cluster
-            d = os.path.join(args.data_dir, f"params_rooms_pipeline_s{seed}_r{n_rooms}")
-            want = {"seed": seed, "rooms": n_rooms, "mode": room_clusters.PIPELINE_MODE, "n_points": n_points,
-                    "min_share": room_clusters.PIPELINE_MIN_SHARE, "min_cover": room_clusters.PIPELINE_MIN_COVER}
-        else:
-            n_points = N_POINTS
-            d = os.path.join(args.data_dir, f"params_rooms_s{seed}_r{n_rooms}")
-            want = {"seed": seed, "rooms": n_rooms, "mode": room_clusters.FORMAT_SETTINGS["mode"], "n_points": n_points}
-        if dataset_is_current(d, names, want, reg):
+        n_points = room_clusters.default_n_points(pipeline)
+        d = os.path.join(args.data_dir, f"params_rooms_{'pipeline_' if pipeline else ''}s{seed}_r{n_rooms}")
+        if dataset_is_current(d, names, room_clusters.set_settings(seed, n_rooms, n_points, pipeline), reg):
             print(f"reusing {d}")
         else:
             room_clusters.generate(d, seed, n_rooms, n_points, pipeline=pipeline)
@@ -299,7 +291,8 @@ def train_params(args) -> int:
             sk[:, j] = reg.predict(Xv)
         fit_s += time.perf_counter() - t
         packed = pack(baselines, tree_lists)
-        ours = Trees.from_packed(packed["baseline"], packed, packed["output"], k).raw_outputs(Xv)
+        stage = Trees.from_packed(packed["baseline"], packed, packed["output"], k)
+        ours = stage.raw_outputs(Xv)
         max_diff = max(max_diff, float(np.abs(ours - sk).max()))
         refined = np.clip(nv + ours, 0.0, 1.0)
         er_net, er_new = relative_error(model, ci, nv, yv), relative_error(model, ci, refined, yv)
@@ -314,14 +307,14 @@ def train_params(args) -> int:
         for key, VR in room_vals.items():  # the room clouds' validation sets
             if not (VR["labels"] == c.name).any():
                 continue
-            pre = "rooms_" if key == "val" else "pipeline_rooms_"
+            pre, label = ROOM_VALS[key]
             Xr, nr, yr = rows(VR)
-            r_ours = Trees.from_packed(packed["baseline"], packed, packed["output"], k).raw_outputs(Xr)
+            r_ours = stage.raw_outputs(Xr)
             er_rnet = relative_error(model, ci, nr, yr)
             er_rnew = relative_error(model, ci, np.clip(nr + r_ours, 0.0, 1.0), yr)
             validation[c.name].update({pre + "n": int(len(yr)), pre + "Erm_network": float(er_rnet.mean()),
                                        pre + "Erm_stage": float(er_rnew.mean())})
-            print(f"{c.name}: {ROOM_VAL_NAMES[key]} ({len(yr)}) Er {er_rnet.mean():.4f} -> "
+            print(f"{c.name}: {label} ({len(yr)}) Er {er_rnet.mean():.4f} -> "
                   f"{er_rnew.mean():.4f}")
         print(f"{c.name}: validation Er {er_net.mean():.4f} -> {er_new.mean():.4f}; mean abs error (raw units) "
               + ", ".join(f"{p} {x:.4g} -> {y:.4g}" for p, x, y in zip(c.param_names, ea_net.mean(0), ea_new.mean(0)))
@@ -335,12 +328,12 @@ def train_params(args) -> int:
     erm_new = float(np.mean([v["Erm_stage"] for v in validation.values()]))
     rooms_vals = {}
     for key in room_vals:
-        pre = "rooms_" if key == "val" else "pipeline_rooms_"
+        pre, label = ROOM_VALS[key]
         seen = [v for v in validation.values() if pre + "Erm_stage" in v]
         rooms_vals[key] = {"Erm_network": float(np.mean([v[pre + "Erm_network"] for v in seen])),
                            "Erm_stage": float(np.mean([v[pre + "Erm_stage"] for v in seen])), "classes": len(seen),
                            "dir": os.path.relpath(room_dirs[key], REPO)}
-        print(f"{ROOM_VAL_NAMES[key]} validation Erm: network {rooms_vals[key]['Erm_network']:.4f}, "
+        print(f"{label} validation Erm: network {rooms_vals[key]['Erm_network']:.4f}, "
               f"with the parameter stage {rooms_vals[key]['Erm_stage']:.4f}")
     out = args.out or detail_mod.params_path(resolve_model_path(args.model))
     meta = {"format": detail_mod.PARAMS_FORMAT, "features": list(detail_mod.MEASURED_NAMES),
