@@ -72,6 +72,21 @@ def _quantiles(v: np.ndarray, qs: np.ndarray) -> np.ndarray:
     return v[np.round(qs * (len(v) - 1)).astype(np.int64)]
 
 
+def _percentiles(v: np.ndarray, percents) -> np.ndarray:
+    """np.percentile(v, percents) (linear interpolation), value for value the same, at
+    about half its cost on these small arrays (one sort, numpy's own interpolation)."""
+    q = np.true_divide(np.asarray(percents, dtype=np.float64), 100)
+    s = np.sort(np.asarray(v, dtype=np.float64))
+    vi = (len(s) - 1) * q
+    lo_f = np.floor(vi)
+    lo = lo_f.astype(np.intp)
+    a, b = s[lo], s[np.minimum(lo + 1, len(s) - 1)]
+    g = vi - lo_f
+    diff = b - a
+    # numpy's _lerp: from the upper neighbour where the fraction is at least one half.
+    return np.where(g >= 0.5, b - diff * (1 - g), a + diff * g)
+
+
 def _subset(local: np.ndarray) -> np.ndarray:
     local = np.asarray(local, dtype=np.float64)
     if len(local) > N_POINTS:
@@ -143,12 +158,12 @@ def features_local(local: np.ndarray) -> np.ndarray:
     N_POINTS of its points are used (a fixed subset); missing measurements are -1."""
     local = _subset(local)
     z = local[:, 2]
-    H = float(np.percentile(z, 99.5))
+    H = float(_percentiles(z, [99.5])[0])
     top = local[z > H - 0.045]
     if len(top) < 10:
         top = local[z > H - 0.1]
-    tx0, tx1 = np.percentile(top[:, 0], [0.5, 99.5])
-    ty0, ty1 = np.percentile(top[:, 1], [0.5, 99.5])
+    tx0, tx1 = _percentiles(top[:, 0], [0.5, 99.5])
+    ty0, ty1 = _percentiles(top[:, 1], [0.5, 99.5])
     L, W = tx1 - tx0, ty1 - ty0
     spacing = float(np.sqrt(max(L * W, 1e-4) / max(len(top), 1)))
     f = [L, W, H, spacing]
@@ -196,14 +211,15 @@ def features_local(local: np.ndarray) -> np.ndarray:
           _median([a[0] for a in highs]) if highs else -1.0, _median(ratios) if ratios else -1.0,
           len(lows), len(ratios)]
     if len(below) > 10:
-        f += [L / 2 - np.percentile(np.abs(below[:, 0]), 90), W / 2 - np.percentile(np.abs(below[:, 1]), 90)]
+        f += [L / 2 - _percentiles(np.abs(below[:, 0]), [90])[0], W / 2 - _percentiles(np.abs(below[:, 1]), [90])[0]]
     else:
         f += [-1.0, -1.0]
     # Rail band: the points just below the top, away from the legs, along each axis.
     for axis, half in ((0, L / 2), (1, W / 2)):
         band = local[(z < H - 0.035) & (z > H - 0.25) & (np.abs(local[:, axis]) < half - 0.15)]
         if len(band) >= 5:
-            f += [H - np.percentile(band[:, 2], 5), H - np.percentile(band[:, 2], 50), len(band) / len(local)]
+            p5, p50 = _percentiles(band[:, 2], [5, 50])
+            f += [H - p5, H - p50, len(band) / len(local)]
         else:
             f += [-1.0, -1.0, 0.0]
     f += [len(top) / len(local), len(below) / len(local)]
