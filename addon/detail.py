@@ -138,9 +138,9 @@ def shape_features(local: np.ndarray) -> np.ndarray:
 
 
 def measure(local: np.ndarray) -> np.ndarray:
-    """Everything the stages read from one cloud: shape_features then features_local
-    (len(MEASURED_NAMES),). The one function training and inference both call."""
-    return np.concatenate([shape_features(local), features_local(local)])
+    """Everything the stages read from one cloud: shape_features, features_local, then
+    seat_features (len(MEASURED_NAMES),). The one function training and inference both call."""
+    return np.concatenate([shape_features(local), features_local(local), seat_features(local)])
 
 
 def features(points: np.ndarray, settings=None) -> np.ndarray:
@@ -167,25 +167,7 @@ def features_local(local: np.ndarray) -> np.ndarray:
     L, W = tx1 - tx0, ty1 - ty0
     spacing = float(np.sqrt(max(L * W, 1e-4) / max(len(top), 1)))
     f = [L, W, H, spacing]
-    corners = [(cx, sx, cy, sy) for cx, sx in ((tx0, 1), (tx1, -1)) for cy, sy in ((ty0, 1), (ty1, -1))]
-    # Corner rounding: points in a d x d square at each corner against the mean of
-    # the two squares beside it along the edges (1 for a sharp corner).
-    # (4 corners, points): each top point's offsets from each corner, inwards.
-    U = (top[:, 0][None, :] - np.array([c[0] for c in corners])[:, None]) * np.array([c[1] for c in corners])[:, None]
-    V = (top[:, 1][None, :] - np.array([c[2] for c in corners])[:, None]) * np.array([c[3] for c in corners])[:, None]
-    for d in (0.03, 0.06, 0.10):
-        in_v, in_u = (V >= 0) & (V < d), (U >= 0) & (U < d)
-        corner = np.sum(in_u & in_v, axis=1)
-        ref = 0.5 * (np.sum((U >= 2 * d) & (U < 3 * d) & in_v, axis=1) + np.sum(in_u & (V >= 2 * d) & (V < 3 * d), axis=1))
-        ratios = [corner[i] / ref[i] for i in range(4) if ref[i] >= 3]
-        f += [np.mean(ratios) if ratios else -1.0, np.min(ratios) if ratios else -1.0, len(ratios)]
-    # Corner gap: distance from the corner of the top's box to its nearest top point,
-    # in units of the point spacing, where both edges near that corner were seen.
-    near_u = np.sum((U < 0.03) & (V > 0.15) & (V < 0.3), axis=1)
-    near_v = np.sum((V < 0.03) & (U > 0.15) & (U < 0.3), axis=1)
-    gaps = [float(np.min(np.hypot(np.maximum(U[i], 0), np.maximum(V[i], 0)))) / spacing
-            for i in range(4) if near_u[i] >= 2 and near_v[i] >= 2]
-    f += [np.mean(gaps) if gaps else -1.0, np.max(gaps) if gaps else -1.0, len(gaps)]
+    f += _corner_features(top, tx0, tx1, ty0, ty1, spacing)
     # Legs: horizontal spread of each quadrant's points in a low and a high band.
     below = local[(z > 0.02) & (z < H - 0.2)]
     lows, highs, ratios = [], [], []
@@ -228,6 +210,34 @@ def features_local(local: np.ndarray) -> np.ndarray:
     return out
 
 
+def _corner_features(top: np.ndarray, tx0: float, tx1: float, ty0: float, ty1: float,
+                     spacing: float) -> list:
+    """Corner rounding of a horizontal slab's points `top` inside its box [tx0, tx1] x
+    [ty0, ty1]: per square size d (3, 6, 10 cm) the mean and least corner ratio and how
+    many corners were measured, then the corner gap's mean, largest and count."""
+    f: list = []
+    corners = [(cx, sx, cy, sy) for cx, sx in ((tx0, 1), (tx1, -1)) for cy, sy in ((ty0, 1), (ty1, -1))]
+    # Corner rounding: points in a d x d square at each corner against the mean of
+    # the two squares beside it along the edges (1 for a sharp corner).
+    # (4 corners, points): each top point's offsets from each corner, inwards.
+    U = (top[:, 0][None, :] - np.array([c[0] for c in corners])[:, None]) * np.array([c[1] for c in corners])[:, None]
+    V = (top[:, 1][None, :] - np.array([c[2] for c in corners])[:, None]) * np.array([c[3] for c in corners])[:, None]
+    for d in (0.03, 0.06, 0.10):
+        in_v, in_u = (V >= 0) & (V < d), (U >= 0) & (U < d)
+        corner = np.sum(in_u & in_v, axis=1)
+        ref = 0.5 * (np.sum((U >= 2 * d) & (U < 3 * d) & in_v, axis=1) + np.sum(in_u & (V >= 2 * d) & (V < 3 * d), axis=1))
+        ratios = [corner[i] / ref[i] for i in range(4) if ref[i] >= 3]
+        f += [np.mean(ratios) if ratios else -1.0, np.min(ratios) if ratios else -1.0, len(ratios)]
+    # Corner gap: distance from the corner of the top's box to its nearest top point,
+    # in units of the point spacing, where both edges near that corner were seen.
+    near_u = np.sum((U < 0.03) & (V > 0.15) & (V < 0.3), axis=1)
+    near_v = np.sum((V < 0.03) & (U > 0.15) & (U < 0.3), axis=1)
+    gaps = [float(np.min(np.hypot(np.maximum(U[i], 0), np.maximum(V[i], 0)))) / spacing
+            for i in range(4) if near_u[i] >= 2 and near_v[i] >= 2]
+    f += [np.mean(gaps) if gaps else -1.0, np.max(gaps) if gaps else -1.0, len(gaps)]
+    return f
+
+
 def _principal_spreads(xy: np.ndarray) -> tuple[float, float]:
     """Standard deviations along the two principal axes of (n, 2) points (the square
     roots of the sample covariance's eigenvalues, major first), in closed form."""
@@ -244,8 +254,44 @@ def _median(values: list) -> float:
     return float(v[k]) if len(v) % 2 else (v[k - 1] + v[k]) / 2
 
 
-MEASURED_NAMES = SHAPE_FEATURE_NAMES + FEATURE_NAMES
+_CORNER_NAMES = tuple(f"corner_ratio_{d}cm_{k}" for d in (3, 6, 10) for k in ("mean", "min", "n")) \
+    + ("corner_gap_mean", "corner_gap_max", "corner_gap_n")
+SEAT_FEATURE_NAMES = ("seat_z", "seat_z_rel", "seat_share", "seat_length", "seat_width", "seat_spacing") \
+    + tuple("seat_" + n for n in _CORNER_NAMES)
+
+
+def seat_features(local: np.ndarray) -> np.ndarray:
+    """The largest horizontal slab below the top (a chair's seat, a table's shelf): the
+    1 cm height bin between a quarter and four fifths of the height with the most points
+    within 1 cm of it, then the points within 2 cm of that height measured as the top is
+    (box, point spacing, corner rounding: a swivel chair's seat fillet, which the top,
+    its back rest, does not show). (len(SEAT_FEATURE_NAMES),) float64, -1 where missing."""
+    local = _subset(local)
+    z = local[:, 2]
+    H = float(_percentiles(z, [99.5])[0])
+    lo, n_bins = 0.25 * H, max(int((0.8 - 0.25) * H / 0.01), 1)
+    k = np.floor((z - lo) / 0.01).astype(np.int64)
+    inside = (k >= 0) & (k < n_bins)
+    counts = np.bincount(k[inside], minlength=n_bins)[:n_bins]
+    window = np.convolve(counts, np.ones(3), mode="same")
+    if not len(window) or window.max() < 10:
+        return np.full(len(SEAT_FEATURE_NAMES), -1.0)
+    zs = lo + (int(np.argmax(window)) + 0.5) * 0.01
+    slab = local[np.abs(z - zs) < 0.02]
+    tx0, tx1 = _percentiles(slab[:, 0], [0.5, 99.5])
+    ty0, ty1 = _percentiles(slab[:, 1], [0.5, 99.5])
+    L, W = tx1 - tx0, ty1 - ty0
+    spacing = float(np.sqrt(max(L * W, 1e-4) / len(slab)))
+    f = [zs, zs / max(H, 1e-3), len(slab) / len(local), L, W, spacing]
+    f += _corner_features(slab, tx0, tx1, ty0, ty1, spacing)
+    out = np.asarray(f, dtype=np.float64)
+    assert len(out) == len(SEAT_FEATURE_NAMES)
+    return out
+
+
+MEASURED_NAMES = SHAPE_FEATURE_NAMES + FEATURE_NAMES + SEAT_FEATURE_NAMES
 _N_SHAPE = len(SHAPE_FEATURE_NAMES)
+_N_PAIR = len(FEATURE_NAMES)
 
 
 # --------------------------------------------------------------------------- classifier
@@ -335,24 +381,33 @@ class Trees:
         self._f_right = np.where(leaf, np.arange(n)[None, :], self.right).ravel() + np.repeat(base.ravel(), n)
         self._f_missing_left = (self.missing_left & ~leaf).ravel() | leaf.ravel()
         self._f_value = self.value.ravel()
+        self._f_leaf = leaf.ravel()
         self._roots = base.ravel()
 
     def _leaf_values(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))
         if X.shape[1] < self.n_features:
             raise ValueError(f"the trees read {self.n_features} features, got {X.shape[1]}")
-        B = len(X)
-        node = np.broadcast_to(self._roots, (B, len(self._roots)))
-        rows = np.arange(B)[:, None] * X.shape[1]
+        B, T = len(X), len(self._roots)
+        node = np.tile(self._roots, B)  # (B * T,): each cloud's node in each tree
+        rows = np.repeat(np.arange(B) * X.shape[1], T)
         flat_x = X.ravel()
         missing = bool(np.isnan(flat_x).any())
+        # Each level moves only the walks not yet at a leaf (most trees end well above
+        # the deepest one's depth).
+        active = np.nonzero(~self._f_leaf[node])[0]
         for _ in range(self.depth):
-            x = flat_x[rows + self._f_feature[node]]
-            go_left = x <= self._f_threshold[node]
+            if not len(active):
+                break
+            n = node[active]
+            x = flat_x[rows[active] + self._f_feature[n]]
+            go_left = x <= self._f_threshold[n]
             if missing:
-                go_left = np.where(np.isnan(x), self._f_missing_left[node], go_left)
-            node = np.where(go_left, self._f_left[node], self._f_right[node])
-        return self._f_value[node]
+                go_left = np.where(np.isnan(x), self._f_missing_left[n], go_left)
+            n = np.where(go_left, self._f_left[n], self._f_right[n])
+            node[active] = n
+            active = active[~self._f_leaf[n]]
+        return self._f_value[node].reshape(B, T)
 
     def raw_outputs(self, X: np.ndarray) -> np.ndarray:
         """(B, n_outputs)."""
@@ -394,7 +449,7 @@ class DetailStage:
     def inputs(self, local: np.ndarray, logits: np.ndarray, measured: np.ndarray | None = None) -> np.ndarray:
         """The classifier's input for one cloud: `features_local(local)` (+ the pair's logit
         difference); `measured` (that cloud's `measure(local)`) saves measuring it again."""
-        f = features_local(local) if measured is None else measured[_N_SHAPE:]
+        f = features_local(local) if measured is None else measured[_N_SHAPE:_N_SHAPE + _N_PAIR]
         if self.uses_logit:
             f = np.append(f, float(logits[self.index[0]] - logits[self.index[1]]))
         return f

@@ -49,6 +49,8 @@ REFINE_FIXED = {
     "Table_3": ("downLength",),                # 0.088 -> 0.145
     "Table_4": ("u_len", "u_dia"),             # 0.091 -> 0.112, 0.115 -> 0.132
     "Table_6": ("leg_angle",),                 # 0.054 -> 0.067
+    # with the parameter stage of 2026-12-16 20:00 (seeds 47/51/53, rooms 300000/310000/330000):
+    "Table_1": ("rail_high",),                 # 0.051 -> 0.062, 0.073 -> 0.122 (the two halves)
 }
 
 

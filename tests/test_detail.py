@@ -176,7 +176,9 @@ def test_measure_is_pose_invariant_and_leaves_the_points_alone():
     m = detail.measure(local)
     assert m.shape == (len(detail.MEASURED_NAMES),) and np.isfinite(m).all()
     np.testing.assert_array_equal(local, before)
-    np.testing.assert_allclose(m[len(detail.SHAPE_FEATURE_NAMES):], detail.features_local(local))
+    n_shape, n_pair = len(detail.SHAPE_FEATURE_NAMES), len(detail.FEATURE_NAMES)
+    np.testing.assert_allclose(m[n_shape:n_shape + n_pair], detail.features_local(local))
+    np.testing.assert_allclose(m[n_shape + n_pair:], detail.seat_features(local))
     assert abs(m[0] - 0.72) < 0.01 and abs(m[1] - 1.2) < 0.05 and abs(m[2] - 0.8) < 0.05  # height, length, width
     a = np.deg2rad(-61.0)
     rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
@@ -288,3 +290,41 @@ def test_shipped_param_stage_beats_the_network_on_fresh_clouds(tmp_path):
     a, b = model.slices[ci]
     c = model.classes[ci]
     np.testing.assert_allclose(p0.params, c.lows + np.clip(out.params[0, a:b], 0, 1) * (c.highs - c.lows), rtol=1e-5)
+
+
+def chair_cloud(fillet: float, seed=0, n=4000):
+    """A chair: a 0.46 m square seat (top at 0.45 m) with corners rounded by `fillet`,
+    four legs and a back rest standing behind the seat up to 0.9 m."""
+    rng = np.random.default_rng(seed)
+    h = 0.23
+    seat = np.c_[rng.uniform(-h, h, n), rng.uniform(-h, h, n), rng.uniform(0.43, 0.45, n)]
+    c = np.maximum(np.abs(seat[:, :2]) - (h - fillet), 0.0)  # beyond the corner circles' centres
+    seat = seat[np.hypot(c[:, 0], c[:, 1]) <= fillet]
+    legs = [np.c_[sx * 0.2 + rng.uniform(-0.015, 0.015, 200), sy * 0.2 + rng.uniform(-0.015, 0.015, 200),
+                  rng.uniform(0.0, 0.43, 200)] for sx in (-1, 1) for sy in (-1, 1)]
+    back = np.c_[rng.uniform(-0.2, 0.2, 800), rng.uniform(0.25, 0.27, 800), rng.uniform(0.6, 0.9, 800)]
+    return np.vstack([seat] + legs + [back])
+
+
+def test_seat_features_find_the_seat_and_its_rounding():
+    names = detail.SEAT_FEATURE_NAMES
+    sharp, round_ = (detail.seat_features(preprocess(chair_cloud(r)).local) for r in (0.005, 0.08))
+    for f in (sharp, round_):
+        assert f.shape == (len(names),) and np.isfinite(f).all()
+        assert abs(f[names.index("seat_z")] - 0.44) < 0.02
+        assert abs(f[names.index("seat_length")] - 0.46) < 0.03 and abs(f[names.index("seat_width")] - 0.46) < 0.03
+    gap = names.index("seat_corner_gap_mean")
+    assert round_[gap] > sharp[gap] + 1.0  # in point spacings: about 3.3 cm against nothing
+    ratio = names.index("seat_corner_ratio_6cm_mean")
+    assert round_[ratio] < 0.8 < sharp[ratio]
+    # A cloud with nothing between a quarter and four fifths of its height: all missing.
+    flat = np.c_[np.random.default_rng(2).uniform(0, 1, (200, 2)), np.full(200, 0.7)]
+    assert (detail.seat_features(preprocess(flat).local)[:3] == -1).all()
+
+
+def test_percentiles_are_numpys():
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 100, 2048):
+        v = rng.normal(size=n)
+        for q in ([0.5, 99.5], [5, 50], [90], [0, 100]):
+            np.testing.assert_array_equal(detail._percentiles(v, q), np.percentile(v, q))

@@ -260,6 +260,11 @@ def train_params(args) -> int:
     t_feat = time.perf_counter() - t0 - t_data
     arrays, classes, validation, fit_s, max_diff = {}, {}, {}, 0.0, 0.0
     n_meas = len(detail_mod.MEASURED_NAMES)
+    # --ablate-features: measured features left out (held constant), to see what they earn.
+    ablated = [i for i, n in enumerate(detail_mod.MEASURED_NAMES)
+               if any(n.startswith(pre) for pre in args.ablate_features or [])]
+    if args.ablate_features:
+        print(f"ablated: {len(ablated)} measured features starting with {', '.join(args.ablate_features)}")
     stage_trees = {}
     for ci, c in enumerate(model.classes):
         a, b = model.slices[ci]
@@ -270,6 +275,7 @@ def train_params(args) -> int:
             net = np.clip(z["params"][s, a:b].astype(np.float64), 0.0, 1.0)
             X = np.stack([ParamStage.inputs(f, p, l) for f, p, l in
                           zip(z["measured"][s], net, z["logits"][s, ci])])
+            X[:, ablated] = 0.0  # a constant: the trees never split on them
             return X, net, z["true"][s, :k]
         Xt, nt, yt = rows(T)
         dw = T["domain_weight"][T["labels"] == c.name]
@@ -352,6 +358,7 @@ def train_params(args) -> int:
                                    "count": int(sum(len(p["labels"]) for p in parts[len(trs):])),
                                    "weight": args.room_weight, "validation": rooms_vals.get("val"),
                                    "pipeline_validation": rooms_vals.get("pipeline_val")},
+                         "ablated_features": [detail_mod.MEASURED_NAMES[i] for i in ablated],
                          "trees": stage_trees, "fit_s": round(fit_s, 1), "data_s": round(t_data, 1),
                          "features_s": round(t_feat, 1), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
             "validation": {"per_class": validation, "Erm_network": erm_net, "Erm_stage": erm_new,
@@ -389,6 +396,9 @@ def main(argv=None) -> int:
     ap.add_argument("--room-val-rooms", type=int, default=150, help="rooms of the --room-val-seed data set (150)")
     ap.add_argument("--room-weight", type=float, default=1.0,
                     help="--params: room clouds' rows are drawn this many times as often as isolated ones")
+    ap.add_argument("--ablate-features", action="append", default=None, metavar="PREFIX",
+                    help="--params: train without the measured features whose names start with PREFIX "
+                         "(repeatable; they are held constant), to measure what they add")
     ap.add_argument("--data-dir", default=os.path.join(REPO, "data"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="default: <model>.detail.json beside the model")

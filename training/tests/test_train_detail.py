@@ -78,6 +78,18 @@ def test_tiny_params_training_writes_a_loadable_stage(tmp_path):
     assert loaded.params_stage is not None and set(meta["classes"]) == set(loaded.class_names)
     out = loaded.outputs([np.random.default_rng(0).uniform(0, 1, (500, 3))])
     assert out.params.shape == out.network_params.shape and np.isfinite(out.params).all()
+    # The ablation: the same data, the seat features left out; no tree splits on them.
+    ablated_path = str(tmp_path / "ablated.params.npz")
+    assert train_detail.main(["--params", "--model", model, "--count", "24", "--val-count", "3", "--seed", "900210",
+                              "--val-seed", "900211", "--data-dir", str(tmp_path / "data"), "--workers", "1",
+                              "--ablate-features", "seat_", "--out", ablated_path]) == 0
+    with np.load(ablated_path, allow_pickle=False) as z:
+        meta2 = json.loads(str(z["meta"]))
+        seat = [i for i, n in enumerate(MEASURED_NAMES) if n.startswith("seat_")]
+        assert meta2["training"]["ablated_features"] == [MEASURED_NAMES[i] for i in seat] and seat
+        for name in meta2["classes"]:
+            used = z[f"{name}/feature"][~z[f"{name}/is_leaf"]]
+            assert not np.isin(used, seat).any()
 
 
 def test_room_clouds_are_a_data_set_of_the_rooms_instances(tmp_path):
