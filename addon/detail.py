@@ -140,6 +140,7 @@ def shape_features(local: np.ndarray) -> np.ndarray:
 def measure(local: np.ndarray) -> np.ndarray:
     """Everything the stages read from one cloud: shape_features, features_local, then
     seat_features (len(MEASURED_NAMES),). The one function training and inference both call."""
+    local = _subset(local)  # once: the three then find it within N_POINTS and keep it whole
     return np.concatenate([shape_features(local), features_local(local), seat_features(local)])
 
 
@@ -370,19 +371,18 @@ class Trees:
             depth += 1
 
     def _flatten(self) -> None:
-        """Flat (n_trees * max_nodes) arrays with global node indices; a leaf is its own
-        child with an infinite threshold, so the walk needs no leaf test per level."""
+        """Flat (n_trees * max_nodes) arrays with global node indices. The walk reads a
+        node's feature, threshold and children only while it is not a leaf."""
         T, n = self.is_leaf.shape
-        base = (np.arange(T) * n)[:, None]
-        leaf = self.is_leaf
-        self._f_feature = np.where(leaf, 0, self.feature).ravel()
-        self._f_threshold = np.where(leaf, np.inf, self.threshold).ravel()
-        self._f_left = np.where(leaf, np.arange(n)[None, :], self.left).ravel() + np.repeat(base.ravel(), n)
-        self._f_right = np.where(leaf, np.arange(n)[None, :], self.right).ravel() + np.repeat(base.ravel(), n)
-        self._f_missing_left = (self.missing_left & ~leaf).ravel() | leaf.ravel()
+        offset = np.repeat(np.arange(T) * n, n)
+        self._f_feature = self.feature.ravel()
+        self._f_threshold = self.threshold.ravel()
+        self._f_left = self.left.ravel() + offset
+        self._f_right = self.right.ravel() + offset
+        self._f_missing_left = self.missing_left.ravel()
         self._f_value = self.value.ravel()
-        self._f_leaf = leaf.ravel()
-        self._roots = base.ravel()
+        self._f_leaf = self.is_leaf.ravel()
+        self._roots = np.arange(T) * n
 
     def _leaf_values(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))
