@@ -15,7 +15,7 @@ import numpy as np
 
 from .detail import DetailStage, ParamStage, load_detail, load_params_stage, measure
 from .errors import ScanToCADError
-from .preprocess import preprocess_all, preprocess_points, resolve_settings, stack_prepared
+from .preprocess import preprocess_points, preprocess_variants, resolve_settings, stack_prepared
 from .registry import PACKAGE_ROOT, Registry, TemplateClass, load_registry
 
 ONNX_DIR = os.path.join(PACKAGE_ROOT, "onnx")
@@ -101,23 +101,40 @@ class Model:
         self.slices = [tuple(meta["param_slices"][c.name]) for c in classes]
         self.lows = np.concatenate([c.lows for c in classes])
         self.highs = np.concatenate([c.highs for c in classes])
+        # Test-time variants (preprocess.preprocess_variants): mirrored only where the model
+        # was trained on mirrored clouds (the furniture model; not the robot, whose arm is not
+        # mirror symmetric). `variants` is what a call without its own count uses.
+        augment = (meta.get("training") or {}).get("augment") or {}
+        self.mirror = float(augment.get("flip", 0.0)) > 0.0
+        self.variants = 1
 
     @property
     def class_names(self) -> list[str]:
         return [c.name for c in self.classes]
 
     def inputs(self, clouds: Sequence[np.ndarray]) -> dict:
-        """The network inputs for these clouds (preprocessing only)."""
-        return self._prepare(clouds)[0]
+        """The network inputs for these clouds (preprocessing only, no variants)."""
+        return self._prepare(clouds, 1)[0]
 
-    def _prepare(self, clouds: Sequence[np.ndarray]) -> tuple[dict, list | None]:
-        """(network inputs, each cloud's cleaned canonical points or None for a point model)."""
+    def _variants(self, variants: int | None) -> int:
+        n = self.variants if variants is None else variants
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ScanToCADError(f"The number of test-time variants must be a whole number >= 1, got {n!r}")
+        return int(n)
+
+    def _prepare(self, clouds: Sequence[np.ndarray], variants: int) -> tuple[dict, list | None]:
+        """(network inputs, each cloud's cleaned canonical points or None for a point model).
+        A voxel model gets `variants` inputs per cloud, cloud by cloud (B * variants rows)."""
         if self.input == "points":
+            if variants != 1:
+                raise ScanToCADError(f"The point-based model {self.path} has no test-time variants")
             outs = [preprocess_points(c, self.n_points, self.settings) for c in clouds]
             return {"points": np.stack([o[0] for o in outs]), "size": np.stack([o[1] for o in outs])}, None
-        preps = preprocess_all(clouds, self.settings)
-        voxels, size = stack_prepared(preps)
-        return {"voxels": voxels, "size": size}, [p.local for p in preps]
+        if len(clouds) == 0:
+            raise ScanToCADError("No point clouds to preprocess")
+        preps = [preprocess_variants(c, variants, self.settings, self.mirror) for c in clouds]
+        voxels, size = stack_prepared([p for ps in preps for p in ps])
+        return {"voxels": voxels, "size": size}, [ps[0].local for ps in preps]
 
     def run(self, feeds: dict) -> tuple[np.ndarray, np.ndarray]:
         """Raw outputs: logits (B, n_classes), params (B, P_total) normalised."""
@@ -127,12 +144,22 @@ class Model:
             raise ScanToCADError(f"The model {self.path} failed to run: {exc}") from exc
         return logits, params
 
-    def outputs(self, clouds: Sequence[np.ndarray]) -> Outputs:
+    def outputs(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> Outputs:
         """The network, then the model's detail stages where it has them: the pair stage
         splits a confused pair's probability, the parameter stage corrects the estimate
-        of each cloud's identified class. The points are measured once for both."""
-        feeds, locals_ = self._prepare(clouds)
+        of each cloud's identified class. The points are measured once for both.
+
+        variants (default: self.variants): with n > 1 the network also sees n - 1
+        test-time variants of each cloud (preprocess.preprocess_variants: mirrored where the
+        model allows it, subsets with jitter) in the same batched call, and its logits and
+        parameters are the means over the n; the detail stages then read the cloud itself
+        with those means. network_params are the means too."""
+        n = self._variants(variants)
+        feeds, locals_ = self._prepare(clouds, n)
         logits, net_params = self.run(feeds)
+        if n > 1:
+            logits = logits.reshape(len(clouds), n, -1).mean(axis=1)
+            net_params = net_params.reshape(len(clouds), n, -1).mean(axis=1)
         probs = _softmax(logits.astype(np.float64))
         params = net_params
         if locals_ is not None:
@@ -143,16 +170,17 @@ class Model:
                 params = self.params_stage.apply(measured, logits, net_params, probs.argmax(1))
         return Outputs(logits, probs, params, net_params)
 
-    def classify(self, clouds: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def classify(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Class probabilities (B, n_classes) float64 and normalised params (B, P_total)."""
-        out = self.outputs(clouds)
+        out = self.outputs(clouds, variants)
         return out.probs, out.params
 
-    def predict(self, clouds: Sequence[np.ndarray]) -> list[Prediction]:
-        """clouds: list of (N_i, 3) levelled point arrays in metres -> one Prediction each."""
+    def predict(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> list[Prediction]:
+        """clouds: list of (N_i, 3) levelled point arrays in metres -> one Prediction each.
+        variants: test-time variants per cloud (`outputs`; default self.variants)."""
         if len(clouds) == 0:
             return []
-        probs, params = self.classify(clouds)
+        probs, params = self.classify(clouds, variants)
         raw = self.lows + np.clip(params.astype(np.float64), 0.0, 1.0) * (self.highs - self.lows)
         out = []
         for b in range(len(clouds)):
@@ -166,11 +194,12 @@ class Model:
 
 
 def load_model(name_or_path: str, registry: Registry | None = None, threads: int = 2,
-               detail: bool = True) -> Model:
+               detail: bool = True, variants: int = 1) -> Model:
     """Load a model by name ("furniture", "robot") or .onnx path and check its
     metadata (<same path>.json) against the registry; with `detail`, its detail
     stages too, where it has them (<same path>.detail.json: the pair stage;
-    <same path>.params.npz: the parameter stage). Raises ScanToCADError for a
+    <same path>.params.npz: the parameter stage). variants: the test-time variants a
+    predict call uses by default (Model.outputs). Raises ScanToCADError for a
     missing, corrupt or mismatched model or stage."""
     import onnxruntime as ort
 
@@ -207,6 +236,7 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
         raise ScanToCADError(f"Model {path} outputs {out_shapes} do not match its metadata "
                              f"({len(classes)} classes, {p_total} parameters)")
     model = Model(path, meta, classes, session)
+    model.variants = model._variants(variants)
     if detail:
         model.detail = load_detail(path, model.class_names)
         model.params_stage = load_params_stage(path, model.class_names, model.slices)

@@ -182,7 +182,48 @@ def preprocess(points: np.ndarray, settings: Mapping | None = None) -> Prepared:
     array is never modified. Raises ScanToCADError if fewer than
     `min_points` finite points remain."""
     s = resolve_settings(settings)
+    return _prepare_clean(_valid_points(points, s), s)
+
+
+#: Test-time variants (`preprocess_variants`): variant k > 0 is the cleaned cloud mirrored
+#: in Y where k is odd (the furniture model trained with mirrored clouds), and from k = 2 a
+#: random VARIANT_KEEP of its points with Gaussian jitter of VARIANT_JITTER metres (both within
+#: the training augmentation), drawn with seed k: the same cloud always gives the same variants.
+VARIANT_KEEP = 0.8
+VARIANT_JITTER = 0.002
+
+
+def variant_points(pts: np.ndarray, k: int, mirror: bool = True) -> np.ndarray:
+    """Variant k of a cleaned (N, 3) cloud (see VARIANT_KEEP); k = 0 is the cloud itself.
+    Without `mirror` (a model not trained on mirrored clouds: the robot) every k > 0 is a
+    subset with jitter."""
+    if k == 0:
+        return pts
+    q = np.array(pts, dtype=np.float64)
+    if mirror and k % 2 == 1:
+        q[:, 1] = -q[:, 1]
+    if k >= 2 or not mirror:
+        rng = np.random.default_rng(k)
+        n = max(min(len(q), 16), int(round(len(q) * VARIANT_KEEP)))
+        q = q[np.sort(rng.choice(len(q), n, replace=False))]
+        q += rng.normal(0.0, VARIANT_JITTER, q.shape)
+    return q
+
+
+def preprocess_variants(points: np.ndarray, n: int, settings: Mapping | None = None,
+                        mirror: bool = True) -> list[Prepared]:
+    """`preprocess` of the cloud and of its n - 1 test-time variants (`variant_points`):
+    the outlier removal runs once, each variant is then canonicalised and voxelised as
+    `preprocess` does. The first is exactly `preprocess(points, settings)`."""
+    if n < 1:
+        raise ScanToCADError(f"The number of test-time variants must be at least 1, got {n}")
+    s = resolve_settings(settings)
     pts = _valid_points(points, s)
+    return [_prepare_clean(variant_points(pts, k, mirror), s) for k in range(n)]
+
+
+def _prepare_clean(pts: np.ndarray, s: dict) -> Prepared:
+    """Canonicalise and voxelise a cleaned cloud (the body of `preprocess`)."""
     local, center, rot, size, extent = _canonicalise(pts, s)
     g = s["grid"]
     # Grid unit cube: x, y in [-0.5, 0.5] * extent, z in [0, 1] * extent.

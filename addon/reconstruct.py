@@ -159,6 +159,10 @@ class ReconstructSettings:
     same_group_overlap: float = 0.5
     model: str = "auto"                 # "auto" = every given model, best confidence wins
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
+    # Network passes per cluster, averaged: the cluster and its test-time variants
+    # (preprocess.preprocess_variants; 4 passes: furniture Erm 0.0543 -> 0.0514 on the test
+    # set of seed 777000, robot 1.89 -> 1.77 deg). 1 = the cluster alone.
+    test_time_variants: int = 4
     icp_yaw_starts: int = 6
     split_poor_fit_extent: float = 1.0  # a poorly fitting cluster this wide is split and tried again
     footprint_band: float = 0.08        # frame-bound models (the robot): the lowest slab that shows the base
@@ -211,6 +215,9 @@ class ReconstructSettings:
             raise ScanToCADError("Setting ransac_iterations must be a positive integer")
         if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
             raise ScanToCADError("cluster_min_points and icp_yaw_starts must be at least 1")
+        v = self.test_time_variants
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 16:
+            raise ScanToCADError(f"Setting test_time_variants must be a whole number from 1 to 16, got {v!r}")
 
 
 @dataclass
@@ -1233,7 +1240,8 @@ def _turned(cloud: np.ndarray, yaw: float) -> np.ndarray:
 
 def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band: float = 0.08,
                  footprints: list[np.ndarray] | None = None,
-                 frame_ok: Callable[[str, Frame], bool] | None = None) -> list[list[tuple[Any, str, Any]]]:
+                 frame_ok: Callable[[str, Frame], bool] | None = None,
+                 variants: int = 1) -> list[list[tuple[Any, str, Any]]]:
     """Every model's predictions per cloud, [(prediction, model name, frame hint)], one
     batched predict call per model. A frame-bound model sees each cloud turned into
     its four candidate template frames (frame_hints) and gives one prediction per frame,
@@ -1243,7 +1251,8 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
     footprint_band metres are used. frame_ok(model name, frame): where given, only the
     frames it accepts are run through the network (the footprint check the placement
     makes anyway, made before the inference it saves); a cloud with none accepted
-    keeps its first frame, for its report."""
+    keeps its first frame, for its report. variants: the network passes per cloud
+    (inference.Model.outputs: the cloud and its test-time variants, averaged)."""
     out: list[list[tuple[Any, str, Any]]] = [[] for _ in clouds]
 
     def hints(i):
@@ -1260,7 +1269,7 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
             owner = [(i, h) for i, hs in enumerate(frames) for h in hs]
         else:
             batch, owner = list(clouds), [(i, None) for i in range(len(clouds))]
-        preds = model.predict(batch)
+        preds = model.predict(batch, variants=variants)
         if len(preds) != len(batch):
             raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(batch)} clusters")
         for (i, hint), p in zip(owner, preds):
@@ -1498,7 +1507,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         if any(is_frame_bound(m) for _, m in _model_items(models, settings.model)):
             footprints = _footprint_clouds(lev, keep, band, floor_sigma, [vidx for _, vidx, _ in built], settings)
         predictions = identify_all(clouds, models, settings.model, settings.footprint_band, footprints,
-                                   frame_ok)
+                                   frame_ok, settings.test_time_variants)
         st.done("identify")
 
         objects: list[FittedObject] = []

@@ -340,7 +340,7 @@ def test_frames_unlike_the_template_base_are_not_run_through_the_network():
     class FrameBound:  # a one-class model trained in its template's frame, like the robot's
         settings = {"canonical_yaw": False}
 
-        def predict(self, clouds):
+        def predict(self, clouds, variants=1):
             seen.append(len(clouds))
             return [("Robot", 1.0) for _ in clouds]
 

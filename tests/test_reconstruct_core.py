@@ -53,7 +53,7 @@ class HeightPredictor:
         self.truth, self.perturb, self.calls = truth, perturb, 0
         self.registry = load_registry()
 
-    def predict(self, clouds):
+    def predict(self, clouds, variants=1):
         self.calls += 1
         out = []
         for c in clouds:
@@ -248,7 +248,7 @@ def test_unknown_model_name_is_a_clear_error(scene):
 class NobodyPredictor:
     name = "furniture"
 
-    def predict(self, clouds):
+    def predict(self, clouds, variants=1):
         return [Prediction("Table_3", 0.01, np.array([0.8, 0.5, 0.7, 0.1])) for _ in clouds]
 
 
@@ -297,7 +297,7 @@ def test_real_templates_are_placed_and_refined():
         pts = np.concatenate(parts)
 
         class Predictor:
-            def predict(self, clouds):
+            def predict(self, clouds, variants=1):
                 out = []
                 for c in clouds:
                     h = c[:, 2].max()
@@ -447,7 +447,7 @@ class RunnerUpPredictor:
         self.reg = load_registry()
         self.names = ["Table_3", "Chair_2"]  # the classes standin_evaluate can build
 
-    def predict(self, clouds):
+    def predict(self, clouds, variants=1):
         out = []
         for c in clouds:
             h = c[:, 2].max()
@@ -482,7 +482,7 @@ def test_runner_up_class_that_fits_better_wins(scene):
 class ChairOnlyModel:
     """A one-class stand-in (like the robot model): every cluster is Chair_2, its
     parameters those of the nearest-height truth chair."""
-    def predict(self, clouds):
+    def predict(self, clouds, variants=1):
         chairs = [t for t in TRUTH if t[0] == "Chair_2"]
         out = []
         for c in clouds:
@@ -497,7 +497,7 @@ def test_another_models_class_must_fit_much_better(scene):
     # not among its candidates); a second, one-class model offers Chair_2. Its fit of the
     # chairs is far better: it wins at the default model_switch_margin ...
     class TableOnly(RunnerUpPredictor):
-        def predict(self, clouds):
+        def predict(self, clouds, variants=1):
             out = []
             for p in super().predict(clouds):
                 probs = np.full(len(self.names), 0.005)
@@ -521,7 +521,7 @@ def test_confident_wrong_template_is_a_poor_fit():
     class AlwaysTable:
         name = "furniture"
 
-        def predict(self, clouds):
+        def predict(self, clouds, variants=1):
             return [Prediction("Table_3", 0.99, np.array([0.6, 0.4, 0.65, 0.06])) for _ in clouds]
 
     res = reconstruct(make_scene(seed=1), AlwaysTable(), standin_evaluate, ReconstructSettings(refine=False))
@@ -538,7 +538,7 @@ class _Recorder:
     def __init__(self):
         self.seen = []
 
-    def predict(self, clouds):
+    def predict(self, clouds, variants=1):
         self.seen.extend(clouds)
         return [Prediction("Table_3", 0.01, np.array([0.8, 0.5, 0.7, 0.1])) for _ in clouds]
 
@@ -673,7 +673,7 @@ def test_ransac_planes_are_found_and_the_same_every_run():
 
 class FloorOnlyPredictor(HeightPredictor):
     """HeightPredictor that names a floating cloud (a piece of a split) a doubtful guess."""
-    def predict(self, clouds):
+    def predict(self, clouds, variants=1):
         out = [None] * len(clouds)
         standing = [i for i, c in enumerate(clouds) if c[:, 2].min() < 0.1]
         for i, p in zip(standing, super().predict([clouds[i] for i in standing])):
@@ -801,7 +801,7 @@ class PartialPredictor:
     without the legs under them."""
     name = "furniture"
 
-    def predict(self, clouds):
+    def predict(self, clouds, variants=1):
         out = []
         for c in clouds:  # the chair's parameters: those of the chair of that height
             chair = min(TRUTH[1:], key=lambda t: abs(standin_evaluate(*t[:2])[0][:, 2].max() - c[:, 2].max()))
