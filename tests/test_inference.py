@@ -11,7 +11,7 @@ import pytest
 
 from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.inference import ONNX_DIR, load_model
-from scan_to_cad.addon.preprocess import resolve_settings
+from scan_to_cad.addon.preprocess import preprocess_variants, resolve_settings, stack_prepared
 from scan_to_cad.addon.registry import load_registry
 
 FIXTURE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "tiny_furniture.onnx")
@@ -86,6 +86,32 @@ def test_batched_equals_single(tiny):
         np.testing.assert_allclose(single.params, b.params, atol=1e-6)
 
 
+def test_variants_average_the_network_over_the_variants(tiny):
+    model = load_model(tiny[0])
+    assert model.variants == 1 and not model.mirror  # the tiny model records no mirrored training
+    cs = clouds(3, seed=5)
+    out = model.outputs(cs, variants=3)
+    lo, pa = [], []
+    for c in cs:
+        v, s = stack_prepared(preprocess_variants(c, 3, model.settings, model.mirror))
+        lg, pr = model.run({"voxels": v, "size": s})
+        lo.append(lg.mean(0))
+        pa.append(pr.mean(0))
+    np.testing.assert_allclose(out.logits, np.stack(lo), atol=1e-5)
+    np.testing.assert_allclose(out.network_params, np.stack(pa), atol=1e-5)
+    assert not np.allclose(model.outputs(cs, variants=1).logits, out.logits)
+    # load_model's count is every call's default; a call's own count wins
+    three = load_model(tiny[0], variants=3)
+    np.testing.assert_allclose(three.outputs(cs).logits, out.logits, atol=1e-6)
+    np.testing.assert_allclose(three.outputs(cs, variants=1).logits, model.outputs(cs).logits, atol=1e-6)
+    assert [p.class_name for p in three.predict(cs)] == [model.class_names[i] for i in out.probs.argmax(1)]
+    for bad in (0, -2, 1.5, True, "4"):
+        with pytest.raises(ScanToCADError, match="variants"):
+            model.predict(cs, variants=bad)
+    with pytest.raises(ScanToCADError, match="variants"):
+        load_model(tiny[0], variants=0)
+
+
 def test_refuses_other_registry(tiny):
     path, meta = tiny
     bad = dict(meta, registry_fingerprint="0" * 64)
@@ -142,6 +168,8 @@ def test_shipped_model_loads_and_runs(name):
     if not os.path.exists(path):
         pytest.skip(f"{path} not shipped yet")
     model = load_model(name)
+    # mirrored variants only for the model trained on mirrored clouds (the robot's arm is not symmetric)
+    assert model.mirror == (name == "furniture")
     feeds = model.inputs(clouds(2))
     logits, params = model.run(feeds)
     assert logits.dtype == np.float32 and params.dtype == np.float32

@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 
 from scan_to_cad.addon.errors import ScanToCADError
-from scan_to_cad.addon.preprocess import (DEFAULT_SETTINGS, canonical_rotation, preprocess,
-                                          preprocess_batch, preprocess_points, resolve_settings)
+from scan_to_cad.addon.preprocess import (DEFAULT_SETTINGS, VARIANT_KEEP, canonical_rotation, preprocess,
+                                          preprocess_batch, preprocess_points, preprocess_variants,
+                                          resolve_settings, variant_points)
 
 
 def chair_like(seed: int = 0, n: int = 3000) -> np.ndarray:
@@ -150,3 +151,31 @@ def test_stray_points_do_not_stretch_the_size_vector():
     np.testing.assert_allclose(preprocess(noisy).size, ref, atol=0.02)
     raw = preprocess(noisy, {"outlier_neighbors": 0}).size
     assert np.abs(raw - ref).max() > 0.5
+
+
+def test_variants_are_the_cloud_its_mirror_and_seeded_subsets():
+    pts = chair_like()
+    vs = preprocess_variants(pts, 4)
+    assert len(vs) == 4
+    first = preprocess(pts)
+    np.testing.assert_array_equal(vs[0].voxels, first.voxels)
+    np.testing.assert_array_equal(vs[0].size, first.size)
+    # 1: the mirror in Y (exactly, so its canonical frame is the mirror of the cloud's)
+    mirrored = pts * [1.0, -1.0, 1.0]
+    np.testing.assert_array_equal(variant_points(pts, 1), mirrored)
+    np.testing.assert_array_equal(vs[1].voxels, preprocess(mirrored).voxels)
+    # 2 (not mirrored), 3 (mirrored): 80% of the points, jittered by millimetres, the same every time
+    for k, src in ((2, pts), (3, mirrored)):
+        q = variant_points(pts, k)
+        assert len(q) == round(len(pts) * VARIANT_KEEP)
+        nearest = np.sort(np.linalg.norm(q[:200, None, :] - src[None, :, :], axis=2), axis=1)[:, 0]
+        assert nearest.max() < 0.012 and nearest.mean() > 1e-4
+        np.testing.assert_array_equal(q, variant_points(pts, k))
+    # the variants differ from the cloud, and from each other
+    assert all(not np.array_equal(vs[0].voxels, v.voxels) for v in vs[1:])
+    # without mirroring (a model not trained on mirrored clouds) every variant is a subset
+    plain = variant_points(pts, 1, mirror=False)
+    assert len(plain) == round(len(pts) * VARIANT_KEEP)
+    assert np.sort(np.linalg.norm(plain[:200, None, :] - pts[None], axis=2), axis=1)[:, 0].max() < 0.012
+    with pytest.raises(ScanToCADError):
+        preprocess_variants(pts, 0)

@@ -52,9 +52,11 @@ class HeightPredictor:
     def __init__(self, truth, perturb=0.05):
         self.truth, self.perturb, self.calls = truth, perturb, 0
         self.registry = load_registry()
+        self.variants = []
 
     def predict(self, clouds, variants=1):
         self.calls += 1
+        self.variants.append(variants)
         out = []
         for c in clouds:
             assert c.ndim == 2 and c.shape[1] == 3 and abs(c[:, 2].min()) < 0.1  # levelled, on the floor
@@ -143,6 +145,7 @@ def test_zup_scene_is_reconstructed(scene, zup_result):
     assert res.floor_found and abs(res.floor_height) < 0.01
     assert np.allclose(res.up_rotation, np.eye(3), atol=0.01)
     assert model.calls == 1  # one batched call for all clusters
+    assert model.variants == [ReconstructSettings().test_time_variants] and model.variants[0] > 1
     check_objects(res)
     fr = [f for f, _ in stages]
     assert fr == sorted(fr) and fr[-1] == 1.0
@@ -232,7 +235,9 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("min_inlier_fitness", 1.5), ("every_class_min_fitness", -0.1),
                                          ("doubtful_fitness", 1.2), ("trusted_confidence", -0.5),
                                          ("same_group_overlap", 1.5), ("refine_fixed", {"Table_3": "legDia"}),
-                                         ("refine_fixed", {"Table_3": ["no_such_parameter"]})])
+                                         ("refine_fixed", {"Table_3": ["no_such_parameter"]}),
+                                         ("test_time_variants", 0), ("test_time_variants", 2.5),
+                                         ("test_time_variants", True)])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import glob
 import os
-import platform
 import tempfile
 import time
 
@@ -22,7 +21,9 @@ import numpy as np
 
 from scan_to_cad.addon.datagen import generate_dataset, load_shard
 from scan_to_cad.addon.inference import ONNX_DIR, load_model
-from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, update_section as write_section
+from scan_to_cad.addon.reconstruct import ReconstructSettings
+from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, machine_info
+from scan_to_cad.tools.results_doc import update_section as write_section
 
 TARGET_MS = 10.0
 THREADS = 2
@@ -69,6 +70,10 @@ def bench_model(name: str, onnx_dir: str, calls: int) -> dict:
     n_rep = max(1, calls // 16)
     b_total = per_call_ms(model.predict, batches, n_rep)
     b_ort = per_call_ms(model.run, bfeeds, n_rep)
+    # As Reconstruct Scene runs it: the cloud and its test-time variants in one call.
+    n_var = ReconstructSettings().test_time_variants
+    var_total = per_call_ms(lambda c: model.predict([c], variants=n_var), clouds, calls)
+    var_b = per_call_ms(lambda b: model.predict(b, variants=n_var), batches, n_rep)
     bs = len(batches[0])
     stat = lambda a: {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)),  # noqa: E731
                       "mean_ms": float(a.mean())}
@@ -79,6 +84,8 @@ def bench_model(name: str, onnx_dir: str, calls: int) -> dict:
             "predict_pair": stat(pair_total) if pair else None,
             "stages": stages, "predict_network_only": stat(alone_total) if alone else None,
             "batch16_hz": float(bs / np.median(b_total) * 1e3),
+            "variants": n_var, "predict_variants": stat(var_total),
+            "batch16_variants_hz": float(bs / np.median(var_b) * 1e3),
             "batch16_onnxruntime_hz": float(bs / np.median(b_ort) * 1e3)}
 
 
@@ -86,7 +93,7 @@ def report(results: list[dict], calls: int, cmd: str) -> str:
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     out = ["## Inference benchmark (onnxruntime CPU, 2 threads)", "",
            f"Written by `{cmd}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
-           f"({platform.machine()}, {os.cpu_count()} cores; load average {load} at the end, a shared machine: "
+           f"({machine_info()}; load average {load} at the end, a shared machine: "
            f"other processes compete for the same cores). Clouds: fresh as-scanned kinect clouds of "
            f"2048 points (seed {SEED}). Batch 1: median (90th percentile) over {calls} calls.", "",
            "| model | preprocessing (ms) | onnxruntime only (ms) | Model.predict, batch 1 (ms) "
@@ -104,6 +111,12 @@ def report(results: list[dict], calls: int, cmd: str) -> str:
                     f"addon/detail.py; the parameter stage measures every cloud); the network alone "
                     f"(load_model(..., detail=False)) takes {r['predict_network_only']['median_ms']:.2f} ms "
                     f"median ({r['predict_network_only']['p90_ms']:.2f} ms 90th percentile) at batch 1."]
+        if r.get("predict_variants"):
+            v = r["predict_variants"]
+            out += ["", f"{r['name']}: with the {r['variants']} test-time variants Reconstruct Scene runs "
+                    f"(ReconstructSettings.test_time_variants; Model.predict(..., variants={r['variants']})): "
+                    f"{v['median_ms']:.2f} ms median ({v['p90_ms']:.2f} ms 90th percentile) at batch 1, "
+                    f"{r['batch16_variants_hz']:.0f} objects/s at batch 16."]
         if r.get("predict_pair"):
             ok = r["predict_pair"]["median_ms"] <= TARGET_MS
             out += ["", f"{r['name']}: Model.predict at batch 1 on the {' and '.join(r['detail_pair'])} clouds "

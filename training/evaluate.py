@@ -38,6 +38,7 @@ import torch
 from scan_to_cad.addon.datagen import generate_dataset
 from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.inference import Model, Outputs, load_model
+from scan_to_cad.addon.reconstruct import ReconstructSettings
 from scan_to_cad.addon.registry import load_registry
 from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, update_section as write_section
 
@@ -53,6 +54,8 @@ N_POINTS = 2048
 SENSOR = "kinect"
 TARGETS = {"accuracy": 0.99, "Erm": 0.02, "robot_mae_deg": 2.0, "ms_per_object": 10.0}
 THREADS = 2
+# The test-time variants Reconstruct Scene runs the networks with, also reported here.
+TEST_TIME_VARIANTS = ReconstructSettings().test_time_variants
 #: The paper's furniture numbers that survived text extraction (../shared/paper/NOTES.md):
 #: (class, parameter) -> (PointNet2-dagger Er, Ea, SMA-Net Er, Ea); Ea in mm or deg.
 PAPER = {
@@ -128,25 +131,27 @@ def run_onnx(model: Model, clouds: list, batch: int = 64) -> tuple[np.ndarray, n
     return np.concatenate(logits), np.concatenate(params)
 
 
-def model_outputs(model: Model, clouds: list, batch: int = 64) -> Outputs:
+def model_outputs(model: Model, clouds: list, batch: int = 64, variants: int | None = None) -> Outputs:
     """Model.outputs over all clouds (the network, then the model's detail stages where
-    it has them: what Model.predict uses), in one pass."""
-    out = [model.outputs(clouds[i:i + batch]) for i in range(0, len(clouds), batch)]
+    it has them: what Model.predict uses), in one pass; with `variants`, that many
+    test-time variants per cloud (Model.outputs)."""
+    out = [model.outputs(clouds[i:i + batch], variants) for i in range(0, len(clouds), batch)]
     return Outputs(*(np.concatenate([o[k] for o in out]) for k in range(len(Outputs._fields))))
 
 
-def speed_hz(model: Model, clouds: list, batch: int, n: int) -> float:
+def speed_hz(model: Model, clouds: list, batch: int, n: int, variants: int | None = None) -> float:
     """Objects per second through Model.predict (preprocessing + onnxruntime + decoding)."""
     n = min(n, len(clouds))
-    model.predict(clouds[:batch])  # warm-up
+    model.predict(clouds[:batch], variants)  # warm-up
     t = time.perf_counter()
     for i in range(0, n, batch):
-        model.predict(clouds[i:i + batch])
+        model.predict(clouds[i:i + batch], variants)
     return n / (time.perf_counter() - t)
 
 
-def speeds(model: Model, clouds: list) -> dict:
-    return {"batch1_hz": speed_hz(model, clouds, 1, 100), "batch16_hz": speed_hz(model, clouds, 16, 320)}
+def speeds(model: Model, clouds: list, variants: int | None = None) -> dict:
+    return {"batch1_hz": speed_hz(model, clouds, 1, 100, variants),
+            "batch16_hz": speed_hz(model, clouds, 16, 320, variants)}
 
 
 def check_predict_consistent(model: Model, clouds: list, scores: np.ndarray) -> None:
@@ -208,6 +213,17 @@ def evaluate_onnx(path: str, samples: Samples, layout: Layout, log=print) -> tup
                              "params_stage": (os.path.basename(model.params_stage.source)
                                               if model.params_stage else None)}
     m["speed"] = speeds(model, samples.points)
+    # As Reconstruct Scene runs it: the network over the cloud and its test-time variants.
+    n = TEST_TIME_VARIANTS
+    t = time.perf_counter()
+    tv = model_outputs(model, samples.points, variants=n)
+    log(f"{os.path.basename(path)} with {n} test-time variants: {time.perf_counter() - t:.1f} s")
+    mt = compute_metrics(samples.cls, tv.probs, tv.params, samples.raw, layout)
+    m["test_time"] = {"variants": n, "accuracy": mt["accuracy"], "confusion": mt["confusion"],
+                      "Erm": mt["Erm"], "Eam": mt["Eam"],
+                      "Er_avg": {c: v["Er_avg"] for c, v in mt["per_class"].items()},
+                      "speed": speeds(model, samples.points, n)}
+    m["abs_err_test_time"] = _abs_err(tv.params, samples, layout)
     m["abs_err"] = _abs_err(params, samples, layout)
     if model.params_stage is not None:
         m["abs_err_network"] = _abs_err(out.network_params, samples, layout)
@@ -290,6 +306,14 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
             ("Eam (Eq. 14, mm; one angle in deg)", lambda m: f"{m['Eam']:.2f}"),
             ("speed, batch 1 (Hz)", lambda m: f"{m['speed']['batch1_hz']:.0f}"),
             ("speed, batch 16 (Hz)", lambda m: f"{m['speed']['batch16_hz']:.0f}")]
+    tt = (sma or {}).get("test_time")
+    if tt:
+        rows += [(f"with {tt['variants']} test-time variants: accuracy / Erm / Eam",
+                  lambda m: (f"{_fmt_pct(m['test_time']['accuracy'])} / {m['test_time']['Erm']:.4f} / "
+                             f"{m['test_time']['Eam']:.2f}") if m.get("test_time") else "-"),
+                 (f"with {tt['variants']} test-time variants: speed, batch 1 / 16 (Hz)",
+                  lambda m: (f"{m['test_time']['speed']['batch1_hz']:.0f} / "
+                             f"{m['test_time']['speed']['batch16_hz']:.0f}") if m.get("test_time") else "-")]
     for label, f in rows:
         out.append(f"| {label} | " + " | ".join(f(m) for _, m in cols) + " |")
     trained = [training_summary(sma_meta) if m is sma and sma_meta else m.get("training", "?") for _, m in cols]
@@ -317,17 +341,25 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
                 f"the same clouds: Erm {alone['Erm']:.4f}, Eam {alone['Eam']:.2f} (per parameter below: "
                 "\"network Er\").", ""]
     net_er = (alone or {}).get("Er_avg") if alone and alone.get("params_stage") else None
+    tt_er = tt["Er_avg"] if tt else None
+    if tt:
+        out += [f"With {tt['variants']} test-time variants (what Reconstruct Scene runs, "
+                "`ReconstructSettings.test_time_variants`; `addon/preprocess.py` `preprocess_variants`): the "
+                "network also sees the cloud mirrored and 80% subsets of it with 2 mm jitter, in the same "
+                "batched call, its logits and parameters are averaged, then the detail stages read the cloud: "
+                f"accuracy {_fmt_pct(tt['accuracy'])}, Erm {tt['Erm']:.4f} (per parameter below: "
+                f"\"{tt['variants']} variants Er\").", ""]
     floors = relative_floor(layout)
     out.append("Per class: accuracy and, per parameter, Er_avg / Ea_avg (Eq. 13; Ea in mm, or deg for angles). "
                "Parameters marked * can be 0, so their Er denominator is floored (see below).")
     out.append("")
     hdr = "| class | parameter | " + " | ".join(f"{n} Er / Ea" for n, _ in cols) + (
-        " | network Er |" if net_er else " |")
-    out += [hdr, "|---|---|" + "---:|" * (len(cols) + bool(net_er))]
+        " | network Er" if net_er else "") + (f" | {tt['variants']} variants Er" if tt_er else "") + " |"
+    out += [hdr, "|---|---|" + "---:|" * (len(cols) + bool(net_er) + bool(tt_er))]
     for ci, c in enumerate(layout.classes):
         accs = " | ".join(f"acc {_fmt_pct(m['per_class'][c.name]['accuracy'])} (n={m['per_class'][c.name]['n']})"
                           if c.name in m["per_class"] else "n/a" for _, m in cols)
-        out.append(f"| **{c.name}** | | {accs} |" + (" |" if net_er else ""))
+        out.append(f"| **{c.name}** | | {accs} |" + (" |" if net_er else "") + (" |" if tt_er else ""))
         a, _ = layout.slices[ci]
         for k, p in enumerate(c.params):
             star = "*" if p.min < floors[a + k] else ""
@@ -337,6 +369,8 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
                 cells.append(f"{pc['Er_avg'][p.name]:.3f} / {pc['Ea_avg'][p.name]:.2f}" if pc else "n/a")
             if net_er:
                 cells.append(f"{net_er[c.name][p.name]:.3f}" if c.name in net_er else "n/a")
+            if tt_er:
+                cells.append(f"{tt_er[c.name][p.name]:.3f}" if c.name in tt_er else "n/a")
             unit = "mm" if p.unit == "m" else "deg"
             out.append(f"| | {p.name}{star} ({unit}) | " + " | ".join(cells) + " |")
     out.append("")
@@ -367,6 +401,11 @@ def robot_summary(m: dict, layout: Layout) -> dict:
         out["network_only"] = {"mae_deg": {p.name: float(net[:, k].mean()) for k, p in enumerate(c.params)},
                                "mean_mae_deg": float(net.mean()),
                                "params_stage": m.get("network_only", {}).get("params_stage")}
+    if "abs_err_test_time" in m:
+        tt = m["abs_err_test_time"][:, layout.slices[0][0]:layout.slices[0][1]]
+        out["test_time"] = {"variants": m["test_time"]["variants"],
+                            "mae_deg": {p.name: float(tt[:, k].mean()) for k, p in enumerate(c.params)},
+                            "mean_mae_deg": float(tt.mean()), "speed": m["test_time"]["speed"]}
     return out
 
 
@@ -380,8 +419,14 @@ def robot_md(r: dict, meta: dict | None) -> list[str]:
         net = r["network_only"]
         out.append("| the network alone, without the parameter stage (deg) | "
                    + " | ".join(f"{net['mae_deg'][n]:.2f}" for n in names) + f" | {net['mean_mae_deg']:.2f} |")
+    if r.get("test_time"):
+        tt = r["test_time"]
+        out.append(f"| with {tt['variants']} test-time variants, as Reconstruct Scene runs it (deg) | "
+                   + " | ".join(f"{tt['mae_deg'][n]:.2f}" for n in names) + f" | {tt['mean_mae_deg']:.2f} |")
     out += ["",
-           f"Speed: {r['speed']['batch1_hz']:.0f} Hz at batch 1, {r['speed']['batch16_hz']:.0f} Hz at batch 16. "
+           f"Speed: {r['speed']['batch1_hz']:.0f} Hz at batch 1, {r['speed']['batch16_hz']:.0f} Hz at batch 16"
+           + (f" ({r['test_time']['speed']['batch1_hz']:.0f} / {r['test_time']['speed']['batch16_hz']:.0f} Hz "
+              f"with {r['test_time']['variants']} test-time variants). " if r.get("test_time") else ". ") +
            f"Training: {training_summary(meta) if meta else '?'}. Paper (Sect. 5.2): about 0.7 deg on A1, "
            f"0.6 deg on A2, 3.1 deg on A4.", ""]
     if r.get("network_only"):
@@ -438,9 +483,18 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
         if alone and alone.get("params_stage") and "Erm" in alone:
             tgt.append(f"| (furniture Erm of the network alone, without the parameter stage "
                        f"`{alone['params_stage']}`) | {alone['Erm']:.4f} | - |")
+        tt = furn.get("test_time")
+        if tt:
+            tgt.append(f"| (furniture with {tt['variants']} test-time variants, as Reconstruct Scene runs it: "
+                       f"accuracy / Erm) | {_fmt_pct(tt['accuracy'])} / {tt['Erm']:.4f} | "
+                       f"{_met(tt['accuracy'] >= TARGETS['accuracy'] and tt['Erm'] <= TARGETS['Erm'])} |")
     if robot:
         tgt.append(f"| robot mean absolute angle error <= 2 deg | {robot['mean_mae_deg']:.2f} deg | "
                    f"{_met(robot['mean_mae_deg'] <= TARGETS['robot_mae_deg'])} |")
+        if robot.get("test_time"):
+            tgt.append(f"| (robot with {robot['test_time']['variants']} test-time variants) | "
+                       f"{robot['test_time']['mean_mae_deg']:.2f} deg | "
+                       f"{_met(robot['test_time']['mean_mae_deg'] <= TARGETS['robot_mae_deg'])} |")
     out += tgt + [""]
     if furn or base:
         out += ["### Furniture", ""] + furniture_md(furn, base, layout_f, furn_meta)
@@ -450,7 +504,8 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
 
 
 def evaluation_entry(m: dict, sets_info: dict, base: dict | None = None) -> dict:
-    keep = {k: v for k, v in m.items() if k not in ("abs_err", "abs_err_network", "earlier_baseline")}
+    keep = {k: v for k, v in m.items()
+            if k not in ("abs_err", "abs_err_network", "abs_err_test_time", "earlier_baseline")}
     entry = {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "test_set": sets_info,
              "metrics": keep, "targets": TARGETS}
     if base is not None:
@@ -582,7 +637,8 @@ def main(argv=None) -> int:
                                  evaluation_entry(furn, sets["furniture"], base))
             if robot:
                 entry = evaluation_entry(robot["metrics"], sets["robot"])
-                entry["robot"] = {k: robot[k] for k in ("mae_deg", "p95_deg", "mean_mae_deg")}
+                entry["robot"] = {k: robot[k] for k in ("mae_deg", "p95_deg", "mean_mae_deg", "test_time")
+                                  if k in robot}
                 write_evaluation(os.path.splitext(paths["robot"])[0] + ".json", entry)
             log("wrote the evaluation into the models' metadata JSON")
     except ScanToCADError as exc:

@@ -54,7 +54,8 @@ def test_evaluate_end_to_end(ckpts, tmp_path):
     assert "keep me" in text and text.count("<!-- evaluate:start -->") == 1
     for needle in ("classification accuracy", "Erm (Eq. 14)", "Confusion matrix, SMA-Net",
                    "Confusion matrix, PointNet baseline", "| | p_seat (mm) |", "robot mean absolute angle error",
-                   "speed, batch 1 (Hz)", "seed 777000", "seed 777001"):
+                   "speed, batch 1 (Hz)", "seed 777000", "seed 777001",
+                   f"with {evaluate.TEST_TIME_VARIANTS} test-time variants, as Reconstruct Scene runs it"):
         assert needle in text, needle
     meta = json.load(open(onnx_dir / "furniture.json"))
     ev = meta["evaluation"]
@@ -62,8 +63,11 @@ def test_evaluate_end_to_end(ckpts, tmp_path):
     assert 0.0 <= ev["metrics"]["accuracy"] <= 1.0 and ev["metrics"]["speed"]["batch1_hz"] > 0
     assert ev["baseline"]["architecture"] == "pointnet"
     assert len(ev["metrics"]["confusion"]) == 10
+    tt = ev["metrics"]["test_time"]
+    assert tt["variants"] == evaluate.TEST_TIME_VARIANTS > 1 and 0.0 <= tt["accuracy"] <= 1.0 and tt["Erm"] >= 0
     robot = json.load(open(onnx_dir / "robot.json"))["evaluation"]
     assert set(robot["robot"]["mae_deg"]) == {"A1", "A2", "A3", "A4"}
+    assert set(robot["robot"]["test_time"]["mae_deg"]) == {"A1", "A2", "A3", "A4"}
     load_model(str(onnx_dir / "furniture.onnx"))  # still a valid shipped model after the update
 
     # Second run, no checkpoints: evaluates what is in onnx-dir and reuses the cached test sets.
