@@ -26,7 +26,6 @@ import argparse
 import glob
 import json
 import os
-import platform
 import shlex
 import sys
 import tempfile
@@ -40,7 +39,8 @@ from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.inference import Model, Outputs, load_model
 from scan_to_cad.addon.reconstruct import ReconstructSettings
 from scan_to_cad.addon.registry import load_registry
-from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, update_section as write_section
+from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, machine_info
+from scan_to_cad.tools.results_doc import update_section as write_section
 
 from . import export as export_mod
 from .data import Layout, Samples, dataset_is_current, layout_for, load_dataset, make_inputs
@@ -442,7 +442,7 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     out = ["## SMA-Net evaluation (paper Tables 1-3 on our data)", "",
            f"Written by `{cmd.strip()}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
-           f"({elapsed / 60:.1f} min; {platform.machine()}, {os.cpu_count()} cores, load average {load} "
+           f"({elapsed / 60:.1f} min; {machine_info()}, load average {load} "
            f"at the end: speeds are measured on a shared machine).", ""]
     for which, info in sets.items():
         out.append(f"- Test set {which}: {info['n']} as-scanned clouds ({info['per_class']} per class, "
