@@ -54,6 +54,10 @@ def settings_properties() -> dict:
         "confidence_threshold": FloatProperty(name="Confidence", default=d.confidence_threshold, min=0.0,
                                               max=1.0, subtype="FACTOR",
                                               description="Below this a cluster stays unidentified"),
+        "test_time_variants": IntProperty(name="Network Passes", default=d.test_time_variants, min=1, max=16,
+                                          description="Passes of the network per cluster, averaged: the "
+                                                      "cluster and variants of it (mirrored, subsets). "
+                                                      "1 is fastest, 4 estimates better"),
         "refine": BoolProperty(name="Refine", default=d.refine,
                                description="Adjust parameters and pose to minimise the point-to-mesh "
                                            "distance after the network's estimate"),
@@ -67,7 +71,8 @@ def settings_properties() -> dict:
 
 
 SETTING_NAMES = ["model", "model_file", "voxel_size", "cluster_eps", "cluster_min_points",
-                 "min_cluster_points", "confidence_threshold", "refine", "advanced", "deviation_range"]
+                 "min_cluster_points", "confidence_threshold", "test_time_variants", "refine", "advanced",
+                 "deviation_range"]
 
 
 def build_settings(props):
@@ -79,6 +84,7 @@ def build_settings(props):
     d.cluster_min_points = int(props.cluster_min_points)
     d.min_cluster_points = int(props.min_cluster_points)
     d.confidence_threshold = float(props.confidence_threshold)
+    d.test_time_variants = int(props.test_time_variants)
     d.refine = bool(props.refine)
     return jobs.override_settings(d, jobs.parse_overrides(props.advanced))
 
@@ -402,6 +408,7 @@ class SCAN2CAD_PT_reconstruct(_Child, bpy.types.Panel):
         col.prop(s, "min_cluster_points")
         col.prop(s, "cluster_min_points")
         col.prop(s, "confidence_threshold")
+        col.prop(s, "test_time_variants")
         col.prop(s, "refine")
         col.prop(s, "deviation_range")
         col.prop(s, "model_file")

@@ -323,6 +323,12 @@ def test_operator_results_list_and_colours(files, registered_addon):
     assert scene_snapshot() == before
     assert hasattr(bpy.types, "SCAN2CAD_PT_reconstruct") and hasattr(bpy.types, "SCAN2CAD_UL_results")
     assert bpy.context.scene.s2c_reconstruct.voxel_size == pytest.approx(ReconstructSettings().voxel_size)
+    # The network passes per cluster: the sidebar's default is the pipeline's, and it reaches the settings.
+    props = bpy.context.scene.s2c_reconstruct
+    assert props.test_time_variants == ReconstructSettings().test_time_variants
+    props.test_time_variants = 1
+    assert reconstruct_ops.build_settings(props).test_time_variants == 1
+    props.test_time_variants = ReconstructSettings().test_time_variants
 
 
 def _cli(*args):
