@@ -19,6 +19,10 @@ from .preprocess import preprocess_points, preprocess_variants, resolve_settings
 from .registry import PACKAGE_ROOT, Registry, TemplateClass, load_registry
 
 ONNX_DIR = os.path.join(PACKAGE_ROOT, "onnx")
+#: Rows per onnxruntime call (Model.run). 256 clouds x 4 variants of the furniture model in
+#: one call took 1.4 GB more peak memory, in calls of 32 rows 0.5 GB (most of it the inputs
+#: themselves), in the same time.
+RUN_CHUNK = 32
 
 
 @dataclass
@@ -137,12 +141,19 @@ class Model:
         return {"voxels": voxels, "size": size}, [ps[0].local for ps in preps]
 
     def run(self, feeds: dict) -> tuple[np.ndarray, np.ndarray]:
-        """Raw outputs: logits (B, n_classes), params (B, P_total) normalised."""
+        """Raw outputs: logits (B, n_classes), params (B, P_total) normalised. The session
+        runs on at most RUN_CHUNK rows at a time, so memory stays bounded however many
+        clusters (and variants of them) a scene has."""
+        n = len(next(iter(feeds.values())))
+        out = []
         try:
-            logits, params = self.session.run(["logits", "params"], feeds)
+            for a in range(0, max(n, 1), RUN_CHUNK):
+                out.append(self.session.run(["logits", "params"], {k: v[a:a + RUN_CHUNK] for k, v in feeds.items()}))
         except Exception as exc:  # onnxruntime raises its own exception types
             raise ScanToCADError(f"The model {self.path} failed to run: {exc}") from exc
-        return logits, params
+        if len(out) == 1:
+            return out[0][0], out[0][1]
+        return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
 
     def outputs(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> Outputs:
         """The network, then the model's detail stages where it has them: the pair stage

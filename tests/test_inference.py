@@ -112,6 +112,17 @@ def test_variants_average_the_network_over_the_variants(tiny):
         load_model(tiny[0], variants=0)
 
 
+def test_run_in_chunks_equals_one_call(tiny):
+    from scan_to_cad.addon.inference import RUN_CHUNK
+    model = load_model(tiny[0])
+    feeds = model.inputs(clouds(2 * RUN_CHUNK + 5, seed=6))
+    logits, params = model.run(feeds)
+    whole = model.session.run(["logits", "params"], feeds)
+    assert logits.shape == whole[0].shape and params.shape == whole[1].shape
+    np.testing.assert_allclose(logits, whole[0], atol=1e-5)
+    np.testing.assert_allclose(params, whole[1], atol=1e-5)
+
+
 def test_refuses_other_registry(tiny):
     path, meta = tiny
     bad = dict(meta, registry_fingerprint="0" * 64)
