@@ -267,9 +267,14 @@ class RefineResult:
     improved: bool
     V: np.ndarray | None = None  # the result's mesh where improved (saves evaluating it again)
     F: np.ndarray | None = None
+    gave_up: bool = False     # stopped early by `give_up`: the fit was not going to be kept
 
 
 class _BudgetSpent(Exception):
+    pass
+
+
+class _GaveUp(_BudgetSpent):
     pass
 
 
@@ -280,7 +285,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                prior_weight: float = 0.05, seed: int = 0,
                cancel: Callable[[], bool] | None = None,
                yaw_tolerance: float | None = None,
-               fixed: Sequence[int] = (), mean_before: float | None = None) -> RefineResult:
+               fixed: Sequence[int] = (), mean_before: float | None = None,
+               give_up: Sequence[tuple[int, float]] = (), give_up_distance: float = 0.05) -> RefineResult:
     """Adjust template parameters and pose to minimise the point-to-mesh distance.
 
     Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
@@ -293,6 +299,10 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     are in `fixed` keep their params0 values (ones the objective is known to pull the wrong
     way: ReconstructSettings.refine_fixed). mean_before: the start's mean deviation over
     `cluster`, where the caller has it (else it is computed).
+    give_up: (evaluations n, share s) pairs: once n evaluations are spent, the search stops
+    if none of them had at least the share s of the objective's cluster points within
+    give_up_distance of the mesh (a fit that far off is not kept: it costs the search
+    and is reported unidentified; ReconstructSettings.refine_give_up).
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
@@ -311,7 +321,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     hi = np.concatenate([np.ones(k), np.full(3, np.inf)])
     if yaw_tolerance is not None:
         lo[k], hi[k] = x0[k] - yaw_tolerance / pose_scale[0], x0[k] + yaw_tolerance / pose_scale[0]
-    state = {"n": 0, "best": None, "best_cost": np.inf}
+    state = {"n": 0, "best": None, "best_cost": np.inf, "share": 0.0}
+    checks = {int(n): float(share) for n, share in give_up}
     mesh_cache: dict = {}
 
     def unpack(x):
@@ -340,6 +351,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
             mesh_cache.pop(next(iter(mesh_cache)))
         V, F, area = mesh["V"], mesh["F"], mesh["area"]
         d_scan = mesh["dist"](to_template(pts, pose))
+        if checks:
+            state["share"] = max(state["share"], float(np.mean(d_scan < give_up_distance)))
         # Samples fixed on the triangles of the first mesh, weighted by how each
         # triangle's area changed: the objective stays continuous in the params.
         if recipe.get("n_faces") != len(F):
@@ -358,6 +371,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         cost = float(np.sum(robust_scale ** 2 * 2 * (np.sqrt(1 + (r * math.sqrt(len(pts)) / robust_scale) ** 2) - 1)))
         if cost < state["best_cost"]:
             state["best_cost"], state["best"] = cost, x.copy()
+        if state["n"] in checks and state["share"] < checks[state["n"]]:
+            raise _GaveUp()
         return r
 
     def mean_dev(params, pose):
@@ -365,10 +380,13 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         return float(MeshDistance(V, F)(to_template(cluster, pose)).mean()), V, F
 
     before = mean_dev(lows + u0 * span, tuple(pose0))[0] if mean_before is None else float(mean_before)
+    gave_up = False
     try:
         least_squares(residuals, x0, bounds=(lo, hi), method="trf", loss="soft_l1",
                       f_scale=robust_scale / math.sqrt(len(pts)), diff_step=0.02,
                       x_scale=1.0, max_nfev=max_evaluations)
+    except _GaveUp:
+        gave_up = True
     except _BudgetSpent:
         pass
     x_best = state["best"] if state["best"] is not None else x0
@@ -376,5 +394,6 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     after, V, F = mean_dev(params, pose)
     n = state["n"] + (1 if mean_before is not None else 2)
     if after < before:
-        return RefineResult(params, (pose[0] % (2 * math.pi), pose[1], pose[2]), before, after, n, True, V, F)
-    return RefineResult(lows + u0 * span, tuple(pose0), before, before, n, False)
+        return RefineResult(params, (pose[0] % (2 * math.pi), pose[1], pose[2]), before, after, n, True, V, F,
+                            gave_up)
+    return RefineResult(lows + u0 * span, tuple(pose0), before, before, n, False, gave_up=gave_up)

@@ -183,6 +183,12 @@ class ReconstructSettings:
     # registry lacks are ignored; an unknown parameter name of a known class is an error.
     refine_fixed: dict = field(default_factory=lambda: {k: list(v) for k, v in REFINE_FIXED.items()})
     min_fitness_to_refine: float = 0.0  # placed fits with fewer points within reject_distance are not refined (0: all)
+    # The refinement stops early where, after n evaluations, none of them had the share s of its
+    # points within reject_distance ([n, s] pairs; [] = never): on the 40 tuning rooms of seeds
+    # 240000 and 260000 (2026-12-17), 346 of 575 refinements ended in fits that were not kept;
+    # these two checks stopped 238 of them and none that was kept (the lowest share of a kept
+    # one was 0.84 by 20 evaluations, 0.92 by 30), saving 30% of the refinement time.
+    refine_give_up: list = field(default_factory=lambda: [[20, 0.6], [30, 0.75]])
     compare_points: int = 20000         # points for the before/after mean deviation
     seed: int = 0
 
@@ -211,6 +217,13 @@ class ReconstructSettings:
                 isinstance(v, (list, tuple)) and all(isinstance(n, str) for n in v)
                 for v in self.refine_fixed.values()):
             raise ScanToCADError("Setting refine_fixed must map class names to lists of parameter names")
+        g = self.refine_give_up
+        if not isinstance(g, (list, tuple)) or not all(
+                isinstance(p, (list, tuple)) and len(p) == 2 and isinstance(p[0], int) and not isinstance(p[0], bool)
+                and p[0] >= 1 and isinstance(p[1], (int, float)) and not isinstance(p[1], bool) and 0.0 <= p[1] <= 1.0
+                for p in g):
+            raise ScanToCADError("Setting refine_give_up must be a list of [evaluations (a positive whole number), "
+                                 f"share (0 to 1)] pairs, got {g!r}")
         if not isinstance(self.ransac_iterations, int) or self.ransac_iterations < 1:
             raise ScanToCADError("Setting ransac_iterations must be a positive integer")
         if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
@@ -1596,7 +1609,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                                      tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
                                  seed=settings.seed, cancel=st.check, fixed=fixed_indices(tc, settings),
                                  yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg),
-                                 mean_before=d_before)
+                                 mean_before=d_before, give_up=[tuple(p) for p in settings.refine_give_up],
+                                 give_up_distance=settings.reject_distance)
                 if ref.improved:  # its mean deviation over `sub` is below d_before
                     params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True
                 st.done("refine")

@@ -362,3 +362,20 @@ def test_frames_unlike_the_template_base_are_not_run_through_the_network():
     seen.clear()
     out = identify_all([plate, bench], {"robot": FrameBound()}, "auto", 0.06)
     assert seen == [8] and [len(o) for o in out] == [4, 4]
+
+
+def test_refine_gives_up_on_a_fit_that_will_not_be_kept():
+    tc, true, cloud, start, pose0 = _offset_table(2000, 4)
+    far = (pose0[0], pose0[1] + 0.6, pose0[2])  # the template 60 cm beside its points
+    lost = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, far, max_evaluations=60,
+                      give_up=[(8, 0.5), (12, 0.9)])
+    assert lost.gave_up and lost.n_evaluations <= 8 + 2  # + the deviations before and after
+    # Without the checks the same search spends its budget.
+    spent = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, far, max_evaluations=60)
+    assert not spent.gave_up and spent.n_evaluations > 30
+    # A start near the truth passes the same checks and refines as without them.
+    near = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=60,
+                      give_up=[(8, 0.5), (12, 0.9)])
+    plain = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=60)
+    assert not near.gave_up and near.improved
+    assert np.array_equal(near.params, plain.params) and near.pose == plain.pose

@@ -237,7 +237,9 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("same_group_overlap", 1.5), ("refine_fixed", {"Table_3": "legDia"}),
                                          ("refine_fixed", {"Table_3": ["no_such_parameter"]}),
                                          ("test_time_variants", 0), ("test_time_variants", 2.5),
-                                         ("test_time_variants", True)])
+                                         ("test_time_variants", True), ("refine_give_up", [[20]]),
+                                         ("refine_give_up", [[0, 0.5]]), ("refine_give_up", [[20, 1.5]]),
+                                         ("refine_give_up", "20,0.6")])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
