@@ -1251,12 +1251,19 @@ def _turned(cloud: np.ndarray, yaw: float) -> np.ndarray:
     return out
 
 
+#: Network rows (clouds x test-time variants) per predict call in identify_all: the
+#: onnxruntime chunk (inference.RUN_CHUNK), so the rows meet the network in the same
+#: batches as in one call.
+IDENTIFY_CHUNK = 32
+
+
 def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band: float = 0.08,
                  footprints: list[np.ndarray] | None = None,
                  frame_ok: Callable[[str, Frame], bool] | None = None,
-                 variants: int = 1) -> list[list[tuple[Any, str, Any]]]:
-    """Every model's predictions per cloud, [(prediction, model name, frame hint)], one
-    batched predict call per model. A frame-bound model sees each cloud turned into
+                 variants: int = 1, cancel: Cancel | None = None) -> list[list[tuple[Any, str, Any]]]:
+    """Every model's predictions per cloud, [(prediction, model name, frame hint)], in
+    batched predict calls per model of IDENTIFY_CHUNK rows (clouds x variants; cancel() is
+    asked between them, so Esc does not wait for a whole scene's inference). A frame-bound model sees each cloud turned into
     its four candidate template frames (frame_hints) and gives one prediction per frame,
     with that frame (yaw, x, y) as the hint for the placement; other models give one
     prediction (hint None). footprints: per cloud, the points whose outline gives its
@@ -1282,7 +1289,12 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
             owner = [(i, h) for i, hs in enumerate(frames) for h in hs]
         else:
             batch, owner = list(clouds), [(i, None) for i in range(len(clouds))]
-        preds = model.predict(batch, variants=variants)
+        step = max(1, IDENTIFY_CHUNK // variants)
+        preds = []
+        for a in range(0, len(batch), step):
+            if cancel is not None and cancel():
+                raise Cancelled()
+            preds += model.predict(batch[a:a + step], variants=variants)
         if len(preds) != len(batch):
             raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(batch)} clusters")
         for (i, hint), p in zip(owner, preds):
@@ -1520,7 +1532,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         if any(is_frame_bound(m) for _, m in _model_items(models, settings.model)):
             footprints = _footprint_clouds(lev, keep, band, floor_sigma, [vidx for _, vidx, _ in built], settings)
         predictions = identify_all(clouds, models, settings.model, settings.footprint_band, footprints,
-                                   frame_ok, settings.test_time_variants)
+                                   frame_ok, settings.test_time_variants, cancel=st.cancel_cb)
         st.done("identify")
 
         objects: list[FittedObject] = []

@@ -186,3 +186,28 @@ def test_shipped_model_loads_and_runs(name):
     assert logits.dtype == np.float32 and params.dtype == np.float32
     assert logits.shape == (2, len(model.classes))
     assert params.shape == (2, sum(len(c.params) for c in model.classes))
+
+
+def test_identify_all_in_chunks_equals_one_call_and_can_be_cancelled(tiny):
+    from scan_to_cad.addon.errors import Cancelled
+    from scan_to_cad.addon.inference import RUN_CHUNK
+    from scan_to_cad.addon.reconstruct import IDENTIFY_CHUNK, identify_all
+
+    assert IDENTIFY_CHUNK == RUN_CHUNK  # the rows meet the network in the same batches
+    model = load_model(tiny[0])
+    cs = clouds(2 * (IDENTIFY_CHUNK // 4) + 3, seed=7)  # with 4 variants: three predict calls
+    whole = model.predict(cs, variants=4)
+    out = identify_all(cs, {"furniture": model}, "auto", variants=4)
+    assert [len(o) for o in out] == [1] * len(cs)
+    for w, ((p, name, hint),) in zip(whole, out):
+        assert name == "furniture" and hint is None and p.class_name == w.class_name
+        assert p.confidence == w.confidence and np.array_equal(p.params, w.params)
+    asked = []
+
+    def cancel():
+        asked.append(1)
+        return len(asked) > 1  # Esc pressed during the first chunk
+
+    with pytest.raises(Cancelled):
+        identify_all(cs, {"furniture": model}, "auto", variants=4, cancel=cancel)
+    assert len(asked) == 2

@@ -144,7 +144,7 @@ def test_zup_scene_is_reconstructed(scene, zup_result):
     assert np.array_equal(pts, scene)  # the input is never modified
     assert res.floor_found and abs(res.floor_height) < 0.01
     assert np.allclose(res.up_rotation, np.eye(3), atol=0.01)
-    assert model.calls == 1  # one batched call for all clusters
+    assert model.calls == 1  # one batched call for all clusters (up to IDENTIFY_CHUNK // variants)
     assert model.variants == [ReconstructSettings().test_time_variants] and model.variants[0] > 1
     check_objects(res)
     fr = [f for f, _ in stages]
