@@ -379,3 +379,49 @@ def test_refine_gives_up_on_a_fit_that_will_not_be_kept():
     plain = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=60)
     assert not near.gave_up and near.improved
     assert np.array_equal(near.params, plain.params) and near.pose == plain.pose
+
+
+def test_map_evaluating_runs_the_evaluations_on_the_calling_thread_in_order():
+    import threading
+
+    from scan_to_cad.addon.errors import Cancelled
+    from scan_to_cad.addon.fitting import map_evaluating
+
+    me = threading.get_ident()
+    evaluated_on = set()
+
+    def evaluate(name, params):
+        evaluated_on.add(threading.get_ident())
+        return standin_evaluate(name, params)
+
+    tc = load_registry().get("Table_3")
+    items = [tc.lows + f * (tc.highs - tc.lows) for f in np.linspace(0.1, 0.9, 7)]
+    ran_on = set()
+
+    def fn(params, ev):
+        ran_on.add(threading.get_ident())
+        V, _ = ev("Table_3", params)
+        return float(V[:, 2].max())
+
+    steps = []
+    par = map_evaluating(fn, items, evaluate, workers=2, done=lambda k, n: steps.append((k, n)))
+    assert evaluated_on == {me} and me not in ran_on and len(ran_on) == 2  # items on 2 threads
+    seq = map_evaluating(fn, items, evaluate, workers=1)
+    assert par == seq and par == sorted(par)  # in item order (the height grows with the params)
+    assert steps == [(k, 7) for k in range(1, 8)]
+
+    def fails_at_3(params, ev):
+        if params is items[3]:
+            raise ScanToCADError("item 3")
+        return fn(params, ev)
+
+    with pytest.raises(ScanToCADError, match="item 3"):
+        map_evaluating(fails_at_3, items, evaluate, workers=2)
+
+    def stop(k, n):  # Esc during the run: raised on the calling thread, nothing left waiting
+        if k == 2:
+            raise Cancelled()
+
+    with pytest.raises(Cancelled):
+        map_evaluating(fn, items, evaluate, workers=2, done=stop)
+    assert threading.active_count() < 10
