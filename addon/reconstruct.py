@@ -1270,10 +1270,10 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
                  variants: int = 1, cancel: Cancel | None = None) -> list[list[tuple[Any, str, Any]]]:
     """Every model's predictions per cloud, [(prediction, model name, frame hint)], in
     batched predict calls per model of IDENTIFY_CHUNK rows (clouds x variants; cancel() is
-    asked between them, so Esc does not wait for a whole scene's inference). A frame-bound model sees each cloud turned into
-    its four candidate template frames (frame_hints) and gives one prediction per frame,
-    with that frame (yaw, x, y) as the hint for the placement; other models give one
-    prediction (hint None). footprints: per cloud, the points whose outline gives its
+    asked between them, so Esc does not wait for a whole scene's inference). A frame-bound
+    model sees each cloud turned into its four candidate template frames (frame_hints) and
+    gives one prediction per frame, with that frame (yaw, x, y) as the hint for the
+    placement; other models give one prediction (hint None). footprints: per cloud, the points whose outline gives its
     frame (_footprint_clouds); where one has fewer than 20, the cloud's lowest
     footprint_band metres are used. frame_ok(model name, frame): where given, only the
     frames it accepts are run through the network (the footprint check the placement
