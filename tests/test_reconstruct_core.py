@@ -153,21 +153,6 @@ def test_zup_scene_is_reconstructed(scene, zup_result):
         assert key in res.timings
 
 
-def test_fitting_threads_give_the_same_result_as_one_at_a_time(scene, zup_result):
-    """fit_workers (default 2) places and refines clusters on threads; each fit depends on
-    its own cluster only and the random draws stay in order: the same objects, to the bit."""
-    _, res2, _, _ = zup_result
-    assert ReconstructSettings().fit_workers == 2
-    res1 = reconstruct(scene.copy(), {"furniture": HeightPredictor(TRUTH, perturb=0.1)}, standin_evaluate,
-                       ReconstructSettings(fit_workers=1))
-    assert len(res1.objects) == len(res2.objects) and len(res1.unidentified) == len(res2.unidentified)
-    for a, b in zip(res1.objects, res2.objects):
-        assert a.class_name == b.class_name and a.params == b.params and np.array_equal(a.matrix, b.matrix)
-        assert np.array_equal(a.deviations, b.deviations) and a.refined == b.refined
-    for a, b in zip(res1.unidentified, res2.unidentified):
-        assert a.reason == b.reason and a.tried == b.tried
-
-
 def test_refinement_reduces_deviation(zup_result):
     _, res, _, _ = zup_result
     assert all(o.refined for o in res.objects)
@@ -254,8 +239,7 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("test_time_variants", 0), ("test_time_variants", 2.5),
                                          ("test_time_variants", True), ("refine_give_up", [[20]]),
                                          ("refine_give_up", [[0, 0.5]]), ("refine_give_up", [[20, 1.5]]),
-                                         ("refine_give_up", "20,0.6"), ("fit_workers", 0),
-                                         ("fit_workers", 1.5)])
+                                         ("refine_give_up", "20,0.6")])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
