@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-import queue
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -153,72 +152,6 @@ def _open3d_threads(n: int):
         yield
     finally:
         o3d.utility.set_max_threads(old)
-
-
-def map_evaluating(fn: Callable, items: Sequence, evaluate: Evaluate, workers: int = 2,
-                   done: Callable[[int, int], None] | None = None) -> list:
-    """[fn(item, ev) for item in items], `workers` items at a time on threads.
-
-    `ev` is an evaluate() for those threads: each of its calls is queued and run by the
-    calling thread, which waits for nothing else (a template evaluator uses bpy, which only
-    the thread that owns it may call). done(k, n) is called on the calling thread as the
-    k-th of n items finishes. Results come back in item order; where items failed, the
-    first failure in item order is raised once none is running (the items not started are
-    dropped). open3d runs its loops on one thread meanwhile (_open3d_threads: its ICP is
-    only repeatable on one; the items are the parallelism). workers <= 1: one item after
-    the other, on this thread, with `evaluate` itself."""
-    items = list(items)
-    if workers <= 1 or len(items) <= 1:
-        out = []
-        for k, item in enumerate(items):
-            out.append(fn(item, evaluate))
-            if done is not None:
-                done(k + 1, len(items))
-        return out
-    requests: queue.Queue = queue.Queue()
-
-    def ev(class_name, params):
-        answer: Future = Future()
-        requests.put((class_name, params, answer))
-        return answer.result()
-
-    error: BaseException | None = None  # raised on this thread (done(), Ctrl-C): the items stop
-    with _open3d_threads(1), ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(fn, item, ev) for item in items]
-        for f in futures:
-            f.add_done_callback(lambda _f: requests.put(None))  # also when cancelled
-        finished = 0
-        while finished < len(futures):  # until no item runs: none is left waiting on ev
-            try:
-                request = requests.get()
-                if request is None:
-                    finished += 1
-                    if error is not None or any(f.done() and not f.cancelled() and f.exception() is not None
-                                                for f in futures):
-                        for f in futures:
-                            f.cancel()  # those not started yet
-                    elif done is not None:
-                        done(finished, len(futures))
-                    continue
-                class_name, params, answer = request
-                if error is not None:
-                    answer.set_exception(Cancelled())
-                    continue
-                try:
-                    answer.set_result(evaluate(class_name, params))
-                except BaseException as exc:  # handed to the item that asked
-                    answer.set_exception(exc)
-            except BaseException as exc:
-                if error is None:
-                    error = exc
-                for f in futures:
-                    f.cancel()
-    if error is not None:
-        raise error
-    for f in futures:
-        if not f.cancelled() and f.exception() is not None:
-            raise f.exception()
-    return [f.result() for f in futures]
 
 
 def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry: int = 1,

@@ -29,8 +29,8 @@ import open3d as o3d
 from scipy import ndimage
 
 from .errors import Cancelled, ScanToCADError
-from .fitting import (Evaluate, MeshDistance, check_mesh, fit_quality, map_evaluating, place_at_yaw,
-                      place_by_icp, pose_matrix, refine_fit, to_template)
+from .fitting import (Evaluate, MeshDistance, check_mesh, fit_quality, place_at_yaw, place_by_icp,
+                      pose_matrix, refine_fit, to_template)
 from .registry import Registry, load_registry
 
 Progress = Callable[[float, str], None]
@@ -190,10 +190,6 @@ class ReconstructSettings:
     # one was 0.84 by 20 evaluations, 0.92 by 30), saving 30% of the refinement time.
     refine_give_up: list = field(default_factory=lambda: [[20, 0.6], [30, 0.75]])
     compare_points: int = 20000         # points for the before/after mean deviation
-    # Clusters placed, and fits refined, at a time, on threads (the same result as one at a
-    # time: each is independent and every random draw stays in cluster order). 2 on this
-    # project's 2-core machine; 1 = one after the other.
-    fit_workers: int = 2
     seed: int = 0
 
     def validate(self) -> None:
@@ -232,9 +228,6 @@ class ReconstructSettings:
             raise ScanToCADError("Setting ransac_iterations must be a positive integer")
         if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
             raise ScanToCADError("cluster_min_points and icp_yaw_starts must be at least 1")
-        v = self.fit_workers
-        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 16:
-            raise ScanToCADError(f"Setting fit_workers must be a whole number from 1 to 16, got {v!r}")
         v = self.test_time_variants
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 16:
             raise ScanToCADError(f"Setting test_time_variants must be a whole number from 1 to 16, got {v!r}")
@@ -1565,12 +1558,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 unidentified.append(c)
             else:
                 todo.append((c, vidx, local, cands))
-
-        def place_candidates(task, ev):
-            """The best placement of a cluster's candidate classes: (rank, Placement, class,
-            params, V, F, probability, model, hint), or None (reason set on the cluster).
-            Runs on a fitting thread: templates through `ev`, cancel through st.check."""
-            c, vidx, local, cands = task
+        for k, (c, vidx, local, cands) in enumerate(todo):
+            frac = f0 + 0.1 + (f1 - f0 - 0.1) * k / len(todo)
+            st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
             proc = lev[vidx]
             any_class = every or not c.touches_floor  # every class tried: the network's word is missing
             # Each candidate class (the network's choice and runners-up it finds likely)
@@ -1590,7 +1580,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                     continue
                 tc_k = registry.get(name)
                 params_k = tc_k.clip(np.asarray(p0, dtype=np.float64))
-                V_k, F_k = check_mesh(*ev(tc_k.name, params_k), tc_k.name)
+                V_k, F_k = check_mesh(*evaluate(tc_k.name, params_k), tc_k.name)
                 if hint is not None and not footprint_matches(hint, V_k, settings.footprint_band,
                                                               settings.footprint_size_tolerance):
                     continue  # what it stands on is not the template's base (a sliver, a box)
@@ -1610,68 +1600,32 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                     best = (rank, pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
             if best is None or best[0] >= floor:
                 c.reason = "footprint unlike the template's" if best is None and not before else "poor fit"
-                return None
-            return best
-
-        # The clusters are placed, then refined, `fit_workers` at a time (fitting.map_evaluating:
-        # templates are evaluated by this thread only); every random draw stays in this
-        # thread, in cluster order, so the result does not depend on the threads' timing.
-        frac = f0 + 0.1
-        span = f1 - f0 - 0.1
-
-        def at(share):  # progress fraction at `share` of the fitting
-            return frac + span * share
-
-        st.report(at(0.0), f"Placing {len(todo)} cluster(s)")
-        bests = map_evaluating(place_candidates, todo, evaluate, settings.fit_workers,
-                               lambda k, n: st.report(at(0.5 * k / n), f"Placing ({k}/{n})"))
-        st.done("place")
-        fits, jobs = [], []  # per placed cluster: (task, best, p_lev, sub, d_sub); refinement jobs
-        for task, best in zip(todo, bests):
-            if best is None:
-                fits.append((task, None, None, None, None))
+                unidentified.append(c)
+                st.done("place")
                 continue
-            _, place, tc, params0, V, F, _, _, hint = best
-            p_lev = pts[task[2]] @ R.T + t
+            _, place, tc, params0, V, F, prob, model_used, hint = best
+            st.done("place")
+            p_lev = pts[local] @ R.T + t
             # Before/after comparisons on a fixed random subset (the mean of 20k distances is
             # within a fraction of a percent of the full cluster's); the per-point
             # deviations of the final fit are computed for every point below.
             sub = p_lev if len(p_lev) <= settings.compare_points else \
                 p_lev[rng.choice(len(p_lev), settings.compare_points, replace=False)]
             d_sub = MeshDistance(V, F)(to_template(sub, place.pose))
-            fits.append((task, best, p_lev, sub, d_sub))
-            hopeless = float(np.mean(d_sub < settings.reject_distance)) < settings.min_fitness_to_refine
-            if settings.refine and not hopeless:
-                jobs.append(len(fits) - 1)
-
-        def refine_one(i, ev):
-            task, best, _, sub, d_sub = fits[i]
-            _, place, tc, params0, _, _, _, _, hint = best
-            return refine_fit(sub, tc.name, tc.lows, tc.highs, ev, params0, place.pose,
-                              max_evaluations=int(settings.refine_evaluations_by_group.get(
-                                  tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
-                              seed=settings.seed, cancel=st.check, fixed=fixed_indices(tc, settings),
-                              yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg),
-                              mean_before=float(d_sub.mean()), give_up=[tuple(p) for p in settings.refine_give_up],
-                              give_up_distance=settings.reject_distance)
-
-        if jobs:
-            st.report(at(0.5), f"Refining {len(jobs)} fit(s)")
-        refs = dict(zip(jobs, map_evaluating(refine_one, jobs, evaluate, settings.fit_workers,
-                                             lambda k, n: st.report(at(0.5 + 0.5 * k / n), f"Refining ({k}/{n})"))))
-        st.done("refine")
-        for i, (task, best, p_lev, sub, d_sub) in enumerate(fits):
-            c = task[0]
-            if best is None:
-                unidentified.append(c)
-                continue
-            any_class = every or not c.touches_floor
-            _, place, tc, params0, V, F, prob, model_used, hint = best
             d_before = float(d_sub.mean())
             params, pose, V_fit, F_fit, refined = params0, place.pose, V, F, False
-            ref = refs.get(i)
-            if ref is not None and ref.improved:  # its mean deviation over `sub` is below d_before
-                params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True
+            hopeless = float(np.mean(d_sub < settings.reject_distance)) < settings.min_fitness_to_refine
+            if settings.refine and not hopeless:
+                ref = refine_fit(sub, tc.name, tc.lows, tc.highs, evaluate, params0, place.pose,
+                                 max_evaluations=int(settings.refine_evaluations_by_group.get(
+                                     tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
+                                 seed=settings.seed, cancel=st.check, fixed=fixed_indices(tc, settings),
+                                 yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg),
+                                 mean_before=d_before, give_up=[tuple(p) for p in settings.refine_give_up],
+                                 give_up_distance=settings.reject_distance)
+                if ref.improved:  # its mean deviation over `sub` is below d_before
+                    params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True
+                st.done("refine")
             p_tpl = to_template(p_lev, pose)
             d_fit = MeshDistance(V_fit, F_fit)(p_tpl)
             rmse, fitness, _ = fit_quality(d_fit, settings.icp_inlier_distance, 1.0)
@@ -1688,6 +1642,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 c.reason = "poor fit" if poor else "smaller than the template"
                 c.fit_share = share
                 unidentified.append(c)
+                st.done("deviations")
                 continue
             M = L_inv @ pose_matrix(*pose)
             objects.append(FittedObject(
@@ -1700,7 +1655,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 n_points=c.n_points, point_indices=c.point_indices, deviations=d_fit.astype(np.float32),
                 network_params=tc.as_dict(params0), model=model_used or "", touches_floor=c.touches_floor))
             fit_info[id(objects[-1])] = (c, V_fit, F_fit, pose, sub[::max(1, len(sub) // 2000)])
-        st.done("deviations")
+            st.done("deviations")
         return objects, unidentified
 
     objects, unidentified = identify_and_fit(built, 0.4, 0.9)

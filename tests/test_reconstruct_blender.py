@@ -221,12 +221,12 @@ def test_cancel_leaves_nothing(files):
     def progress(f, text):
         seen.append(text)
 
-    def cancel():  # cancel once the first cluster is placed (templates evaluated by then)
-        return any(t.startswith("Placing (") for t in seen)
+    def cancel():  # cancel once the first object is being fitted (templates evaluated by then)
+        return any(t.startswith("Fitting") for t in seen)
 
     with pytest.raises(Cancelled):
         jobs.reconstruct_scene(scan, fast(), model_paths=[files["model"]], progress=progress, cancel=cancel)
-    assert any(t.startswith("Placing (") for t in seen)
+    assert any(t.startswith("Fitting") for t in seen)
     assert scene_snapshot() == before
     assert jobs.DEVIATION_ATTRIBUTE not in scan.data.attributes
     assert "s2c_cad_collection" not in scan
