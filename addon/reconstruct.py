@@ -31,6 +31,7 @@ from scipy import ndimage
 from .errors import Cancelled, ScanToCADError
 from .fitting import (Evaluate, MeshDistance, check_mesh, fit_quality, place_at_yaw, place_by_icp,
                       pose_matrix, refine_fit, to_template)
+from .inference import RUN_CHUNK
 from .registry import Registry, load_registry
 
 Progress = Callable[[float, str], None]
@@ -1252,9 +1253,8 @@ def _turned(cloud: np.ndarray, yaw: float) -> np.ndarray:
 
 
 #: Network rows (clouds x test-time variants) per predict call in identify_all: the
-#: onnxruntime chunk (inference.RUN_CHUNK), so the rows meet the network in the same
-#: batches as in one call.
-IDENTIFY_CHUNK = 32
+#: onnxruntime chunk, so the rows meet the network in the same batches as in one call.
+IDENTIFY_CHUNK = RUN_CHUNK
 
 
 def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band: float = 0.08,
@@ -1266,12 +1266,12 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
     asked between them, so Esc does not wait for a whole scene's inference). A frame-bound
     model sees each cloud turned into its four candidate template frames (frame_hints) and
     gives one prediction per frame, with that frame (yaw, x, y) as the hint for the
-    placement; other models give one prediction (hint None). footprints: per cloud, the points whose outline gives its
-    frame (_footprint_clouds); where one has fewer than 20, the cloud's lowest
-    footprint_band metres are used. frame_ok(model name, frame): where given, only the
-    frames it accepts are run through the network (the footprint check the placement
-    makes anyway, made before the inference it saves); a cloud with none accepted
-    keeps its first frame, for its report. variants: the network passes per cloud
+    placement; other models give one prediction (hint None). footprints: per cloud, the
+    points whose outline gives its frame (_footprint_clouds); where one has fewer than 20,
+    the cloud's lowest footprint_band metres are used. frame_ok(model name, frame): where
+    given, only the frames it accepts are run through the network (the footprint check the
+    placement makes anyway, made before the inference it saves); a cloud with none
+    accepted keeps its first frame, for its report. variants: the network passes per cloud
     (inference.Model.outputs: the cloud and its test-time variants, averaged)."""
     out: list[list[tuple[Any, str, Any]]] = [[] for _ in clouds]
 
@@ -1621,7 +1621,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                                      tc.group, settings.refine_evaluations)), n_points=settings.refine_points,
                                  seed=settings.seed, cancel=st.check, fixed=fixed_indices(tc, settings),
                                  yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg),
-                                 mean_before=d_before, give_up=[tuple(p) for p in settings.refine_give_up],
+                                 mean_before=d_before, give_up=settings.refine_give_up,
                                  give_up_distance=settings.reject_distance)
                 if ref.improved:  # its mean deviation over `sub` is below d_before
                     params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True
