@@ -159,6 +159,12 @@ class ReconstructSettings:
     # is another group and stays.
     same_group_overlap: float = 0.5
     model: str = "auto"                 # "auto" = every given model, best confidence wins
+    # Model "auto": a frame-bound model (the robot) is run on a cluster only where none of the
+    # other models' placed candidates scored this or better (ICP mean truncated distance, m);
+    # 0 = every model on every cluster. On 20 robot tuning rooms (seeds 211000..) the best
+    # furniture placement on the robot's own cluster scored 0.065 to 0.164; fitted furniture
+    # scores about 0.005 to 0.02.
+    cascade_score: float = 0.04
     max_points_per_cluster: int = 4096  # points handed to the network per cluster
     # Network passes per cluster, averaged: the cluster and its test-time variants
     # (preprocess.preprocess_variants; 4 passes: furniture Erm 0.0543 -> 0.0514 on the test
@@ -203,6 +209,9 @@ class ReconstructSettings:
             raise ScanToCADError(f"Setting up_axis must be 'auto' or one of {list(_UP_PRIORS)}")
         if not (0.0 <= self.class_switch_margin < 1.0 and 0.0 <= self.model_switch_margin < 1.0):
             raise ScanToCADError("Settings class_switch_margin and model_switch_margin must lie in [0, 1)")
+        c = self.cascade_score
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not (math.isfinite(c) and c >= 0):
+            raise ScanToCADError(f"Setting cascade_score must be a number >= 0 (0: off), got {c!r}")
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
         for name in ("float_merge_overlap", "min_fitness", "min_inlier_fitness", "every_class_min_fitness",
@@ -1243,6 +1252,18 @@ def footprint_matches(frame: Frame, V: np.ndarray | None, band: float, tolerance
                 and got[1 - i] <= (1.0 + tolerance) * want[1 - i])
 
 
+def cascade_models(items: list[tuple[str, Any]], settings: "ReconstructSettings"
+                   ) -> tuple[list[tuple[str, Any]], list[tuple[str, Any]]]:
+    """(first, later) of the models: with cascade_score > 0 and models of both kinds, the
+    frame-bound ones (the robot) come later, run only on the clusters the others do not
+    fit; otherwise every model is first."""
+    if settings.cascade_score <= 0:
+        return items, []
+    first = [(n, m) for n, m in items if not is_frame_bound(m)]
+    later = [(n, m) for n, m in items if is_frame_bound(m)]
+    return (first, later) if first and later else (items, [])
+
+
 def _turned(cloud: np.ndarray, yaw: float) -> np.ndarray:
     """cloud (levelled) expressed in a frame turned by `yaw` about Z (template = Rz(-yaw) levelled)."""
     c, s = math.cos(yaw), math.sin(yaw)
@@ -1521,24 +1542,30 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     every_class = replace(settings, candidate_probability=0.0, max_class_candidates=1 << 30)
 
     def identify_and_fit(built, f0, f1, every: bool = False, prior: dict | None = None):
-        """Identify the clusters (one batched call per model), place and refine the
+        """Identify the clusters (batched calls per model; the frame-bound models only on
+        the clusters the others do not fit, cascade_models), place and refine the
         candidates, keep the best fit: (objects, unidentified). every: try every class
         of each model on every cluster (as on a floating one); prior: {id(cluster):
         {class: ICP score}} of classes placed on it before, not placed again: a new
         class must rank ahead of them to win."""
         st.report(f0, f"Identifying {len(built)} clusters")
         clouds, _ = network_clouds(seg, built, rng)
-        footprints = None
-        if any(is_frame_bound(m) for _, m in _model_items(models, settings.model)):
-            footprints = _footprint_clouds(lev, keep, band, floor_sigma, [vidx for _, vidx, _ in built], settings)
-        predictions = identify_all(clouds, models, settings.model, settings.footprint_band, footprints,
-                                   frame_ok, settings.test_time_variants, cancel=st.cancel_cb)
-        st.done("identify")
+        first, later = cascade_models(_model_items(models, settings.model), settings)
+        later_names = {n for n, _ in later}
+        later_classes = {tc.name for _, m in later for tc in getattr(m, "classes", [])}
 
-        objects: list[FittedObject] = []
-        unidentified: list[Cluster] = []
-        todo = []
-        for (c, vidx, local), per_model in zip(built, predictions):
+        def identify(idx: list[int], items) -> list[list]:
+            if not idx or not items:
+                return [[] for _ in idx]
+            footprints = None
+            if any(is_frame_bound(m) for _, m in items):
+                footprints = _footprint_clouds(lev, keep, band, floor_sigma, [built[i][1] for i in idx], settings)
+            return identify_all([clouds[i] for i in idx], dict(items), "auto", settings.footprint_band,
+                                footprints, frame_ok, settings.test_time_variants, cancel=st.cancel_cb)
+
+        def judge(c, per_model) -> tuple[str, list]:
+            """Names the cluster's best guess from the predictions so far; (the reason it
+            stays unidentified or "", the candidates to place)."""
             # A one-class model (the robot) is always certain; a multi-class model's own
             # confidence names the cluster's best guess.
             pred, model_name, _ = max(per_model, key=lambda pm: (_n_classes(pm[0]) > 1, float(pm[0].confidence)))
@@ -1549,23 +1576,19 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             cands = [(n, p, v, m, hint) for (_, m, hint), cc in zip(per_model, try_cands)
                      for n, p, v in cc]
             if c.best_class not in registry.by_name:
-                c.reason = "unknown class"
-            elif max(sum(p for _, p, _ in cc) for cc in per_model_cands) < settings.confidence_threshold:
-                c.reason = "low confidence"
-            elif settings.require_floor_contact and not c.touches_floor:
-                c.reason = "does not touch the floor"
-            if c.reason:
-                unidentified.append(c)
-            else:
-                todo.append((c, vidx, local, cands))
-        for k, (c, vidx, local, cands) in enumerate(todo):
-            frac = f0 + 0.1 + (f1 - f0 - 0.1) * k / len(todo)
-            st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
-            proc = lev[vidx]
+                return "unknown class", cands
+            if max(sum(p for _, p, _ in cc) for cc in per_model_cands) < settings.confidence_threshold:
+                return "low confidence", cands
+            if settings.require_floor_contact and not c.touches_floor:
+                return "does not touch the floor", cands
+            return "", cands
+
+        def place_candidates(c, proc, cands, best, floor):
+            """Places each candidate class (the network's choice and runners-up it finds
+            likely, with their own estimated parameters) by ICP: (best, floor), the best
+            fit so far (rank, placement, class, parameters, mesh, probability, model,
+            hint) and the rank a new class must beat (classes placed on it before)."""
             any_class = every or not c.touches_floor  # every class tried: the network's word is missing
-            # Each candidate class (the network's choice and runners-up it finds likely)
-            # with its own estimated parameters, placed by ICP; the best fit wins.
-            best, floor = None, math.inf
             before = (prior or {}).get(id(c), {})
             for name, prob, p0, model_k, hint in cands:  # the candidates of every model
                 if name not in registry.by_name:
@@ -1598,8 +1621,58 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 rank = pl_k.score / (1.0 - margin)
                 if best is None or rank < best[0]:
                     best = (rank, pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
+            return best, floor
+
+        # The first round: the models that are not frame-bound (furniture) on every
+        # cluster, and their candidates placed. A frame-bound model (the robot) is run
+        # afterwards, on the clusters none of whose placed candidates scored within
+        # cascade_score (ReconstructSettings): where furniture fits, no robot is tried.
+        preds = identify(list(range(len(built))), first)
+        st.done("identify")
+        state: list = []  # per cluster: (best, floor, the class and model its margins used) or None
+        needy: list[int] = []
+        for i, ((c, vidx, local), per_model) in enumerate(zip(built, preds)):
+            reason, cands = judge(c, per_model)
+            best, floor, placed = None, math.inf, None
+            if not reason and later:
+                st.report(f0 + 0.05 * i / len(built), f"Placing {c.best_class} ({i + 1}/{len(built)})")
+                best, floor = place_candidates(c, lev[vidx], cands, None, math.inf)
+                placed = (c.best_class, c.model)
+            state.append((best, floor, placed))
+            scores = [s for n, _, s in c.tried] + [s for n, s in (prior or {}).get(id(c), {}).items()
+                                                   if n not in later_classes]
+            if later and (reason or not scores or min(scores) > settings.cascade_score):
+                needy.append(i)
+        st.done("place")
+        preds_later = dict(zip(needy, identify(needy, later)))
+        if needy:
+            st.done("identify")
+
+        objects: list[FittedObject] = []
+        unidentified: list[Cluster] = []
+        todo = []
+        for i, (c, vidx, local) in enumerate(built):
+            extra = preds_later.get(i, [])
+            reason, cands = judge(c, preds[i] + extra)
+            if reason:
+                c.reason, c.tried = reason, []
+                unidentified.append(c)
+            else:
+                todo.append((i, c, vidx, local, cands))
+        for k, (i, c, vidx, local, cands) in enumerate(todo):
+            frac = f0 + 0.1 + (f1 - f0 - 0.1) * k / len(todo)
+            st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
+            any_class = every or not c.touches_floor  # every class tried: the network's word is missing
+            best, floor, placed = state[i]
+            if placed == (c.best_class, c.model):  # the first round's placements stand: add the rest
+                n_first = sum(1 for cand in cands if cand[3] not in later_names)
+                best, floor = place_candidates(c, lev[vidx], cands[n_first:], best, floor)
+            else:  # placed with other margins, or not at all
+                c.tried = []
+                best, floor = place_candidates(c, lev[vidx], cands, None, math.inf)
             if best is None or best[0] >= floor:
-                c.reason = "footprint unlike the template's" if best is None and not before else "poor fit"
+                c.reason = "footprint unlike the template's" if best is None and not (prior or {}).get(id(c)) \
+                    else "poor fit"
                 unidentified.append(c)
                 st.done("place")
                 continue

@@ -239,7 +239,8 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("test_time_variants", 0), ("test_time_variants", 2.5),
                                          ("test_time_variants", True), ("refine_give_up", [[20]]),
                                          ("refine_give_up", [[0, 0.5]]), ("refine_give_up", [[20, 1.5]]),
-                                         ("refine_give_up", "20,0.6")])
+                                         ("refine_give_up", "20,0.6"), ("cascade_score", -0.1),
+                                         ("cascade_score", True), ("cascade_score", math.nan)])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
@@ -905,3 +906,41 @@ def test_segment_is_the_first_half_of_reconstruct(scene):
         assert len(c) <= settings.max_points_per_cluster
         assert np.array_equal(cl.point_indices, seg.valid_idx[local])
     assert res.timings.keys() >= {"preprocess", "floor", "planes", "cluster"}
+
+
+class FrameBoundChair:
+    """A one-class, frame-bound stand-in (like the robot model: no canonical yaw, so it
+    sees each cluster in its footprint frames): records the height of every cloud it is
+    asked about and answers Chair_2 at its defaults."""
+    name = "framebound"
+    settings = {"canonical_yaw": False}
+
+    def __init__(self):
+        self.heights: list[float] = []
+        self.defaults = load_registry().get("Chair_2").defaults
+
+    def predict(self, clouds, variants=1):
+        self.heights += [float(c[:, 2].max()) for c in clouds]
+        return [Prediction("Chair_2", 1.0, self.defaults) for _ in clouds]
+
+
+def test_frame_bound_model_runs_only_where_the_others_fit_poorly(scene):
+    # cascade_score: the frame-bound model (the robot) sees only the clusters none of
+    # the furniture model's candidates fits within it: here the clutter box (0.3 m tall,
+    # a low-confidence guess of the stand-in), not the three pieces the furniture fits.
+    runs = {}
+    for cascade in (0.0, ReconstructSettings().cascade_score):
+        fb = FrameBoundChair()
+        res = reconstruct(scene, {"furniture": HeightPredictor(TRUTH), "framebound": fb}, standin_evaluate,
+                          ReconstructSettings(cascade_score=cascade))
+        runs[cascade] = (fb.heights, res)
+    every, cascaded = runs[0.0], runs[ReconstructSettings().cascade_score]
+    assert max(every[0]) > 0.7 and min(every[0]) < 0.35  # off: every cluster, the table too
+    assert cascaded[0] and max(cascaded[0]) < 0.35 and len(cascaded[0]) < len(every[0])
+    # The same objects either way (the frame-bound model's chair loses where furniture fits).
+    for res in (every[1], cascaded[1]):
+        check_objects(res)
+    key = lambda r: sorted((o.class_name, tuple(np.round(o.position, 6))) for o in r.objects)  # noqa: E731
+    assert key(every[1]) == key(cascaded[1])
+    # The clutter box got the frame-bound model's chair tried on it, as before.
+    assert any(n == "Chair_2" for n, _, _ in cascaded[1].unidentified[0].tried)
