@@ -1629,13 +1629,14 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         # cascade_score (ReconstructSettings): where furniture fits, no robot is tried.
         preds = identify(list(range(len(built))), first)
         st.done("identify")
+        mid = f0 + 0.2 * (f1 - f0)  # progress: identify and place up to here, then fit
         state: list = []  # per cluster: (best, floor, the class and model its margins used) or None
         needy: list[int] = []
         for i, ((c, vidx, local), per_model) in enumerate(zip(built, preds)):
             reason, cands = judge(c, per_model)
             best, floor, placed = None, math.inf, None
             if not reason and later:
-                st.report(f0 + 0.05 * i / len(built), f"Placing {c.best_class} ({i + 1}/{len(built)})")
+                st.report(f0 + (mid - f0) * i / len(built), f"Placing {c.best_class} ({i + 1}/{len(built)})")
                 best, floor = place_candidates(c, lev[vidx], cands, None, math.inf)
                 placed = (c.best_class, c.model)
             state.append((best, floor, placed))
@@ -1660,7 +1661,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             else:
                 todo.append((i, c, vidx, local, cands))
         for k, (i, c, vidx, local, cands) in enumerate(todo):
-            frac = f0 + 0.1 + (f1 - f0 - 0.1) * k / len(todo)
+            frac = mid + (f1 - mid) * k / len(todo)
             st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
             any_class = every or not c.touches_floor  # every class tried: the network's word is missing
             best, floor, placed = state[i]

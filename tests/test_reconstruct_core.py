@@ -580,10 +580,15 @@ def test_poorly_fitting_joined_cluster_is_split_and_both_are_fitted(split):
         parts.append(scan_mesh(*standin_evaluate(name, params), pose, seed=20 + k))
     settings = ReconstructSettings(refine_evaluations=30,
                                    split_poor_fit_extent=1.0 if split else math.inf)
-    res = reconstruct(np.concatenate(parts), HeightPredictor(truth), standin_evaluate, settings)
+    stages = []
+    res = reconstruct(np.concatenate(parts), HeightPredictor(truth), standin_evaluate, settings,
+                      progress=lambda f, t: stages.append((f, t)))
     if not split:
         assert res.objects == [] and [c.reason for c in res.unidentified] == ["poor fit"]
         return
+    # The progress bar never runs backwards through the retries.
+    fr = [f for f, _ in stages]
+    assert any(t.startswith("Splitting") for _, t in stages) and fr == sorted(fr) and fr[-1] == 1.0
     assert sorted(o.class_name for o in res.objects) == ["Chair_2", "Table_3"]
     for name, _, pose in truth:
         o = next(o for o in res.objects if o.class_name == name)
