@@ -158,7 +158,7 @@ class ReconstructSettings:
     # smaller one's, the one with fewer points is reported unidentified. A chair under a table
     # is another group and stays.
     same_group_overlap: float = 0.5
-    model: str = "auto"                 # "auto" = every given model, best confidence wins
+    model: str = "auto"                 # "auto" = every given model (see cascade_score), the best fit wins
     # Model "auto": a frame-bound model (the robot) is run on a cluster only where none of the
     # other models' placed candidates scored this or better (ICP mean truncated distance, m);
     # 0 = every model on every cluster. On 20 robot tuning rooms (seeds 211000..) the best
@@ -1541,16 +1541,23 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     fit_info: dict = {}  # id(fitted object): (cluster, V, F, pose, some of its levelled points)
     every_class = replace(settings, candidate_probability=0.0, max_class_candidates=1 << 30)
 
-    def identify_and_fit(built, f0, f1, every: bool = False, prior: dict | None = None):
+    predictions_of: dict = {}  # id(cluster): its predictions [(prediction, model name, frame hint)]
+
+    def identify_and_fit(built, f0, f1, every: bool = False, prior: dict | None = None,
+                         known: list | None = None):
         """Identify the clusters (batched calls per model; the frame-bound models only on
         the clusters the others do not fit, cascade_models), place and refine the
         candidates, keep the best fit: (objects, unidentified). every: try every class
         of each model on every cluster (as on a floating one); prior: {id(cluster):
         {class: ICP score}} of classes placed on it before, not placed again: a new
-        class must rank ahead of them to win."""
+        class must rank ahead of them to win. known: per cluster, its predictions from an
+        earlier round (the same points): no network is run again."""
         st.report(f0, f"Identifying {len(built)} clusters")
-        clouds, _ = network_clouds(seg, built, rng)
-        first, later = cascade_models(_model_items(models, settings.model), settings)
+        if known is None:
+            clouds, _ = network_clouds(seg, built, rng)
+            first, later = cascade_models(_model_items(models, settings.model), settings)
+        else:
+            first, later = [], []
         later_names = {n for n, _ in later}
         later_classes = {tc.name for _, m in later for tc in getattr(m, "classes", [])}
 
@@ -1627,7 +1634,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         # cluster, and their candidates placed. A frame-bound model (the robot) is run
         # afterwards, on the clusters none of whose placed candidates scored within
         # cascade_score (ReconstructSettings): where furniture fits, no robot is tried.
-        preds = identify(list(range(len(built))), first)
+        preds = identify(list(range(len(built))), first) if known is None else list(known)
         st.done("identify")
         mid = f0 + 0.2 * (f1 - f0)  # progress: identify and place up to here, then fit
         state: list = []  # per cluster: (best, floor, the class and model its margins used) or None
@@ -1653,8 +1660,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         unidentified: list[Cluster] = []
         todo = []
         for i, (c, vidx, local) in enumerate(built):
-            extra = preds_later.get(i, [])
-            reason, cands = judge(c, preds[i] + extra)
+            predictions_of[id(c)] = preds[i] + preds_later.get(i, [])
+            reason, cands = judge(c, predictions_of[id(c)])
             if reason:
                 c.reason, c.tried = reason, []
                 unidentified.append(c)
@@ -1786,7 +1793,11 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             scores = prior.setdefault(id(pc), {})
             for name, _, score in c.tried:
                 scores[name] = min(score, scores.get(name, math.inf))
-        objs2, _ = identify_and_fit(fresh, 0.985, 0.99, every=True, prior=prior)
+        # The same clusters as before: their predictions are reused (the networks would
+        # see the same points again), and the classes placed on them are not placed again.
+        known = [predictions_of.get(id(c)) for c in again]
+        objs2, _ = identify_and_fit(fresh, 0.985, 0.99, every=True, prior=prior,
+                                    known=None if any(k is None for k in known) else known)
         fitted = {id(o.point_indices) for o in objs2}
         solved = {id(c) for c, (pc, _, _) in zip(again, fresh) if id(pc.point_indices) in fitted}
         objects += objs2

@@ -17,7 +17,7 @@ from ..addon.errors import Cancelled, ScanToCADError
 from . import jobs
 
 MODEL_ITEMS = [
-    ("auto", "Auto", "Every installed model; the most confident answer wins"),
+    ("auto", "Auto", "Every installed model: furniture first, the robot where no furniture fits; the best fit wins"),
     ("furniture", "Furniture", "Chairs and tables"),
     ("robot", "Robot", "The 4-axis robot"),
 ]

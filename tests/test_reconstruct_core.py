@@ -813,8 +813,10 @@ class PartialPredictor:
     every class's true parameters: what the network says of a chair's seat and back
     without the legs under them."""
     name = "furniture"
+    seen = 0  # clouds asked about
 
     def predict(self, clouds, variants=1):
+        self.seen += len(clouds)
         out = []
         for c in clouds:  # the chair's parameters: those of the chair of that height
             chair = min(TRUTH[1:], key=lambda t: abs(standin_evaluate(*t[:2])[0][:, 2].max() - c[:, 2].max()))
@@ -869,9 +871,12 @@ def test_standing_cluster_no_likely_class_fits_tries_every_class():
     and the chair wins. Without the retry they stay unidentified as poor fits."""
     pts = make_scene()
     settings = ReconstructSettings(refine=False)
-    res = reconstruct(pts, PartialPredictor(), standin_evaluate, settings)
+    model = PartialPredictor()
+    res = reconstruct(pts, model, standin_evaluate, settings)
     chairs = [o for o in res.objects if o.class_name == "Chair_2"]
     assert len(chairs) == 2 and all(o.network_class == "Table_3" for o in chairs)
+    # The retry reuses the first round's predictions: the network saw each cluster once.
+    assert model.seen == len(res.objects) + len(res.unidentified)
     assert all(o.fitness >= settings.every_class_min_fitness for o in chairs)
     for _, _, pose in TRUTH[1:]:
         assert min(np.linalg.norm(o.position[:2] - pose[1:]) for o in chairs) < 0.05
