@@ -189,7 +189,11 @@ class ReconstructSettings:
     # 2026-12-16; a table's base under its top, a seat rail under the seat). Classes the
     # registry lacks are ignored; an unknown parameter name of a known class is an error.
     refine_fixed: dict = field(default_factory=lambda: {k: list(v) for k, v in REFINE_FIXED.items()})
-    min_fitness_to_refine: float = 0.0  # placed fits with fewer points within reject_distance are not refined (0: all)
+    # A placed fit with fewer than this share of its points within reject_distance is not
+    # refined (0: all are): on 20 tuning rooms (240000-, 280000-; 2026-12-17) none of the 62
+    # refinements starting below 0.4 ended with min_fitness (needed to keep a fit); the lowest
+    # start of one that did was 0.55.
+    min_fitness_to_refine: float = 0.4
     # The refinement stops early where, after n evaluations, none of them had the share s of its
     # points within reject_distance ([n, s] pairs; [] = never): on the 40 tuning rooms of seeds
     # 240000 and 260000 (2026-12-17), 346 of 575 refinements ended in fits that were not kept;
@@ -215,6 +219,7 @@ class ReconstructSettings:
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
         for name in ("float_merge_overlap", "min_fitness", "min_inlier_fitness", "every_class_min_fitness",
+                     "min_fitness_to_refine",
                      "duplicate_share", "same_group_overlap", "candidate_probability", "doubtful_fitness",
                      "trusted_confidence"):
             v = getattr(self, name)

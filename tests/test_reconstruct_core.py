@@ -239,7 +239,7 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("test_time_variants", 0), ("test_time_variants", 2.5),
                                          ("test_time_variants", True), ("refine_give_up", [[20]]),
                                          ("refine_give_up", [[0, 0.5]]), ("refine_give_up", [[20, 1.5]]),
-                                         ("refine_give_up", "20,0.6"), ("cascade_score", -0.1),
+                                         ("refine_give_up", "20,0.6"), ("cascade_score", -0.1), ("min_fitness_to_refine", 1.5),
                                          ("cascade_score", True), ("cascade_score", math.nan)])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
@@ -954,3 +954,37 @@ def test_frame_bound_model_runs_only_where_the_others_fit_poorly(scene):
     assert key(every[1]) == key(cascaded[1])
     # The clutter box got the frame-bound model's chair tried on it, as before.
     assert any(n == "Chair_2" for n, _, _ in cascaded[1].unidentified[0].tried)
+
+
+def test_a_hopeless_placement_is_not_refined(monkeypatch):
+    """min_fitness_to_refine: a placed fit with fewer than that share of its points within
+    reject_distance is reported as a poor fit without a refinement (none such was kept in
+    the tuning rooms); the fits worth keeping are refined and kept as before."""
+    import scan_to_cad.addon.reconstruct as rc
+
+    class AlwaysTable:  # names every cluster a table: the chairs and the box fit it poorly
+        name = "furniture"
+
+        def predict(self, clouds, variants=1):
+            return [Prediction("Table_3", 0.99, TRUTH[0][1]) for _ in clouds]
+
+    starts = []
+    real = rc.refine_fit
+
+    def counting(*args, **kw):
+        starts.append(args[1])
+        return real(*args, **kw)
+
+    monkeypatch.setattr(rc, "refine_fit", counting)
+    pts = make_scene()
+    runs = {}
+    for share in (0.0, 0.4):
+        starts.clear()
+        res = reconstruct(pts, AlwaysTable(), standin_evaluate,
+                          ReconstructSettings(min_fitness_to_refine=share, poor_fit_every_class=False))
+        runs[share] = (len(starts), res)
+    assert runs[0.4][0] < runs[0.0][0]
+    key = lambda r: sorted((o.class_name, tuple(np.round(o.position, 6))) for o in r.objects)  # noqa: E731
+    assert key(runs[0.4][1]) == key(runs[0.0][1]) and [o.class_name for o in runs[0.4][1].objects] == ["Table_3"]
+    assert [o.mean_dev for o in runs[0.4][1].objects] == [o.mean_dev for o in runs[0.0][1].objects]
+    assert sum(c.reason == "poor fit" for c in runs[0.4][1].unidentified) >= 2
