@@ -1642,7 +1642,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         preds = identify(list(range(len(built))), first) if known is None else list(known)
         st.done("identify")
         mid = f0 + 0.2 * (f1 - f0)  # progress: identify and place up to here, then fit
-        state: list = []  # per cluster: (best, floor, the class and model its margins used) or None
+        # per cluster: (reason, candidates, best, floor, the class and model its margins
+        # used, or None where nothing was placed)
+        state: list = []
         needy: list[int] = []
         for i, ((c, vidx, local), per_model) in enumerate(zip(built, preds)):
             reason, cands = judge(c, per_model)
@@ -1651,7 +1653,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                 st.report(f0 + (mid - f0) * i / len(built), f"Placing {c.best_class} ({i + 1}/{len(built)})")
                 best, floor = place_candidates(c, lev[vidx], cands, None, math.inf)
                 placed = (c.best_class, c.model)
-            state.append((best, floor, placed))
+            state.append((reason, cands, best, floor, placed))
             scores = [s for n, _, s in c.tried] + [s for n, s in (prior or {}).get(id(c), {}).items()
                                                    if n not in later_classes]
             if later and (reason or not scores or min(scores) > settings.cascade_score):
@@ -1666,7 +1668,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         todo = []
         for i, (c, vidx, local) in enumerate(built):
             predictions_of[id(c)] = preds[i] + preds_later.get(i, [])
-            reason, cands = judge(c, predictions_of[id(c)])
+            reason, cands = judge(c, predictions_of[id(c)]) if i in preds_later else state[i][:2]
             if reason:
                 c.reason, c.tried = reason, []
                 unidentified.append(c)
@@ -1676,10 +1678,10 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             frac = mid + (f1 - mid) * k / len(todo)
             st.report(frac, f"Fitting {c.best_class} ({k + 1}/{len(todo)})")
             any_class = every or not c.touches_floor  # every class tried: the network's word is missing
-            best, floor, placed = state[i]
+            _, _, best, floor, placed = state[i]
             if placed == (c.best_class, c.model):  # the first round's placements stand: add the rest
-                n_first = sum(1 for cand in cands if cand[3] not in later_names)
-                best, floor = place_candidates(c, lev[vidx], cands[n_first:], best, floor)
+                best, floor = place_candidates(c, lev[vidx], [cand for cand in cands if cand[3] in later_names],
+                                               best, floor)
             else:  # placed with other margins, or not at all
                 c.tried = []
                 best, floor = place_candidates(c, lev[vidx], cands, None, math.inf)

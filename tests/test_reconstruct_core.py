@@ -918,6 +918,11 @@ def test_segment_is_the_first_half_of_reconstruct(scene):
     assert res.timings.keys() >= {"preprocess", "floor", "planes", "cluster"}
 
 
+def _placed(res) -> list:
+    """The fitted objects' classes and positions, to compare two reconstructions."""
+    return sorted((o.class_name, tuple(np.round(o.position, 6))) for o in res.objects)
+
+
 class FrameBoundChair:
     """A one-class, frame-bound stand-in (like the robot model: no canonical yaw, so it
     sees each cluster in its footprint frames): records the height of every cloud it is
@@ -950,8 +955,7 @@ def test_frame_bound_model_runs_only_where_the_others_fit_poorly(scene):
     # The same objects either way (the frame-bound model's chair loses where furniture fits).
     for res in (every[1], cascaded[1]):
         check_objects(res)
-    key = lambda r: sorted((o.class_name, tuple(np.round(o.position, 6))) for o in r.objects)  # noqa: E731
-    assert key(every[1]) == key(cascaded[1])
+    assert _placed(every[1]) == _placed(cascaded[1])
     # The clutter box got the frame-bound model's chair tried on it, as before.
     assert any(n == "Chair_2" for n, _, _ in cascaded[1].unidentified[0].tried)
 
@@ -984,7 +988,6 @@ def test_a_hopeless_placement_is_not_refined(monkeypatch):
                           ReconstructSettings(min_fitness_to_refine=share, poor_fit_every_class=False))
         runs[share] = (len(starts), res)
     assert runs[0.4][0] < runs[0.0][0]
-    key = lambda r: sorted((o.class_name, tuple(np.round(o.position, 6))) for o in r.objects)  # noqa: E731
-    assert key(runs[0.4][1]) == key(runs[0.0][1]) and [o.class_name for o in runs[0.4][1].objects] == ["Table_3"]
+    assert _placed(runs[0.4][1]) == _placed(runs[0.0][1]) and [o.class_name for o in runs[0.4][1].objects] == ["Table_3"]
     assert [o.mean_dev for o in runs[0.4][1].objects] == [o.mean_dev for o in runs[0.0][1].objects]
     assert sum(c.reason == "poor fit" for c in runs[0.4][1].unidentified) >= 2
