@@ -164,8 +164,31 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
     The ICP result is projected back onto yaw + (x, y) translation (objects
     stand on the floor) and scored by true point-to-mesh distances; the best
     start wins (ICP runs on at most max_points of the cluster, the coarse starts on a
-    third of those). Returns a Placement.
+    third of those). Returns a Placement: `coarse_placement(...).polish()`.
     """
+    return coarse_placement(cluster, V, F, yaw_symmetry, n_starts, coarse_distance, fine_distance,
+                            inlier_distance, n_samples, max_points, seed, cancel).polish()
+
+
+class CoarsePlacement:
+    """The first stage of place_by_icp: every yaw start run coarsely and ranked. `score`
+    is the best start's (mean truncated distance on the ranking subset, m: a cheap
+    estimate of the final score, used to choose which of several templates to finish);
+    polish() runs the fine ICP from the two best starts and returns the Placement."""
+
+    def __init__(self, score: float, finish: Callable[[], Placement]):
+        self.score = score
+        self._finish = finish
+
+    def polish(self) -> Placement:
+        return self._finish()
+
+
+def coarse_placement(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry: int = 1,
+                     n_starts: int = 8, coarse_distance: float = 0.15, fine_distance: float = 0.04,
+                     inlier_distance: float = 0.03, n_samples: int = 4000, max_points: int = 1500,
+                     seed: int = 0, cancel: Callable[[], bool] | None = None) -> CoarsePlacement:
+    """The coarse stage of place_by_icp (same arguments): CoarsePlacement."""
     if len(cluster) > max_points:
         rng = np.random.default_rng(seed)
         cluster = cluster[rng.choice(len(cluster), max_points, replace=False)]
@@ -206,17 +229,22 @@ def place_by_icp(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw_symmetry
              for yaw0 in yaw_starts(n_starts, yaw_symmetry)]
     with _open3d_threads(1), ThreadPoolExecutor(max_workers=2) as pool:
         coarse = list(pool.map(lambda T0: run(T0, coarse_distance, 15, scoring, coarse_source), inits))
-        coarse.sort(key=lambda r: r[2][2])
+    coarse.sort(key=lambda r: r[2][2])
+
+    def finish() -> Placement:
         if cancel is not None and cancel():
             raise Cancelled()
         # only the two most promising starts are polished
-        fine = list(pool.map(lambda r: run(r[0], fine_distance, 25), coarse[:2]))
-    best: Placement | None = None
-    for _, pose, (rmse, fitness, score) in fine:
-        if best is None or score < best.score:
-            best = Placement(pose[0] % (2 * math.pi), pose[1], pose[2], rmse, fitness, score)
-    assert best is not None
-    return best
+        with _open3d_threads(1), ThreadPoolExecutor(max_workers=2) as pool:
+            fine = list(pool.map(lambda r: run(r[0], fine_distance, 25), coarse[:2]))
+        best: Placement | None = None
+        for _, pose, (rmse, fitness, score) in fine:
+            if best is None or score < best.score:
+                best = Placement(pose[0] % (2 * math.pi), pose[1], pose[2], rmse, fitness, score)
+        assert best is not None
+        return best
+
+    return CoarsePlacement(float(coarse[0][2][2]), finish)
 
 
 def place_at_yaw(cluster: np.ndarray, V: np.ndarray, F: np.ndarray, yaw: float, xy: Sequence[float],

@@ -29,7 +29,7 @@ import open3d as o3d
 from scipy import ndimage
 
 from .errors import Cancelled, ScanToCADError
-from .fitting import (Evaluate, MeshDistance, check_mesh, fit_quality, place_at_yaw, place_by_icp,
+from .fitting import (Evaluate, MeshDistance, check_mesh, coarse_placement, fit_quality, place_at_yaw,
                       pose_matrix, refine_fit, to_template)
 from .inference import RUN_CHUNK
 from .registry import Registry, load_registry
@@ -121,6 +121,12 @@ class ReconstructSettings:
     # icp_inlier_distance, at least this): the network's word is missing.
     poor_fit_every_class: bool = True
     every_class_min_fitness: float = 0.9
+    # The every-class retry runs each class's ICP yaw starts coarsely and finishes (the
+    # fine ICP) only the classes whose coarse score ranks among this many best; 0 = every
+    # class. On 59 clusters of 20 tuning rooms (240000-, 270000-) the class that fitted best
+    # finished was always among the two best coarse ones; the fine ICP was 60% of the
+    # retry's placement time.
+    every_class_polish: int = 2
     confidence_threshold: float = 0.5  # (summed over the candidate classes)
     max_class_candidates: int = 4       # classes tried by ICP per cluster; the best fit wins
     # A runner-up class is tried from this probability on. With the 7-epoch model 0.01 was
@@ -243,6 +249,9 @@ class ReconstructSettings:
             raise ScanToCADError("Setting ransac_iterations must be a positive integer")
         if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
             raise ScanToCADError("cluster_min_points and icp_yaw_starts must be at least 1")
+        n = self.every_class_polish
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ScanToCADError(f"Setting every_class_polish must be a whole number >= 0, got {n!r}")
         v = self.test_time_variants
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 16:
             raise ScanToCADError(f"Setting test_time_variants must be a whole number from 1 to 16, got {v!r}")
@@ -1599,9 +1608,23 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             """Places each candidate class (the network's choice and runners-up it finds
             likely, with their own estimated parameters) by ICP: (best, floor), the best
             fit so far (rank, placement, class, parameters, mesh, probability, model,
-            hint) and the rank a new class must beat (classes placed on it before)."""
+            hint) and the rank a new class must beat (classes placed on it before).
+            In the every-class retry each class's yaw starts are run coarsely first and
+            only the every_class_polish classes ranked best are finished; the others are
+            recorded on the cluster with their coarse score."""
             any_class = every or not c.touches_floor  # every class tried: the network's word is missing
+            screen = every and settings.every_class_polish > 0
             before = (prior or {}).get(id(c), {})
+            ranked = []  # screened: (coarse rank, order, CoarsePlacement, candidate)
+
+            def keep(best, pl_k, cand):
+                name, prob, tc_k, params_k, V_k, F_k, model_k, hint, margin = cand
+                c.tried.append((name, prob, pl_k.score))
+                rank = pl_k.score / (1.0 - margin)
+                if best is None or rank < best[0]:
+                    best = (rank, pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
+                return best
+
             for name, prob, p0, model_k, hint in cands:  # the candidates of every model
                 if name not in registry.by_name:
                     continue
@@ -1621,18 +1644,26 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                     continue  # what it stands on is not the template's base (a sliver, a box)
                 if any_class and not size_compatible(c.size, V_k, settings, c.touches_floor):
                     continue  # covers_template would refuse it, or it cannot hold the cluster
+                cand = (name, prob, tc_k, params_k, V_k, F_k, model_k, hint, margin)
                 if hint is None:
-                    pl_k = place_by_icp(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
-                                        inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
-                                        cancel=st.check)
+                    coarse = coarse_placement(proc, V_k, F_k, tc_k.yaw_symmetry, settings.icp_yaw_starts,
+                                              inlier_distance=settings.icp_inlier_distance, seed=settings.seed,
+                                              cancel=st.check)
+                    if screen:  # finished below if it ranks among the best
+                        ranked.append((coarse.score / (1.0 - margin), len(ranked), coarse, cand))
+                        continue
+                    pl_k = coarse.polish()
                 else:  # a frame-bound candidate stands in its measured frame: only x, y are solved
                     st.check()
                     pl_k = place_at_yaw(proc, V_k, F_k, hint.yaw, (hint.x, hint.y),
                                         inlier_distance=settings.icp_inlier_distance, seed=settings.seed)
-                c.tried.append((name, prob, pl_k.score))
-                rank = pl_k.score / (1.0 - margin)
-                if best is None or rank < best[0]:
-                    best = (rank, pl_k, tc_k, params_k, V_k, F_k, prob, model_k, hint)
+                best = keep(best, pl_k, cand)
+            chosen = {order for _, order, _, _ in sorted(ranked, key=lambda r: r[:2])[:settings.every_class_polish]}
+            for _, order, coarse, cand in ranked:  # in candidate order
+                if order in chosen:
+                    best = keep(best, coarse.polish(), cand)
+                else:
+                    c.tried.append((cand[0], cand[1], coarse.score))
             return best, floor
 
         # The first round: the models that are not frame-bound (furniture) on every

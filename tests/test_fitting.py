@@ -30,7 +30,7 @@ def _mesh(parts) -> tuple[np.ndarray, np.ndarray]:
 
 
 def standin_evaluate(class_name: str, params) -> tuple[np.ndarray, np.ndarray]:
-    """Box-built stand-ins for two registry classes, in template space (z = 0 floor,
+    """Box-built stand-ins for three registry classes, in template space (z = 0 floor,
     footprint centred on the origin, chair front towards -Y). Every parameter
     moves the geometry as its name says."""
     tc = load_registry().get(class_name)
@@ -52,6 +52,14 @@ def standin_evaluate(class_name: str, params) -> tuple[np.ndarray, np.ndarray]:
                  _box(-w, -w + g, l - g, l, 0, hb), _box(w - g, w, l - g, l, 0, hb),
                  _box(-w + g, w - g, l - 0.02, l, hf + 0.2, hb),
                  _box(-w, -w + g, -rail, rail, 0.15, 0.19), _box(w - g, w, -rail, rail, 0.15, 0.19)]
+        return _mesh(parts)
+    if class_name == "Chair_1":  # a stool-like chair with a low back
+        w, h, r = p["p_seat"] / 2, p["leg_high"], p["u_shape_dia"]
+        parts = [_box(-w, w, -w, w, h - 0.03, h), _box(-w, w, w - 0.02, w, h + 0.1, h + 0.3)]
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                cx, cy = sx * (w - r), sy * (w - r)
+                parts.append(_box(cx - r, cx + r, cy - r, cy + r, 0, h - 0.03))
         return _mesh(parts)
     raise ScanToCADError(f"no stand-in for {class_name}")
 

@@ -240,7 +240,8 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("test_time_variants", True), ("refine_give_up", [[20]]),
                                          ("refine_give_up", [[0, 0.5]]), ("refine_give_up", [[20, 1.5]]),
                                          ("refine_give_up", "20,0.6"), ("cascade_score", -0.1), ("min_fitness_to_refine", 1.5),
-                                         ("cascade_score", True), ("cascade_score", math.nan)])
+                                         ("cascade_score", True), ("cascade_score", math.nan),
+                                         ("every_class_polish", -1), ("every_class_polish", 1.5)])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
@@ -884,6 +885,45 @@ def test_standing_cluster_no_likely_class_fits_tries_every_class():
     settings.poor_fit_every_class = False
     res = reconstruct(pts, PartialPredictor(), standin_evaluate, settings)
     assert [o.class_name for o in res.objects] == ["Table_3"]
+
+
+class PartialPredictor3(PartialPredictor):
+    """PartialPredictor with a third class among the parameter sets: a low-backed chair."""
+
+    def predict(self, clouds, variants=1):
+        out = super().predict(clouds, variants)
+        tc = load_registry().get("Chair_1")
+        for p in out:
+            p.all_params["Chair_1"] = tc.lows + 0.5 * (tc.highs - tc.lows)
+            p.probabilities = np.array([0.9, 0.005, 0.002])
+        return out
+
+
+def test_every_class_retry_finishes_only_the_best_coarse_classes(monkeypatch):
+    """With two classes new to a chair in the every-class retry (it and a low-backed
+    chair), every_class_polish = 1 finishes only the one whose coarse starts rank
+    first: the chair. The objects are those of finishing every class (0), with fewer
+    fine ICP runs, and the unfinished class is listed at its coarse score."""
+    from scan_to_cad.addon import fitting
+
+    polished = []
+    orig = fitting.CoarsePlacement.polish
+    monkeypatch.setattr(fitting.CoarsePlacement, "polish", lambda self: polished.append(self) or orig(self))
+    pts = make_scene()
+    runs = {}
+    for n in (0, 1):
+        polished.clear()
+        res = reconstruct(pts, PartialPredictor3(), standin_evaluate,
+                          ReconstructSettings(refine=False, every_class_polish=n))
+        runs[n] = (res, len(polished))
+    (all_, n_all), (one, n_one) = runs[0], runs[1]
+    assert _placed(all_) == _placed(one)
+    chairs = [o for o in one.objects if o.class_name == "Chair_2"]
+    assert len(chairs) == 2 and all(o.network_class == "Table_3" for o in chairs)
+    assert n_one <= n_all - 2  # the low-backed chair left unfinished on both chairs
+    for o in chairs:
+        tried = {n: s for n, _, s in o.classes_tried}
+        assert set(tried) == {"Chair_2", "Chair_1"} and tried["Chair_2"] < tried["Chair_1"]
 
 
 def test_size_compatible_screens_classes_before_placing():
