@@ -19,8 +19,9 @@ stage's room clouds (training.room_clusters) rooms 300000.. and up).
     pairs of the right class, after refinement and before it (the estimate of the network
     and its detail stages).
 (b) Robot rooms (classes="robot"): angle errors A1-A4 (deg).
-(c) Speed: a 1,000,000-point room with 8 objects end to end, per-stage split, and the
-    growth 100k -> 1M -> 5M points (subsets / jittered copies of one room's points).
+(c) Speed: a 1,000,000-point room with 8 objects end to end (the median of
+    --speed-repeats runs), per-stage split, and the growth 100k -> 1M -> 5M points
+    (subsets / jittered copies of one room's points).
 (d) The real scans in ../shared/realdata: what is found, and docs/real_<name>.png.
 (e) Hold-out: 20 more rooms (seeds 250000..) drawn the same way as (a), never used to
     choose a change (the tuning rooms 240000.. are), to show how far (a)'s figures carry over.
@@ -46,7 +47,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from tools.results_doc import machine_info, update_section  # noqa: E402
+from tools.results_doc import machine_info, speed_probe, update_section  # noqa: E402
 
 from scan_to_cad.addon.errors import ScanToCADError  # noqa: E402
 from scan_to_cad.addon.inference import load_model  # noqa: E402
@@ -76,7 +77,8 @@ def cpu_load() -> str:
         la = os.getloadavg()
     except OSError:
         return "unknown"
-    return f"load average {la[0]:.2f} / {la[1]:.2f} (1 / 5 min) on {os.cpu_count()} cores"
+    return (f"load average {la[0]:.2f} / {la[1]:.2f} (1 / 5 min) on {os.cpu_count()} cores, "
+            f"speed probe {speed_probe():.1f} ms (tools/results_doc.speed_probe: lower is a faster moment)")
 
 
 # ---------------------------------------------------------------- models
@@ -295,7 +297,10 @@ def blender_job():
     return getattr(jobs, "reconstruct_scene", None)
 
 
-def bench_speed(ev, models, registry, settings, sizes) -> dict:
+def bench_speed(ev, models, registry, settings, sizes, repeats: int = 3) -> dict:
+    """Core time per size; at 1M points also the end-to-end Blender job, `repeats` times
+    (this machine's timings spread by 10-20% from run to run): the median is reported
+    and judged, with every run's time."""
     import bpy
     from scan_to_cad.addon.io_scan import write_ply
     from scan_to_cad.operators import jobs
@@ -317,29 +322,36 @@ def bench_speed(ev, models, registry, settings, sizes) -> dict:
                 ply = os.path.join(tmp, "speed.ply")
                 rows = np.sort(rng.choice(len(room.points), n, replace=n > len(room.points)))
                 write_ply(ply, pts, room.colors[rows].astype(np.float32) / 255.0)
-                ev.close()  # its hidden scene goes with the reset; it starts a new one on its next call
-                bpy.ops.wm.read_factory_settings(use_empty=True)
-                t0 = time.perf_counter()
-                obj = jobs.import_scan(ply)
-                t_import = time.perf_counter() - t0
-                row["import_s"] = t_import
-                if job is not None:
+                runs = []
+                for _ in range(max(1, repeats) if job is not None else 1):
+                    ev.close()  # its hidden scene goes with the reset; it starts a new one on its next call
+                    bpy.ops.wm.read_factory_settings(use_empty=True)
                     t0 = time.perf_counter()
-                    job_out = job(obj, settings, models=models)
-                    row["blender_s"] = time.perf_counter() - t0
-                    row["end_to_end_s"] = t_import + row["blender_s"]
-                    timings = getattr(job_out, "timings", None) or (job_out.get("timings") if isinstance(job_out, dict) else None)
-                    if timings:
-                        row["blender_timings"] = dict(timings)
-                    if getattr(job_out, "result", None) is not None:
-                        row["job_core"] = dict(job_out.result.timings)
+                    obj = jobs.import_scan(ply)
+                    run = {"import_s": time.perf_counter() - t0}
+                    if job is not None:
+                        t0 = time.perf_counter()
+                        job_out = job(obj, settings, models=models)
+                        run["blender_s"] = time.perf_counter() - t0
+                        run["end_to_end_s"] = run["import_s"] + run["blender_s"]
+                        timings = getattr(job_out, "timings", None) or (job_out.get("timings") if isinstance(job_out, dict) else None)
+                        if timings:
+                            run["blender_timings"] = dict(timings)
+                        if getattr(job_out, "result", None) is not None:
+                            run["job_core"] = dict(job_out.result.timings)
+                    runs.append(run)
+                # The median run (by end-to-end time) stands for the size; every run is kept.
+                runs_sorted = sorted(runs, key=lambda r: r.get("end_to_end_s", r["import_s"]))
+                row.update(runs_sorted[len(runs_sorted) // 2])
+                row["end_to_end_runs_s"] = [r["end_to_end_s"] for r in runs if "end_to_end_s" in r]
         log(f"  {n:>9d} points: core {res.timings['total']:.2f} s "
             + " ".join(f"{k} {v:.2f}" for k, v in res.timings.items() if k != "total")
             + (f"; import {row['import_s']:.2f} s" if "import_s" in row else "")
             + (f"; Blender job {row['blender_s']:.2f} s (" + " ".join(
                 f"{k} {v:.2f}" for k, v in {**row.get("blender_timings", {}),
                                            "core": row.get("job_core", {}).get("total", float("nan"))}.items())
-               + f"), end to end {row['end_to_end_s']:.2f} s" if "blender_s" in row else "")
+               + f"), end to end {row['end_to_end_s']:.2f} s (median of "
+               + ", ".join(f"{v:.2f}" for v in row["end_to_end_runs_s"]) + ")" if "blender_s" in row else "")
             + f"; {row['objects']} objects, {row['unidentified']} unidentified")
         out["sizes"].append(row)
     return out
@@ -563,6 +575,11 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
                           + f", core {jc.get('total', float('nan')):.2f} s: " + ", ".join(
                               f"{k} {v:.2f}" for k, v in jc.items() if k != "total")
                           + f"); target <= 10 s: {mark(one['end_to_end_s'] <= 10)}."]
+                runs = one.get("end_to_end_runs_s", [])
+                if len(runs) > 1:
+                    L += ["", f"That is the median of {len(runs)} runs of the job in a row "
+                              f"({', '.join(f'{v:.2f}' for v in runs)} s; min {min(runs):.2f}, max {max(runs):.2f} s), "
+                              "the table row and split are the median run's."]
             else:
                 tot = one["core"]["total"] + one.get("import_s", 0.0)
                 L += ["", f"operators/jobs.reconstruct_scene does not exist yet, so the Blender object creation and "
@@ -630,6 +647,8 @@ def main(argv=None) -> int:
     ap.add_argument("--robot-model")
     ap.add_argument("--parts", default="abcdef", help="which parts to run (letters of a, b, c, d, e, f)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
+    ap.add_argument("--speed-repeats", type=int, default=3,
+                    help="(c): runs of the 1M end-to-end job; the median is reported (default 3)")
     ap.add_argument("--furniture-only", action="store_true",
                     help="rooms (a) and speed (c) with the furniture model alone; by default every model "
                          "is given, as the add-on's default (model 'auto') does")
@@ -680,7 +699,7 @@ def main(argv=None) -> int:
             log(json.dumps({k: v for k, v in b.items() if k not in ("per_room", "evals")}, indent=1, default=str))
         if "c" in args.parts:
             log("(c) speed")
-            c = bench_speed(ev, room_models, registry, settings, sizes)
+            c = bench_speed(ev, room_models, registry, settings, sizes, args.speed_repeats)
         if "d" in args.parts:
             log("(d) real scans")
             if os.path.isdir(REALDATA):

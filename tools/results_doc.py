@@ -30,6 +30,23 @@ def machine_info() -> str:
     return f"{cpu}, {os.cpu_count()} cores{mem}, Python {platform.python_version()}"
 
 
+def speed_probe(repeats: int = 5) -> float:
+    """A fixed single-threaded workload (sorting the same 1M random floats), median ms of
+    `repeats`: how fast this shared machine is at the moment of a measurement, so that
+    runs at different times can be compared (other processes take its cores in turns)."""
+    import time
+
+    import numpy as np
+
+    a = np.random.default_rng(0).random(1_000_000)
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        np.sort(a)
+        out.append((time.perf_counter() - t) * 1e3)
+    return float(np.median(out))
+
+
 def _pattern(name: str) -> re.Pattern:
     return re.compile(re.escape(f"<!-- {name}:start -->") + r"(.*?)" + re.escape(f"<!-- {name}:end -->"), re.S)
 
