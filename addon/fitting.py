@@ -314,7 +314,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                cancel: Callable[[], bool] | None = None,
                yaw_tolerance: float | None = None,
                fixed: Sequence[int] = (), mean_before: float | None = None,
-               give_up: Sequence[tuple[int, float]] = (), give_up_distance: float = 0.05) -> RefineResult:
+               give_up: Sequence[tuple[int, float]] = (), give_up_distance: float = 0.05,
+               plateau: tuple[float, float] | None = None) -> RefineResult:
     """Adjust template parameters and pose to minimise the point-to-mesh distance.
 
     Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
@@ -331,6 +332,9 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     if none of them had at least the share s of the objective's cluster points within
     give_up_distance of the mesh (a fit that far off is not kept: it costs the search
     and is reported unidentified; ReconstructSettings.refine_give_up).
+    plateau: (j, tol): the search also stops once the best objective has improved by less
+    than the share tol over the last j Jacobians' worth of evaluations (j x (unknowns + 1);
+    not before 20 evaluations): the rest of the budget would change the fit by little.
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
@@ -352,6 +356,9 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     state = {"n": 0, "best": None, "best_cost": np.inf, "share": 0.0}
     checks = {int(n): float(share) for n, share in give_up}
     mesh_cache: dict = {}
+    best_costs: list[float] = []  # the best objective after each evaluation
+    window = 0 if not plateau or plateau[0] <= 0 else max(1, int(round(plateau[0] * (len(x0) + 1))))
+    tol = float(plateau[1]) if window else 0.0
 
     def unpack(x):
         u = u0.copy()
@@ -401,6 +408,10 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
             state["best_cost"], state["best"] = cost, x.copy()
         if state["n"] in checks and state["share"] < checks[state["n"]]:
             raise _GaveUp()
+        best_costs.append(state["best_cost"])
+        n = len(best_costs)
+        if window and n >= max(20, window + 1) and best_costs[-1] > (1.0 - tol) * best_costs[-1 - window]:
+            raise _BudgetSpent()  # a plateau: the best so far is the result
         return r
 
     def mean_dev(params, pose):

@@ -206,6 +206,14 @@ class ReconstructSettings:
     # these two checks stopped 238 of them and none that was kept (the lowest share of a kept
     # one was 0.84 by 20 evaluations, 0.92 by 30), saving 30% of the refinement time.
     refine_give_up: list = field(default_factory=lambda: [[20, 0.6], [30, 0.75]])
+    # The refinement stops where its objective has levelled off: [j, tol], less than the
+    # share tol of improvement over the last j Jacobians' worth of evaluations ([] = never).
+    # On 89 refinements of 8 tuning rooms (260000-7) [2, 0.003] left 28% of the evaluations
+    # unspent, the objective 0.18% higher on average; on 40 tuning rooms (240000-, 270000-,
+    # 260000-, 280000-; paired runs) the same objects found, Erm 0.0690 -> 0.0682 and
+    # 0.0623 -> 0.0619, the refinement time 20% and 22% lower ([1, 0.003]: a third lower, but
+    # Erm 0.0638 on the second 20 and other objects found).
+    refine_plateau: list = field(default_factory=lambda: [2, 0.003])
     compare_points: int = 20000         # points for the before/after mean deviation
     seed: int = 0
 
@@ -245,6 +253,12 @@ class ReconstructSettings:
                 for p in g):
             raise ScanToCADError("Setting refine_give_up must be a list of [evaluations (a positive whole number), "
                                  f"share (0 to 1)] pairs, got {g!r}")
+        pl = self.refine_plateau
+        if not isinstance(pl, (list, tuple)) or (len(pl) and not (
+                len(pl) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pl)
+                and pl[0] > 0 and 0.0 <= pl[1] < 1.0)):
+            raise ScanToCADError("Setting refine_plateau must be [] or [Jacobians (> 0), share (0 to 1)], "
+                                 f"got {pl!r}")
         if not isinstance(self.ransac_iterations, int) or self.ransac_iterations < 1:
             raise ScanToCADError("Setting ransac_iterations must be a positive integer")
         if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
@@ -1741,6 +1755,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
                                  seed=settings.seed, cancel=st.check, fixed=fixed_indices(tc, settings),
                                  yaw_tolerance=None if hint is None else math.radians(settings.frame_yaw_tolerance_deg),
                                  mean_before=d_before, give_up=settings.refine_give_up,
+                                 plateau=tuple(settings.refine_plateau) or None,
                                  give_up_distance=settings.reject_distance)
                 if ref.improved:  # its mean deviation over `sub` is below d_before
                     params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True

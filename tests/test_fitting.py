@@ -387,3 +387,20 @@ def test_refine_gives_up_on_a_fit_that_will_not_be_kept():
     plain = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=60)
     assert not near.gave_up and near.improved
     assert np.array_equal(near.params, plain.params) and near.pose == plain.pose
+
+
+def test_refine_stops_where_its_objective_levels_off():
+    """refine_fit(..., plateau=(j, tol)): the search ends once the best objective improved by
+    less than tol over j Jacobians' worth of evaluations, with a fit close to the full
+    budget's and fewer evaluations; not a give-up (the fit is kept)."""
+    tc, true, cloud, start, pose0 = _offset_table(3000, 2)
+    full = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=150)
+    flat = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=150,
+                      plateau=(2, 0.003))
+    assert flat.improved and not flat.gave_up
+    assert flat.n_evaluations < full.n_evaluations
+    assert flat.mean_after <= 1.1 * full.mean_after
+    # A tolerance of 0 stops only where nothing improved at all over the window.
+    none = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=150,
+                      plateau=(2, 0.0))
+    assert flat.n_evaluations <= none.n_evaluations <= full.n_evaluations

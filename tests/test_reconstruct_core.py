@@ -241,7 +241,9 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("refine_give_up", [[0, 0.5]]), ("refine_give_up", [[20, 1.5]]),
                                          ("refine_give_up", "20,0.6"), ("cascade_score", -0.1), ("min_fitness_to_refine", 1.5),
                                          ("cascade_score", True), ("cascade_score", math.nan),
-                                         ("every_class_polish", -1), ("every_class_polish", 1.5)])
+                                         ("every_class_polish", -1), ("every_class_polish", 1.5),
+                                         ("refine_plateau", [2]), ("refine_plateau", [0, 0.01]),
+                                         ("refine_plateau", [2, 1.5]), ("refine_plateau", "2,0.01")])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
