@@ -171,6 +171,10 @@ def override_settings(settings, overrides) -> object:
                 value = value.lower() in ("true", "1", "yes", "on")
             elif kind is int and isinstance(value, float) and not value.is_integer():
                 raise ValueError(value)
+            elif kind in (list, dict) and isinstance(value, str):  # --setting refine_plateau=[]
+                value = json.loads(value)
+                if not isinstance(value, kind):
+                    raise ValueError(value)
             value = kind(value)
         except (TypeError, ValueError):
             raise ScanToCADError(f"Setting {name} needs a {kind.__name__}, got {value!r}.") from None

@@ -482,3 +482,18 @@ def test_nothing_found_gives_an_empty_result(files):
     dev = _attr(scan, jobs.DEVIATION_ATTRIBUTE)
     assert np.all(dev == jobs.NO_DEVIATION) and np.all(_attr(scan, jobs.CLUSTER_ATTRIBUTE, np.int32) == -1)
     assert "Reconstructed 0 object(s)" in jobs.summary(job)
+
+
+def test_list_and_dict_settings_from_text():
+    """--setting NAME=VALUE and the Advanced field give list and dict settings as JSON text."""
+    from scan_to_cad.addon.errors import ScanToCADError
+    from scan_to_cad.addon.reconstruct import ReconstructSettings
+    from scan_to_cad.operators.jobs import override_settings, setting_items
+
+    s = override_settings(ReconstructSettings(), setting_items(
+        ["refine_plateau=[]", "refine_give_up=[[20, 0.6]]", 'refine_fixed={"Table_3": ["legDia"]}']))
+    assert s.refine_plateau == [] and s.refine_give_up == [[20, 0.6]] and s.refine_fixed == {"Table_3": ["legDia"]}
+    s.validate()
+    for bad in ("refine_plateau=2,0.003", "refine_plateau={}", "refine_fixed=[1]"):
+        with pytest.raises(ScanToCADError, match="needs a"):
+            override_settings(ReconstructSettings(), setting_items([bad]))
