@@ -18,6 +18,13 @@ depth of the rail band below the top, the leg set-back) and a small boosted-tree
 classifier, trained by `training.train_detail` on virtual scans of the two
 classes, splits the network's probability of the pair between them.
 
+A model may have several such stages, one per confused pair (`DetailStages`; the
+file then lists them under "stages"). Chair_1 (tube frame) and Chair_3 (wooden legs)
+are the second furniture pair: the network tells them apart on isolated scans, but
+not as well on the clusters the reconstruction cuts out of a room (occlusion, the
+floor cut, neighbours), so that stage is learnt on such clusters
+(`training.train_detail --pair Chair_1,Chair_3`) from the whole `measure` vector.
+
 The classifier is plain data (`onnx/<model>.detail.json`: feature names, trees
 as node arrays), evaluated here in numpy, so nothing is unpickled and the
 add-on needs no extra package. One function computes the features for training
@@ -431,11 +438,19 @@ def _check_stage(meta: dict, fmt: str, kind: str, names: tuple, source: str, ret
 
 
 class DetailStage:
-    """Splits the network's probability of `pair` (first, second) by the trees' verdict."""
+    """Splits the network's probability of `pair` (first, second) by the trees' verdict.
+
+    Its trees read either `features_local` (FEATURE_NAMES: the details of a table) or the
+    whole `measure` vector (MEASURED_NAMES), as the stage's "features" list says, then
+    (where "uses_logit_difference") the pair's logit difference."""
 
     def __init__(self, meta: dict, class_names: list[str], source: str):
         try:
-            _check_stage(meta, FORMAT, "detail-stage", FEATURE_NAMES, source, "python -m training.train_detail")
+            if meta.get("format") != FORMAT:
+                raise ScanToCADError(f"{source} is not a detail-stage file ({meta.get('format')!r})")
+            self.measured = list(meta["features"]) == list(MEASURED_NAMES)
+            if not self.measured:
+                _check_stage(meta, FORMAT, "detail-stage", FEATURE_NAMES, source, "python -m training.train_detail")
             self.pair = tuple(meta["pair"])
             self.index = tuple(class_names.index(c) for c in self.pair)
             self.uses_logit = bool(meta.get("uses_logit_difference", True))
@@ -447,9 +462,13 @@ class DetailStage:
         self.meta, self.source = meta, source
 
     def inputs(self, local: np.ndarray, logits: np.ndarray, measured: np.ndarray | None = None) -> np.ndarray:
-        """The classifier's input for one cloud: `features_local(local)` (+ the pair's logit
-        difference); `measured` (that cloud's `measure(local)`) saves measuring it again."""
-        f = features_local(local) if measured is None else measured[_N_SHAPE:_N_SHAPE + _N_PAIR]
+        """The classifier's input for one cloud: `features_local(local)` or `measure(local)`
+        (+ the pair's logit difference); `measured` (that cloud's `measure(local)`) saves
+        measuring it again."""
+        if self.measured:
+            f = measure(local) if measured is None else measured
+        else:
+            f = features_local(local) if measured is None else measured[_N_SHAPE:_N_SHAPE + _N_PAIR]
         if self.uses_logit:
             f = np.append(f, float(logits[self.index[0]] - logits[self.index[1]]))
         return f
@@ -469,6 +488,36 @@ class DetailStage:
             total = probs[i, a] + probs[i, b]
             out[i, a], out[i, b] = total * pa, total * (1.0 - pa)
         return out
+
+
+class DetailStages:
+    """The pair stages of one model, applied one after the other (their pairs share no
+    class). A detail file holds one stage (its fields at the top level) or several
+    ({"format", "model_sha256", "stages": [stage, ...]})."""
+
+    def __init__(self, meta: dict, class_names: list[str], source: str):
+        metas = meta.get("stages") if "stages" in meta else [meta]
+        if not isinstance(metas, list) or not metas or not all(isinstance(m, dict) for m in metas):
+            raise ScanToCADError(f"Detail-stage file {source} has no valid list of stages")
+        self.stages = [DetailStage(m if "stages" not in meta else dict(m, format=meta.get("format")), class_names,
+                                   source) for m in metas]
+        seen = [c for st in self.stages for c in st.pair]
+        if len(set(seen)) != len(seen):
+            raise ScanToCADError(f"Detail-stage file {source}: a class is in more than one pair ({seen})")
+        self.meta, self.source = meta, source
+
+    @property
+    def pairs(self) -> list[tuple[str, str]]:
+        return [st.pair for st in self.stages]
+
+    @property
+    def needs_measure(self) -> bool:
+        return any(st.measured for st in self.stages)
+
+    def apply(self, locals_, logits: np.ndarray, probs: np.ndarray, measured: list | None = None) -> np.ndarray:
+        for st in self.stages:
+            probs = st.apply(locals_, logits, probs, measured)
+        return probs
 
 
 PARAMS_FORMAT = "scan_to_cad.params/1"
@@ -550,8 +599,8 @@ def detail_path(model_path: str) -> str:
     return os.path.splitext(model_path)[0] + ".detail.json"
 
 
-def load_detail(model_path: str, class_names: list[str]) -> DetailStage | None:
-    """The detail stage beside a model (`<model>.detail.json`), or None when there is none."""
+def load_detail(model_path: str, class_names: list[str]) -> DetailStages | None:
+    """The pair stages beside a model (`<model>.detail.json`), or None when there are none."""
     path = detail_path(model_path)
     if not os.path.isfile(path):
         return None
@@ -561,7 +610,7 @@ def load_detail(model_path: str, class_names: list[str]) -> DetailStage | None:
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ScanToCADError(f"Detail-stage file {path} is unreadable: {exc}") from exc
     _check_owner(meta, "Detail-stage", path, model_path, "python -m training.train_detail")
-    return DetailStage(meta, class_names, path)
+    return DetailStages(meta, class_names, path)
 
 
 def _check_owner(meta, kind: str, path: str, model_path: str, retrain: str) -> None:

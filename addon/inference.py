@@ -13,7 +13,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from .detail import DetailStage, ParamStage, load_detail, load_params_stage, measure
+from .detail import DetailStages, ParamStage, load_detail, load_params_stage, measure
 from .errors import ScanToCADError
 from .preprocess import preprocess_points, preprocess_variants, resolve_settings, stack_prepared
 from .registry import PACKAGE_ROOT, Registry, TemplateClass, load_registry
@@ -95,9 +95,9 @@ class Model:
     """A loaded model. `predict` runs ONE batched onnxruntime call for all clouds."""
 
     def __init__(self, path: str, meta: dict, classes: list[TemplateClass], session,
-                 detail: DetailStage | None = None, params_stage: ParamStage | None = None):
+                 detail: DetailStages | None = None, params_stage: ParamStage | None = None):
         self.path, self.meta, self.classes, self.session = path, meta, classes, session
-        self.detail = detail  # addon/detail.py: splits a confused pair by measured details
+        self.detail = detail  # addon/detail.py: splits each confused pair by measured details
         self.params_stage = params_stage  # addon/detail.py: corrects the parameters by measured details
         self.settings = resolve_settings(meta.get("preprocess"))
         self.input = meta.get("input", "voxels")
@@ -174,7 +174,8 @@ class Model:
         probs = _softmax(logits.astype(np.float64))
         params = net_params
         if locals_ is not None:
-            measured = [measure(p) for p in locals_] if self.params_stage is not None else None
+            need = self.params_stage is not None or (self.detail is not None and self.detail.needs_measure)
+            measured = [measure(p) for p in locals_] if need else None
             if self.detail is not None:
                 probs = self.detail.apply(locals_, logits, probs, measured)
             if self.params_stage is not None:

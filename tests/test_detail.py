@@ -101,6 +101,35 @@ def test_apply_splits_only_the_pair():
         assert out[i].argmax() == 2
 
 
+def test_several_pair_stages_each_split_their_own_pair():
+    names = ["Chair_1", "Chair_3", "Table_1", "Table_5"]
+    # Tables: a stump on top_length, long tops are Table_5. Chairs: a stage on the whole
+    # measure vector, a stump on its first entry (height): tall clouds are Chair_3.
+    tables = stage_meta(0.0, [stump(0, 1.0, 3.0, -3.0)])
+    chairs = dict(stage_meta(0.0, [stump(0, 0.5, 3.0, -3.0)], pair=("Chair_1", "Chair_3")),
+                  features=list(detail.MEASURED_NAMES))
+    stages = detail.DetailStages({"format": detail.FORMAT, "stages": [tables, chairs]}, names, "test")
+    assert stages.pairs == [("Table_1", "Table_5"), ("Chair_1", "Chair_3")] and stages.needs_measure
+    clouds = [preprocess(table_cloud(k)).local for k in (1, 2)]
+    logits = np.array([[0.0, 0.0, 2.0, 1.0], [2.0, 1.0, 0.0, 0.0]])
+    probs = _softmax(logits)
+    measured = [detail.measure(c) for c in clouds]
+    out = stages.apply(clouds, logits, probs, measured)
+    np.testing.assert_allclose(out.sum(1), 1.0)
+    assert out[0].argmax() == 3 and out[1].argmax() == 1  # 1.2 m top; 0.72 m tall
+    np.testing.assert_array_equal(out[0, :2], probs[0, :2])  # each stage leaves the other pair alone
+    np.testing.assert_array_equal(out[1, 2:], probs[1, 2:])
+    # Without the measured vectors the stages measure the clouds themselves: the same result.
+    np.testing.assert_allclose(stages.apply(clouds, logits, probs), out)
+    # A single-stage file is a DetailStages of one; a class in two pairs is refused.
+    assert detail.DetailStages(tables, names, "one").pairs == [("Table_1", "Table_5")]
+    clash = dict(chairs, pair=["Chair_1", "Table_1"])
+    with pytest.raises(ScanToCADError, match="more than one pair"):
+        detail.DetailStages({"format": detail.FORMAT, "stages": [tables, clash]}, names, "f")
+    with pytest.raises(ScanToCADError, match="no valid list"):
+        detail.DetailStages({"format": detail.FORMAT, "stages": []}, names, "f")
+
+
 def test_bad_stage_files_refused(tmp_path):
     names = ["Table_1", "Table_5"]
     meta = stage_meta(0.5, TINY)
@@ -129,7 +158,8 @@ def shipped_copy(tmp_path) -> dict:
 
 def test_load_model_refuses_a_broken_shipped_stage(tmp_path):
     meta = shipped_copy(tmp_path)
-    meta["features"] = meta["features"][:-1]
+    first = meta["stages"][0] if "stages" in meta else meta
+    first["features"] = first["features"][:-1]
     (tmp_path / "furniture.detail.json").write_text(json.dumps(meta))
     with pytest.raises(ScanToCADError, match="other features"):
         load_model(str(tmp_path / "furniture.onnx"))
@@ -153,7 +183,7 @@ def test_shipped_stage_beats_the_network_on_fresh_tables(tmp_path):
     pts = [c for s in shards for c in s["points"]]
     truth = np.array([("Table_1", "Table_5")[i] for s in shards for i in s["class_index"]])
     model = load_model("furniture")
-    assert model.detail is not None and model.detail.pair == ("Table_1", "Table_5")
+    assert model.detail is not None and ("Table_1", "Table_5") in model.detail.pairs
     names = model.class_names
     logits, _ = model.run(model.inputs(pts))
     alone = np.array([names[i] for i in logits.argmax(1)])

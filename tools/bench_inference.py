@@ -59,8 +59,9 @@ def bench_model(name: str, onnx_dir: str, calls: int) -> dict:
     pre = per_call_ms(lambda c: model.inputs([c]), clouds, calls)
     ort_ms = per_call_ms(model.run, feeds, calls)
     total = per_call_ms(lambda c: model.predict([c]), clouds, calls)
-    # The detail stage runs only where the top class is one of its pair: its worst case.
-    pair = [c for c, t in zip(clouds, truth) if model.detail is not None and t in model.detail.pair]
+    # A pair stage runs only where the top class is one of its pair: its worst case.
+    in_pairs = {c for pr in (model.detail.pairs if model.detail is not None else []) for c in pr}
+    pair = [c for c, t in zip(clouds, truth) if t in in_pairs]
     pair_total = per_call_ms(lambda c: model.predict([c]), pair, calls) if pair else None
     stages = [n for n, st in (("pair stage", model.detail), ("parameter stage", model.params_stage)) if st]
     alone = load_model(os.path.join(onnx_dir, f"{name}.onnx"), threads=THREADS, detail=False) if stages else None
@@ -80,7 +81,7 @@ def bench_model(name: str, onnx_dir: str, calls: int) -> dict:
     return {"name": name, "input": model.input, "classes": len(model.classes), "clouds": len(clouds),
             "grid": model.settings["grid"], "preprocess": stat(pre), "onnxruntime": stat(ort_ms),
             "predict": stat(total), "batch": bs,
-            "detail_pair": list(model.detail.pair) if pair else None,
+            "detail_pair": sorted(in_pairs) if pair else None,
             "predict_pair": stat(pair_total) if pair else None,
             "stages": stages, "predict_network_only": stat(alone_total) if alone else None,
             "batch16_hz": float(bs / np.median(b_total) * 1e3),

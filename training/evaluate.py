@@ -209,7 +209,7 @@ def evaluate_onnx(path: str, samples: Samples, layout: Layout, log=print) -> tup
                              "Erm": alone["Erm"], "Eam": alone["Eam"],
                              "Er_avg": {c: v["Er_avg"] for c, v in alone["per_class"].items()},
                              "detail_stage": os.path.basename(model.detail.source) if model.detail else None,
-                             "pair": list(model.detail.pair) if model.detail else None,
+                             "pairs": [list(pr) for pr in model.detail.pairs] if model.detail else None,
                              "params_stage": (os.path.basename(model.params_stage.source)
                                               if model.params_stage else None)}
     m["speed"] = speeds(model, samples.points)
@@ -323,12 +323,13 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
         out += [f"Confusion matrix, {name} (rows: true class, columns: predicted; C = Chair_, T = Table_):", "",
                 confusion_md(m["confusion"], layout.names), ""]
     alone = (sma or {}).get("network_only")
-    if alone and alone.get("pair"):
-        a, b = alone["pair"]
-        out += [f"The SMA-Net column includes the pair stage (`addon/detail.py`, `onnx/{alone['detail_stage']}`, "
-                f"trained by `python -m training.train_detail`): where the network's top class is {a} or {b}, "
-                "their summed probability is split by a boosted-tree classifier on measured details (corner "
-                "rounding of the top, leg widths low and high, rail depth, leg set-back) and the network's "
+    if alone and alone.get("pairs"):
+        which = "; ".join(f"{a} or {b}" for a, b in alone["pairs"])
+        out += [f"The SMA-Net column includes the pair stages (`addon/detail.py`, `onnx/{alone['detail_stage']}`, "
+                f"trained by `python -m training.train_detail`): where the network's top class is {which}, "
+                "the pair's summed probability is split by a boosted-tree classifier on measured details (for "
+                "the tables: corner rounding of the top, leg widths low and high, rail depth, leg set-back; for "
+                "a pair learnt on room clusters, every measured feature) and the network's "
                 "logit difference. The network alone, on the same clouds: accuracy "
                 f"{_fmt_pct(alone['accuracy'])}, confusion matrix:", "",
                 confusion_md(alone["confusion"], layout.names), ""]

@@ -23,6 +23,17 @@ JSON "meta" entry), checked against scikit-learn the same way. --room-seed /
 --pipeline-room-seed add clouds cut out of synthetic rooms (training.room_clusters: by
 the rooms' truth / by the reconstruction's own segmentation), --room-val-seed /
 --pipeline-room-val-seed validate on such clouds.
+
+--pair A,B with --pipeline-room-seed (pair stage only): a stage for another confused pair,
+learnt from the clusters the reconstruction cuts out of synthetic rooms (where the network
+confuses A and B; on isolated clouds it hardly does), on the whole `measure` vector and the
+pair's logit difference averaged over the test-time variants Reconstruct Scene runs;
+validated on --pair-val-seed room sets; added to <model>.detail.json beside the stages
+already there (a stage of the same pair is replaced).
+
+    python -m training.train_detail --pair Chair_1,Chair_3 --pipeline-room-seed 340000 \
+        --pipeline-room-seed 341000 --rooms 400 --pair-val-seed 342000 --pair-val-seed 342100 \
+        --room-val-rooms 100
 """
 from __future__ import annotations
 
@@ -372,6 +383,149 @@ def train_params(args) -> int:
     return 0
 
 
+
+def write_stage(out: str, model, model_arg: str, stage: dict) -> int:
+    """Write one pair stage into the detail file `out`, beside the stages of other pairs
+    already there for the same model (one of the same pair is replaced): a single stage is
+    written as before (its fields at the top level), several as {"stages": [...]}.
+    Returns the number of stages written."""
+    sha = detail_mod.model_sha256(model.path)
+    pair = tuple(stage["pair"])
+    stages = []
+    if os.path.exists(out):
+        with open(out, encoding="utf-8") as fh:
+            old = json.load(fh)
+        if old.get("model_sha256") == sha:
+            stages = [{k: v for k, v in st.items() if k not in ("format", "model", "model_sha256")}
+                      for st in (old["stages"] if "stages" in old else [old])]
+            stages = [st for st in stages if tuple(st["pair"]) != pair]
+            clash = [c for st in stages for c in st["pair"] if c in pair]
+            if clash:
+                raise SystemExit(f"{clash} already belong to another pair stage in {out}")
+    top = {"format": FORMAT, "model": os.path.basename(resolve_model_path(model_arg)), "model_sha256": sha}
+    meta = dict(top, **stage) if not stages else dict(top, stages=stages + [stage])
+    tmp = out + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(meta, fh, separators=(",", ":"))
+    os.replace(tmp, out)
+    return len(stages) + 1
+
+
+ROOM_PAIR_HPARAMS = {"max_iter": 200, "learning_rate": 0.05, "max_leaf_nodes": 15, "l2_regularization": 0.0,
+                     "early_stopping": False, "random_state": 0}
+
+
+def room_pair_inputs(model, d: str, pair: tuple[str, str], variants: int) -> dict:
+    """Per cloud of a room data set whose class is in `pair`: measure(local), the network's
+    logits averaged over `variants` test-time variants (as Reconstruct Scene runs it), the
+    label; cached in it as pair_inputs_<A>_<B>_v<n>.npz, keyed like the other caches."""
+    key = cache_key(model)
+    path = os.path.join(d, f"pair_inputs_{pair[0]}_{pair[1]}_v{variants}.npz")
+    if os.path.exists(path):
+        with np.load(path) as z:
+            if str(z["key"]) == key:
+                return {k: z[k] for k in z.files}
+    clouds, labels = load_clouds(d)
+    keep = [i for i, c in enumerate(labels) if c in pair]
+    clouds, labels = [clouds[i] for i in keep], labels[keep]
+    meas, logits = [], []
+    for a in range(0, len(clouds), 32):
+        feeds, locals_ = model._prepare(clouds[a:a + 32], variants)
+        lg, _ = model.run(feeds)
+        logits.append(lg.reshape(len(locals_), variants, -1).mean(axis=1))
+        meas += [detail_mod.measure(p) for p in locals_]
+    z = {"key": np.array(key), "measured": np.array(meas), "logits": np.concatenate(logits), "labels": labels}
+    np.savez(path, **z)
+    return z
+
+
+def train_room_pair(args, pair: tuple[str, str]) -> int:
+    """--pair A,B --pipeline-room-seed S...: fit, check and add a pair stage learnt on room clusters."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from scan_to_cad.addon.reconstruct import ReconstructSettings
+
+    from . import room_clusters
+
+    t0 = time.perf_counter()
+    model = load_model(args.model, detail=False)
+    names = model.class_names
+    missing = [c for c in pair if c not in names]
+    if missing or pair[0] == pair[1]:
+        raise SystemExit(f"--pair needs two different classes of the model, got {pair}")
+    if not args.pipeline_room_seed or not args.pair_val_seed:
+        raise SystemExit("--pair needs --pipeline-room-seed (training rooms) and --pair-val-seed (validation rooms)")
+    variants = ReconstructSettings().test_time_variants
+    reg = load_registry()
+    room_names = [c.name for c in room_clusters.room_classes(reg)]
+
+    def rooms_dir(seed, n_rooms):
+        n_points = room_clusters.default_n_points(True)
+        d = os.path.join(args.data_dir, f"params_rooms_pipeline_s{seed}_r{n_rooms}")
+        if dataset_is_current(d, room_names, room_clusters.set_settings(seed, n_rooms, n_points, True), reg):
+            print(f"reusing {d}")
+        else:
+            room_clusters.generate(d, seed, n_rooms, n_points, pipeline=True)
+        return d
+    trs = [rooms_dir(s, args.rooms) for s in args.pipeline_room_seed]
+    vas = [rooms_dir(s, args.room_val_rooms) for s in args.pair_val_seed]
+    t_data = time.perf_counter() - t0
+    a, b = names.index(pair[0]), names.index(pair[1])
+
+    def design(dirs):
+        parts = [room_pair_inputs(model, d, pair, variants) for d in dirs]
+        M = np.concatenate([p["measured"] for p in parts])
+        L = np.concatenate([p["logits"] for p in parts])
+        y = np.concatenate([p["labels"] for p in parts])
+        return np.hstack([M, (L[:, a] - L[:, b])[:, None]]), L, y
+    Xtr, _, ytr = design(trs)
+    Xva, lva, yva = design(vas)
+    short = [c for c in pair if not (ytr == c).any()]
+    if short or not len(yva):
+        raise SystemExit(f"the room sets hold no clusters of {short or 'either class'} "
+                         f"({'training' if short else 'validation'}); give more rooms")
+    t_feat = time.perf_counter() - t0 - t_data
+    t = time.perf_counter()
+    clf = HistGradientBoostingClassifier(**ROOM_PAIR_HPARAMS).fit(Xtr, (ytr == pair[0]).astype(int))
+    fit_s = time.perf_counter() - t
+    baseline, trees = export_trees(clf)
+    ours = Trees(baseline, trees).proba(Xva)
+    diff = float(np.abs(ours - clf.predict_proba(Xva)[:, 1]).max())
+    if diff > 1e-9:
+        raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {diff:g}")
+    yb = yva == pair[0]
+    top = lva.argmax(axis=1)
+    in_pair = np.isin(top, [a, b])  # where the stage acts: the network's top class is one of the pair
+    net_acc = float(np.mean((lva[:, a] > lva[:, b]) == yb))
+    acc = float(np.mean((ours > 0.5) == yb))
+    net_in = float(np.mean((lva[in_pair, a] > lva[in_pair, b]) == yb[in_pair]))
+    acc_in = float(np.mean((ours[in_pair] > 0.5) == yb[in_pair]))
+    stage = {"pair": list(pair), "features": list(detail_mod.MEASURED_NAMES), "uses_logit_difference": True,
+             "logit_variants": variants,
+             "registry_fingerprint": reg.fingerprint(list(pair)),
+             "baseline": baseline, "trees": [{k: v.tolist() for k, v in tr.items()} for tr in trees],
+             "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": ROOM_PAIR_HPARAMS,
+                          "train": {"mode": room_clusters.PIPELINE_MODE, "seeds": args.pipeline_room_seed,
+                                    "rooms_per_seed": args.rooms, "clouds": int(len(ytr)),
+                                    "per_class": {c: int(np.sum(ytr == c)) for c in pair},
+                                    "dirs": [os.path.relpath(d, REPO) for d in trs]},
+                          "val": {"seeds": args.pair_val_seed, "rooms_per_seed": args.room_val_rooms,
+                                  "dirs": [os.path.relpath(d, REPO) for d in vas]},
+                          "fit_s": round(fit_s, 2), "data_s": round(t_data, 1), "features_s": round(t_feat, 1),
+                          "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+             "validation": {"n": int(len(yva)), "pair_accuracy_network": net_acc, "pair_accuracy_detail": acc,
+                            "n_top_in_pair": int(in_pair.sum()), "top_in_pair_accuracy_network": net_in,
+                            "top_in_pair_accuracy_detail": acc_in, "max_abs_diff_numpy_vs_sklearn": diff}}
+    out = args.out or detail_path(resolve_model_path(args.model))
+    n_stages = write_stage(out, model, args.model, stage)
+    print(f"fit {fit_s:.1f} s on {len(ytr)} room clusters ({len(trees)} trees); validation ({len(yva)} room "
+          f"clusters of {' and '.join(pair)}): pair accuracy network {net_acc:.4f}, with the stage {acc:.4f}; "
+          f"where the network's top class is one of them ({int(in_pair.sum())}): {net_in:.4f} -> {acc_in:.4f}; "
+          f"numpy vs sklearn max |dP| {diff:.1e}; wrote {out} ({n_stages} stages) "
+          f"in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
 def main(argv=None) -> int:
     from sklearn.ensemble import HistGradientBoostingClassifier
 
@@ -402,9 +556,15 @@ def main(argv=None) -> int:
     ap.add_argument("--data-dir", default=os.path.join(REPO, "data"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="default: <model>.detail.json beside the model")
+    ap.add_argument("--pair", default=None, metavar="A,B",
+                    help="pair stage of these two classes from room clusters (with --pipeline-room-seed)")
+    ap.add_argument("--pair-val-seed", type=int, action="append", default=None,
+                    help="--pair: pipeline room sets to validate on (--room-val-rooms rooms each)")
     args = ap.parse_args(argv)
     if args.params:
         return train_params(args)
+    if args.pair is not None and tuple(args.pair.split(",")) != PAIR:
+        return train_room_pair(args, tuple(args.pair.split(",")))
     args.count, args.val_count = args.count or 10000, args.val_count or 400
     if args.seed and len(args.seed) > 1:
         raise SystemExit("the pair stage takes one --seed")
@@ -446,8 +606,7 @@ def main(argv=None) -> int:
                          "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
             "validation": {"n": int(len(yva)), "pair_accuracy_network": net_acc, "pair_accuracy_detail": acc,
                            "max_abs_diff_numpy_vs_sklearn": diff}}
-    with open(out, "w", encoding="utf-8") as fh:
-        json.dump(meta, fh, separators=(",", ":"))
+    write_stage(out, model, args.model, {k: v for k, v in meta.items() if k not in ("format", "model", "model_sha256")})
     print(f"fit {fit_s:.1f} s on {len(ytr)} clouds ({len(trees)} trees); validation ({len(yva)} clouds of "
           f"{' and '.join(PAIR)}): network alone {net_acc:.4f}, with the detail stage {acc:.4f}; "
           f"numpy vs sklearn max |dP| {diff:.1e}; wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB) "

@@ -8,6 +8,7 @@ import os
 import shutil
 
 import numpy as np
+import pytest
 from sklearn.ensemble import HistGradientBoostingClassifier
 
 from scan_to_cad.addon.detail import FEATURE_NAMES, MEASURED_NAMES, Trees, load_detail, params_path
@@ -46,7 +47,7 @@ def test_tiny_training_writes_a_loadable_stage(tmp_path):
     assert meta["features"] == list(FEATURE_NAMES) and meta["pair"] == ["Table_1", "Table_5"]
     assert meta["validation"]["n"] == 8 and meta["validation"]["max_abs_diff_numpy_vs_sklearn"] < 1e-9
     stage = load_detail(model, load_model(model).class_names)
-    assert stage is not None and len(stage.trees.is_leaf) == train_detail.HPARAMS["max_iter"]
+    assert stage is not None and len(stage.stages[0].trees.is_leaf) == train_detail.HPARAMS["max_iter"]
     assert load_model(model).detail is not None
 
 
@@ -155,3 +156,27 @@ def test_tiny_params_training_with_room_clouds(tmp_path):
     for key in ("validation", "pipeline_validation"):
         assert rooms[key]["classes"] >= 1 and np.isfinite(rooms[key]["Erm_stage"])
     assert load_model(model).params_stage is not None
+
+
+def test_tiny_pair_training_on_room_clusters_adds_a_stage(tmp_path):
+    model = model_copy(tmp_path)
+    common = ["--model", model, "--data-dir", str(tmp_path / "data"), "--workers", "1"]
+    assert train_detail.main(common + ["--count", "12", "--val-count", "4", "--seed", "900200",
+                                       "--val-seed", "900201"]) == 0  # the tables' stage first
+    # Rooms 910100-910102 hold clusters of both chairs; 910102 Chair_1 ones.
+    chairs = common + ["--pair", "Chair_1,Chair_3", "--pipeline-room-seed", "910100", "--rooms", "3",
+                       "--pair-val-seed", "910102", "--room-val-rooms", "1"]
+    assert train_detail.main(chairs) == 0
+    path = os.path.join(os.path.dirname(model), "furniture.detail.json")
+    meta = json.load(open(path))
+    assert [st["pair"] for st in meta["stages"]] == [["Table_1", "Table_5"], ["Chair_1", "Chair_3"]]
+    chair = meta["stages"][1]
+    assert chair["features"] == list(MEASURED_NAMES) and chair["logit_variants"] >= 1
+    assert chair["validation"]["n"] >= 1 and chair["validation"]["max_abs_diff_numpy_vs_sklearn"] < 1e-9
+    assert load_model(model).detail.pairs == [("Table_1", "Table_5"), ("Chair_1", "Chair_3")]
+    # Training the tables' pair again replaces its stage and keeps the chairs'.
+    assert train_detail.main(common + ["--count", "12", "--val-count", "4", "--seed", "900200",
+                                       "--val-seed", "900201"]) == 0
+    assert [st["pair"] for st in json.load(open(path))["stages"]] == [["Chair_1", "Chair_3"], ["Table_1", "Table_5"]]
+    with pytest.raises(SystemExit, match="two different classes"):
+        train_detail.main(common + ["--pair", "Chair_1,Chair_1", "--pipeline-room-seed", "910100"])
