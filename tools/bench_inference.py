@@ -121,8 +121,8 @@ def report(results: list[dict], calls: int, cmd: str) -> str:
                     f"{r['batch16_variants_hz']:.0f} objects/s at batch 16."]
         if r.get("predict_pair"):
             ok = r["predict_pair"]["median_ms"] <= TARGET_MS
-            out += ["", f"{r['name']}: Model.predict at batch 1 on the {' and '.join(r['detail_pair'])} clouds "
-                    f"alone, where the detail stage (addon/detail.py) runs after the network: "
+            out += ["", f"{r['name']}: Model.predict at batch 1 on the {', '.join(r['detail_pair'])} clouds "
+                    f"alone, where a pair stage (addon/detail.py) runs after the network: "
                     f"{r['predict_pair']['median_ms']:.2f} ms median ({r['predict_pair']['p90_ms']:.2f} ms "
                     f"90th percentile), {'within' if ok else '**over**'} the {TARGET_MS:.0f} ms target."]
     return "\n".join(out) + "\n"
