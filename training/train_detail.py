@@ -211,23 +211,28 @@ def relative_error(model, ci: int, norm: np.ndarray, true: np.ndarray) -> np.nda
 ROOM_VALS = {"val": ("rooms_", "room clouds"), "pipeline_val": ("pipeline_rooms_", "pipeline room clouds")}
 
 
-def room_data_dirs(args, which: str) -> dict:
-    """--room-seed S (repeatable) / --room-val-seed: room-cloud data sets cut by the truth,
-    --pipeline-room-seed / --pipeline-room-val-seed: cut by the reconstruction
-    (training.room_clusters, --rooms / --room-val-rooms rooms each), generated where missing."""
+def room_set(data_dir: str, seed: int, n_rooms: int, pipeline: bool = False) -> str:
+    """The room-cloud data set of rooms seed.. seed + n_rooms - 1 (training.room_clusters: cut
+    by the truth, or with `pipeline` by the reconstruction) in data_dir, generated if missing."""
     from . import room_clusters
 
     reg = load_registry()
     names = [c.name for c in room_clusters.room_classes(reg)]
+    n_points = room_clusters.default_n_points(pipeline)
+    d = os.path.join(data_dir, f"params_rooms_{'pipeline_' if pipeline else ''}s{seed}_r{n_rooms}")
+    if dataset_is_current(d, names, room_clusters.set_settings(seed, n_rooms, n_points, pipeline), reg):
+        print(f"reusing {d}")
+    else:
+        room_clusters.generate(d, seed, n_rooms, n_points, pipeline=pipeline)
+    return d
 
+
+def room_data_dirs(args, which: str) -> dict:
+    """--room-seed S (repeatable) / --room-val-seed: room-cloud data sets cut by the truth,
+    --pipeline-room-seed / --pipeline-room-val-seed: cut by the reconstruction
+    (training.room_clusters, --rooms / --room-val-rooms rooms each), generated where missing."""
     def one(seed, n_rooms, pipeline=False):
-        n_points = room_clusters.default_n_points(pipeline)
-        d = os.path.join(args.data_dir, f"params_rooms_{'pipeline_' if pipeline else ''}s{seed}_r{n_rooms}")
-        if dataset_is_current(d, names, room_clusters.set_settings(seed, n_rooms, n_points, pipeline), reg):
-            print(f"reusing {d}")
-        else:
-            room_clusters.generate(d, seed, n_rooms, n_points, pipeline=pipeline)
-        return d
+        return room_set(args.data_dir, seed, n_rooms, pipeline)
     given = args.room_seed or args.room_val_seed is not None or args.pipeline_room_seed or \
         args.pipeline_room_val_seed is not None
     if given and which != "furniture":
@@ -457,18 +462,8 @@ def train_room_pair(args, pair: tuple[str, str]) -> int:
         raise SystemExit("--pair needs --pipeline-room-seed (training rooms) and --pair-val-seed (validation rooms)")
     variants = ReconstructSettings().test_time_variants
     reg = load_registry()
-    room_names = [c.name for c in room_clusters.room_classes(reg)]
-
-    def rooms_dir(seed, n_rooms):
-        n_points = room_clusters.default_n_points(True)
-        d = os.path.join(args.data_dir, f"params_rooms_pipeline_s{seed}_r{n_rooms}")
-        if dataset_is_current(d, room_names, room_clusters.set_settings(seed, n_rooms, n_points, True), reg):
-            print(f"reusing {d}")
-        else:
-            room_clusters.generate(d, seed, n_rooms, n_points, pipeline=True)
-        return d
-    trs = [rooms_dir(s, args.rooms) for s in args.pipeline_room_seed]
-    vas = [rooms_dir(s, args.room_val_rooms) for s in args.pair_val_seed]
+    trs = [room_set(args.data_dir, s, args.rooms, True) for s in args.pipeline_room_seed]
+    vas = [room_set(args.data_dir, s, args.room_val_rooms, True) for s in args.pair_val_seed]
     t_data = time.perf_counter() - t0
     a, b = names.index(pair[0]), names.index(pair[1])
 
