@@ -170,6 +170,23 @@ def export_trees(est) -> tuple[float, list[dict]]:
     return baseline, [_node_arrays(pred) for (pred,) in est._predictors]
 
 
+def fit_pair_trees(hparams: dict, X: np.ndarray, is_first: np.ndarray, Xva: np.ndarray):
+    """A pair stage's classifier: fit on X (label: the pair's first class), exported, and its
+    numpy evaluation checked against scikit-learn on Xva -> (baseline, trees, P(first) on
+    Xva, max |difference|, fit seconds)."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    t = time.perf_counter()
+    clf = HistGradientBoostingClassifier(**hparams).fit(X, np.asarray(is_first).astype(int))
+    fit_s = time.perf_counter() - t
+    baseline, trees = export_trees(clf)
+    ours = Trees(baseline, trees).proba(Xva)
+    diff = float(np.abs(ours - clf.predict_proba(Xva)[:, 1]).max())
+    if diff > 1e-9:
+        raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {diff:g}")
+    return baseline, trees, ours, diff, fit_s
+
+
 def _node_arrays(pred) -> dict:
     n = pred.nodes
     return {"feature": n["feature_idx"].astype(int), "threshold": n["num_threshold"].astype(float),
@@ -446,8 +463,6 @@ def room_pair_inputs(model, d: str, pair: tuple[str, str], variants: int) -> dic
 
 def train_room_pair(args, pair: tuple[str, str]) -> int:
     """--pair A,B --pipeline-room-seed S...: fit, check and add a pair stage learnt on room clusters."""
-    from sklearn.ensemble import HistGradientBoostingClassifier
-
     from scan_to_cad.addon.reconstruct import ReconstructSettings
 
     from . import room_clusters
@@ -480,14 +495,7 @@ def train_room_pair(args, pair: tuple[str, str]) -> int:
         raise SystemExit(f"the room sets hold no clusters of {short or 'either class'} "
                          f"({'training' if short else 'validation'}); give more rooms")
     t_feat = time.perf_counter() - t0 - t_data
-    t = time.perf_counter()
-    clf = HistGradientBoostingClassifier(**ROOM_PAIR_HPARAMS).fit(Xtr, (ytr == pair[0]).astype(int))
-    fit_s = time.perf_counter() - t
-    baseline, trees = export_trees(clf)
-    ours = Trees(baseline, trees).proba(Xva)
-    diff = float(np.abs(ours - clf.predict_proba(Xva)[:, 1]).max())
-    if diff > 1e-9:
-        raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {diff:g}")
+    baseline, trees, ours, diff, fit_s = fit_pair_trees(ROOM_PAIR_HPARAMS, Xtr, ytr == pair[0], Xva)
     yb = yva == pair[0]
     top = lva.argmax(axis=1)
     in_pair = np.isin(top, [a, b])  # where the stage acts: the network's top class is one of the pair
@@ -522,8 +530,6 @@ def train_room_pair(args, pair: tuple[str, str]) -> int:
 
 
 def main(argv=None) -> int:
-    from sklearn.ensemble import HistGradientBoostingClassifier
-
     ap = argparse.ArgumentParser(prog="python -m training.train_detail", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="furniture")
     ap.add_argument("--params", action="store_true", help="train the parameter stage instead of the pair stage")
@@ -575,15 +581,7 @@ def main(argv=None) -> int:
     Xtr, _, ytr = cached_design_matrix(model, tr, args.workers)
     Xva, lva, yva = cached_design_matrix(model, va, args.workers)
     t_feat = time.perf_counter() - t0 - t_data
-    t = time.perf_counter()
-    clf = HistGradientBoostingClassifier(**HPARAMS).fit(Xtr, (ytr == PAIR[0]).astype(int))
-    fit_s = time.perf_counter() - t
-    baseline, trees = export_trees(clf)
-    ours = Trees(baseline, trees).proba(Xva)
-    theirs = clf.predict_proba(Xva)[:, 1]
-    diff = float(np.abs(ours - theirs).max())
-    if diff > 1e-9:
-        raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {diff:g}")
+    baseline, trees, ours, diff, fit_s = fit_pair_trees(HPARAMS, Xtr, ytr == PAIR[0], Xva)
     yb = (yva == PAIR[0])
     net_acc = float(np.mean((lva[:, 0] > lva[:, 1]) == yb))
     acc = float(np.mean((ours > 0.5) == yb))
