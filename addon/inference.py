@@ -155,6 +155,19 @@ class Model:
             return out[0][0], out[0][1]
         return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
 
+    def network(self, clouds: Sequence[np.ndarray], variants: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray, list | None]:
+        """The network alone: (logits (B, C), normalised params (B, P_total), each cloud's
+        cleaned canonical points or None for a point model); with `variants` n > 1 the
+        logits and params are the means over the cloud and its n - 1 test-time variants."""
+        n = self._variants(variants)
+        feeds, locals_ = self._prepare(clouds, n)
+        logits, net_params = self.run(feeds)
+        if n > 1:
+            logits = logits.reshape(len(clouds), n, -1).mean(axis=1)
+            net_params = net_params.reshape(len(clouds), n, -1).mean(axis=1)
+        return logits, net_params, locals_
+
     def outputs(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> Outputs:
         """The network, then the model's detail stages where it has them: the pair stage
         splits a confused pair's probability, the parameter stage corrects the estimate
@@ -165,12 +178,7 @@ class Model:
         model allows it, subsets with jitter) in the same batched call, and its logits and
         parameters are the means over the n; the detail stages then read the cloud itself
         with those means. network_params are the means too."""
-        n = self._variants(variants)
-        feeds, locals_ = self._prepare(clouds, n)
-        logits, net_params = self.run(feeds)
-        if n > 1:
-            logits = logits.reshape(len(clouds), n, -1).mean(axis=1)
-            net_params = net_params.reshape(len(clouds), n, -1).mean(axis=1)
+        logits, net_params, locals_ = self.network(clouds, variants)
         probs = _softmax(logits.astype(np.float64))
         params = net_params
         if locals_ is not None:

@@ -22,7 +22,7 @@ import numpy as np
 from scan_to_cad.addon.datagen import generate_dataset, load_shard
 from scan_to_cad.addon.inference import ONNX_DIR, load_model
 from scan_to_cad.addon.reconstruct import ReconstructSettings
-from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, machine_info, speed_probe
+from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, machine_info, speed_note
 from scan_to_cad.tools.results_doc import update_section as write_section
 
 TARGET_MS = 10.0
@@ -94,8 +94,7 @@ def report(results: list[dict], calls: int, cmd: str) -> str:
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     out = ["## Inference benchmark (onnxruntime CPU, 2 threads)", "",
            f"Written by `{cmd}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
-           f"({machine_info()}; load average {load} at the end, speed probe {speed_probe():.1f} ms "
-           f"(tools/results_doc.speed_probe: lower is a faster moment); a shared machine: "
+           f"({machine_info()}; load average {load} at the end, {speed_note()}; a shared machine: "
            f"other processes compete for the same cores). Clouds: fresh as-scanned kinect clouds of "
            f"2048 points (seed {SEED}). Batch 1: median (90th percentile) over {calls} calls.", "",
            "| model | preprocessing (ms) | onnxruntime only (ms) | Model.predict, batch 1 (ms) "

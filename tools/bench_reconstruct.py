@@ -47,7 +47,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from tools.results_doc import machine_info, speed_probe, update_section  # noqa: E402
+from tools.results_doc import machine_info, speed_note, update_section  # noqa: E402
 
 from scan_to_cad.addon.errors import ScanToCADError  # noqa: E402
 from scan_to_cad.addon.inference import load_model  # noqa: E402
@@ -77,8 +77,7 @@ def cpu_load() -> str:
         la = os.getloadavg()
     except OSError:
         return "unknown"
-    return (f"load average {la[0]:.2f} / {la[1]:.2f} (1 / 5 min) on {os.cpu_count()} cores, "
-            f"speed probe {speed_probe():.1f} ms (tools/results_doc.speed_probe: lower is a faster moment)")
+    return f"load average {la[0]:.2f} / {la[1]:.2f} (1 / 5 min) on {os.cpu_count()} cores, {speed_note()}"
 
 
 # ---------------------------------------------------------------- models

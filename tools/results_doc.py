@@ -47,6 +47,11 @@ def speed_probe(repeats: int = 5) -> float:
     return float(np.median(out))
 
 
+def speed_note() -> str:
+    """The speed probe as the benches print it beside the load average."""
+    return f"speed probe {speed_probe():.1f} ms (tools/results_doc.speed_probe: lower is a faster moment)"
+
+
 def _pattern(name: str) -> re.Pattern:
     return re.compile(re.escape(f"<!-- {name}:start -->") + r"(.*?)" + re.escape(f"<!-- {name}:end -->"), re.S)
 

@@ -405,7 +405,6 @@ def train_params(args) -> int:
     return 0
 
 
-
 def write_stage(out: str, model, model_arg: str, stage: dict) -> int:
     """Write one pair stage into the detail file `out`, beside the stages of other pairs
     already there for the same model (one of the same pair is replaced): a single stage is
@@ -452,9 +451,8 @@ def room_pair_inputs(model, d: str, pair: tuple[str, str], variants: int) -> dic
     clouds, labels = [clouds[i] for i in keep], labels[keep]
     meas, logits = [], []
     for a in range(0, len(clouds), 32):
-        feeds, locals_ = model._prepare(clouds[a:a + 32], variants)
-        lg, _ = model.run(feeds)
-        logits.append(lg.reshape(len(locals_), variants, -1).mean(axis=1))
+        lg, _, locals_ = model.network(clouds[a:a + 32], variants)
+        logits.append(lg)
         meas += [detail_mod.measure(p) for p in locals_]
     z = {"key": np.array(key), "measured": np.array(meas), "logits": np.concatenate(logits), "labels": labels}
     np.savez(path, **z)
@@ -586,20 +584,18 @@ def main(argv=None) -> int:
     net_acc = float(np.mean((lva[:, 0] > lva[:, 1]) == yb))
     acc = float(np.mean((ours > 0.5) == yb))
     out = args.out or detail_path(resolve_model_path(args.model))
-    meta = {"format": FORMAT, "pair": list(PAIR), "features": list(FEATURE_NAMES), "uses_logit_difference": True,
-            "model": os.path.basename(resolve_model_path(args.model)),
-            "model_sha256": detail_mod.model_sha256(model.path),
-            "registry_fingerprint": load_registry().fingerprint(list(PAIR)),
-            "baseline": baseline, "trees": [{k: v.tolist() for k, v in t.items()} for t in trees],
-            "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": HPARAMS,
-                         "train": {"seed": args.seed, "count_per_class": args.count, "mode": "as-scanned",
-                                   "sensor": "kinect", "n_points": N_POINTS},
-                         "val": {"seed": args.val_seed, "count_per_class": args.val_count},
-                         "fit_s": round(fit_s, 2), "data_s": round(t_data, 1), "features_s": round(t_feat, 1),
-                         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-            "validation": {"n": int(len(yva)), "pair_accuracy_network": net_acc, "pair_accuracy_detail": acc,
-                           "max_abs_diff_numpy_vs_sklearn": diff}}
-    write_stage(out, model, args.model, {k: v for k, v in meta.items() if k not in ("format", "model", "model_sha256")})
+    stage = {"pair": list(PAIR), "features": list(FEATURE_NAMES), "uses_logit_difference": True,
+             "registry_fingerprint": load_registry().fingerprint(list(PAIR)),
+             "baseline": baseline, "trees": [{k: v.tolist() for k, v in t.items()} for t in trees],
+             "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": HPARAMS,
+                          "train": {"seed": args.seed, "count_per_class": args.count, "mode": "as-scanned",
+                                    "sensor": "kinect", "n_points": N_POINTS},
+                          "val": {"seed": args.val_seed, "count_per_class": args.val_count},
+                          "fit_s": round(fit_s, 2), "data_s": round(t_data, 1), "features_s": round(t_feat, 1),
+                          "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+             "validation": {"n": int(len(yva)), "pair_accuracy_network": net_acc, "pair_accuracy_detail": acc,
+                            "max_abs_diff_numpy_vs_sklearn": diff}}
+    write_stage(out, model, args.model, stage)
     print(f"fit {fit_s:.1f} s on {len(ytr)} clouds ({len(trees)} trees); validation ({len(yva)} clouds of "
           f"{' and '.join(PAIR)}): network alone {net_acc:.4f}, with the detail stage {acc:.4f}; "
           f"numpy vs sklearn max |dP| {diff:.1e}; wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB) "
