@@ -74,20 +74,23 @@ _Q_RADIAL = np.array([0.1, 0.5, 0.9])
 
 
 def _quantiles(v: np.ndarray, qs: np.ndarray) -> np.ndarray:
-    """Nearest-rank quantiles (one sort; cheaper than np.percentile on small arrays)."""
-    v = np.sort(v)
-    return v[np.round(qs * (len(v) - 1)).astype(np.int64)]
+    """Nearest-rank quantiles: the values of ranks round(q (n - 1)) (a partition, not a sort)."""
+    k = np.round(qs * (len(v) - 1)).astype(np.int64)
+    return np.partition(v, k)[k]
 
 
 def _percentiles(v: np.ndarray, percents) -> np.ndarray:
-    """np.percentile(v, percents) (linear interpolation), value for value the same, at
-    about half its cost on these small arrays (one sort, numpy's own interpolation)."""
+    """np.percentile(v, percents) (linear interpolation), value for value the same, at a
+    fraction of its cost on these small arrays (a partition at the ranks it reads, numpy's
+    own interpolation)."""
     q = np.true_divide(np.asarray(percents, dtype=np.float64), 100)
-    s = np.sort(np.asarray(v, dtype=np.float64))
-    vi = (len(s) - 1) * q
+    v = np.asarray(v, dtype=np.float64)
+    vi = (len(v) - 1) * q
     lo_f = np.floor(vi)
     lo = lo_f.astype(np.intp)
-    a, b = s[lo], s[np.minimum(lo + 1, len(s) - 1)]
+    hi = np.minimum(lo + 1, len(v) - 1)
+    s = np.partition(v, np.concatenate([lo, hi]))
+    a, b = s[lo], s[hi]
     g = vi - lo_f
     diff = b - a
     # numpy's _lerp: from the upper neighbour where the fraction is at least one half.
@@ -110,36 +113,39 @@ def shape_features(local: np.ndarray) -> np.ndarray:
     local = _subset(local)
     x, y, z = local[:, 0], local[:, 1], local[:, 2]
     n = len(local)
-    H = max(float(_quantiles(z, np.array([0.995]))[0]), 1e-3)
+    zq = _quantiles(z, np.array([0.005, 0.995]))
+    H = max(float(zq[1]), 1e-3)
     x0, x1 = _quantiles(x, np.array([0.005, 0.995]))
     y0, y1 = _quantiles(y, np.array([0.005, 0.995]))
     hx, hy = max((x1 - x0) / 2, 1e-3), max((y1 - y0) / 2, 1e-3)
-    f = [H, 2 * hx, 2 * hy, float(_quantiles(z, np.array([0.005]))[0]), n / N_POINTS]
     zn = z / H
-    f += list(np.bincount(np.clip((zn * (24 / 1.02)).astype(np.int64), 0, 23), minlength=24) / n)
+    hist = np.bincount(np.clip((zn * (24 / 1.02)).astype(np.int64), 0, 23), minlength=24) / n
+    # Per height band: nearest-rank quantiles of |x|, |y| and the radius of the band's
+    # points (one sort per quantity: by value, then stably by band).
     band = np.clip((zn * 8).astype(np.int64), 0, 7)
-    ax, ay, r = np.abs(x), np.abs(y), np.hypot(x, y)
+    band8 = band.astype(np.int8)  # a stable sort of small integers is a radix sort
     counts = np.bincount(band, minlength=8)
-    order = np.argsort(band, kind="stable")
-    start = 0
-    for b in range(8):
-        idx = order[start:start + counts[b]]
-        start += counts[b]
-        f.append(counts[b] / n)
-        if counts[b] >= 4:
-            f += list(_quantiles(ax[idx], _Q_AXIS)) + list(_quantiles(ay[idx], _Q_AXIS)) \
-                + list(_quantiles(r[idx], _Q_RADIAL))
-        else:
-            f += [-1.0] * 9
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    bands = np.empty((8, 10))
+    bands[:, 0] = counts / n
+    for k, (v, qs) in enumerate(((np.abs(x), _Q_AXIS), (np.abs(y), _Q_AXIS), (np.hypot(x, y), _Q_RADIAL))):
+        o = np.argsort(v)
+        s = v[o[np.argsort(band8[o], kind="stable")]]  # by band, by value within it
+        at = starts[:, None] + np.round(qs[None, :] * (counts[:, None] - 1)).astype(np.int64)
+        bands[:, 1 + 3 * k:4 + 3 * k] = s[np.clip(at, 0, n - 1)]
+    bands[counts < 4, 1:] = -1.0
     xi = np.clip(((x / hx + 1.02) * (8 / 2.04)).astype(np.int64), 0, 7)
     yi = np.clip(((y / hy + 1.02) * (8 / 2.04)).astype(np.int64), 0, 7)
     zi = np.clip((zn * (8 / 1.02)).astype(np.int64), 0, 7)
     top = zn > 1 - 0.05 / H
-    for m in (top, ~top):
-        f += list(np.bincount(xi[m] * 8 + yi[m], minlength=64) / max(int(m.sum()), 1))
-    f += list(np.bincount(xi * 8 + zi, minlength=64) / n)
-    f += list(np.bincount(yi * 8 + zi, minlength=64) / n)
-    out = np.asarray(f, dtype=np.float64)
+    n_top = int(top.sum())
+    cell = xi * 8 + yi
+    out = np.concatenate([
+        [H, 2 * hx, 2 * hy, float(zq[0]), n / N_POINTS], hist, bands.ravel(),
+        np.bincount(cell[top], minlength=64) / max(n_top, 1),
+        np.bincount(cell[~top], minlength=64) / max(n - n_top, 1),
+        np.bincount(xi * 8 + zi, minlength=64) / n,
+        np.bincount(yi * 8 + zi, minlength=64) / n]).astype(np.float64)
     assert len(out) == len(SHAPE_FEATURE_NAMES)
     return out
 
@@ -218,38 +224,54 @@ def features_local(local: np.ndarray) -> np.ndarray:
     return out
 
 
+_CORNER_SIZES = np.array([0.03, 0.06, 0.10])[:, None, None]
+
+
 def _corner_features(top: np.ndarray, tx0: float, tx1: float, ty0: float, ty1: float,
                      spacing: float) -> list:
     """Corner rounding of a horizontal slab's points `top` inside its box [tx0, tx1] x
     [ty0, ty1]: per square size d (3, 6, 10 cm) the mean and least corner ratio and how
     many corners were measured, then the corner gap's mean, largest and count."""
-    f: list = []
     corners = [(cx, sx, cy, sy) for cx, sx in ((tx0, 1), (tx1, -1)) for cy, sy in ((ty0, 1), (ty1, -1))]
-    # Corner rounding: points in a d x d square at each corner against the mean of
-    # the two squares beside it along the edges (1 for a sharp corner).
-    # (4 corners, points): each top point's offsets from each corner, inwards.
+    # (4 corners, points): each top point's offsets from each corner, inwards. A corner reads
+    # only its points within 0.31 m along both edges: the largest squares' neighbours end at
+    # 0.3 m, and a gap is measured only where an edge point lies within hypot(0.03, 0.3) < 0.31 m
+    # of the corner, so no point left out can be the nearest.
     U = (top[:, 0][None, :] - np.array([c[0] for c in corners])[:, None]) * np.array([c[1] for c in corners])[:, None]
     V = (top[:, 1][None, :] - np.array([c[2] for c in corners])[:, None]) * np.array([c[3] for c in corners])[:, None]
-    for d in (0.03, 0.06, 0.10):
-        in_v, in_u = (V >= 0) & (V < d), (U >= 0) & (U < d)
-        corner = np.sum(in_u & in_v, axis=1)
-        ref = 0.5 * (np.sum((U >= 2 * d) & (U < 3 * d) & in_v, axis=1) + np.sum(in_u & (V >= 2 * d) & (V < 3 * d), axis=1))
-        ratios = [corner[i] / ref[i] for i in range(4) if ref[i] >= 3]
-        f += [np.mean(ratios) if ratios else -1.0, np.min(ratios) if ratios else -1.0, len(ratios)]
+    near = (U < 0.31) & (V < 0.31)
+    counts = near.sum(axis=1)
+    # The corners' points side by side, padded with NaN (no comparison holds for it).
+    pad_u, pad_v = np.full((4, int(counts.max())), np.nan), np.full((4, int(counts.max())), np.nan)
+    for i in range(4):
+        pad_u[i, :counts[i]], pad_v[i, :counts[i]] = U[i, near[i]], V[i, near[i]]
+    U, V = pad_u, pad_v
+    # Corner rounding: points in a d x d square at each corner against the mean of
+    # the two squares beside it along the edges (1 for a sharp corner); (3 sizes, 4 corners).
+    d = _CORNER_SIZES
+    in_u, in_v = (U >= 0) & (U < d), (V >= 0) & (V < d)
+    corner = np.count_nonzero(in_u & in_v, axis=2).tolist()
+    ref = (0.5 * (np.count_nonzero((U >= 2 * d) & (U < 3 * d) & in_v, axis=2)
+                  + np.count_nonzero(in_u & (V >= 2 * d) & (V < 3 * d), axis=2))).tolist()
+    f: list = []
+    for c_d, r_d in zip(corner, ref):
+        ratios = [c / r for c, r in zip(c_d, r_d) if r >= 3]
+        f += [sum(ratios) / len(ratios), min(ratios), len(ratios)] if ratios else [-1.0, -1.0, 0]
     # Corner gap: distance from the corner of the top's box to its nearest top point,
     # in units of the point spacing, where both edges near that corner were seen.
-    near_u = np.sum((U < 0.03) & (V > 0.15) & (V < 0.3), axis=1)
-    near_v = np.sum((V < 0.03) & (U > 0.15) & (U < 0.3), axis=1)
-    gaps = [float(np.min(np.hypot(np.maximum(U[i], 0), np.maximum(V[i], 0)))) / spacing
-            for i in range(4) if near_u[i] >= 2 and near_v[i] >= 2]
-    f += [np.mean(gaps) if gaps else -1.0, np.max(gaps) if gaps else -1.0, len(gaps)]
+    near_u = np.count_nonzero((U < 0.03) & (V > 0.15) & (V < 0.3), axis=1)
+    near_v = np.count_nonzero((V < 0.03) & (U > 0.15) & (U < 0.3), axis=1)
+    seen = np.nonzero((near_u >= 2) & (near_v >= 2))[0]
+    gaps = (np.fmin.reduce(np.hypot(np.maximum(U[seen], 0), np.maximum(V[seen], 0)), axis=1) / spacing).tolist() \
+        if len(seen) else []
+    f += [sum(gaps) / len(gaps), max(gaps), len(gaps)] if gaps else [-1.0, -1.0, 0]
     return f
 
 
 def _principal_spreads(xy: np.ndarray) -> tuple[float, float]:
     """Standard deviations along the two principal axes of (n, 2) points (the square
     roots of the sample covariance's eigenvalues, major first), in closed form."""
-    d = xy - xy.mean(axis=0)
+    d = xy - np.add.reduce(xy, axis=0) / len(xy)  # = xy.mean(axis=0), without its overhead
     n1 = len(d) - 1
     sxx, syy, sxy = float(d[:, 0] @ d[:, 0]) / n1, float(d[:, 1] @ d[:, 1]) / n1, float(d[:, 0] @ d[:, 1]) / n1
     mid, half = (sxx + syy) / 2, float(np.hypot((sxx - syy) / 2, sxy))

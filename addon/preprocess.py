@@ -137,23 +137,30 @@ def remove_outliers(pts: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
     return pts[np.asarray(keep, dtype=np.int64)]
 
 
+def _bounds(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """pts.min(axis=0), pts.max(axis=0) of an (N, 3) array, the same values, from a
+    column-major copy (on the row-major array numpy's axis-0 reduction is several times slower)."""
+    cols = np.ascontiguousarray(pts.T)
+    return cols.min(axis=1), cols.max(axis=1)
+
+
 def _canonicalise(pts: np.ndarray, s: dict):
     """(N, 3) float64 -> local (N, 3), center (3,), rotation (3, 3), size (7,) float32, extent."""
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    lo, hi = _bounds(pts)
     z0 = min(lo[2], 0.0) if s["z_reference"] == "floor" else lo[2]
     center = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z0])
     local = pts - center
     if s["canonical_yaw"]:
         rot = canonical_rotation(local[:, :2])
         local = local @ rot.T
-        lo2, hi2 = local.min(axis=0), local.max(axis=0)
+        lo2, hi2 = _bounds(local)
         # Re-centre the footprint in the rotated frame so the grid is filled symmetrically.
         shift = np.array([(lo2[0] + hi2[0]) / 2, (lo2[1] + hi2[1]) / 2, 0.0])
         local -= shift
         center = center + rot.T @ shift
     else:
         rot = np.eye(3)
-    xmin, xmax = local.min(axis=0), local.max(axis=0)
+    xmin, xmax = _bounds(local)
     diag = float(np.linalg.norm(xmax - xmin))
     size = np.concatenate([xmax, xmin, [diag]]).astype(np.float32)
     extent = float(max((xmax - xmin).max(), 1e-6))
@@ -222,13 +229,15 @@ def preprocess_variants(points: np.ndarray, n: int, settings: Mapping | None = N
     return [_prepare_clean(variant_points(pts, k, mirror), s) for k in range(n)]
 
 
+_GRID_SHIFT = np.array([0.5, 0.5, 0.0])
+
+
 def _prepare_clean(pts: np.ndarray, s: dict) -> Prepared:
     """Canonicalise and voxelise a cleaned cloud (the body of `preprocess`)."""
     local, center, rot, size, extent = _canonicalise(pts, s)
     g = s["grid"]
     # Grid unit cube: x, y in [-0.5, 0.5] * extent, z in [0, 1] * extent.
-    u = local / extent
-    u[:, :2] += 0.5
+    u = local / extent + _GRID_SHIFT
     idx = np.floor(u * g).astype(np.int64)
     np.clip(idx, 0, g - 1, out=idx)
     flat = (idx[:, 0] * g + idx[:, 1]) * g + idx[:, 2]

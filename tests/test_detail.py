@@ -358,3 +358,50 @@ def test_percentiles_are_numpys():
         v = rng.normal(size=n)
         for q in ([0.5, 99.5], [5, 50], [90], [0, 100]):
             np.testing.assert_array_equal(detail._percentiles(v, q), np.percentile(v, q))
+
+
+def test_nearest_rank_quantiles_and_bounds_are_the_sorts_and_reductions_they_replace():
+    from scan_to_cad.addon.preprocess import _bounds
+
+    rng = np.random.default_rng(4)
+    for n in (1, 2, 7, 100, 2048):
+        v = rng.normal(size=n)
+        qs = np.array([0.0, 0.005, 0.1, 0.5, 0.9, 0.99, 0.995, 1.0])
+        np.testing.assert_array_equal(detail._quantiles(v, qs), np.sort(v)[np.round(qs * (n - 1)).astype(int)])
+        pts = rng.normal(size=(n, 3))
+        lo, hi = _bounds(pts)
+        np.testing.assert_array_equal(lo, pts.min(axis=0))
+        np.testing.assert_array_equal(hi, pts.max(axis=0))
+
+
+def _corner_reference(top, tx0, tx1, ty0, ty1, spacing):
+    """_corner_features as its definition reads: every corner, every square size, all points."""
+    f = []
+    corners = [(cx, sx, cy, sy) for cx, sx in ((tx0, 1), (tx1, -1)) for cy, sy in ((ty0, 1), (ty1, -1))]
+    U = [(top[:, 0] - cx) * sx for cx, sx, _, _ in corners]
+    V = [(top[:, 1] - cy) * sy for _, _, cy, sy in corners]
+    for d in (0.03, 0.06, 0.10):
+        ratios = []
+        for u, v in zip(U, V):
+            in_u, in_v = (u >= 0) & (u < d), (v >= 0) & (v < d)
+            ref = 0.5 * (np.sum((u >= 2 * d) & (u < 3 * d) & in_v) + np.sum(in_u & (v >= 2 * d) & (v < 3 * d)))
+            if ref >= 3:
+                ratios.append(np.sum(in_u & in_v) / ref)
+        f += [np.mean(ratios), np.min(ratios), len(ratios)] if ratios else [-1.0, -1.0, 0]
+    gaps = [np.min(np.hypot(np.maximum(u, 0), np.maximum(v, 0))) / spacing for u, v in zip(U, V)
+            if np.sum((u < 0.03) & (v > 0.15) & (v < 0.3)) >= 2 and np.sum((v < 0.03) & (u > 0.15) & (u < 0.3)) >= 2]
+    f += [np.mean(gaps), np.max(gaps), len(gaps)] if gaps else [-1.0, -1.0, 0]
+    return f
+
+
+def test_corner_features_read_only_the_points_near_each_corner_and_lose_nothing():
+    rng = np.random.default_rng(5)
+    for size, n, r in ((1.2, 900, 0.0), (1.2, 900, 0.08), (0.45, 400, 0.05), (0.2, 60, 0.0), (2.0, 50, 0.1)):
+        xy = rng.uniform(-size / 2 - 0.01, size / 2 + 0.01, (n, 2))  # a few points outside the box
+        if r:  # rounded corners: none of the points beyond the fillets
+            q = np.maximum(np.abs(xy) - (size / 2 - r), 0)
+            xy = xy[np.hypot(q[:, 0], q[:, 1]) <= r]
+        top = np.c_[xy, np.full(len(xy), 0.7)]
+        box = (-size / 2, size / 2, -size / 2, size / 2)
+        spacing = float(np.sqrt(size * size / len(top)))
+        np.testing.assert_array_equal(detail._corner_features(top, *box, spacing), _corner_reference(top, *box, spacing))
