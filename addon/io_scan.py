@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from .errors import ScanToCADError
+from .preprocess import bounds
 
 Progress = Callable[[float, str], None] | None
 
@@ -137,7 +138,7 @@ def _finish(fields: dict, fmt: str, path: str) -> ScanData:
         return np.ascontiguousarray(a, dtype=dtype)
 
     xyz = xyz if keep is None else xyz[keep]
-    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    lo, hi = bounds(xyz)
     far = np.maximum(np.abs(lo), np.abs(hi)) > OFFSET_THRESHOLD
     offset = np.where(far, np.round((lo + hi) / 2.0), 0.0)
     if far.any():

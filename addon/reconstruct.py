@@ -32,6 +32,7 @@ from .errors import Cancelled, ScanToCADError
 from .fitting import (Evaluate, MeshDistance, check_mesh, coarse_placement, fit_quality, place_at_yaw,
                       pose_matrix, refine_fit, to_template)
 from .inference import RUN_CHUNK
+from .preprocess import bounds
 from .registry import Registry, load_registry
 
 Progress = Callable[[float, str], None]
@@ -449,8 +450,8 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.n
     """Mean point per occupied voxel.
 
     points (n, 3) -> (centres (m, 3), inverse (n,) int64: voxel of each input point)."""
-    keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
-    dims = keys.max(axis=0) + 1
+    keys = np.floor((points - bounds(points)[0]) / voxel).astype(np.int64)
+    dims = bounds(keys)[1] + 1
     if np.prod(dims.astype(np.float64)) > 2 ** 62:
         raise ScanToCADError("The scan is too large for the processing voxel size; increase it")
     flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
@@ -675,7 +676,7 @@ def floor_noise(levelled: np.ndarray, keep: np.ndarray, settings: ReconstructSet
     near = keep & (np.abs(levelled[:, 2]) < 0.1)
     if near.sum() < 50 or hi_b <= lo_b:
         return np.full(len(levelled), lo_b), np.full(len(levelled), lo_b / 3.0)
-    xy0 = levelled[:, :2].min(axis=0)
+    xy0 = bounds(levelled[:, :2])[0]
     ij = np.floor((levelled[:, :2] - xy0) / settings.floor_cell).astype(np.int64)
     nj = int(ij[:, 1].max()) + 1
     cell = ij[:, 0] * nj + ij[:, 1]

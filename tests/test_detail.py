@@ -361,7 +361,7 @@ def test_percentiles_are_numpys():
 
 
 def test_nearest_rank_quantiles_and_bounds_are_the_sorts_and_reductions_they_replace():
-    from scan_to_cad.addon.preprocess import _bounds
+    from scan_to_cad.addon.preprocess import bounds
 
     rng = np.random.default_rng(4)
     for n in (1, 2, 7, 100, 2048):
@@ -369,7 +369,7 @@ def test_nearest_rank_quantiles_and_bounds_are_the_sorts_and_reductions_they_rep
         qs = np.array([0.0, 0.005, 0.1, 0.5, 0.9, 0.99, 0.995, 1.0])
         np.testing.assert_array_equal(detail._quantiles(v, qs), np.sort(v)[np.round(qs * (n - 1)).astype(int)])
         pts = rng.normal(size=(n, 3))
-        lo, hi = _bounds(pts)
+        lo, hi = bounds(pts)
         np.testing.assert_array_equal(lo, pts.min(axis=0))
         np.testing.assert_array_equal(hi, pts.max(axis=0))
 
