@@ -211,3 +211,23 @@ def test_identify_all_in_chunks_equals_one_call_and_can_be_cancelled(tiny):
     with pytest.raises(Cancelled):
         identify_all(cs, {"furniture": model}, "auto", variants=4, cancel=cancel)
     assert len(asked) == 2
+
+
+def test_paired_speed_comparison_against_a_revision_runs_both_and_cleans_up(capsys):
+    """tools.ab_inference: the base revision in a temporary worktree, imported beside this
+    checkout; HEAD against the checkout gives the same outputs, and the worktree is gone after."""
+    import subprocess
+
+    from scan_to_cad.tools import ab_inference
+
+    repo = ab_inference.REPO
+    if subprocess.run(["git", "-C", repo, "rev-parse", "HEAD"], capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout")
+    before = subprocess.run(["git", "-C", repo, "worktree", "list"], capture_output=True, text=True).stdout
+    assert ab_inference.main(["--base", "HEAD", "--model", "robot", "--calls", "4"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("paired calls") == 2 and "DIFFERENT" not in out and "outputs the same" in out
+    after = subprocess.run(["git", "-C", repo, "worktree", "list"], capture_output=True, text=True).stdout
+    assert after == before
+    with pytest.raises(SystemExit):
+        ab_inference.main(["--base", "no-such-revision"])
