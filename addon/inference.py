@@ -240,6 +240,12 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
+    # No busy-waiting between calls: onnxruntime's worker threads otherwise spin after each
+    # run and take the second core from the numpy work that follows it (outlier removal,
+    # measuring, placement). On the 2-core machine, Model.predict at batch 1 in alternating
+    # blocks: 21.9 ms spinning against 14.2 ms not (docs/results.md); onnxruntime alone is
+    # not slower without it.
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         session = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime's own error types (InvalidProtobuf, Fail, ...)

@@ -226,7 +226,7 @@ def test_paired_speed_comparison_against_a_revision_runs_both_and_cleans_up(caps
     before = subprocess.run(["git", "-C", repo, "worktree", "list"], capture_output=True, text=True).stdout
     assert ab_inference.main(["--base", "HEAD", "--model", "robot", "--calls", "4"]) == 0
     out = capsys.readouterr().out
-    assert out.count("paired calls") == 2 and "DIFFERENT" not in out and "outputs the same" in out
+    assert out.count("block pairs") == 2 and "DIFFERENT" not in out and "outputs the same" in out
     after = subprocess.run(["git", "-C", repo, "worktree", "list"], capture_output=True, text=True).stdout
     assert after == before
     with pytest.raises(SystemExit):

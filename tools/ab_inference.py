@@ -4,12 +4,14 @@
 
 This machine's speed drifts by 30-40% over minutes (a shared host), so two benchmark runs
 minutes apart cannot show a change of a millisecond. Here both versions run in one
-process, call by call in alternating order, on the same fresh as-scanned clouds: the
+process, in alternating blocks of BLOCK calls on the same fresh as-scanned clouds: the
 base revision is checked out into a temporary git worktree and imported as a second
-package. Where the two revisions ship the same .onnx file, both use one onnxruntime
-session (two thread pools would compete for the 2 cores). Prints, at batch 1 and with
-the 4 test-time variants Reconstruct Scene runs, each version's median and the median
-of the paired differences, and whether the two gave the same outputs. Writes nothing.
+package, and each version loads the model its own way (its own onnxruntime session and
+options). The first WARM calls of each block are not counted, so what the other version
+left running (onnxruntime's threads winding down) does not count against it. Prints, at
+batch 1 and with the 4 test-time variants Reconstruct Scene runs, each version's median
+per call, the median of the blocks' paired differences, and whether the two gave the
+same outputs. Writes nothing.
 """
 from __future__ import annotations
 
@@ -36,23 +38,35 @@ def _sha(path: str) -> str:
         return hashlib.sha256(fh.read()).hexdigest()
 
 
-def paired(fn_base, fn_new, items: list, calls: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seconds per call of each, alternating which goes first; the first 10 calls warm up."""
-    tb, tn = [], []
-    for k in range(calls + 10):
-        it = items[k % len(items)]
-        for fn, acc in ((fn_base, tb), (fn_new, tn)) if k % 2 else ((fn_new, tn), (fn_base, tb)):
-            t = time.perf_counter()
-            fn(it)
-            acc.append(time.perf_counter() - t)
-    return np.array(tb[10:]), np.array(tn[10:])
+BLOCK, WARM = 24, 4
+
+
+def paired(fn_base, fn_new, items: list, calls: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seconds per counted call of each, the blocks' median differences base - new), in
+    alternating blocks (which goes first alternates too)."""
+    tb, tn, diffs = [], [], []
+    for b in range(max(2, calls // (BLOCK - WARM))):
+        med = {}
+        for name, fn, acc in (("base", fn_base, tb), ("new", fn_new, tn)) if b % 2 else \
+                (("new", fn_new, tn), ("base", fn_base, tb)):
+            block = []
+            for k in range(BLOCK):
+                it = items[(b * BLOCK + k) % len(items)]
+                t = time.perf_counter()
+                fn(it)
+                block.append(time.perf_counter() - t)
+            acc += block[WARM:]
+            med[name] = float(np.median(block[WARM:]))
+        diffs.append(med["base"] - med["new"])
+    return np.array(tb), np.array(tn), np.array(diffs)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--base", default="HEAD~1", help="git revision to compare against (default HEAD~1)")
     ap.add_argument("--model", default="furniture", choices=("furniture", "robot"))
-    ap.add_argument("--calls", type=int, default=600, help="paired calls at batch 1 (a quarter with variants)")
+    ap.add_argument("--calls", type=int, default=600, help="counted calls of each at batch 1 (a quarter "
+                                                           "with variants)")
     args = ap.parse_args(argv)
     rev = subprocess.run(["git", "-C", REPO, "rev-parse", "--short", args.base], capture_output=True, text=True)
     if rev.returncode != 0:
@@ -68,23 +82,20 @@ def main(argv=None) -> int:
             base_path = os.path.join(tree, "onnx", f"{args.model}.onnx")
             mb = base_inference.load_model(base_path, threads=2)
             mn = load_model(new_path, threads=2)
-            shared = _sha(base_path) == _sha(new_path)
-            if shared:
-                mn.session = mb.session
             clouds, _ = bench_clouds(args.model, max(2, 48 // len(mn.classes)), SEED + (args.model == "robot"))
             print(f"ab_inference: {args.model}, base {args.base} ({rev.stdout.strip()}) against this checkout; "
                   f"{machine_info()}; speed probe {speed_probe():.1f} ms; "
-                  f"{'one onnxruntime session for both' if shared else 'two onnxruntime sessions (the models differ)'}")
+                  f"{'the same' if _sha(base_path) == _sha(new_path) else 'different'} .onnx files")
             n_var = ReconstructSettings().test_time_variants
             for variants, calls in ((1, args.calls), (n_var, max(20, args.calls // 4))):
                 same = all(np.array_equal(a.params, b.params) and a.class_name == b.class_name
                            for c in clouds for a, b in zip(mb.predict([c], variants=variants),
                                                            mn.predict([c], variants=variants)))
-                tb, tn = paired(lambda c: mb.predict([c], variants=variants),
-                                lambda c: mn.predict([c], variants=variants), clouds, calls)
-                print(f"  batch 1, {variants} variant(s), {calls} paired calls: base {np.median(tb) * 1e3:.2f} ms, "
-                      f"this checkout {np.median(tn) * 1e3:.2f} ms, median paired difference "
-                      f"{np.median(tb - tn) * 1e3:+.2f} ms (positive: this checkout is faster); "
+                tb, tn, diffs = paired(lambda c: mb.predict([c], variants=variants),
+                                       lambda c: mn.predict([c], variants=variants), clouds, calls)
+                print(f"  batch 1, {variants} variant(s), {len(tb)} calls each in {len(diffs)} block pairs: base "
+                      f"{np.median(tb) * 1e3:.2f} ms, this checkout {np.median(tn) * 1e3:.2f} ms, median paired "
+                      f"block difference {np.median(diffs) * 1e3:+.2f} ms (positive: this checkout is faster); "
                       f"outputs {'the same' if same else 'DIFFERENT'} on all {len(clouds)} clouds")
         finally:
             sys.path.remove(tmp)
