@@ -185,6 +185,10 @@ class ReconstructSettings:
     footprint_neighbors: int = 4        # ... among dense voxels (floor noise is sparse)
     frame_yaw_tolerance_deg: float = 3.0  # ... and how far the refinement may turn it from the measured yaw
     footprint_size_tolerance: float = 0.5  # ... and a footprint outside 1/1.5-1.5x the template's base is not it
+    # ... and where its smallest rectangle is longer than 1.2x the base but at another yaw it fits
+    # within that, it is the base seen in part: the yaw of the shortest longer side is taken
+    # (footprint_rect; tuning robot rooms 211000-19, 212000-19: 3 bases turned 31-44 deg put right)
+    footprint_fit_tolerance: float = 0.2
     icp_inlier_distance: float = 0.03
     refine: bool = True
     refine_evaluations: int = 80        # objective evaluations per object (the speed/quality knob)
@@ -220,7 +224,7 @@ class ReconstructSettings:
 
     def validate(self) -> None:
         for name in ("voxel_size", "plane_voxel_size", "plane_distance", "cluster_eps",
-                     "min_extent", "max_extent", "max_height", "icp_inlier_distance"):
+                     "min_extent", "max_extent", "max_height", "icp_inlier_distance", "footprint_fit_tolerance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ScanToCADError(f"Setting {name} must be a positive number, got {v!r}")
@@ -1208,12 +1212,20 @@ def is_frame_bound(model) -> bool:
     return not bool(getattr(model, "settings", {}).get("canonical_yaw", True))
 
 
-def footprint_rect(points: np.ndarray, band: float = 0.08) -> tuple[float, np.ndarray, np.ndarray]:
+def footprint_rect(points: np.ndarray, band: float = 0.08, bases: Sequence[np.ndarray] = (),
+                   tolerance: float = 0.2) -> tuple[float, np.ndarray, np.ndarray]:
     """(yaw, centre, size) of the smallest rectangle around the lowest `band` metres of a
     levelled cluster (a base plate, a table's feet): yaw in [0, pi/2) rad by 1 degree
     steps, then 0.1 degree, on the 1-99 percentile box so stray points do not pull it;
     centre (2,) the rectangle's centre, size (2,) its sides along the turned x and y.
-    Turning the cluster by -yaw about Z lines the rectangle up with the axes."""
+    Turning the cluster by -yaw about Z lines the rectangle up with the axes.
+
+    bases: the sides (2,) of the template bases the footprint may be. Where the smallest
+    rectangle's longer side is more than 1 + tolerance times every base's, but at another
+    yaw the box's longer side is within that of one of them, the footprint is a base seen in
+    part (the turret's shadow cuts off the far half and the smallest rectangle lies along
+    the cut): the yaw is then the one of the shortest longer side, where a square seen with
+    two of its sides lines up. A strip (one side seen) keeps the smallest rectangle."""
     low = points[points[:, 2] < points[:, 2].min() + band]
     if len(low) < 20:
         low = points
@@ -1228,11 +1240,26 @@ def footprint_rect(points: np.ndarray, band: float = 0.08) -> tuple[float, np.nd
         lo_y, hi_y = np.percentile(Y, 1, axis=0), np.percentile(Y, 99, axis=0)
         return (hi_x - lo_x) * (hi_y - lo_y), 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y), hi_x - lo_x, hi_y - lo_y
 
+    def fits(longer: float) -> bool:
+        return any(longer <= (1.0 + tolerance) * float(np.max(b)) for b in bases)
+
+    def area(box):
+        return box[0]
+
+    def longer_side(box):
+        return np.maximum(box[3], box[4])
+
     coarse = np.deg2rad(np.arange(0.0, 90.0, 1.0))
-    a0 = coarse[int(np.argmin(boxes(coarse)[0]))]
+    box = boxes(coarse)
+    criterion = area
+    k = int(np.argmin(area(box)))
+    if len(bases) and not fits(float(longer_side(box)[k])) and fits(float(np.min(longer_side(box)))):
+        criterion = longer_side
+    a0 = coarse[int(np.argmin(criterion(box)))]
     fine = a0 + np.deg2rad(np.arange(-1.0, 1.01, 0.1))
-    area, cx, cy, sx, sy = boxes(fine)
-    k = int(np.argmin(area))
+    box = boxes(fine)
+    _, cx, cy, sx, sy = box
+    k = int(np.argmin(criterion(box)))
     yaw = float(fine[k])
     c, s = math.cos(yaw), math.sin(yaw)
     centre = mean + np.array([c * cx[k] - s * cy[k], s * cx[k] + c * cy[k]])
@@ -1252,10 +1279,11 @@ class Frame(NamedTuple):
     size_y: float
 
 
-def frame_hints(points: np.ndarray, band: float = 0.08) -> list[Frame]:
+def frame_hints(points: np.ndarray, band: float = 0.08, bases: Sequence[np.ndarray] = (),
+                tolerance: float = 0.2) -> list[Frame]:
     """The four candidate template frames of a cluster: its footprint's yaw + k quarter
-    turns, at the footprint's centre."""
-    yaw, centre, size = footprint_rect(points, band)
+    turns, at the footprint's centre (footprint_rect: bases, tolerance)."""
+    yaw, centre, size = footprint_rect(points, band, bases, tolerance)
     return [Frame(yaw + k * math.pi / 2, float(centre[0]), float(centre[1]),
                   float(size[k % 2]), float(size[(k + 1) % 2])) for k in range(4)]
 
@@ -1310,7 +1338,9 @@ IDENTIFY_CHUNK = RUN_CHUNK
 def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band: float = 0.08,
                  footprints: list[np.ndarray] | None = None,
                  frame_ok: Callable[[str, Frame], bool] | None = None,
-                 variants: int = 1, cancel: Cancel | None = None) -> list[list[tuple[Any, str, Any]]]:
+                 variants: int = 1, cancel: Cancel | None = None,
+                 bases: Mapping[str, Sequence[np.ndarray]] | None = None,
+                 fit_tolerance: float = 0.2) -> list[list[tuple[Any, str, Any]]]:
     """Every model's predictions per cloud, [(prediction, model name, frame hint)], in
     batched predict calls per model of IDENTIFY_CHUNK rows (clouds x variants; cancel() is
     asked between them, so Esc does not wait for a whole scene's inference). A frame-bound
@@ -1322,17 +1352,20 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
     given, only the frames it accepts are run through the network (the footprint check the
     placement makes anyway, made before the inference it saves); a cloud with none
     accepted keeps its first frame, for its report. variants: the network passes per cloud
-    (inference.Model.outputs: the cloud and its test-time variants, averaged)."""
+    (inference.Model.outputs: the cloud and its test-time variants, averaged). bases: per
+    frame-bound model, its templates' base sides, for the footprint's yaw (footprint_rect,
+    with fit_tolerance)."""
     out: list[list[tuple[Any, str, Any]]] = [[] for _ in clouds]
 
-    def hints(i):
+    def hints(i, base):
         if footprints is not None and len(footprints[i]) >= 20:
-            return frame_hints(footprints[i], math.inf)
-        return frame_hints(clouds[i], footprint_band)
+            return frame_hints(footprints[i], math.inf, base, fit_tolerance)
+        return frame_hints(clouds[i], footprint_band, base, fit_tolerance)
 
     for name, model in _model_items(models, selected):
         if is_frame_bound(model):
-            frames = [hints(i) for i in range(len(clouds))]
+            base = (bases or {}).get(name) or ()
+            frames = [hints(i, base) for i in range(len(clouds))]
             if frame_ok is not None:
                 frames = [[h for h in hs if frame_ok(name, h)] or hs[:1] for hs in frames]
             batch = [_turned(c, h[0]) for c, hs in zip(clouds, frames) for h in hs]
@@ -1597,7 +1630,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             if any(is_frame_bound(m) for _, m in items):
                 footprints = _footprint_clouds(lev, keep, band, floor_sigma, [built[i][1] for i in idx], settings)
             return identify_all([clouds[i] for i in idx], dict(items), "auto", settings.footprint_band,
-                                footprints, frame_ok, settings.test_time_variants, cancel=st.cancel_cb)
+                                footprints, frame_ok, settings.test_time_variants, cancel=st.cancel_cb,
+                                bases=bases, fit_tolerance=settings.footprint_fit_tolerance)
 
         def judge(c, per_model) -> tuple[str, list]:
             """Names the cluster's best guess from the predictions so far; (the reason it

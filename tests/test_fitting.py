@@ -159,6 +159,40 @@ def test_footprint_gives_the_base_frame(true_yaw):
     assert len(hints) == 4 and min(yaw_error_deg(h[0], true_yaw, 1) for h in hints) < 1.0
 
 
+def _plate_part(keep, yaw, seed=0):
+    """Points of the top of a 0.42 m square plate turned by yaw, those with keep(u, v) in its
+    own frame (u, v from -0.21 to 0.21)."""
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-0.21, 0.21, (4000, 2))
+    u = u[keep(u[:, 0], u[:, 1])]
+    c, s = math.cos(yaw), math.sin(yaw)
+    xy = u @ np.array([[c, s], [-s, c]]) + [1.0, 2.0]
+    return np.c_[xy, rng.uniform(0.02, 0.05, len(xy))]
+
+
+@pytest.mark.parametrize("yaw", [0.2, 0.47, 1.1])
+def test_a_base_seen_on_two_sides_keeps_its_frame_where_its_size_is_known(yaw):
+    """Two sides of the plate seen (the turret shadows the rest, robot rooms 211013, 211015,
+    212009): the smallest rectangle around that L lies along its diagonal, 45 degrees off and
+    longer than the base. With the base's size known, the yaw of the shortest longer side is
+    taken. One side seen (a strip) keeps the smallest rectangle, which is right for it."""
+    from scan_to_cad.addon.reconstruct import footprint_rect, frame_hints
+
+    base = [np.array([0.42, 0.42])]
+    ell = _plate_part(lambda u, v: (u < -0.15) | (v < -0.15), yaw)
+    y_area, _, size = footprint_rect(ell, math.inf)
+    assert yaw_error_deg(y_area, yaw, 4) > 40 and size.max() > 0.5  # the failure
+    y_base, _, size = footprint_rect(ell, math.inf, base, 0.2)
+    assert yaw_error_deg(y_base, yaw, 4) < 2 and size.max() < 0.45
+    assert min(yaw_error_deg(h.yaw, yaw, 1) for h in frame_hints(ell, math.inf, base, 0.2)) < 2
+    strip = _plate_part(lambda u, v: u < -0.15, yaw)
+    assert footprint_rect(strip, math.inf, base, 0.2)[0] == footprint_rect(strip, math.inf)[0]
+    assert yaw_error_deg(footprint_rect(strip, math.inf, base, 0.2)[0], yaw, 4) < 2
+    # A whole plate: the same either way.
+    whole = _plate_part(lambda u, v: u < 1, yaw)
+    assert footprint_rect(whole, math.inf, base, 0.2)[0] == footprint_rect(whole, math.inf)[0]
+
+
 def test_place_at_yaw_solves_the_translation_and_keeps_the_yaw():
     V, F = _plate_and_arm()
     pose = (0.7, 1.5, 0.4)
