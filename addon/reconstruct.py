@@ -1223,9 +1223,9 @@ def footprint_rect(points: np.ndarray, band: float = 0.08, bases: Sequence[np.nd
     bases: the sides (2,) of the template bases the footprint may be. Where the smallest
     rectangle's longer side is more than 1 + tolerance times every base's, but at another
     yaw the box's longer side is within that of one of them, the footprint is a base seen in
-    part (the turret's shadow cuts off the far half and the smallest rectangle lies along
-    the cut): the yaw is then the one of the shortest longer side, where a square seen with
-    two of its sides lines up. A strip (one side seen) keeps the smallest rectangle."""
+    part (the turret's shadow hides all but two sides: an L, whose smallest rectangle lies
+    along its diagonal, 45 degrees off): the yaw is then the one of the shortest longer
+    side, where the L lines up. A strip (one side seen) keeps the smallest rectangle."""
     low = points[points[:, 2] < points[:, 2].min() + band]
     if len(low) < 20:
         low = points
