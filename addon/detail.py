@@ -242,7 +242,8 @@ def _corner_features(top: np.ndarray, tx0: float, tx1: float, ty0: float, ty1: f
     near = (U < 0.31) & (V < 0.31)
     counts = near.sum(axis=1)
     # The corners' points side by side, padded with NaN (no comparison holds for it).
-    pad_u, pad_v = np.full((4, int(counts.max())), np.nan), np.full((4, int(counts.max())), np.nan)
+    width = int(counts.max())
+    pad_u, pad_v = np.full((4, width), np.nan), np.full((4, width), np.nan)
     for i in range(4):
         pad_u[i, :counts[i]], pad_v[i, :counts[i]] = U[i, near[i]], V[i, near[i]]
     U, V = pad_u, pad_v
@@ -468,11 +469,9 @@ class DetailStage:
 
     def __init__(self, meta: dict, class_names: list[str], source: str):
         try:
-            if meta.get("format") != FORMAT:
-                raise ScanToCADError(f"{source} is not a detail-stage file ({meta.get('format')!r})")
-            self.measured = list(meta["features"]) == list(MEASURED_NAMES)
-            if not self.measured:
-                _check_stage(meta, FORMAT, "detail-stage", FEATURE_NAMES, source, "python -m training.train_detail")
+            self.measured = list(meta.get("features", ())) == list(MEASURED_NAMES)
+            _check_stage(meta, FORMAT, "detail-stage", MEASURED_NAMES if self.measured else FEATURE_NAMES, source,
+                         "python -m training.train_detail")
             self.pair = tuple(meta["pair"])
             self.index = tuple(class_names.index(c) for c in self.pair)
             self.uses_logit = bool(meta.get("uses_logit_difference", True))

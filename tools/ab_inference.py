@@ -16,7 +16,6 @@ same outputs. Writes nothing.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import subprocess
 import sys
@@ -25,17 +24,13 @@ import time
 
 import numpy as np
 
+from scan_to_cad.addon.detail import model_sha256
 from scan_to_cad.addon.inference import ONNX_DIR, load_model
 from scan_to_cad.addon.reconstruct import ReconstructSettings
 from scan_to_cad.tools.bench_inference import SEED, bench_clouds
 from scan_to_cad.tools.results_doc import machine_info, speed_probe
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _sha(path: str) -> str:
-    with open(path, "rb") as fh:
-        return hashlib.sha256(fh.read()).hexdigest()
 
 
 BLOCK, WARM = 24, 4
@@ -85,7 +80,7 @@ def main(argv=None) -> int:
             clouds, _ = bench_clouds(args.model, max(2, 48 // len(mn.classes)), SEED + (args.model == "robot"))
             print(f"ab_inference: {args.model}, base {args.base} ({rev.stdout.strip()}) against this checkout; "
                   f"{machine_info()}; speed probe {speed_probe():.1f} ms; "
-                  f"{'the same' if _sha(base_path) == _sha(new_path) else 'different'} .onnx files")
+                  f"{'the same' if model_sha256(base_path) == model_sha256(new_path) else 'different'} .onnx files")
             n_var = ReconstructSettings().test_time_variants
             for variants, calls in ((1, args.calls), (n_var, max(20, args.calls // 4))):
                 same = all(np.array_equal(a.params, b.params) and a.class_name == b.class_name
