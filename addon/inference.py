@@ -55,6 +55,16 @@ def _softmax(x: np.ndarray) -> np.ndarray:
     return e / e.sum(axis=1, keepdims=True)
 
 
+def _group_means(rows: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """The means of consecutive groups of rows, counts[i] rows in group i (every count >= 1)."""
+    if len(rows) == len(counts):
+        return rows
+    if (counts == counts[0]).all():
+        return rows.reshape(len(counts), int(counts[0]), -1).mean(axis=1)
+    ends = np.cumsum(counts)
+    return np.concatenate([rows[e - c:e].reshape(1, c, -1).mean(axis=1) for c, e in zip(counts, ends)])
+
+
 def resolve_model_path(name_or_path: str) -> str:
     """"furniture" / "robot" -> <package>/onnx/<name>.onnx; a path is returned as is."""
     if os.sep in name_or_path or name_or_path.endswith(".onnx"):
@@ -126,19 +136,25 @@ class Model:
             raise ScanToCADError(f"The number of test-time variants must be a whole number >= 1, got {n!r}")
         return int(n)
 
-    def _prepare(self, clouds: Sequence[np.ndarray], variants: int) -> tuple[dict, list | None]:
-        """(network inputs, each cloud's cleaned canonical points or None for a point model).
-        A voxel model gets `variants` inputs per cloud, cloud by cloud (B * variants rows)."""
+    def _prepare(self, clouds: Sequence[np.ndarray], variants: int
+                 ) -> tuple[dict, list | None, np.ndarray]:
+        """(network inputs, per cloud the cleaned canonical clouds the detail stages measure
+        or None for a point model, each cloud's number of input rows). A voxel model gets
+        up to `variants` rows per cloud, cloud by cloud (preprocess.preprocess_variants:
+        the cloud and its copies, or its disjoint subsets; a cloud too small for `variants`
+        subsets gives fewer)."""
         if self.input == "points":
             if variants != 1:
                 raise ScanToCADError(f"The point-based model {self.path} has no test-time variants")
             outs = [preprocess_points(c, self.n_points, self.settings) for c in clouds]
-            return {"points": np.stack([o[0] for o in outs]), "size": np.stack([o[1] for o in outs])}, None
+            return ({"points": np.stack([o[0] for o in outs]), "size": np.stack([o[1] for o in outs])}, None,
+                    np.ones(len(clouds), dtype=np.int64))
         if len(clouds) == 0:
             raise ScanToCADError("No point clouds to preprocess")
         preps = [preprocess_variants(c, variants, self.settings, self.mirror) for c in clouds]
         voxels, size = stack_prepared([p for ps in preps for p in ps])
-        return {"voxels": voxels, "size": size}, [ps[0].local for ps in preps]
+        return ({"voxels": voxels, "size": size}, [[p.local for p in ps if p.variant != "copy"] for ps in preps],
+                np.array([len(ps) for ps in preps], dtype=np.int64))
 
     def run(self, feeds: dict) -> tuple[np.ndarray, np.ndarray]:
         """Raw outputs: logits (B, n_classes), params (B, P_total) normalised. The session
@@ -155,39 +171,55 @@ class Model:
             return out[0][0], out[0][1]
         return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
 
+    def _network(self, clouds: Sequence[np.ndarray], variants: int | None
+                 ) -> tuple[np.ndarray, np.ndarray, list | None]:
+        """`network`, with per cloud every cleaned canonical cloud the detail stages measure."""
+        n = self._variants(variants)
+        feeds, measured_clouds, counts = self._prepare(clouds, n)
+        logits, net_params = self.run(feeds)
+        if len(logits) != len(clouds):
+            logits, net_params = _group_means(logits, counts), _group_means(net_params, counts)
+        return logits, net_params, measured_clouds
+
     def network(self, clouds: Sequence[np.ndarray], variants: int | None = None
                 ) -> tuple[np.ndarray, np.ndarray, list | None]:
         """The network alone: (logits (B, C), normalised params (B, P_total), each cloud's
-        cleaned canonical points or None for a point model); with `variants` n > 1 the
-        logits and params are the means over the cloud and its n - 1 test-time variants."""
-        n = self._variants(variants)
-        feeds, locals_ = self._prepare(clouds, n)
-        logits, net_params = self.run(feeds)
-        if n > 1:
-            logits = logits.reshape(len(clouds), n, -1).mean(axis=1)
-            net_params = net_params.reshape(len(clouds), n, -1).mean(axis=1)
-        return logits, net_params, locals_
+        cleaned canonical points, or its first subset (below), or None for a point model);
+        with `variants` n > 1 the logits and params are the means over the cloud's n rows:
+        the cloud and its n - 1 copies, or for a cloud of at least 2 x
+        preprocess.SUBSET_POINTS points up to n disjoint subsets of it."""
+        logits, net_params, measured_clouds = self._network(clouds, variants)
+        return logits, net_params, None if measured_clouds is None else [ls[0] for ls in measured_clouds]
 
     def outputs(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> Outputs:
         """The network, then the model's detail stages where it has them: the pair stage
         splits a confused pair's probability, the parameter stage corrects the estimate
         of each cloud's identified class. The points are measured once for both.
 
-        variants (default: self.variants): with n > 1 the network also sees n - 1
-        test-time variants of each cloud (preprocess.preprocess_variants: mirrored where the
-        model allows it, subsets with jitter) in the same batched call, and its logits and
-        parameters are the means over the n; the detail stages then read the cloud itself
-        with those means. network_params are the means too."""
-        logits, net_params, locals_ = self.network(clouds, variants)
+        variants (default: self.variants): with n > 1 the network also sees test-time
+        variants of each cloud (preprocess.preprocess_variants) in the same batched call,
+        and its logits and parameters are the means over them. A cloud of fewer than
+        2 x preprocess.SUBSET_POINTS points has n - 1 copies (mirrored where the model
+        allows it, subsets with jitter) and the detail stages read the cloud itself with
+        those means. A larger one (a room's cluster) has up to n disjoint subsets instead;
+        the detail stages read each subset with the means, and the pair stage's
+        probabilities and the parameter stage's corrections are the means over the
+        subsets (the class being the argmax of the mean probabilities). network_params
+        are the network's means."""
+        logits, net_params, measured_clouds = self._network(clouds, variants)
         probs = _softmax(logits.astype(np.float64))
         params = net_params
-        if locals_ is not None:
+        if measured_clouds is not None:
             need = self.params_stage is not None or (self.detail is not None and self.detail.needs_measure)
-            measured = [measure(p) for p in locals_] if need else None
+            counts = np.array([len(ls) for ls in measured_clouds], dtype=np.int64)
+            owner = np.repeat(np.arange(len(clouds)), counts)  # each measured cloud's row
+            flat = [p for ls in measured_clouds for p in ls]
+            measured = [measure(p) for p in flat] if need else None
             if self.detail is not None:
-                probs = self.detail.apply(locals_, logits, probs, measured)
+                probs = _group_means(self.detail.apply(flat, logits[owner], probs[owner], measured), counts)
             if self.params_stage is not None:
-                params = self.params_stage.apply(measured, logits, net_params, probs.argmax(1))
+                params = _group_means(self.params_stage.apply(measured, logits[owner], net_params[owner],
+                                                              probs.argmax(1)[owner]), counts)
         return Outputs(logits, probs, params, net_params)
 
     def classify(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> tuple[np.ndarray, np.ndarray]:

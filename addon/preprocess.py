@@ -53,6 +53,9 @@ class Prepared:
     scale: float, metres per unit grid side (the largest extent).
     local: (N, 3) float64, the cleaned points in that canonical frame (metres; z from
         the floor), what the detail stage (addon/detail.py) measures.
+    variant: what the points are (`preprocess_variants`): "cloud" (the cleaned cloud),
+        "subset" (one of its disjoint subsets) or "copy" (a mirrored or jittered copy).
+        The detail stages measure the first two kinds and not copies.
     """
     voxels: np.ndarray
     size: np.ndarray
@@ -60,6 +63,7 @@ class Prepared:
     rotation: np.ndarray
     scale: float
     local: np.ndarray | None = None
+    variant: str = "cloud"
 
 
 def resolve_settings(settings: Mapping | None = None) -> dict:
@@ -111,7 +115,8 @@ def canonical_rotation(xy: np.ndarray) -> np.ndarray:
     return rot
 
 
-def _valid_points(points: np.ndarray, s: dict) -> np.ndarray:
+def _finite_points(points: np.ndarray, s: dict) -> np.ndarray:
+    """The finite rows of an (N, 3) cloud as float64; at least `min_points` of them or an error."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ScanToCADError(f"A point cloud must be an (N, 3) array, got shape {pts.shape}")
@@ -120,9 +125,19 @@ def _valid_points(points: np.ndarray, s: dict) -> np.ndarray:
         pts = pts[finite]
     if len(pts) < int(s["min_points"]):
         raise ScanToCADError(f"A cluster has {len(pts)} valid points; at least {s['min_points']} are needed")
+    return pts
+
+
+def _clean(pts: np.ndarray, s: dict) -> np.ndarray:
+    """Statistical outlier removal of finite points (a cloud that would lose too many keeps all)."""
     kept = remove_outliers(pts, int(s["outlier_neighbors"]), float(s["outlier_std_ratio"]))
     # A degenerate cloud (every point the same: zero spread) can lose all its points.
     return kept if len(kept) >= int(s["min_points"]) else pts
+
+
+def _valid_points(points: np.ndarray, s: dict) -> np.ndarray:
+    """The finite points of a cloud, cleaned of outliers (`_finite_points`, `_clean`)."""
+    return _clean(_finite_points(points, s), s)
 
 
 def remove_outliers(pts: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
@@ -218,16 +233,48 @@ def variant_points(pts: np.ndarray, k: int, mirror: bool = True) -> np.ndarray:
     return q
 
 
+#: Where a cloud holds at least 2 x SUBSET_POINTS finite points (a cluster of a room scan,
+#: usually), its test-time variants are instead disjoint random subsets of SUBSET_POINTS
+#: points each, as many as it holds up to the number asked for, each cleaned of outliers on
+#: its own (`preprocess_variants`): each is a cloud like the 2048-point clouds the networks
+#: and the detail stages were trained on (outlier removal included: at 4x the density it
+#: keeps other points), and their errors are nearly independent, so the average over them
+#: gains more than the mirrored and jittered copies of one cloud (docs/results.md,
+#: "Test-time variants from disjoint subsets").
+SUBSET_POINTS = 2048
+
+
+def subset_count(n_points: int, n: int) -> int:
+    """How many disjoint subsets `preprocess_variants` makes of a cloud of n_points finite
+    points when n variants are asked for (0: it makes the cloud and its copies)."""
+    return min(n, n_points // SUBSET_POINTS) if n > 1 and n_points >= 2 * SUBSET_POINTS else 0
+
+
 def preprocess_variants(points: np.ndarray, n: int, settings: Mapping | None = None,
                         mirror: bool = True) -> list[Prepared]:
-    """`preprocess` of the cloud and of its n - 1 test-time variants (`variant_points`):
-    the outlier removal runs once, each variant is then canonicalised and voxelised as
-    `preprocess` does. The first is exactly `preprocess(points, settings)`."""
+    """`preprocess` of the cloud's test-time variants. A cloud of at least 2 x
+    SUBSET_POINTS finite points gives min(n, N // SUBSET_POINTS) disjoint subsets of
+    SUBSET_POINTS points (drawn with a fixed seed, each in the cloud's order, each cleaned
+    and then prepared as `preprocess` does; variant "subset"). A smaller cloud, or n = 1,
+    gives the cloud cleaned once and its n - 1 copies (`variant_points`; variant "copy"),
+    the first being exactly `preprocess(points, settings)`."""
     if n < 1:
         raise ScanToCADError(f"The number of test-time variants must be at least 1, got {n}")
     s = resolve_settings(settings)
-    pts = _valid_points(points, s)
-    return [_prepare_clean(variant_points(pts, k, mirror), s) for k in range(n)]
+    pts = _finite_points(points, s)
+    m = subset_count(len(pts), n)
+    if m:
+        order = np.random.default_rng(0).permutation(len(pts))
+        subsets = [pts[np.sort(order[k * SUBSET_POINTS:(k + 1) * SUBSET_POINTS])] for k in range(m)]
+        preps = [_prepare_clean(_clean(q, s), s) for q in subsets]
+        for p in preps:
+            p.variant = "subset"
+        return preps
+    pts = _clean(pts, s)
+    preps = [_prepare_clean(variant_points(pts, k, mirror), s) for k in range(n)]
+    for p in preps[1:]:
+        p.variant = "copy"
+    return preps
 
 
 _GRID_SHIFT = np.array([0.5, 0.5, 0.0])

@@ -172,7 +172,9 @@ class ReconstructSettings:
     # furniture placement on the robot's own cluster scored 0.065 to 0.164; fitted furniture
     # scores about 0.005 to 0.02.
     cascade_score: float = 0.04
-    max_points_per_cluster: int = 4096  # points handed to the network per cluster
+    # Points handed to the networks per cluster: room clusters are mostly larger, and 8192
+    # lets 4 test-time variants be disjoint subsets of 2048 (preprocess.preprocess_variants).
+    max_points_per_cluster: int = 8192
     # Network passes per cluster, averaged: the cluster and its test-time variants
     # (preprocess.preprocess_variants; 4 passes: furniture Erm 0.0543 -> 0.0514 on the test
     # set of seed 777000, robot 1.89 -> 1.77 deg). 1 = the cluster alone.
