@@ -136,13 +136,13 @@ class Model:
             raise ScanToCADError(f"The number of test-time variants must be a whole number >= 1, got {n!r}")
         return int(n)
 
-    def _prepare(self, clouds: Sequence[np.ndarray], variants: int
+    def _prepare(self, clouds: Sequence[np.ndarray], variants: int, subsets: bool = False
                  ) -> tuple[dict, list | None, np.ndarray]:
         """(network inputs, per cloud the cleaned canonical clouds the detail stages measure
         or None for a point model, each cloud's number of input rows). A voxel model gets
         up to `variants` rows per cloud, cloud by cloud (preprocess.preprocess_variants:
-        the cloud and its copies, or its disjoint subsets; a cloud too small for `variants`
-        subsets gives fewer)."""
+        the cloud and its copies, or with `subsets` its disjoint subsets where it is large
+        enough; a cloud too small for `variants` subsets gives fewer)."""
         if self.input == "points":
             if variants != 1:
                 raise ScanToCADError(f"The point-based model {self.path} has no test-time variants")
@@ -151,7 +151,7 @@ class Model:
                     np.ones(len(clouds), dtype=np.int64))
         if len(clouds) == 0:
             raise ScanToCADError("No point clouds to preprocess")
-        preps = [preprocess_variants(c, variants, self.settings, self.mirror) for c in clouds]
+        preps = [preprocess_variants(c, variants, self.settings, self.mirror, subsets) for c in clouds]
         voxels, size = stack_prepared([p for ps in preps for p in ps])
         return ({"voxels": voxels, "size": size}, [[p.local for p in ps if p.variant != "copy"] for ps in preps],
                 np.array([len(ps) for ps in preps], dtype=np.int64))
@@ -171,42 +171,43 @@ class Model:
             return out[0][0], out[0][1]
         return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
 
-    def _network(self, clouds: Sequence[np.ndarray], variants: int | None
+    def _network(self, clouds: Sequence[np.ndarray], variants: int | None, subsets: bool = False
                  ) -> tuple[np.ndarray, np.ndarray, list | None]:
         """`network`, with per cloud every cleaned canonical cloud the detail stages measure."""
         n = self._variants(variants)
-        feeds, measured_clouds, counts = self._prepare(clouds, n)
+        feeds, measured_clouds, counts = self._prepare(clouds, n, bool(subsets))
         logits, net_params = self.run(feeds)
         if len(logits) != len(clouds):
             logits, net_params = _group_means(logits, counts), _group_means(net_params, counts)
         return logits, net_params, measured_clouds
 
-    def network(self, clouds: Sequence[np.ndarray], variants: int | None = None
+    def network(self, clouds: Sequence[np.ndarray], variants: int | None = None, subsets: bool = False
                 ) -> tuple[np.ndarray, np.ndarray, list | None]:
         """The network alone: (logits (B, C), normalised params (B, P_total), each cloud's
         cleaned canonical points, or its first subset (below), or None for a point model);
         with `variants` n > 1 the logits and params are the means over the cloud's n rows:
-        the cloud and its n - 1 copies, or for a cloud of at least 2 x
-        preprocess.SUBSET_POINTS points up to n disjoint subsets of it."""
-        logits, net_params, measured_clouds = self._network(clouds, variants)
+        the cloud and its n - 1 copies, or with `subsets`, for a cloud of at least 2 x
+        preprocess.SUBSET_POINTS points, up to n disjoint subsets of it."""
+        logits, net_params, measured_clouds = self._network(clouds, variants, subsets)
         return logits, net_params, None if measured_clouds is None else [ls[0] for ls in measured_clouds]
 
-    def outputs(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> Outputs:
+    def outputs(self, clouds: Sequence[np.ndarray], variants: int | None = None,
+                subsets: bool = False) -> Outputs:
         """The network, then the model's detail stages where it has them: the pair stage
         splits a confused pair's probability, the parameter stage corrects the estimate
         of each cloud's identified class. The points are measured once for both.
 
         variants (default: self.variants): with n > 1 the network also sees test-time
         variants of each cloud (preprocess.preprocess_variants) in the same batched call,
-        and its logits and parameters are the means over them. A cloud of fewer than
-        2 x preprocess.SUBSET_POINTS points has n - 1 copies (mirrored where the model
-        allows it, subsets with jitter) and the detail stages read the cloud itself with
-        those means. A larger one (a room's cluster) has up to n disjoint subsets instead;
-        the detail stages read each subset with the means, and the pair stage's
+        and its logits and parameters are the means over them. The variants are n - 1
+        copies of the cloud (mirrored where the model allows it, subsets with jitter), and
+        the detail stages read the cloud itself with those means. With `subsets`, a cloud
+        of at least 2 x preprocess.SUBSET_POINTS points has up to n disjoint subsets
+        instead; the detail stages read each subset with the means, and the pair stage's
         probabilities and the parameter stage's corrections are the means over the
         subsets (the class being the argmax of the mean probabilities). network_params
         are the network's means."""
-        logits, net_params, measured_clouds = self._network(clouds, variants)
+        logits, net_params, measured_clouds = self._network(clouds, variants, subsets)
         probs = _softmax(logits.astype(np.float64))
         params = net_params
         if measured_clouds is not None:
@@ -222,17 +223,20 @@ class Model:
                                                               probs.argmax(1)[owner]), counts)
         return Outputs(logits, probs, params, net_params)
 
-    def classify(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def classify(self, clouds: Sequence[np.ndarray], variants: int | None = None,
+                 subsets: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Class probabilities (B, n_classes) float64 and normalised params (B, P_total)."""
-        out = self.outputs(clouds, variants)
+        out = self.outputs(clouds, variants, subsets)
         return out.probs, out.params
 
-    def predict(self, clouds: Sequence[np.ndarray], variants: int | None = None) -> list[Prediction]:
+    def predict(self, clouds: Sequence[np.ndarray], variants: int | None = None,
+                subsets: bool = False) -> list[Prediction]:
         """clouds: list of (N_i, 3) levelled point arrays in metres -> one Prediction each.
-        variants: test-time variants per cloud (`outputs`; default self.variants)."""
+        variants: test-time variants per cloud (`outputs`; default self.variants); subsets:
+        a large cloud's variants are disjoint subsets of it (`outputs`)."""
         if len(clouds) == 0:
             return []
-        probs, params = self.classify(clouds, variants)
+        probs, params = self.classify(clouds, variants, subsets)
         raw = self.lows + np.clip(params.astype(np.float64), 0.0, 1.0) * (self.highs - self.lows)
         out = []
         for b in range(len(clouds)):

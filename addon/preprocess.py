@@ -233,36 +233,37 @@ def variant_points(pts: np.ndarray, k: int, mirror: bool = True) -> np.ndarray:
     return q
 
 
-#: Where a cloud holds at least 2 x SUBSET_POINTS finite points (a cluster of a room scan,
-#: usually), its test-time variants are instead disjoint random subsets of SUBSET_POINTS
-#: points each, as many as it holds up to the number asked for, each cleaned of outliers on
-#: its own (`preprocess_variants`): each is a cloud like the 2048-point clouds the networks
-#: and the detail stages were trained on (outlier removal included: at 4x the density it
-#: keeps other points), and their errors are nearly independent, so the average over them
-#: gains more than the mirrored and jittered copies of one cloud (docs/results.md,
-#: "Test-time variants from disjoint subsets").
+#: With `subsets` (`preprocess_variants`), a cloud of at least 2 x SUBSET_POINTS finite
+#: points has as its test-time variants disjoint random subsets of SUBSET_POINTS points
+#: each, as many as it holds up to the number asked for, each cleaned of outliers on its
+#: own: each is a cloud like the 2048-point clouds the networks were trained on (outlier
+#: removal included: at 4x the density it keeps other points), and their sampling errors
+#: are independent. Where those dominate (an isolated object scanned densely) the average
+#: over subsets gains more than the mirrored and jittered copies of one cloud; on clusters
+#: cut out of rooms it gained nothing (docs/results.md, "Test-time variants from disjoint
+#: subsets"; ReconstructSettings.subset_models, off by default).
 SUBSET_POINTS = 2048
 
 
 def subset_count(n_points: int, n: int) -> int:
-    """How many disjoint subsets `preprocess_variants` makes of a cloud of n_points finite
-    points when n variants are asked for (0: it makes the cloud and its copies)."""
+    """How many disjoint subsets `preprocess_variants` with `subsets` makes of a cloud of
+    n_points finite points when n variants are asked for (0: the cloud and its copies)."""
     return min(n, n_points // SUBSET_POINTS) if n > 1 and n_points >= 2 * SUBSET_POINTS else 0
 
 
 def preprocess_variants(points: np.ndarray, n: int, settings: Mapping | None = None,
-                        mirror: bool = True) -> list[Prepared]:
-    """`preprocess` of the cloud's test-time variants. A cloud of at least 2 x
-    SUBSET_POINTS finite points gives min(n, N // SUBSET_POINTS) disjoint subsets of
+                        mirror: bool = True, subsets: bool = False) -> list[Prepared]:
+    """`preprocess` of the cloud's test-time variants: the cloud cleaned once and its
+    n - 1 copies (`variant_points`; variant "copy"), the first being exactly
+    `preprocess(points, settings)`. With `subsets`, a cloud of at least 2 x SUBSET_POINTS
+    finite points gives instead min(n, N // SUBSET_POINTS) disjoint subsets of
     SUBSET_POINTS points (drawn with a fixed seed, each in the cloud's order, each cleaned
-    and then prepared as `preprocess` does; variant "subset"). A smaller cloud, or n = 1,
-    gives the cloud cleaned once and its n - 1 copies (`variant_points`; variant "copy"),
-    the first being exactly `preprocess(points, settings)`."""
+    and then prepared as `preprocess` does; variant "subset")."""
     if n < 1:
         raise ScanToCADError(f"The number of test-time variants must be at least 1, got {n}")
     s = resolve_settings(settings)
     pts = _finite_points(points, s)
-    m = subset_count(len(pts), n)
+    m = subset_count(len(pts), n) if subsets else 0
     if m:
         order = np.random.default_rng(0).permutation(len(pts))
         subsets = [pts[np.sort(order[k * SUBSET_POINTS:(k + 1) * SUBSET_POINTS])] for k in range(m)]

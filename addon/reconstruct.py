@@ -32,7 +32,7 @@ from .errors import Cancelled, ScanToCADError
 from .fitting import (Evaluate, MeshDistance, check_mesh, coarse_placement, fit_quality, place_at_yaw,
                       pose_matrix, refine_fit, to_template)
 from .inference import RUN_CHUNK
-from .preprocess import bounds
+from .preprocess import SUBSET_POINTS, bounds
 from .registry import Registry, load_registry
 
 Progress = Callable[[float, str], None]
@@ -172,9 +172,17 @@ class ReconstructSettings:
     # furniture placement on the robot's own cluster scored 0.065 to 0.164; fitted furniture
     # scores about 0.005 to 0.02.
     cascade_score: float = 0.04
-    # Points handed to the networks per cluster: room clusters are mostly larger, and 8192
-    # lets 4 test-time variants be disjoint subsets of 2048 (preprocess.preprocess_variants).
-    max_points_per_cluster: int = 8192
+    max_points_per_cluster: int = 4096  # points handed to the network per cluster
+    # Models whose test-time variants are disjoint subsets of a large cluster
+    # (preprocess.preprocess_variants with subsets): they get up to test_time_variants x
+    # preprocess.SUBSET_POINTS points per cluster (at least max_points_per_cluster). None
+    # by default: on isolated clouds of 8192 points it gained much (furniture Erm 0.0513 ->
+    # 0.0437, robot 2.41 -> 1.92 deg against this reading of 4096), on room clusters
+    # nothing: 178 furniture clusters of 30 tuning rooms (240000-29) Erm 0.1016 -> 0.1011
+    # and two more misclassified; 20 tuning robot rooms (211000-9, 212000-9) A1-A4 after
+    # refinement 2.03 -> 2.13 deg (docs/results.md, "Test-time variants from disjoint
+    # subsets"). An option for scans of single, densely scanned objects.
+    subset_models: list = field(default_factory=list)
     # Network passes per cluster, averaged: the cluster and its test-time variants
     # (preprocess.preprocess_variants; 4 passes: furniture Erm 0.0543 -> 0.0514 on the test
     # set of seed 777000, robot 1.89 -> 1.77 deg). 1 = the cluster alone.
@@ -276,6 +284,9 @@ class ReconstructSettings:
         v = self.test_time_variants
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 16:
             raise ScanToCADError(f"Setting test_time_variants must be a whole number from 1 to 16, got {v!r}")
+        m = self.subset_models
+        if not isinstance(m, (list, tuple)) or not all(isinstance(x, str) for x in m):
+            raise ScanToCADError(f"Setting subset_models must be a list of model names, got {m!r}")
 
 
 @dataclass
@@ -1342,7 +1353,8 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
                  frame_ok: Callable[[str, Frame], bool] | None = None,
                  variants: int = 1, cancel: Cancel | None = None,
                  bases: Mapping[str, Sequence[np.ndarray]] | None = None,
-                 fit_tolerance: float = 0.2) -> list[list[tuple[Any, str, Any]]]:
+                 fit_tolerance: float = 0.2, subset_clouds: Sequence[np.ndarray] | None = None,
+                 subset_models: Sequence[str] = ()) -> list[list[tuple[Any, str, Any]]]:
     """Every model's predictions per cloud, [(prediction, model name, frame hint)], in
     batched predict calls per model of IDENTIFY_CHUNK rows (clouds x variants; cancel() is
     asked between them, so Esc does not wait for a whole scene's inference). A frame-bound
@@ -1356,7 +1368,9 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
     accepted keeps its first frame, for its report. variants: the network passes per cloud
     (inference.Model.outputs: the cloud and its test-time variants, averaged). bases: per
     frame-bound model, its templates' base sides, for the footprint's yaw (footprint_rect,
-    with fit_tolerance)."""
+    with fit_tolerance). subset_models: the models whose variants are disjoint subsets
+    (Model.predict with subsets): they read subset_clouds (the same clusters, more points)
+    where given."""
     out: list[list[tuple[Any, str, Any]]] = [[] for _ in clouds]
 
     def hints(i, base):
@@ -1365,21 +1379,24 @@ def identify_all(clouds: list[np.ndarray], models, selected: str, footprint_band
         return frame_hints(clouds[i], footprint_band, base, fit_tolerance)
 
     for name, model in _model_items(models, selected):
+        subsets = name in subset_models
+        source = subset_clouds if subsets and subset_clouds is not None else clouds
+        kw = {"subsets": True} if subsets else {}  # asked of a subset model's predict only
         if is_frame_bound(model):
             base = (bases or {}).get(name) or ()
             frames = [hints(i, base) for i in range(len(clouds))]
             if frame_ok is not None:
                 frames = [[h for h in hs if frame_ok(name, h)] or hs[:1] for hs in frames]
-            batch = [_turned(c, h[0]) for c, hs in zip(clouds, frames) for h in hs]
+            batch = [_turned(c, h[0]) for c, hs in zip(source, frames) for h in hs]
             owner = [(i, h) for i, hs in enumerate(frames) for h in hs]
         else:
-            batch, owner = list(clouds), [(i, None) for i in range(len(clouds))]
+            batch, owner = list(source), [(i, None) for i in range(len(clouds))]
         step = max(1, IDENTIFY_CHUNK // variants)
         preds = []
         for a in range(0, len(batch), step):
             if cancel is not None and cancel():
                 raise Cancelled()
-            preds += model.predict(batch[a:a + step], variants=variants)
+            preds += model.predict(batch[a:a + step], variants=variants, **kw)
         if len(preds) != len(batch):
             raise ScanToCADError(f"Model '{name}' returned {len(preds)} predictions for {len(batch)} clusters")
         for (i, hint), p in zip(owner, preds):
@@ -1396,7 +1413,8 @@ def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
 
     points: (N, 3) scan points in any frame (never modified; NaN rows ignored).
     models: a Model, a list of them or {name: Model}; each has
-        ``predict(list of (n, 3) levelled clouds) -> list of Prediction``
+        ``predict(list of (n, 3) levelled clouds, variants=n) -> list of Prediction``
+        (and, for the models named in settings.subset_models, a ``subsets=True`` keyword)
         (class_name, confidence, params (k,) raw units).
     evaluate: ``evaluate(class_name, params (k,)) -> (V (n, 3), F (m, 3))`` in template space.
     Raises ScanToCADError for unusable input (too few points, bad settings) and
@@ -1472,18 +1490,20 @@ def segment(points: np.ndarray, settings: ReconstructSettings | None = None,
     return _segment(points, settings, _Stages(progress, cancel), [])
 
 
-def network_clouds(seg: Segmentation, built: list, rng: np.random.Generator) -> tuple[list, list]:
+def network_clouds(seg: Segmentation, built: list, rng: np.random.Generator,
+                   max_points: int | None = None) -> tuple[list, list]:
     """The levelled clouds handed to the networks for clusters `built` (their points and
-    the floor-band points under them, at most max_points_per_cluster, drawn from rng),
-    and each cloud's rows of seg.pts."""
+    the floor-band points under them, at most max_points (default max_points_per_cluster),
+    drawn from rng), and each cloud's rows of seg.pts."""
     settings = seg.settings
+    cap = int(max_points or settings.max_points_per_cluster)
     id_extra = _low_parts(seg.lev, seg.keep, seg.band, seg.floor_sigma, seg.inverse,
                           [vidx for _, vidx, _ in built], settings)
     clouds, rows = [], []
     for ci, (_, _, local) in enumerate(built):
         idx = local if ci not in id_extra else np.concatenate([local, id_extra[ci]])
-        if len(idx) > settings.max_points_per_cluster:
-            idx = idx[np.sort(rng.choice(len(idx), settings.max_points_per_cluster, replace=False))]
+        if len(idx) > cap:
+            idx = idx[np.sort(rng.choice(len(idx), cap, replace=False))]
         clouds.append(seg.pts[idx] @ seg.R.T + seg.t)
         rows.append(idx)
     return clouds, rows
@@ -1617,6 +1637,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
         class must rank ahead of them to win. known: per cluster, its predictions from an
         earlier round (the same points): no network is run again."""
         st.report(f0, f"Identifying {len(built)} clusters")
+        big: list = []  # the clusters with more points, for subset_models (made when one runs)
         if known is None:
             clouds, _ = network_clouds(seg, built, rng)
             first, later = cascade_models(_model_items(models, settings.model), settings)
@@ -1631,9 +1652,16 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
             footprints = None
             if any(is_frame_bound(m) for _, m in items):
                 footprints = _footprint_clouds(lev, keep, band, floor_sigma, [built[i][1] for i in idx], settings)
+            cap = settings.test_time_variants * SUBSET_POINTS
+            if not big and cap > settings.max_points_per_cluster and any(
+                    n in settings.subset_models for n, _ in items):
+                # Their own draw, so the other models' clouds and rng stay as they were.
+                big[:] = network_clouds(seg, built, np.random.default_rng([settings.seed, 1]), cap)[0]
             return identify_all([clouds[i] for i in idx], dict(items), "auto", settings.footprint_band,
                                 footprints, frame_ok, settings.test_time_variants, cancel=st.cancel_cb,
-                                bases=bases, fit_tolerance=settings.footprint_fit_tolerance)
+                                bases=bases, fit_tolerance=settings.footprint_fit_tolerance,
+                                subset_clouds=[big[i] for i in idx] if big else None,
+                                subset_models=settings.subset_models)
 
         def judge(c, per_model) -> tuple[str, list]:
             """Names the cluster's best guess from the predictions so far; (the reason it

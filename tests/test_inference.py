@@ -112,6 +112,48 @@ def test_variants_average_the_network_over_the_variants(tiny):
         load_model(tiny[0], variants=0)
 
 
+def test_a_large_cloud_read_as_subsets_averages_the_network_and_every_stage_over_them():
+    if not os.path.exists(os.path.join(ONNX_DIR, "furniture.params.npz")):
+        pytest.skip("no shipped furniture model with its stages")
+    from scan_to_cad.addon.detail import measure
+    from scan_to_cad.addon.inference import _softmax
+
+    model = load_model("furniture")
+    rng = np.random.default_rng(3)
+    seat = rng.uniform([-0.23, -0.23, 0.43], [0.23, 0.23, 0.46], (5000, 3))
+    back = rng.uniform([-0.23, 0.2, 0.46], [0.23, 0.23, 0.9], (2000, 3))
+    legs = np.concatenate([rng.uniform([x - 0.02, y - 0.02, 0.0], [x + 0.02, y + 0.02, 0.43], (400, 3))
+                           for x in (-0.2, 0.2) for y in (-0.2, 0.2)])
+    big = np.concatenate([seat, back, legs])  # 8600 points: 4 subsets
+    out = model.outputs([big], variants=4, subsets=True)
+    preps = preprocess_variants(big, 4, model.settings, model.mirror, subsets=True)
+    assert [p.variant for p in preps] == ["subset"] * 4
+    v, s = stack_prepared(preps)
+    lg, pr = model.run({"voxels": v, "size": s})
+    lgm, prm = lg.mean(0, keepdims=True), pr.mean(0, keepdims=True)
+    np.testing.assert_allclose(out.logits, lgm, atol=1e-6)
+    np.testing.assert_allclose(out.network_params, prm, atol=1e-6)
+    # the stages read every subset with the network's means, and their outputs are averaged
+    locs = [p.local for p in preps]
+    meas = [measure(p) for p in locs]
+    probs = np.mean([model.detail.apply([l], lgm, _softmax(lgm.astype(np.float64)), [m])[0]
+                     for l, m in zip(locs, meas)], axis=0)
+    np.testing.assert_allclose(out.probs[0], probs, atol=1e-12)
+    ci = np.array([int(probs.argmax())])
+    params = np.mean([model.params_stage.apply([m], lgm, prm, ci)[0] for m in meas], axis=0)
+    np.testing.assert_allclose(out.params[0], params, atol=1e-12)
+    # without subsets: the cloud and its copies, the stages reading the cloud alone
+    copies = model.outputs([big], variants=4)
+    v, s = stack_prepared(preprocess_variants(big, 4, model.settings, model.mirror))
+    np.testing.assert_allclose(copies.logits, model.run({"voxels": v, "size": s})[0].mean(0, keepdims=True),
+                               atol=1e-6)
+    assert not np.allclose(copies.logits, out.logits)
+    # a cloud too small for two subsets reads the same either way
+    small = big[rng.permutation(len(big))[:3000]]
+    a, b = model.outputs([small], variants=4, subsets=True), model.outputs([small], variants=4)
+    assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in a._fields)
+
+
 def test_run_in_chunks_equals_one_call(tiny):
     from scan_to_cad.addon.inference import RUN_CHUNK
     model = load_model(tiny[0])
@@ -213,6 +255,23 @@ def test_identify_all_in_chunks_equals_one_call_and_can_be_cancelled(tiny):
     assert len(asked) == 2
 
 
+def test_identify_all_gives_a_subset_model_its_larger_clouds(tiny):
+    from scan_to_cad.addon.reconstruct import identify_all
+
+    model = load_model(tiny[0])
+    rng = np.random.default_rng(11)
+    big = [rng.uniform(-0.4, 0.4, (9000, 3)) * [1.0, 0.6, 1.2] for _ in range(3)]
+    small = [c[:3000] for c in big]  # what the other models see of the same clusters
+    out = identify_all(small, {"furniture": model}, "auto", variants=4, subset_clouds=big,
+                       subset_models=["furniture"])
+    want = model.predict(big, variants=4, subsets=True)
+    assert [np.array_equal(p.params, w.params) for ((p, _, _),), w in zip(out, want)] == [True] * 3
+    plain = identify_all(small, {"furniture": model}, "auto", variants=4, subset_clouds=big)
+    want = model.predict(small, variants=4)
+    assert [np.array_equal(p.params, w.params) for ((p, _, _),), w in zip(plain, want)] == [True] * 3
+    assert not np.allclose(out[0][0][0].params, plain[0][0][0].params)
+
+
 def test_paired_speed_comparison_against_a_revision_runs_both_and_cleans_up(capsys):
     """tools.ab_inference: the base revision in a temporary worktree, imported beside this
     checkout; HEAD against the checkout gives the same outputs, and the worktree is gone after."""
@@ -231,3 +290,15 @@ def test_paired_speed_comparison_against_a_revision_runs_both_and_cleans_up(caps
     assert after == before
     with pytest.raises(SystemExit):
         ab_inference.main(["--base", "no-such-revision"])
+
+
+def test_subset_benchmark_compares_the_two_readings_on_fresh_dense_clouds(capsys):
+    if not os.path.exists(os.path.join(ONNX_DIR, "robot.onnx")):
+        pytest.skip("no shipped models")
+    from scan_to_cad.tools import bench_subsets
+
+    assert bench_subsets.main(["--isolated", "1", "--room-clusters", "0", "--pipeline-rooms", "0",
+                               "--robot-rooms", "0"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("copies, 4096 points") == 3 and out.count("subsets, 8192 points") == 3
+    assert "A1-A4 mean abs error" in out

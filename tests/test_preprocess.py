@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from scan_to_cad.addon.errors import ScanToCADError
-from scan_to_cad.addon.preprocess import (DEFAULT_SETTINGS, VARIANT_KEEP, canonical_rotation, preprocess,
-                                          preprocess_batch, preprocess_points, preprocess_variants,
-                                          resolve_settings, variant_points)
+from scan_to_cad.addon.preprocess import (DEFAULT_SETTINGS, SUBSET_POINTS, VARIANT_KEEP, canonical_rotation,
+                                          preprocess, preprocess_batch, preprocess_points, preprocess_variants,
+                                          resolve_settings, subset_count, variant_points)
 
 
 def chair_like(seed: int = 0, n: int = 3000) -> np.ndarray:
@@ -151,6 +151,38 @@ def test_stray_points_do_not_stretch_the_size_vector():
     np.testing.assert_allclose(preprocess(noisy).size, ref, atol=0.02)
     raw = preprocess(noisy, {"outlier_neighbors": 0}).size
     assert np.abs(raw - ref).max() > 0.5
+
+
+def test_variants_of_a_large_cloud_can_be_disjoint_subsets_each_cleaned_on_its_own():
+    pts = chair_like(n=9000)
+    pts[5] = np.nan  # ignored before anything is counted or drawn
+    finite = pts[np.isfinite(pts).all(axis=1)]
+    vs = preprocess_variants(pts, 4, subsets=True)
+    assert [v.variant for v in vs] == ["subset"] * 4
+    order = np.random.default_rng(0).permutation(len(finite))
+    used = []
+    for k, v in enumerate(vs):
+        rows = np.sort(order[k * SUBSET_POINTS:(k + 1) * SUBSET_POINTS])
+        used.append(rows)
+        ref = preprocess(finite[rows])  # the subset, cleaned and prepared as one cloud
+        np.testing.assert_array_equal(v.voxels, ref.voxels)
+        np.testing.assert_array_equal(v.local, ref.local)
+        assert SUBSET_POINTS * 0.9 < len(v.local) <= SUBSET_POINTS
+    assert len(np.unique(np.concatenate(used))) == 4 * SUBSET_POINTS  # disjoint
+    again = preprocess_variants(pts, 4, subsets=True)
+    assert all(np.array_equal(a.voxels, b.voxels) for a, b in zip(vs, again))
+    # as many as the cloud holds; below two subsets' worth, and without `subsets`, the copies
+    assert [subset_count(n, 4) for n in (4095, 4096, 6500, 9000, 100000)] == [0, 2, 3, 4, 4]
+    assert len(preprocess_variants(chair_like(n=6500), 4, subsets=True)) == 3
+    small = preprocess_variants(chair_like(n=4000), 4, subsets=True)
+    assert [v.variant for v in small] == ["cloud", "copy", "copy", "copy"]
+    plain = preprocess_variants(pts, 4)
+    assert [v.variant for v in plain] == ["cloud", "copy", "copy", "copy"]
+    np.testing.assert_array_equal(plain[0].voxels, preprocess(pts).voxels)
+    # one variant is the whole cloud, subsets or not
+    one = preprocess_variants(pts, 1, subsets=True)
+    assert len(one) == 1 and one[0].variant == "cloud"
+    np.testing.assert_array_equal(one[0].voxels, preprocess(pts).voxels)
 
 
 def test_variants_are_the_cloud_its_mirror_and_seeded_subsets():

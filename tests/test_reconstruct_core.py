@@ -181,6 +181,28 @@ def test_point_attributes_and_report(zup_result):
         assert key in o
 
 
+def test_a_subset_model_gets_larger_clouds_and_the_others_the_usual_ones(scene):
+    class Recording(HeightPredictor):
+        def predict(self, clouds, variants=1, subsets=False):
+            self.seen.append((subsets, max(len(c) for c in clouds)))
+            return super().predict(clouds, variants)
+
+    def run(**kw):
+        m = Recording(TRUTH)
+        m.seen = []
+        res = reconstruct(scene.copy(), {"furniture": m}, standin_evaluate,
+                          ReconstructSettings(max_points_per_cluster=1000, test_time_variants=3, **kw))
+        return m.seen, res
+
+    seen, res = run()
+    assert seen and all(not sub and n <= 1000 for sub, n in seen)
+    seen_sub, res_sub = run(subset_models=["furniture"])
+    assert seen_sub and all(sub for sub, _ in seen_sub)
+    assert max(n for _, n in seen_sub) > 1000  # up to 3 x 2048 points
+    assert max(n for _, n in seen_sub) <= 3 * 2048
+    assert [o.class_name for o in res_sub.objects] == [o.class_name for o in res.objects]
+
+
 def test_camera_frame_scene_is_levelled(scene):
     M = camera_transform()
     pts = scene @ M[:3, :3].T + M[:3, 3]
@@ -243,7 +265,8 @@ def test_bad_input_is_a_clear_error(bad):
                                          ("cascade_score", True), ("cascade_score", math.nan),
                                          ("every_class_polish", -1), ("every_class_polish", 1.5),
                                          ("refine_plateau", [2]), ("refine_plateau", [0, 0.01]),
-                                         ("refine_plateau", [2, 1.5]), ("refine_plateau", "2,0.01")])
+                                         ("refine_plateau", [2, 1.5]), ("refine_plateau", "2,0.01"),
+                                         ("subset_models", "robot"), ("subset_models", [1])])
 def test_bad_settings_are_a_clear_error(scene, field, value):
     s = ReconstructSettings(**{field: value})
     with pytest.raises(ScanToCADError):
