@@ -1056,3 +1056,18 @@ def test_a_hopeless_placement_is_not_refined(monkeypatch):
     assert _placed(runs[0.4][1]) == _placed(runs[0.0][1]) and [o.class_name for o in runs[0.4][1].objects] == ["Table_3"]
     assert [o.mean_dev for o in runs[0.4][1].objects] == [o.mean_dev for o in runs[0.0][1].objects]
     assert sum(c.reason == "poor fit" for c in runs[0.4][1].unidentified) >= 2
+
+
+def test_refinement_per_parameter_table_marks_what_it_pulls_the_wrong_way():
+    from scan_to_cad.tools.refine_per_parameter import table
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for _ in range(30):
+        before = rng.uniform(0.02, 0.1, 4)  # Table_3: upLength, downLength, legHigh, legDia
+        after = before * [0.5, 1.0, 1.0, 1.0] + [0.0, 0.0, 0.0, 0.02]  # legDia worse, downLength held
+        rows.append(("Table_3", before, after))
+    lines = table(rows)
+    marked = [ln.split()[0] for ln in lines if ln.endswith("worse")]
+    assert marked == ["legDia"]
+    assert lines[0].startswith("Table_3 (n 30)") and lines[-1].startswith("Erm ")
