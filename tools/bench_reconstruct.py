@@ -18,7 +18,8 @@ stage's room clouds (training.room_clusters) rooms 300000.. and up).
     largest |bound|), mean over a class's parameters, then over classes) over matched
     pairs of the right class, after refinement and before it (the estimate of the network
     and its detail stages).
-(b) Robot rooms (classes="robot"): angle errors A1-A4 (deg).
+(b) Robot rooms (classes="robot"): angle errors A1-A4 (deg), A1 modulo the base's
+    symmetry as the yaw is (TURNS_WITH_BASE).
 (c) Speed: a 1,000,000-point room with 8 objects end to end (the median of
     --speed-repeats runs), per-stage split, and the growth 100k -> 1M -> 5M points
     (subsets / jittered copies of one room's points).
@@ -127,6 +128,26 @@ def yaw_error(a_deg: float, b_deg: float, symmetry: int) -> float | None:
     return min(d, period - d)
 
 
+#: Parameters that turn a template's upper part about the vertical axis relative to its
+#: base: with a base of yaw_symmetry k the placement knows the base's frame only modulo
+#: 360/k degrees, and such a turn with it (the robot's A1 = 87 deg in one frame is the same
+#: pose as 3 deg in the frame a quarter turn on), so its error is taken modulo 360/k, as the
+#: yaw's is.
+TURNS_WITH_BASE = {"Robot": ("A1",)}
+
+
+def parameter_errors(tc, estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """|estimate - truth| per parameter, raw units; TURNS_WITH_BASE ones modulo the base's period."""
+    err = np.abs(np.asarray(estimate, np.float64) - truth)
+    if tc.yaw_symmetry > 0:
+        period = 360.0 / tc.yaw_symmetry
+        for name in TURNS_WITH_BASE.get(tc.name, ()):
+            k = tc.param_names.index(name)
+            d = err[k] % period
+            err[k] = min(d, period - d)
+    return err
+
+
 def match(objects, instances, radius=MATCH_RADIUS) -> list[tuple[int, int]]:
     """One-to-one (object index, instance index) pairs within `radius` (xy)."""
     from scipy.optimize import linear_sum_assignment
@@ -167,7 +188,7 @@ def evaluate_room(res, room, registry) -> dict:
             truth = np.asarray(inst.params, dtype=np.float64)
             after, before = tc.as_vector(o.params), tc.as_vector(o.network_params)
             fl = np.maximum(np.abs(truth), relative_floor(tc))
-            abs_a, abs_b = np.abs(after - truth), np.abs(before - truth)
+            abs_a, abs_b = parameter_errors(tc, after, truth), parameter_errors(tc, before, truth)
             rel_a, rel_b = abs_a / fl, abs_b / fl
         pairs.append(Pair(inst.class_name, o.class_name, ye,
                           float(np.linalg.norm(o.position[:2] - np.asarray(inst.position)[:2])),
@@ -546,7 +567,9 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
     if b:
         L += [f"### (b) Robot digital twin: {b['rooms']} robot rooms (seeds {ROBOT_SEED}..)", "",
               f"Detected {b['matched']}/{b['truth']} robots (precision {fmt(b['precision'])}); yaw error mean "
-              f"{fmt(b['yaw_mean'], 1)} deg (mod 90, the base's symmetry).", "",
+              f"{fmt(b['yaw_mean'], 1)} deg (mod 90, the base's symmetry). A1, the turret's turn on the "
+              "base, is compared modulo 90 deg too (TURNS_WITH_BASE: 87 deg in one of the base's frames is "
+              "the same pose as 3 deg in the next).", "",
               "| angle | mean abs error before refinement (deg) | after refinement (deg) | max after (deg) |", "|---|---|---|---|"]
         for k in b.get("angles_after", {}):
             L.append(f"| {k} | {b['angles_before'][k]:.2f} | {b['angles_after'][k]:.2f} | {b['angles_max_after'][k]:.2f} |")
