@@ -177,9 +177,7 @@ class Model:
         n = self._variants(variants)
         feeds, measured_clouds, counts = self._prepare(clouds, n, bool(subsets))
         logits, net_params = self.run(feeds)
-        if len(logits) != len(clouds):
-            logits, net_params = _group_means(logits, counts), _group_means(net_params, counts)
-        return logits, net_params, measured_clouds
+        return _group_means(logits, counts), _group_means(net_params, counts), measured_clouds
 
     def network(self, clouds: Sequence[np.ndarray], variants: int | None = None, subsets: bool = False
                 ) -> tuple[np.ndarray, np.ndarray, list | None]:

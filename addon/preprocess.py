@@ -266,8 +266,8 @@ def preprocess_variants(points: np.ndarray, n: int, settings: Mapping | None = N
     m = subset_count(len(pts), n) if subsets else 0
     if m:
         order = np.random.default_rng(0).permutation(len(pts))
-        subsets = [pts[np.sort(order[k * SUBSET_POINTS:(k + 1) * SUBSET_POINTS])] for k in range(m)]
-        preps = [_prepare_clean(_clean(q, s), s) for q in subsets]
+        parts = [pts[np.sort(order[k * SUBSET_POINTS:(k + 1) * SUBSET_POINTS])] for k in range(m)]
+        preps = [_prepare_clean(_clean(q, s), s) for q in parts]
         for p in preps:
             p.variant = "subset"
         return preps

@@ -176,11 +176,12 @@ class ReconstructSettings:
     # Models whose test-time variants are disjoint subsets of a large cluster
     # (preprocess.preprocess_variants with subsets): they get up to test_time_variants x
     # preprocess.SUBSET_POINTS points per cluster (at least max_points_per_cluster). None
-    # by default: on isolated clouds of 8192 points it gained much (furniture Erm 0.0513 ->
-    # 0.0437, robot 2.41 -> 1.92 deg against this reading of 4096), on room clusters
-    # nothing: 178 furniture clusters of 30 tuning rooms (240000-29) Erm 0.1016 -> 0.1011
-    # and two more misclassified; 20 tuning robot rooms (211000-9, 212000-9) A1-A4 after
-    # refinement 2.03 -> 2.13 deg (docs/results.md, "Test-time variants from disjoint
+    # by default (tools/bench_subsets): on isolated clouds of 8192 points it gained much
+    # (furniture Erm 0.0526 -> 0.0437, robot 2.81 -> 1.92 deg against this reading of 4096),
+    # on room clusters nothing: 178 furniture clusters of 30 tuning rooms (240000-29) Erm
+    # 0.0982 -> 0.1011 and two more misclassified; 12 tuning rooms reconstructed, Erm before
+    # refinement 0.0904 -> 0.0980; 20 tuning robot rooms (211000-9, 212000-9) A4 after
+    # refinement 3.74 -> 4.49 deg (docs/results.md, "Test-time variants from disjoint
     # subsets"). An option for scans of single, densely scanned objects.
     subset_models: list = field(default_factory=list)
     # Network passes per cluster, averaged: the cluster and its test-time variants

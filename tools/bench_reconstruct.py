@@ -138,13 +138,12 @@ TURNS_WITH_BASE = {"Robot": ("A1",)}
 
 def parameter_errors(tc, estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """|estimate - truth| per parameter, raw units; TURNS_WITH_BASE ones modulo the base's period."""
-    err = np.abs(np.asarray(estimate, np.float64) - truth)
+    estimate = np.asarray(estimate, np.float64)
+    err = np.abs(estimate - truth)
     if tc.yaw_symmetry > 0:
-        period = 360.0 / tc.yaw_symmetry
         for name in TURNS_WITH_BASE.get(tc.name, ()):
             k = tc.param_names.index(name)
-            d = err[k] % period
-            err[k] = min(d, period - d)
+            err[k] = yaw_error(float(estimate[k]), float(truth[k]), tc.yaw_symmetry)
     return err
 
 

@@ -40,8 +40,10 @@ SMALL, LARGE = 4096, 8192
 
 
 def relative_error(tc, est: np.ndarray, true: np.ndarray) -> np.ndarray:
-    floor = 0.1 * np.maximum(np.abs(tc.lows), np.abs(tc.highs))
-    return np.abs(est - true) / np.maximum(np.abs(true), floor)
+    """Er per parameter, as bench_reconstruct and training/metrics.py (floored denominator)."""
+    from scan_to_cad.tools.bench_reconstruct import relative_floor
+
+    return np.abs(est - true) / np.maximum(np.abs(true), relative_floor(tc))
 
 
 def erm(rows: list[tuple[int, np.ndarray]]) -> float:
