@@ -209,10 +209,11 @@ class ReconstructSettings:
     # subset; the fit is kept by its mean deviation over all of that subset). On 24 tuning
     # rooms (240000-11, 260000-11; 2026-12-19, paired) 800 / 2000 / 4000 / 6000 / 8000 points
     # gave Erm after refinement 0.0577 / 0.0547 / 0.0533 / 0.0536 / 0.0506 and 0.0807 / - /
-    # 0.0794 / 0.0752 / 0.0739, the same objects found; a draw even over the surface (one point
-    # per 1 or 2 cm cell) was worse than a random one. Each point costs distance queries at
-    # every evaluation: 6000 add about a third to an evaluation (the template's 7 ms plus 1 ms
-    # of distances at 800, 3 ms at 6000).
+    # 0.0794 / 0.0752 / 0.0739 (6000 found the same objects as 800; 4000 and 8000 one false
+    # positive more); a draw even over the surface (one point per 1 or 2 cm cell) was worse than
+    # a random one. Each point costs distance queries at every evaluation: 6000 add about a
+    # quarter to one (the template's 7 ms plus 1 ms of distances at 800, 3 ms at 6000), about
+    # 1 s to the 1M-point benchmark room (docs/results.md).
     refine_points: int = 6000
     # Parameters the refinement leaves at the estimate, by class: on the 80 tuning rooms its
     # objective moved each of these the wrong way on average (relative error before -> after,
