@@ -1,0 +1,245 @@
+"""Furniture beyond the templates, and things that are not furniture, for training data only.
+
+A room (addon.rooms.make_room) gets its meshes from an ``evaluate(class, params)``
+callable; ``VariedEvaluate`` wraps one so that some instances come out as a template
+with parts no template has (armrests, cushions, a headrest, castors; a drawer unit or
+things on a table), and some as a non-furniture object of the same footprint class
+(a bin, a plant, a person, a lamp, a monitor on a low unit, a door leaf, a bag). The
+templates themselves never change. The choice is a pure function of (class, params,
+seed), so a room is still byte-identical from its seed, and ``kind_of`` tells a caller
+which instance became what.
+
+Template frame (docs/DESIGN.md): metres, z up, standing on z = 0, footprint centred on
+the origin, a chair's front towards -y.
+"""
+from __future__ import annotations
+
+import hashlib
+from typing import Callable
+
+import numpy as np
+
+Evaluate = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+#: What an instance can become: its template, a varied template, or not furniture.
+KINDS = ("template", "varied", "other")
+OTHER_SHAPES = ("bin", "plant", "person", "lamp", "monitor", "door", "bag", "column")
+
+
+def _box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    """An axis-aligned box from corner lo to corner hi (12 outward triangles)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    V = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int32)
+    return V, F
+
+
+def _cylinder(radius: float, z0: float, z1: float, xy=(0.0, 0.0), n: int = 16,
+              open_top: bool = False, radius_top: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A (possibly tapered) cylinder about a vertical axis through xy, capped (top optional)."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    rt = radius if radius_top is None else radius_top
+    ring0 = np.c_[xy[0] + radius * np.cos(a), xy[1] + radius * np.sin(a), np.full(n, z0)]
+    ring1 = np.c_[xy[0] + rt * np.cos(a), xy[1] + rt * np.sin(a), np.full(n, z1)]
+    V = np.vstack([ring0, ring1, [[xy[0], xy[1], z0], [xy[0], xy[1], z1]]])
+    i = np.arange(n)
+    j = (i + 1) % n
+    side = np.r_[np.c_[i, j, n + j], np.c_[i, n + j, n + i]]
+    bottom = np.c_[np.full(n, 2 * n), j, i]
+    F = [side, bottom] + ([] if open_top else [np.c_[np.full(n, 2 * n + 1), n + i, n + j]])
+    return V, np.vstack(F).astype(np.int32)
+
+
+def _blob(center, radius: float, rng: np.random.Generator, n: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """A lumpy sphere (foliage, a head): an icosphere-like UV sphere with radial noise."""
+    u = np.linspace(0, np.pi, n)
+    v = np.linspace(0, 2 * np.pi, 2 * n, endpoint=False)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    r = radius * (1.0 + 0.18 * rng.standard_normal(uu.shape))
+    r[0, :], r[-1, :] = radius, radius
+    V = np.c_[(r * np.sin(uu) * np.cos(vv)).ravel(), (r * np.sin(uu) * np.sin(vv)).ravel(),
+              (r * np.cos(uu)).ravel()] + np.asarray(center, float)
+    F = []
+    m = 2 * n
+    for a in range(n - 1):
+        for b in range(m):
+            p, q = a * m + b, a * m + (b + 1) % m
+            F += [[p, p + m, q + m], [p, q + m, q]]
+    return V, np.asarray(F, np.int32)
+
+
+def _merge(parts) -> tuple[np.ndarray, np.ndarray]:
+    Vs, Fs, off = [], [], 0
+    for V, F in parts:
+        Vs.append(np.asarray(V, float))
+        Fs.append(np.asarray(F, np.int64) + off)
+        off += len(V)
+    return np.vstack(Vs), np.vstack(Fs).astype(np.int32)
+
+
+def seat_height(V: np.ndarray, F: np.ndarray, lo: float = 0.3, hi: float = 0.65) -> float | None:
+    """Height of the largest horizontal surface between lo and hi (a chair's seat), by
+    the area of near-horizontal triangles in 1 cm bins; None where there is none."""
+    tri = V[F]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(n, axis=1)
+    flat = np.abs(n[:, 2]) > 0.9 * np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+    z = tri[:, :, 2].mean(axis=1)
+    ok = flat & (z >= lo) & (z <= hi)
+    if not ok.any():
+        return None
+    bins = np.floor((z[ok] - lo) / 0.01).astype(int)
+    w = np.bincount(bins, weights=area[ok])
+    return float(z[ok][bins == int(np.argmax(w))].max())
+
+
+def vary_chair(V, F, rng: np.random.Generator):
+    """A chair template with some of: armrests, a seat cushion, a headrest, castors."""
+    parts = [(V, F)]
+    lo, hi = V.min(0), V.max(0)
+    zs = seat_height(V, F) or 0.45
+    near = V[np.abs(V[:, 2] - zs) < 0.03]
+    slo, shi = (near.min(0), near.max(0)) if len(near) else (lo, hi)
+    picks = rng.random(4) < np.array([0.55, 0.4, 0.25, 0.25])
+    if not picks.any():
+        picks[int(rng.integers(4))] = True
+    if picks[0]:  # armrests: a bar each side with a front post, at 18-28 cm above the seat
+        za = zs + rng.uniform(0.18, 0.28)
+        w, t = rng.uniform(0.04, 0.09), rng.uniform(0.03, 0.06)
+        y0, y1 = slo[1] + rng.uniform(0.0, 0.06), shi[1]
+        for sx in (-1, 1):
+            x = (shi[0] if sx > 0 else slo[0]) + sx * rng.uniform(0.0, 0.04)
+            xa, xb = (x, x + sx * w)
+            parts.append(_box([min(xa, xb), y0, za - t], [max(xa, xb), y1, za]))
+            parts.append(_box([min(xa, xb), y0, zs], [max(xa, xb), y0 + 0.04, za - t]))
+    if picks[1]:  # a cushion on the seat, 5-12 cm thick and a little wider
+        th, grow = rng.uniform(0.05, 0.12), rng.uniform(0.0, 0.03)
+        parts.append(_box([slo[0] - grow, slo[1] - grow, zs], [shi[0] + grow, shi[1] - 0.05, zs + th]))
+    if picks[2]:  # a headrest above the back
+        back = V[V[:, 1] > hi[1] - 0.1]
+        top = back[:, 2].max() if len(back) else hi[2]
+        hw = rng.uniform(0.12, 0.22)
+        parts.append(_box([-hw, hi[1] - 0.08, top], [hw, hi[1], top + rng.uniform(0.12, 0.22)]))
+    if picks[3]:  # castors under the lowest points
+        feet = V[V[:, 2] < lo[2] + 0.02]
+        for p in feet[rng.permutation(len(feet))[:5]]:
+            parts.append(_box(p + [-0.03, -0.03, -0.05], p + [0.03, 0.03, 0.0]))
+    Vv, Fv = _merge(parts)
+    Vv[:, 2] -= min(Vv[:, 2].min(), 0.0)  # castors lift it: it still stands on z = 0
+    return Vv, Fv
+
+
+def vary_table(V, F, rng: np.random.Generator):
+    """A table template with some of: a drawer unit under the top, things on the top."""
+    parts = [(V, F)]
+    lo, hi = V.min(0), V.max(0)
+    top = hi[2]
+    picks = rng.random(2) < np.array([0.4, 0.75])
+    if not picks.any():
+        picks[1] = True
+    if picks[0]:  # a drawer unit hanging under one end of the top
+        w = rng.uniform(0.3, 0.45) * min(1.0, (hi[0] - lo[0]) / 1.0)
+        side = rng.choice([-1, 1])
+        x0 = hi[0] - 0.08 - w if side > 0 else lo[0] + 0.08
+        h = rng.uniform(0.15, 0.6) * top
+        parts.append(_box([x0, lo[1] + 0.08, top - 0.03 - h], [x0 + w, hi[1] - 0.08, top - 0.03]))
+    if picks[1]:  # books, a laptop, a monitor, a cup on the top
+        for _ in range(int(rng.integers(1, 5))):
+            kind = rng.choice(["book", "laptop", "monitor", "cup"])
+            cx = rng.uniform(lo[0] + 0.15, hi[0] - 0.15) if hi[0] - lo[0] > 0.3 else 0.0
+            cy = rng.uniform(lo[1] + 0.15, hi[1] - 0.15) if hi[1] - lo[1] > 0.3 else 0.0
+            if kind == "book":
+                s = rng.uniform([0.15, 0.2, 0.02], [0.25, 0.3, 0.08])
+                parts.append(_box([cx - s[0] / 2, cy - s[1] / 2, top], [cx + s[0] / 2, cy + s[1] / 2, top + s[2]]))
+            elif kind == "laptop":
+                parts.append(_box([cx - 0.17, cy - 0.12, top], [cx + 0.17, cy + 0.12, top + 0.02]))
+                parts.append(_box([cx - 0.17, cy + 0.1, top], [cx + 0.17, cy + 0.12, top + 0.22]))
+            elif kind == "monitor":
+                parts.append(_box([cx - 0.1, cy - 0.1, top], [cx + 0.1, cy + 0.1, top + 0.02]))
+                parts.append(_box([cx - 0.02, cy - 0.02, top], [cx + 0.02, cy + 0.02, top + 0.15]))
+                parts.append(_box([cx - 0.28, cy - 0.02, top + 0.12], [cx + 0.28, cy + 0.02, top + 0.45]))
+            else:
+                parts.append(_cylinder(0.04, top, top + 0.1, (cx, cy), n=10, open_top=True))
+    return _merge(parts)
+
+
+def other_shape(shape: str, rng: np.random.Generator):
+    """A non-furniture object standing on z = 0, centred on the origin."""
+    if shape == "bin":
+        r = rng.uniform(0.12, 0.25)
+        return _cylinder(r, 0.0, rng.uniform(0.3, 0.7), n=20, open_top=True, radius_top=r * rng.uniform(1.0, 1.2))
+    if shape == "plant":
+        pot_h, r = rng.uniform(0.2, 0.45), rng.uniform(0.12, 0.25)
+        parts = [_cylinder(r, 0.0, pot_h, n=16, radius_top=r * 1.15)]
+        for _ in range(int(rng.integers(3, 8))):
+            c = [rng.normal(0, 0.12), rng.normal(0, 0.12), pot_h + rng.uniform(0.15, 1.0)]
+            parts.append(_blob(c, rng.uniform(0.1, 0.25), rng))
+        return _merge(parts)
+    if shape == "person":
+        h = rng.uniform(1.5, 1.9)
+        leg = 0.47 * h
+        parts = [_cylinder(0.07, 0.0, leg, (-0.1, 0.0), n=10), _cylinder(0.07, 0.0, leg, (0.1, 0.0), n=10),
+                 _box([-0.2, -0.12, leg], [0.2, 0.12, 0.82 * h]),
+                 _cylinder(0.05, 0.5 * h, 0.8 * h, (-0.25, 0.0), n=8), _cylinder(0.05, 0.5 * h, 0.8 * h, (0.25, 0.0), n=8),
+                 _blob([0.0, 0.0, 0.9 * h], 0.1, rng)]
+        return _merge(parts)
+    if shape == "lamp":
+        h = rng.uniform(1.2, 1.8)
+        return _merge([_cylinder(0.15, 0.0, 0.03, n=16), _cylinder(0.015, 0.03, h - 0.2, n=8),
+                       _cylinder(0.2, h - 0.25, h, n=16, open_top=True, radius_top=0.12)])
+    if shape == "monitor":  # a screen on a low unit (a TV bench)
+        w, d, h = rng.uniform(0.8, 1.6), rng.uniform(0.3, 0.45), rng.uniform(0.35, 0.6)
+        sw = rng.uniform(0.6, 1.2)
+        return _merge([_box([-w / 2, -d / 2, 0.0], [w / 2, d / 2, h]),
+                       _box([-sw / 2, -0.03, h + 0.08], [sw / 2, 0.03, h + 0.08 + sw * 0.58]),
+                       _box([-0.05, -0.05, h], [0.05, 0.05, h + 0.1])])
+    if shape == "door":  # a door leaf standing ajar
+        return _box([-rng.uniform(0.35, 0.45), -0.02, 0.0], [rng.uniform(0.35, 0.45), 0.02, rng.uniform(1.9, 2.0)])
+    if shape == "bag":
+        s = rng.uniform([0.25, 0.12, 0.25], [0.5, 0.3, 0.6])
+        return _merge([_box([-s[0] / 2, -s[1] / 2, 0.0], [s[0] / 2, s[1] / 2, s[2]]),
+                       _blob([0.0, 0.0, s[2]], 0.5 * s[1], rng, n=6)])
+    if shape == "column":  # a pillar or a pipe from floor to near the ceiling
+        if rng.random() < 0.5:
+            return _cylinder(rng.uniform(0.1, 0.3), 0.0, rng.uniform(1.6, 1.95), n=20)
+        s = rng.uniform(0.2, 0.45)
+        return _box([-s / 2, -s / 2, 0.0], [s / 2, s / 2, rng.uniform(1.6, 1.95)])
+    raise ValueError(f"unknown shape {shape!r}")
+
+
+class VariedEvaluate:
+    """evaluate(class, params) -> (V, F) that gives, for a share of the calls, a varied
+    template (p_varied) or a non-furniture object (p_other) in place of the template.
+
+    The choice and the shape are drawn from a hash of (seed, class, params), so the same
+    call gives the same mesh and a room stays byte-identical from its seed."""
+
+    def __init__(self, evaluate: Evaluate, groups: dict[str, str], seed: int = 0,
+                 p_varied: float = 0.35, p_other: float = 0.25):
+        self.evaluate, self.groups, self.seed = evaluate, dict(groups), int(seed)
+        self.p_varied, self.p_other = float(p_varied), float(p_other)
+
+    def _rng(self, class_name: str, params) -> np.random.Generator:
+        h = hashlib.sha256(f"{self.seed}|{class_name}|".encode()
+                           + np.asarray(params, np.float64).tobytes()).digest()
+        return np.random.default_rng(int.from_bytes(h[:8], "little"))
+
+    def kind_of(self, class_name: str, params) -> str:
+        """'template', 'varied' or 'other' for this call (what __call__ returns)."""
+        if self.groups.get(class_name) not in ("chairs", "tables"):
+            return "template"
+        u = self._rng(class_name, params).random()
+        return "other" if u < self.p_other else "varied" if u < self.p_other + self.p_varied else "template"
+
+    def __call__(self, class_name: str, params) -> tuple[np.ndarray, np.ndarray]:
+        kind = self.kind_of(class_name, params)
+        rng = self._rng(class_name, params)
+        rng.random()  # the draw kind_of made
+        if kind == "other":
+            return other_shape(str(rng.choice(OTHER_SHAPES)), rng)
+        V, F = self.evaluate(class_name, params)
+        if kind == "template":
+            return V, F
+        V, F = np.asarray(V, float), np.asarray(F)
+        return vary_chair(V, F, rng) if self.groups[class_name] == "chairs" else vary_table(V, F, rng)

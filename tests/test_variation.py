@@ -1,0 +1,69 @@
+"""addon.variation: varied furniture and non-furniture meshes for training data (no bpy here:
+the templates come from a stand-in mesh where a test needs one, the real templates in
+test_gate.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scan_to_cad.addon import variation as va
+
+
+def _chair():
+    """A four-legged stand-in chair: legs, a seat at 0.45 m, a back towards +y."""
+    parts = [va._box([x - 0.02, y - 0.02, 0.0], [x + 0.02, y + 0.02, 0.43])
+             for x in (-0.2, 0.2) for y in (-0.2, 0.2)]
+    parts.append(va._box([-0.22, -0.22, 0.43], [0.22, 0.22, 0.45]))
+    parts.append(va._box([-0.22, 0.18, 0.45], [0.22, 0.22, 0.9]))
+    return va._merge(parts)
+
+
+def test_seat_height_finds_the_seat():
+    V, F = _chair()
+    assert va.seat_height(V, F) == pytest.approx(0.45, abs=0.011)
+    assert va.seat_height(V, F, lo=0.6, hi=0.65) is None
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_varied_chair_keeps_the_chair_and_adds_parts(seed):
+    V, F = _chair()
+    V2, F2 = va.vary_chair(V, F, np.random.default_rng(seed))
+    assert len(F2) > len(F) and np.isfinite(V2).all()
+    assert V2[:, 2].min() == pytest.approx(0.0, abs=1e-9)  # still stands on the floor
+    assert F2.max() < len(V2) and F2.min() >= 0
+    ext, ext2 = np.ptp(V, axis=0), np.ptp(V2, axis=0)
+    assert (ext2 >= ext - 1e-9).all() and (ext2 < ext + 0.5).all()
+
+
+@pytest.mark.parametrize("shape", va.OTHER_SHAPES)
+def test_other_shapes_stand_on_the_floor(shape):
+    V, F = va.other_shape(shape, np.random.default_rng(3))
+    assert np.isfinite(V).all() and F.max() < len(V)
+    assert V[:, 2].min() == pytest.approx(0.0, abs=1e-6)
+    assert 0.2 < V[:, 2].max() < 2.0
+    assert np.abs(V[:, :2]).max() < 1.0
+
+
+def test_varied_evaluate_is_a_function_of_its_call():
+    calls = []
+
+    def evaluate(name, params):
+        calls.append(name)
+        return _chair()
+
+    groups = {"Chair_1": "chairs", "Robot": "robot"}
+    ve = va.VariedEvaluate(evaluate, groups, seed=5)
+    kinds = []
+    for k in range(60):
+        p = np.array([0.1 * k, 0.2])
+        a, b = ve("Chair_1", p), ve("Chair_1", p)
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+        kinds.append(ve.kind_of("Chair_1", p))
+        if kinds[-1] == "template":
+            assert np.array_equal(a[0], _chair()[0])
+        elif kinds[-1] == "varied":
+            assert len(a[1]) > len(_chair()[1])
+    assert set(kinds) == set(va.KINDS)  # 60 draws at 0.25 / 0.35 / 0.4 give all three
+    assert va.VariedEvaluate(evaluate, groups, seed=6).kind_of("Chair_1", np.array([0.0, 0.2])) in va.KINDS
+    # Other groups (the robot) are never replaced.
+    assert all(ve.kind_of("Robot", np.array([float(k)])) == "template" for k in range(30))

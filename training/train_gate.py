@@ -1,0 +1,170 @@
+"""Train the furniture gate (addon/gate.py): P(furniture) of a cluster, apart from its fit.
+
+    .venv/bin/python -m training.train_gate --rooms 240 --val-rooms 60 [--cache data/gate]
+
+Data: rooms from addon.rooms.make_room (seeds 350000.. for training, 360000.. for
+validation; the benchmarks use 200000..299999), whose meshes come through
+addon.variation.VariedEvaluate: a share of the pieces are varied templates (armrests,
+cushions, castors, drawer units, things on tables) and a share are not furniture (bins,
+plants, people, lamps, monitors, doors, bags, columns), beside the rooms' own clutter
+(shelves, cabinets, box stacks). Margins between pieces vary down to a few cm, so chairs
+stand against tables. Each room is cut by the pipeline's own segmentation
+(addon.reconstruct.segment) and identified by the furniture network as the pipeline does
+(identify_all, its test-time variants); a cluster is labelled furniture where at least
+LABEL_SHARE of its points lie on one template or varied instance, not furniture where at
+least LABEL_SHARE lie on clutter, walls or an "other" instance, and left out otherwise.
+Per-room rows are cached (--cache), so an interrupted run resumes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+from scan_to_cad.addon import gate as gate_mod
+from scan_to_cad.addon.detail import model_sha256
+from scan_to_cad.addon.reconstruct import ReconstructSettings, identify_all, network_clouds, segment
+from scan_to_cad.addon.registry import load_registry
+from scan_to_cad.addon.variation import VariedEvaluate
+
+LABEL_SHARE = 0.6
+TRAIN_SEED, VAL_SEED = 350000, 360000
+HPARAMS = {"max_iter": 250, "learning_rate": 0.05, "max_leaf_nodes": 15, "l2_regularization": 1.0,
+           "early_stopping": False, "random_state": 0}
+MARGINS = (0.3, 0.12, 0.04)
+
+
+def room_rows(seed: int, evaluate, model, registry, settings: ReconstructSettings) -> dict:
+    """One generated room's clusters: gate features, label (1 furniture / 0 not), the kind
+    ('template', 'varied', 'other', 'clutter') and, for furniture, its group."""
+    from scan_to_cad.addon import rooms
+
+    rng = np.random.default_rng(seed)
+    groups = {c.name: c.group for c in registry.classes}
+    varied = VariedEvaluate(evaluate, groups, seed=seed)
+    room = rooms.make_room(seed, varied, registry=registry, margin=float(rng.choice(MARGINS)),
+                           sensor="laser" if rng.random() < 0.15 else "kinect")
+    kinds = [varied.kind_of(inst.class_name, inst.params) for inst in room.instances]
+    seg = segment(room.points.astype(np.float64), settings)
+    X, y, kind, group = [], [], [], []
+    if seg.built:
+        clouds, _ = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
+        preds = identify_all(clouds, {"furniture": model}, "auto", variants=settings.test_time_variants)
+        class_groups = [c.group for c in model.classes]
+        labels = np.asarray(room.labels)
+        for (c, _, local), per_model in zip(seg.built, preds):
+            lab = labels[seg.valid_idx[local]]
+            counts = np.bincount(lab[lab >= 0], minlength=len(room.instances))
+            j = int(np.argmax(counts)) if len(counts) else -1
+            on_furniture = j >= 0 and kinds[j] != "other" and counts[j] >= LABEL_SHARE * len(lab)
+            furniture_points = sum(counts[i] for i in range(len(counts)) if kinds[i] != "other")
+            off_furniture = len(lab) - furniture_points >= LABEL_SHARE * len(lab)
+            if not (on_furniture or off_furniture):
+                continue
+            lev = seg.pts[local] @ seg.R.T + seg.t
+            gp = gate_mod.group_probabilities(per_model[0][0].probabilities, class_groups)
+            X.append(gate_mod.gate_features(gate_mod.gate_cloud(lev, settings.seed), gp, c.touches_floor))
+            y.append(int(on_furniture))
+            kind.append(kinds[j] if on_furniture or (j >= 0 and counts[j] >= LABEL_SHARE * len(lab))
+                        else "clutter")
+            group.append(room.instances[j].group if on_furniture else "")
+    return {"X": np.asarray(X, np.float64).reshape(-1, len(gate_mod.FEATURE_NAMES)), "y": np.asarray(y, np.int8),
+            "kind": np.asarray(kind, dtype="U8"), "group": np.asarray(group, dtype="U8"),
+            "seed": np.full(len(y), seed, np.int64)}
+
+
+def rows_for(seeds, cache: str | None, log=print) -> dict:
+    """Rows of every room in seeds, each read from the cache or made (and cached)."""
+    from scan_to_cad.addon.inference import load_model
+    from scan_to_cad.operators.templates import Evaluator
+
+    registry = load_registry()
+    model = evaluate = None
+    settings = ReconstructSettings()
+    parts = []
+    t0 = time.perf_counter()
+    for k, seed in enumerate(seeds):
+        path = os.path.join(cache, f"room_{seed}.npz") if cache else None
+        if path and os.path.isfile(path):
+            with np.load(path, allow_pickle=False) as z:
+                parts.append({key: z[key] for key in z.files})
+            continue
+        if model is None:
+            model = load_model(os.path.join(os.path.dirname(os.path.dirname(__file__)), "onnx", "furniture.onnx"),
+                               registry)
+            evaluate = Evaluator(registry)
+        part = room_rows(seed, evaluate, model, registry, settings)
+        parts.append(part)
+        if path:
+            os.makedirs(cache, exist_ok=True)
+            np.savez(path + ".tmp.npz", **part)
+            os.replace(path + ".tmp.npz", path)
+        log(f"room {seed} ({k + 1}/{len(seeds)}): {len(part['y'])} clusters, "
+            f"{int(part['y'].sum())} furniture; {time.perf_counter() - t0:.0f} s")
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+def report(name: str, p: np.ndarray, d: dict, threshold: float) -> dict:
+    """Accuracy per kind of cluster at the threshold."""
+    out = {"n": int(len(p)), "accuracy": float(np.mean((p >= threshold) == (d["y"] == 1)))}
+    for kind in np.unique(d["kind"]):
+        m = d["kind"] == kind
+        want = d["y"][m] == 1
+        out[f"{kind}_n"] = int(m.sum())
+        out[f"{kind}_right"] = float(np.mean((p[m] >= threshold) == want))
+    print(name, json.dumps(out))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rooms", type=int, default=240)
+    ap.add_argument("--val-rooms", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=TRAIN_SEED)
+    ap.add_argument("--val-seed", type=int, default=VAL_SEED)
+    ap.add_argument("--cache", default="data/gate_rooms")
+    ap.add_argument("--threshold", type=float, default=0.5)
+    ap.add_argument("--out", default=None, help="gate file (default: beside onnx/furniture.onnx)")
+    args = ap.parse_args(argv)
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from scan_to_cad.training.train_detail import export_trees
+
+    train = rows_for(range(args.seed, args.seed + args.rooms), args.cache)
+    val = rows_for(range(args.val_seed, args.val_seed + args.val_rooms), args.cache)
+    t = time.perf_counter()
+    clf = HistGradientBoostingClassifier(**HPARAMS).fit(train["X"], train["y"])
+    fit_s = time.perf_counter() - t
+    baseline, trees = export_trees(clf)
+    gate = gate_mod.Gate({"format": gate_mod.FORMAT, "features": list(gate_mod.FEATURE_NAMES),
+                          "baseline": baseline, "trees": trees}, "(new)")
+    p_val = gate.probability(val["X"])
+    diff = float(np.abs(p_val - clf.predict_proba(val["X"])[:, 1]).max())
+    if diff > 1e-9:
+        raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {diff:g}")
+    tr = report("train", gate.probability(train["X"]), train, args.threshold)
+    va = report("val", p_val, val, args.threshold)
+    model_path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "onnx", "furniture.onnx")
+    out = args.out or gate_mod.gate_path(model_path)
+    meta = {"format": gate_mod.FORMAT, "model": os.path.basename(model_path),
+            "model_sha256": model_sha256(model_path), "features": list(gate_mod.FEATURE_NAMES),
+            "baseline": baseline, "trees": trees, "threshold": args.threshold,
+            "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": HPARAMS,
+                         "train_seeds": [args.seed, args.seed + args.rooms],
+                         "val_seeds": [args.val_seed, args.val_seed + args.val_rooms],
+                         "label_share": LABEL_SHARE, "fit_s": round(fit_s, 2), "train": tr, "val": va,
+                         "max_abs_diff_numpy_vs_sklearn": diff,
+                         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}}
+    tmp = out + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(meta, fh, separators=(",", ":"))
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
