@@ -26,6 +26,8 @@ SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".pts", ".txt", ".las", ".laz")
 # Coordinates beyond this (metres) are shifted so float32 keeps millimetres:
 # float32 spacing is 0.5 mm between 4096 and 8192.
 OFFSET_THRESHOLD = 4096.0
+#: The length units a scan file's coordinates can be in, as metres per unit.
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
 @dataclass
@@ -54,8 +56,11 @@ class ScanData:
         return int(self.points.shape[0])
 
 
-def read_scan(path: str, progress: Progress = None) -> ScanData:
-    """Read a point-cloud file; raise ScanToCADError with one clear message on bad input."""
+def read_scan(path: str, progress: Progress = None, unit: str = "m") -> ScanData:
+    """Read a point-cloud file whose coordinates are in `unit` (UNITS) and return it in
+    metres; raise ScanToCADError with one clear message on bad input."""
+    if unit not in UNITS:
+        raise ScanToCADError(f"Unknown scan unit '{unit}'; choose one of {', '.join(UNITS)}")
     path = os.fspath(path)
     name = os.path.basename(path) or path
     if not os.path.exists(path):
@@ -88,7 +93,7 @@ def read_scan(path: str, progress: Progress = None) -> ScanData:
     except MemoryError as exc:
         raise ScanToCADError(f"'{name}' is too large for the available memory.") from exc
     _report(progress, 0.8, "Checking points")
-    scan = _finish(fields, fmt, path)
+    scan = _finish(fields, fmt, path, UNITS[unit])
     _report(progress, 1.0, f"Read {scan.n_points} points")
     return scan
 
@@ -114,8 +119,8 @@ def _report(progress: Progress, fraction: float, text: str) -> None:
         progress(fraction, text)
 
 
-def _finish(fields: dict, fmt: str, path: str) -> ScanData:
-    """Drop non-finite points, compute the offset, package as ScanData."""
+def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
+    """Drop non-finite points, scale to metres, compute the offset, package as ScanData."""
     name = os.path.basename(path)
     xyz = np.asarray(fields["xyz"], dtype=np.float64)
     n_total = xyz.shape[0]
@@ -138,6 +143,8 @@ def _finish(fields: dict, fmt: str, path: str) -> ScanData:
         return np.ascontiguousarray(a, dtype=dtype)
 
     xyz = xyz if keep is None else xyz[keep]
+    if scale != 1.0:
+        xyz = xyz * scale
     lo, hi = bounds(xyz)
     far = np.maximum(np.abs(lo), np.abs(hi)) > OFFSET_THRESHOLD
     offset = np.where(far, np.round((lo + hi) / 2.0), 0.0)

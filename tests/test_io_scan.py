@@ -430,3 +430,17 @@ def test_zero_or_one_point(tmp_path, n):
 def test_two_points_is_enough(tmp_path):
     write_ply(tmp_path / "two.ply", np.array([[0, 0, 0], [1, 2, 3.0]]))
     assert read_scan(str(tmp_path / "two.ply")).n_points == 2
+
+
+@pytest.mark.parametrize("unit, scale", [("m", 1.0), ("cm", 0.01), ("mm", 0.001)])
+def test_unit_scales_the_points_to_metres(tmp_path, unit, scale):
+    pts = np.array([[0.0, 0.0, 0.0], [1000.0, 2500.0, 750.0], [12.5, -3.0, 4.0]])
+    write_ply(tmp_path / "u.ply", pts, coord_type="double")
+    scan = read_scan(str(tmp_path / "u.ply"), unit=unit)
+    np.testing.assert_allclose(scan.points + scan.offset, pts * scale, rtol=0, atol=1e-9)
+
+
+def test_unknown_unit_is_one_clear_error(tmp_path):
+    write_ply(tmp_path / "u.ply", np.zeros((3, 3)))
+    with pytest.raises(ScanToCADError, match="Unknown scan unit 'inch'"):
+        read_scan(str(tmp_path / "u.ply"), unit="inch")
