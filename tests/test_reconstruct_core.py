@@ -1029,7 +1029,7 @@ def test_a_hopeless_placement_is_not_refined(monkeypatch):
     """min_fitness_to_refine: a placed fit with fewer than that share of its points within
     reject_distance is reported as a poor fit without a refinement (none such was kept in
     the tuning rooms); the fits worth keeping are refined and kept as before."""
-    import scan_to_cad.addon.reconstruct as rc
+    import scan_to_cad.addon.reconstruct.rounds as rc  # where the rounds look refine_fit up
 
     class AlwaysTable:  # names every cluster a table: the chairs and the box fit it poorly
         name = "furniture"

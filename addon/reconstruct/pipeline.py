@@ -1,0 +1,215 @@
+"""The reconstruction pipeline: scan points in, fitted parametric templates out (no bpy).
+
+``reconstruct(points, models, evaluate, settings)`` runs, in order:
+preprocess (voxel grid + statistical outliers) -> up direction and floor
+(RANSAC planes; a camera-frame scan gets its up prior from the frame) ->
+removal of the floor (a band that follows the local floor noise), of walls
+(vertical planes found above furniture height, removed within 3 sigma of their
+noise) and of ceilings -> sparse-point filter, DBSCAN, re-clustering of
+oversized clusters, merging of fragments and floating parts -> size filters ->
+one batched identification per model -> for each cluster, the candidate
+classes (the network's choice and likely runners-up, from every model) placed
+by point-to-plane ICP from several yaw starts, the best fit kept -> parameter
++ pose refinement inside the registry ranges (kept when it lowers the mean
+deviation) -> rejection of poor fits (reported as unidentified, with the
+reason) -> per-point deviations for every input point of each fitted cluster.
+
+Frames: *scan* = the input points' own frame; *levelled* = ``R @ p + t``,
+floor at z = 0, z up. Matrices reported map template space to the scan frame.
+
+The stages live in the modules beside this one: segmentation (floor, planes, clusters),
+identification and footprint (the networks), rounds (placing, refining, judging one
+cluster list), verdicts (what is kept). This module runs them in order and assembles
+the result.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from ..fitting import Evaluate, check_mesh
+from ..registry import Registry, load_registry
+from .clusters import split_cluster, split_pieces
+from .common import Cancel, Progress, _group_indices, _Stages
+from .footprint import Frame, base_size, footprint_matches
+from .identification import _model_items, is_frame_bound
+from .results import Cluster, FittedObject, ReconstructResult
+from .rounds import Round
+from .segmentation import Segmentation, _segment
+from .settings import ReconstructSettings, fixed_indices
+from .verdicts import drop_doubtful, drop_duplicates, size_verdict
+
+
+def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
+                settings: ReconstructSettings | None = None,
+                progress: Progress | None = None, cancel: Cancel | None = None,
+                registry: Registry | None = None) -> ReconstructResult:
+    """Reconstruct a scanned scene into fitted parametric templates.
+
+    points: (N, 3) scan points in any frame (never modified; NaN rows ignored).
+    models: a Model, a list of them or {name: Model}; each has
+        ``predict(list of (n, 3) levelled clouds, variants=n) -> list of Prediction``
+        (and, for the models named in settings.subset_models, a ``subsets=True`` keyword)
+        (class_name, confidence, params (k,) raw units).
+    evaluate: ``evaluate(class_name, params (k,)) -> (V (n, 3), F (m, 3))`` in template space.
+    Raises ScanToCADError for unusable input (too few points, bad settings) and
+    Cancelled when `cancel()` returns True. A scene where nothing is found gives
+    an empty result with a message.
+    """
+    # The fitting does many tiny linear-algebra calls (least-squares SVDs of ~2000 x 12
+    # Jacobians); a multi-threaded BLAS spends far longer synchronising its threads on
+    # those than computing (150 ms instead of 0.3 ms per SVD on a busy 2-core machine).
+    with _single_thread_blas():
+        return _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
+
+
+def _single_thread_blas():
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: only speed depends on it
+        import contextlib
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+
+def _reconstruct(points, models, evaluate, settings, progress, cancel, registry) -> ReconstructResult:
+    settings = settings or ReconstructSettings()
+    settings.validate()
+    registry = registry or load_registry()
+    for name in settings.refine_fixed:  # an unknown parameter name fails before any work
+        if name in registry.names:
+            fixed_indices(registry.get(name), settings)
+    st = _Stages(progress, cancel)
+    messages: list[str] = []
+    seg = _segment(points, settings, st, messages)
+    if not seg.built:
+        messages.append("No object-sized clusters were found in the scan")
+        st.total()
+        return ReconstructResult([], [], st.timings, seg.R, seg.t, seg.floor_height, seg.floor_found,
+                                 seg.n_input, settings, messages, seg.dropped)
+
+    run = Reconstruction(seg, models, evaluate, registry, st)
+    objects, unidentified = run.identify_and_fit(seg.built, 0.4, 0.9)
+    objects, unidentified = run.split_poor_fits(objects, unidentified)
+    objects, unidentified = run.retry_every_class(objects, unidentified)
+    # The verdicts over all fitted objects, then the result.
+    objects, unidentified = drop_duplicates(objects, unidentified, run.fit_info, settings)
+    objects, unidentified = drop_doubtful(objects, unidentified, run.fit_info, settings)
+    if not objects:
+        messages.append("Clusters were found but none was identified above the confidence threshold")
+    st.report(1.0, f"Done: {len(objects)} objects, {len(unidentified)} unidentified")
+    st.total()
+    return ReconstructResult(objects, unidentified, st.timings, seg.R, seg.t, seg.floor_height,
+                             seg.floor_found, seg.n_input, settings, messages, seg.dropped)
+
+
+class Reconstruction:
+    """The second half of one reconstruction, after segmentation: what its rounds share
+    (the random draws, the frame-bound models' bases, the predictions and the fitted
+    objects' meshes) and the retries that run rounds again."""
+
+    def __init__(self, seg: Segmentation, models, evaluate: Evaluate, registry: Registry, st: _Stages):
+        settings = seg.settings
+        self.seg, self.models, self.evaluate, self.registry, self.st = seg, models, evaluate, registry, st
+        self.settings = settings
+        self.rng = np.random.default_rng(settings.seed)
+        self.L_inv = np.eye(4)  # levelled -> scan frame
+        self.L_inv[:3, :3], self.L_inv[:3, 3] = seg.R.T, -seg.R.T @ seg.t
+        self.bases = self._frame_bound_bases()
+        self.fit_info: dict = {}  # id(fitted object): (cluster, V, F, pose, some of its levelled points)
+        self.every_class = replace(settings, candidate_probability=0.0, max_class_candidates=1 << 30)
+        self.predictions_of: dict = {}  # id(cluster): its predictions [(prediction, model name, frame hint)]
+        self.entries = {id(c): (vidx, local) for c, vidx, local in seg.built}  # every cluster made
+
+    def _frame_bound_bases(self) -> dict[str, list[np.ndarray]]:
+        """The bases of the frame-bound models' templates (the robot's does not depend on its
+        angles): a frame whose footprint is unlike all of them is not worth an inference."""
+        bases: dict[str, list[np.ndarray]] = {}
+        for name, model in _model_items(self.models, self.settings.model):
+            if is_frame_bound(model):
+                bases[name] = [base_size(check_mesh(*self.evaluate(tc.name, tc.defaults), tc.name)[0],
+                                         self.settings.footprint_band)
+                               for tc in getattr(model, "classes", []) if tc.name in self.registry.by_name]
+        return bases
+
+    def frame_ok(self, name: str, frame: Frame) -> bool:
+        """Could the frame's footprint be the base of one of model `name`'s templates?"""
+        if not self.bases.get(name):
+            return True
+        return any(footprint_matches(frame, None, self.settings.footprint_band,
+                                     self.settings.footprint_size_tolerance, base=b) for b in self.bases[name])
+
+    def identify_and_fit(self, built: list, f0: float, f1: float, every: bool = False,
+                         prior: dict | None = None, known: list | None = None
+                         ) -> tuple[list[FittedObject], list[Cluster]]:
+        """One Round over clusters `built`: (objects, unidentified)."""
+        return Round(self, built, f0, f1, every, prior, known).run_round()
+
+    def split_poor_fits(self, objects: list, unidentified: list) -> tuple[list, list]:
+        """A poor fit of a large cluster is often two pieces of furniture joined (a chair
+        pushed up to a table, a bridge of flying pixels): its voxels are clustered again,
+        tighter, and the pieces identified and fitted; where a piece fits, the pieces
+        replace the cluster. First the pieces after the fragment rules (split_pieces: a
+        swivel chair's base and seat stay one); for a cluster none of whose pieces fits,
+        the bare pieces (split_cluster: the fragment rules had joined what stood under a
+        table to the table)."""
+        s, st, lev = self.settings, self.st, self.seg.lev
+        retry = [c for c in unidentified if c.reason == "poor fit" and c.size[:2].max() >= s.split_poor_fit_extent]
+        bare: dict[int, np.ndarray] = {}  # split_cluster labels per cluster, for both rounds
+        for k in range(2):
+            if not retry:
+                break
+            f0 = 0.9 + 0.045 * k
+            st.report(f0, f"Splitting {len(retry)} poorly fitting cluster(s)")
+            pieces, owner = [], []
+            for c in retry:
+                vidx = self.entries[id(c)][0]
+                if id(c) not in bare:
+                    bare[id(c)] = split_cluster(lev[vidx], s)
+                labels = split_pieces(lev[vidx], s, bare[id(c)]) if k == 0 else bare[id(c)]
+                for members in _group_indices(labels).values():
+                    if len(members) == len(vidx):
+                        continue  # the cluster again, whole
+                    piece = vidx[members]
+                    if size_verdict(lev[piece], s) is None:
+                        pieces.append(self.seg.make_cluster(piece))
+                        owner.append(id(c))
+                        self.entries[id(pieces[-1][0])] = pieces[-1][1:]
+            st.done("cluster")
+            if not pieces:
+                continue
+            objs2, unid2 = self.identify_and_fit(pieces, f0, f0 + 0.045)
+            fitted = {id(o.point_indices) for o in objs2}
+            solved = {ow for (pc, _, _), ow in zip(pieces, owner) if id(pc.point_indices) in fitted}
+            left = {id(u) for u in unid2}
+            objects = objects + objs2
+            unidentified = [c for c in unidentified if id(c) not in solved] + \
+                [pc for (pc, _, _), ow in zip(pieces, owner) if ow in solved and id(pc) in left]
+            retry = [c for c in retry if id(c) not in solved]
+        return objects, unidentified
+
+    def retry_every_class(self, objects: list, unidentified: list) -> tuple[list, list]:
+        """A standing cluster that no likely class fits may be one the network misnamed with
+        confidence (a swivel chair called a pedestal table): every class is tried on it.
+        Where one fits, it replaces the unidentified cluster."""
+        again = [c for c in unidentified if c.reason == "poor fit" and c.touches_floor] \
+            if self.settings.poor_fit_every_class else []
+        if not again:
+            return objects, unidentified
+        fresh = [self.seg.make_cluster(*self.entries[id(c)]) for c in again]
+        prior: dict[int, dict[str, float]] = {}  # the best score of each class placed on it
+        for c, (pc, _, _) in zip(again, fresh):
+            scores = prior.setdefault(id(pc), {})
+            for name, _, score in c.tried:
+                scores[name] = min(score, scores.get(name, math.inf))
+        # The same clusters as before: their predictions are reused (the networks would
+        # see the same points again), and the classes placed on them are not placed again.
+        known = [self.predictions_of.get(id(c)) for c in again]
+        objs2, _ = self.identify_and_fit(fresh, 0.985, 0.99, every=True, prior=prior,
+                                         known=None if any(k is None for k in known) else known)
+        fitted = {id(o.point_indices) for o in objs2}
+        solved = {id(c) for c, (pc, _, _) in zip(again, fresh) if id(pc.point_indices) in fitted}
+        return objects + objs2, [c for c in unidentified if id(c) not in solved]
