@@ -4,13 +4,23 @@ Why own readers for PLY and PCD: open3d's reader returns an empty cloud instead
 of an error on a damaged file, drops intensity and other scalar fields, and
 cannot say how many points were invalid. The binary bodies are read with
 ``numpy.frombuffer`` so a million points take milliseconds. LAS/LAZ go through
-laspy, which does that format well.
+laspy, which does that format well, after its header has been checked here.
+
+The promise to the caller (issue 32): a reader raises nothing but ScanToCADError,
+with one message naming the file and the field at fault; it never hangs; it never
+allocates more than the file can hold (every count in a header is checked against
+the file's length before a buffer is made; text is parsed in blocks of
+``TEXT_BLOCK_BYTES``, so it takes a small multiple of the points' own size, not of
+the file's); and a scan it returns holds (N, 3) finite float64 points, N >= 2,
+within ``MAX_COORDINATE`` metres before the offset and float32's range after it,
+with attributes of length N (finite; colours in [0, 1]).
 
 Nothing here imports bpy.
 """
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -28,6 +38,30 @@ SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".pts", ".txt", ".las", ".laz")
 OFFSET_THRESHOLD = 4096.0
 #: The length units a scan file's coordinates can be in, as metres per unit.
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+#: The largest coordinate (metres, after the unit) a scan may hold: float64 still keeps
+#: 0.1 mm there, and no survey frame on Earth comes near it (ECEF is 6.4e6 m).
+MAX_COORDINATE = 1e12
+_F32_MAX = float(np.finfo(np.float32).max)
+#: Text formats are parsed this many bytes at a time (bounded memory).
+TEXT_BLOCK_BYTES = 2 << 20
+#: No text line (one point) may be longer than this.
+MAX_LINE_BYTES = 1 << 20
+#: No header (PLY, PCD) may be longer than this.
+MAX_HEADER_BYTES = 65536
+#: One PCD point may take at most this many bytes (PCL's largest descriptor, SHOT1344,
+#: takes 5.4 KB), and one field at most MAX_FIELD_COUNT values.
+MAX_POINT_BYTES = 1 << 20
+MAX_FIELD_COUNT = 1 << 18
+#: LZF turns one input byte into at most 88 output bytes (a 3-byte back-reference of 264).
+LZF_MAX_RATIO = 88
+#: A LAZ file's points may take at most this many times the file's compressed bytes.
+LAZ_MAX_RATIO = 200
+#: At most this many (extended) variable-length records in a LAS header.
+MAX_LAS_VLRS = 10000
+
+
+class UnexpectedReaderError(ScanToCADError):
+    """An error a reader did not foresee (a bug), still given as one clear line."""
 
 
 @dataclass
@@ -78,22 +112,29 @@ def read_scan(path: str, progress: Progress = None, unit: str = "m") -> ScanData
         raise ScanToCADError(f"'{name}' is empty (0 bytes).")
     _report(progress, 0.0, f"Reading {name}")
     try:
-        if ext == ".ply":
-            fields, fmt = _read_ply(path)
-        elif ext == ".pcd":
-            fields, fmt = _read_pcd(path)
-        elif ext in (".las", ".laz"):
-            fields, fmt = _read_las(path)
-        else:
-            fields, fmt = _read_text(path, ext)
+        with np.errstate(all="ignore"):
+            if ext == ".ply":
+                fields, fmt = _read_ply(path)
+            elif ext == ".pcd":
+                fields, fmt = _read_pcd(path)
+            elif ext in (".las", ".laz"):
+                fields, fmt = _read_las(path)
+            else:
+                fields, fmt = _read_text(path, ext)
+            _report(progress, 0.8, "Checking points")
+            scan = _finish(fields, fmt, path, UNITS[unit])
+    except ScanToCADError:
+        raise
     except PermissionError as exc:
         raise ScanToCADError(f"Cannot read '{name}': permission denied.") from exc
     except OSError as exc:
         raise ScanToCADError(f"Cannot read '{name}': {exc.strerror or exc}.") from exc
     except MemoryError as exc:
         raise ScanToCADError(f"'{name}' is too large for the available memory.") from exc
-    _report(progress, 0.8, "Checking points")
-    scan = _finish(fields, fmt, path, UNITS[unit])
+    except Exception as exc:  # a case no check above foresaw: still one clear line
+        raise UnexpectedReaderError(
+            f"'{name}' could not be read ({type(exc).__name__}: {str(exc)[:200]})."
+        ) from exc
     _report(progress, 1.0, f"Read {scan.n_points} points")
     return scan
 
@@ -120,10 +161,22 @@ def _report(progress: Progress, fraction: float, text: str) -> None:
 
 
 def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
-    """Drop non-finite points, scale to metres, compute the offset, package as ScanData."""
+    """Drop non-finite points, scale to metres, compute the offset, package as ScanData.
+
+    Enforces the invariants every reader promises (see the module's docstring)."""
     name = os.path.basename(path)
     xyz = np.asarray(fields["xyz"], dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise UnexpectedReaderError(f"'{name}': the reader produced points of shape {xyz.shape}, not (N, 3).")
     n_total = xyz.shape[0]
+    for key, width in (("colors", 3), ("normals", 3), ("intensity", None)):
+        a = fields.get(key)
+        if a is not None:
+            want = (n_total,) if width is None else (n_total, width)
+            if np.shape(a) != want:
+                raise UnexpectedReaderError(
+                    f"'{name}': the reader produced {key} of shape {np.shape(a)} for {n_total} points."
+                )
     valid = np.isfinite(xyz).all(axis=1)
     n_valid = int(valid.sum())
     n_invalid = n_total - n_valid
@@ -135,24 +188,35 @@ def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
         )
     keep = None if n_invalid == 0 else valid
 
-    def take(a, dtype):
+    def take(a, dtype, lo=-_F32_MAX, hi=_F32_MAX):
         if a is None:
             return None
         a = np.asarray(a)
         a = a if keep is None else a[keep]
+        a = np.ascontiguousarray(a, dtype=np.float64 if a.dtype.itemsize > 4 else a.dtype)
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            a = np.nan_to_num(a, nan=0.0, posinf=hi, neginf=lo)
+        if a.dtype.kind == "f":
+            a = np.clip(a, lo, hi)
         return np.ascontiguousarray(a, dtype=dtype)
 
     xyz = xyz if keep is None else xyz[keep]
     if scale != 1.0:
         xyz = xyz * scale
     lo, hi = bounds(xyz)
+    reach = float(np.maximum(np.abs(lo), np.abs(hi)).max())
+    if reach > MAX_COORDINATE:
+        raise ScanToCADError(
+            f"'{name}' has coordinates up to {reach:.3g} m, beyond the {MAX_COORDINATE:.0e} m a scan may "
+            "reach (a damaged file, or the wrong unit)."
+        )
     far = np.maximum(np.abs(lo), np.abs(hi)) > OFFSET_THRESHOLD
-    offset = np.where(far, np.round((lo + hi) / 2.0), 0.0)
+    offset = np.where(far, np.round(lo / 2.0 + hi / 2.0), 0.0)
     if far.any():
         xyz = xyz - offset
-    colors = take(fields.get("colors"), np.float32)
-    if colors is not None:
-        np.clip(colors, 0.0, 1.0, out=colors)
+    if not np.all(np.abs(xyz) <= _F32_MAX):  # cannot happen within MAX_COORDINATE; kept as the invariant
+        raise ScanToCADError(f"'{name}': the points span more than float32 can hold.")
+    colors = take(fields.get("colors"), np.float32, 0.0, 1.0)
     return ScanData(
         points=np.ascontiguousarray(xyz, dtype=np.float64),
         colors=colors,
@@ -170,7 +234,7 @@ def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
 def _parse_numbers(tokens: list, name: str) -> np.ndarray:
     """bytes tokens -> float64 array, naming the first bad token on failure."""
     try:
-        return np.array(tokens, dtype=np.bytes_).astype(np.float64)
+        return np.fromiter(map(float, tokens), dtype=np.float64, count=len(tokens))
     except ValueError:
         for tok in tokens:
             try:
@@ -183,15 +247,81 @@ def _parse_numbers(tokens: list, name: str) -> np.ndarray:
         raise ScanToCADError(f"'{name}' has values that are not numbers.") from None
 
 
+def _text_blocks(f, name: str):
+    """Yield a text body about TEXT_BLOCK_BYTES at a time, each block cut at a line break
+    (the break itself dropped); the last block is what follows the last break."""
+    rest = b""
+    while True:
+        block = f.read(TEXT_BLOCK_BYTES)
+        if not block:
+            if rest:
+                yield rest
+            return
+        block = rest + block if rest else block
+        cut = block.rfind(b"\n")
+        rest = block if cut < 0 else block[cut + 1:]
+        if len(rest) > MAX_LINE_BYTES:
+            raise ScanToCADError(
+                f"'{name}' has a line longer than {MAX_LINE_BYTES // 1024} KB; "
+                "it is not a point-cloud text file."
+            )
+        if cut >= 0:
+            yield block[:cut]
+
+
+class _Rows:
+    """Text rows parsed into float64 blocks as they come, up to `limit` rows."""
+
+    def __init__(self, name: str, ncols: int, limit: int | None, what: str = "data line"):
+        self.name, self.ncols, self.limit, self.what = name, ncols, limit, what
+        self.blocks: list[np.ndarray] = []
+        self.n = 0
+
+    @property
+    def full(self) -> bool:
+        return self.limit is not None and self.n >= self.limit
+
+    def add(self, rows: list) -> None:
+        if self.limit is not None:
+            rows = rows[: self.limit - self.n]
+        if not rows:
+            return
+        tokens = b" ".join(rows).split()
+        if len(tokens) != len(rows) * self.ncols:
+            for i, row in enumerate(rows):
+                k = len(row.split())
+                if k != self.ncols:
+                    raise ScanToCADError(
+                        f"'{self.name}': {self.what} {self.n + i + 1} has {k} values; "
+                        f"expected {self.ncols} per point."
+                    )
+        self.blocks.append(_parse_numbers(tokens, self.name).reshape(len(rows), self.ncols))
+        self.n += len(rows)
+
+    def table(self) -> np.ndarray:
+        if not self.blocks:
+            return np.empty((0, self.ncols))
+        return self.blocks[0] if len(self.blocks) == 1 else np.concatenate(self.blocks)
+
+
 def _color_scale(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
     """Colour channel(s) -> float32 in [0, 1] from their storage type."""
     dtype = np.dtype(dtype)
     if dtype.kind in "ui":
         return values.astype(np.float32) / np.float32(np.iinfo(dtype).max)
     values = values.astype(np.float32)
-    if values.size and np.nanmax(values) > 1.0:  # float channels written as 0..255
+    if _finite_max(values) > 1.0:  # float channels written as 0..255
         values /= 255.0
     return values
+
+
+def _finite_max(values: np.ndarray) -> float:
+    """The largest finite value, or 0 when there is none."""
+    m = np.max(values) if values.size else 0.0
+    if np.isfinite(m):
+        return float(m)
+    finite = values[np.isfinite(values)]
+    return float(finite.max()) if finite.size else 0.0
 
 
 def _unpack_rgb(packed: np.ndarray) -> np.ndarray:
@@ -209,7 +339,7 @@ _INTENSITY_NAMES = ("intensity", "scalar_intensity", "i", "reflectance")
 
 
 def _fields_from_columns(get, names: set, dtypes: dict) -> dict:
-    """Pick xyz / colours / normals / intensity from named columns."""
+    """Pick xyz / colours / normals / intensity from named columns (each (N,))."""
     out: dict = {"xyz": np.column_stack([get("x"), get("y"), get("z")]).astype(np.float64)}
     for trio in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
         if all(t in names for t in trio):
@@ -227,64 +357,132 @@ def _fields_from_columns(get, names: set, dtypes: dict) -> dict:
     return out
 
 
-def _read_header(f, name: str, end_token: bytes, max_bytes: int = 65536) -> list[bytes]:
+def _read_header(f, name: str, end_token: bytes, max_bytes: int = MAX_HEADER_BYTES) -> list[bytes]:
     """Read header lines up to and including the one starting with end_token."""
     lines = []
     read = 0
     while True:
-        line = f.readline()
+        line = f.readline(max_bytes - read + 1)
         if not line:
             raise ScanToCADError(f"'{name}' ends inside its header (no '{end_token.decode()}' line).")
         read += len(line)
         if read > max_bytes:
-            raise ScanToCADError(f"'{name}' has no valid header (no '{end_token.decode()}' line).")
+            raise ScanToCADError(
+                f"'{name}' has no valid header (no '{end_token.decode()}' line in its first "
+                f"{max_bytes // 1024} KB)."
+            )
         stripped = line.strip()
         lines.append(stripped)
         if stripped.split(b" ")[0].lower() == end_token:
             return lines
 
 
+def _header_text(line: bytes, name: str, what: str) -> str:
+    """A header line as text; a byte that is not UTF-8 is one clear error."""
+    try:
+        return line.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        shown = line[:60].decode("latin-1")
+        raise ScanToCADError(
+            f"'{name}': the {what} header line '{shown}' holds a byte (0x{line[exc.start]:02x}) "
+            "that is not text (UTF-8)."
+        ) from None
+
+
+def _header_int(text: str, name: str, what: str, lo: int = 0, hi: int | None = None) -> int:
+    """An integer header value within [lo, hi], or one clear error naming `what`."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise ScanToCADError(f"'{name}': {what} is '{text[:20]}', not a whole number.") from None
+    if value < lo:
+        raise ScanToCADError(f"'{name}': {what} is {value}; it must be at least {lo}.")
+    if hi is not None and value > hi:
+        raise ScanToCADError(f"'{name}': {what} is {value}, more than the {hi} it may be.")
+    return value
+
+
+def _remaining(f) -> int:
+    """Bytes from the current position to the end of the file."""
+    here = f.tell()
+    return max(0, os.fstat(f.fileno()).st_size - here)
+
+
 # -------------------------------------------------------------------- PLY
 
 _PLY_TYPES = {
-    b"char": "i1", b"int8": "i1", b"uchar": "u1", b"uint8": "u1",
-    b"short": "i2", b"int16": "i2", b"ushort": "u2", b"uint16": "u2",
-    b"int": "i4", b"int32": "i4", b"uint": "u4", b"uint32": "u4",
-    b"float": "f4", b"float32": "f4", b"double": "f8", b"float64": "f8",
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
+_PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+
+
+def _parse_ply_header(header: list[bytes], name: str) -> tuple[str, list[list]]:
+    """PLY header lines -> (format, [[element name, count, [(property, dtype or None)], has_list]])."""
+    fmt = None
+    elements: list[list] = []
+    for raw in header:
+        first = raw.split(maxsplit=1)[0] if raw else b""
+        if first in (b"", b"comment", b"obj_info", b"end_header"):
+            continue
+        parts = _header_text(raw, name, "PLY").split()
+        key = parts[0]
+        if key == "format":
+            if fmt is not None:
+                raise ScanToCADError(f"'{name}': the PLY header has two 'format' lines.")
+            if len(parts) not in (2, 3) or parts[1] not in _PLY_FORMATS:
+                raise ScanToCADError(f"'{name}': unknown PLY format '{' '.join(parts[1:])[:40]}'.")
+            fmt = parts[1]
+        elif key == "element":
+            if len(parts) != 3:
+                raise ScanToCADError(f"'{name}': bad PLY element line '{raw[:60].decode('latin-1')}' "
+                                     "(expected 'element <name> <count>').")
+            if any(e[0] == parts[1] for e in elements):
+                raise ScanToCADError(f"'{name}': the PLY header declares element '{parts[1]}' twice.")
+            try:
+                count = int(parts[2])
+            except ValueError:
+                raise ScanToCADError(
+                    f"'{name}': bad element count '{parts[2][:20]}' for '{parts[1]}' in the PLY header."
+                ) from None
+            if count < 0:
+                raise ScanToCADError(f"'{name}': element '{parts[1]}' has a negative count ({count}).")
+            elements.append([parts[1], count, [], False])
+        elif key == "property":
+            if not elements:
+                raise ScanToCADError(f"'{name}': a PLY property comes before any element.")
+            el = elements[-1]
+            if len(parts) >= 2 and parts[1] == "list":
+                if len(parts) != 5 or parts[2] not in _PLY_TYPES or parts[3] not in _PLY_TYPES \
+                        or _PLY_TYPES[parts[2]][0] not in "iu":
+                    raise ScanToCADError(f"'{name}': bad PLY list property line '{raw[:60].decode('latin-1')}'.")
+                pname, ptype = parts[4], None
+                el[3] = True
+            elif len(parts) == 3 and parts[1] in _PLY_TYPES:
+                pname, ptype = parts[2], _PLY_TYPES[parts[1]]
+            else:
+                raise ScanToCADError(f"'{name}': unknown PLY property line '{raw[:60].decode('latin-1')}'.")
+            if any(p == pname for p, _ in el[2]):
+                raise ScanToCADError(
+                    f"'{name}': property '{pname}' of element '{el[0]}' is declared twice in the PLY header."
+                )
+            el[2].append((pname, ptype))
+        # other keywords are not in the PLY specification; ignored as before
+    if fmt is None:
+        raise ScanToCADError(f"'{name}': unknown PLY format 'None' (no 'format' line).")
+    return fmt, elements
 
 
 def _read_ply(path: str) -> tuple[dict, str]:
     name = os.path.basename(path)
     with open(path, "rb") as f:
-        magic = f.readline().strip()
+        magic = f.readline(16).strip()
         if magic != b"ply":
             raise ScanToCADError(f"'{name}' is not a PLY file (it does not start with 'ply').")
         header = _read_header(f, name, b"end_header")
-        fmt = None
-        elements: list[list] = []  # [name, count, [(prop, dtype)], has_list]
-        for line in header:
-            parts = line.split()
-            if not parts or parts[0] in (b"comment", b"obj_info"):
-                continue
-            if parts[0] == b"format" and len(parts) >= 2:
-                fmt = parts[1].decode("ascii", "replace")
-            elif parts[0] == b"element" and len(parts) == 3:
-                try:
-                    count = int(parts[2])
-                except ValueError:
-                    raise ScanToCADError(f"'{name}': bad element count in the PLY header.") from None
-                elements.append([parts[1].decode("ascii", "replace"), count, [], False])
-            elif parts[0] == b"property" and elements:
-                if len(parts) >= 2 and parts[1] == b"list":
-                    elements[-1][3] = True
-                    elements[-1][2].append((parts[-1].decode(), None))
-                elif len(parts) == 3 and parts[1] in _PLY_TYPES:
-                    elements[-1][2].append((parts[2].decode("ascii", "replace"), _PLY_TYPES[parts[1]]))
-                else:
-                    raise ScanToCADError(f"'{name}': unknown PLY property line '{line.decode(errors='replace')}'.")
-        if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-            raise ScanToCADError(f"'{name}': unknown PLY format '{fmt}'.")
+        fmt, elements = _parse_ply_header(header, name)
         vi = next((i for i, e in enumerate(elements) if e[0] == "vertex"), None)
         if vi is None:
             raise ScanToCADError(f"'{name}' has no vertex element: it holds no points.")
@@ -298,31 +496,53 @@ def _read_ply(path: str) -> tuple[dict, str]:
             raise ScanToCADError(f"'{name}' holds 0 points.")
         if any(e[3] for e in elements[:vi]):
             raise ScanToCADError(f"'{name}': elements with lists before the vertices are not supported.")
+        left = _remaining(f)
+        dtypes = {p: np.dtype(t) for p, t in props}
         if fmt == "ascii":
-            body = f.read()
-            lines = body.split(b"\n")
+            # every row takes at least 2 bytes ("0\n"), so no count may pass the body's length
+            for e in elements[: vi + 1]:
+                if e[1] > left:
+                    raise ScanToCADError(
+                        f"'{name}': the header promises {e[1]} '{e[0]}' rows but the file holds only "
+                        f"{left} bytes after its header."
+                    )
             skip = sum(e[1] for e in elements[:vi])
-            rows = [ln for ln in lines[skip:skip + count]]
-            if len(rows) < count or (rows and not rows[-1].strip()):
-                n_have = sum(1 for r in rows if r.strip())
+            rows = _Rows(name, len(props), count, what="vertex line")
+            for block in _text_blocks(f, name):
+                lines = block.split(b"\n")
+                if skip:
+                    dropped = min(skip, len(lines))
+                    lines = lines[dropped:]
+                    skip -= dropped
+                rows.add(lines)
+                if rows.full:
+                    break
+            if rows.n < count:
                 raise ScanToCADError(
-                    f"'{name}': the header promises {count} points but the file holds only {n_have}."
+                    f"'{name}': the header promises {count} points but the file holds only {rows.n}."
                 )
-            tokens = b" ".join(rows).split()
-            if len(tokens) != count * len(props):
-                raise ScanToCADError(
-                    f"'{name}': rows have the wrong number of values (expected {len(props)} per point)."
-                )
-            table = _parse_numbers(tokens, name).reshape(count, len(props))
-            dtypes = {p: np.dtype(t) for p, t in props}
+            table = rows.table()
             cols = {p: table[:, i] for i, (p, _) in enumerate(props)}
             return _fields_from_columns(cols.__getitem__, set(pnames), dtypes), "ply-ascii"
         order = "<" if fmt == "binary_little_endian" else ">"
-        skip_bytes = sum(e[1] * np.dtype([(p, order + t) for p, t in e[2]]).itemsize for e in elements[:vi])
+        skip_bytes = 0
+        for e in elements[:vi]:
+            size = np.dtype([(p, order + t) for p, t in e[2]]).itemsize
+            skip_bytes += e[1] * size
+            if skip_bytes > left:
+                raise ScanToCADError(
+                    f"'{name}' is truncated: the header promises {e[1]} '{e[0]}' rows of {size} bytes "
+                    f"before the points, but the file holds only {left} bytes after its header."
+                )
         dtype = np.dtype([(p, order + t) for p, t in props])
+        need = count * dtype.itemsize
+        if skip_bytes + need > left:
+            have = (left - skip_bytes) // dtype.itemsize
+            raise ScanToCADError(
+                f"'{name}' is truncated: the header promises {count} points but the file holds only {have}."
+            )
         if skip_bytes:
             f.seek(skip_bytes, os.SEEK_CUR)
-        need = count * dtype.itemsize
         body = f.read(need)
     if len(body) < need:
         raise ScanToCADError(
@@ -330,7 +550,6 @@ def _read_ply(path: str) -> tuple[dict, str]:
             f"{len(body) // dtype.itemsize}."
         )
     rec = np.frombuffer(body, dtype=dtype, count=count)
-    dtypes = {p: np.dtype(t) for p, t in props}
     short = "ply-binary-le" if order == "<" else "ply-binary-be"
     return _fields_from_columns(lambda k: rec[k], set(pnames), dtypes), short
 
@@ -449,105 +668,162 @@ def lzf_decompress(data: bytes, out_len: int) -> bytes:
     return bytes(out)
 
 
+def _pcd_header(header: list[bytes], name: str) -> dict:
+    """PCD header lines -> {KEY: [values]}; each known key at most once, as text."""
+    meta: dict[str, list[str]] = {}
+    for raw in header:
+        if not raw or raw.startswith(b"#"):
+            continue
+        parts = _header_text(raw, name, "PCD").split()
+        key = parts[0].upper()
+        if key in _PCD_KEYS and key in meta:
+            raise ScanToCADError(f"'{name}': the PCD header has two {key} lines.")
+        meta[key] = parts[1:]
+    return meta
+
+
+_PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
+_PCD_DATA = ("ascii", "binary", "binary_compressed")
+
+
 def _read_pcd(path: str) -> tuple[dict, str]:
     name = os.path.basename(path)
     with open(path, "rb") as f:
-        header = _read_header(f, name, b"data")
-        meta: dict[str, list[str]] = {}
-        for line in header:
-            if not line or line.startswith(b"#"):
-                continue
-            parts = line.decode("ascii", "replace").split()
-            meta[parts[0].upper()] = parts[1:]
+        meta = _pcd_header(_read_header(f, name, b"data"), name)
         fields_ = meta.get("FIELDS")
         if not fields_:
             raise ScanToCADError(f"'{name}' is not a PCD file (no FIELDS line).")
-        try:
-            sizes = [int(s) for s in meta.get("SIZE", [])]
-            types = meta.get("TYPE", [])
-            counts = [int(c) for c in meta.get("COUNT", ["1"] * len(fields_))]
-            width = int(meta.get("WIDTH", ["0"])[0])
-            height = int(meta.get("HEIGHT", ["1"])[0])
-            n = int(meta.get("POINTS", [str(width * height)])[0])
-        except ValueError:
-            raise ScanToCADError(f"'{name}': the PCD header has a value that is not a number.") from None
-        if not (len(sizes) == len(types) == len(counts) == len(fields_)):
-            raise ScanToCADError(f"'{name}': FIELDS, SIZE, TYPE and COUNT in the PCD header disagree.")
-        if not all(k in fields_ for k in ("x", "y", "z")):
+        nf = len(fields_)
+        for key in ("SIZE", "TYPE", "COUNT"):
+            got = len(meta.get(key, ["1"] * nf if key == "COUNT" else []))
+            if got != nf:
+                raise ScanToCADError(
+                    f"'{name}': FIELDS, SIZE, TYPE and COUNT in the PCD header disagree "
+                    f"(FIELDS names {nf} fields, {key} has {got} values)."
+                )
+        for key in ("WIDTH", "HEIGHT", "POINTS", "DATA"):
+            if key in meta and len(meta[key]) != 1:
+                raise ScanToCADError(
+                    f"'{name}': the PCD header's {key} line has {len(meta[key])} values; it needs one."
+                )
+        seen: set = set()
+        for fn in fields_:
+            if fn != "_" and fn in seen:
+                raise ScanToCADError(f"'{name}': field '{fn}' is named twice in the PCD header's FIELDS.")
+            seen.add(fn)
+        if not all(k in seen for k in ("x", "y", "z")):
             raise ScanToCADError(f"'{name}': the PCD file has no x, y, z fields.")
-        try:
-            tcodes = [_PCD_TYPES[(t.upper(), s)] for t, s in zip(types, sizes)]
-        except KeyError:
-            raise ScanToCADError(f"'{name}': unknown PCD field type in the header.") from None
+        sizes = [_header_int(s, name, f"the SIZE of field '{fn}'", 1, 8) for s, fn in zip(meta["SIZE"], fields_)]
+        counts = [_header_int(c, name, f"the COUNT of field '{fn}'", 1, MAX_FIELD_COUNT)
+                  for c, fn in zip(meta.get("COUNT", ["1"] * nf), fields_)]
+        tcodes = []
+        for fn, t, s in zip(fields_, meta["TYPE"], sizes):
+            code = _PCD_TYPES.get((t.upper(), s))
+            if code is None:
+                raise ScanToCADError(f"'{name}': unknown PCD field type '{t[:8]}' of size {s} for field '{fn}'.")
+            tcodes.append(code)
+        for fn, s, c in zip(fields_, sizes, counts):
+            if fn in ("x", "y", "z") and c != 1:
+                raise ScanToCADError(f"'{name}': field '{fn}' has COUNT {c}; x, y and z must have COUNT 1.")
+            if fn in ("rgb", "rgba") and (c != 1 or s != 4):
+                raise ScanToCADError(
+                    f"'{name}': field '{fn}' has COUNT {c} and SIZE {s}; a packed colour needs COUNT 1 and SIZE 4."
+                )
+        point_bytes = sum(s * c for s, c in zip(sizes, counts))
+        if point_bytes > MAX_POINT_BYTES:
+            raise ScanToCADError(
+                f"'{name}': the PCD header makes each point {point_bytes} bytes, more than the "
+                f"{MAX_POINT_BYTES} a point may take."
+            )
+        width = _header_int(meta.get("WIDTH", ["0"])[0], name, "WIDTH")
+        height = _header_int(meta.get("HEIGHT", ["1"])[0], name, "HEIGHT")
+        n = _header_int(meta.get("POINTS", [str(width * height)])[0], name, "POINTS")
         data_kind = meta["DATA"][0].lower() if meta.get("DATA") else ""
+        if data_kind not in _PCD_DATA:
+            raise ScanToCADError(f"'{name}': unknown PCD DATA kind '{data_kind[:30]}'.")
         if n == 0:
             raise ScanToCADError(f"'{name}' holds 0 points.")
-        # '_' fields are padding; give them unique names.
-        names = [fn if fn != "_" else f"_pad{i}" for i, fn in enumerate(fields_)]
+        # '_' fields are padding; give them unique names no real field can have (a space).
+        names = [fn if fn != "_" else f"_ {i}" for i, fn in enumerate(fields_)]
         dtype = np.dtype([(fn, "<" + t, (c,)) if c > 1 else (fn, "<" + t)
                           for fn, t, c in zip(names, tcodes, counts)])
-        body = f.read()
-    if data_kind == "ascii":
-        lines = [ln for ln in body.split(b"\n") if ln.strip()]
-        if len(lines) < n:
-            raise ScanToCADError(f"'{name}': the header promises {n} points but the file holds only {len(lines)}.")
-        ncols = sum(counts)
-        tokens = b" ".join(lines[:n]).split()
-        if len(tokens) != n * ncols:
-            raise ScanToCADError(f"'{name}': rows have the wrong number of values (expected {ncols} per point).")
-        table = _parse_numbers(tokens, name).reshape(n, ncols)
-        rec = np.empty(n, dtype=dtype)
-        col = 0
-        for fn, c in zip(names, counts):
-            vals = table[:, col:col + c]
-            if fn in ("rgb", "rgba"):  # ascii rgb is the float/uint whose bits hold the colour
-                packed = vals[:, 0].astype(rec.dtype[fn])
-                rec[fn] = packed
-            else:
-                rec[fn] = vals[:, 0] if c == 1 else vals
-            col += c
-        short = "pcd-ascii"
-    elif data_kind == "binary":
-        need = n * dtype.itemsize
-        if len(body) < need:
-            raise ScanToCADError(
-                f"'{name}' is truncated: the header promises {n} points but the file holds only "
-                f"{len(body) // dtype.itemsize}."
-            )
-        rec = np.frombuffer(body, dtype=dtype, count=n)
-        short = "pcd-binary"
-    elif data_kind == "binary_compressed":
-        if len(body) < 8:
-            raise ScanToCADError(f"'{name}' is truncated: the compressed body is missing.")
-        csize, usize = np.frombuffer(body[:8], dtype="<u4")
-        if usize != n * dtype.itemsize:
-            raise ScanToCADError(
-                f"'{name}': the compressed body holds {int(usize)} bytes but {n} points need {n * dtype.itemsize}."
-            )
-        if len(body) - 8 < csize:
-            raise ScanToCADError(f"'{name}' is truncated: the compressed body is shorter than its header says.")
-        try:
-            raw = lzf_decompress(body[8:8 + int(csize)], int(usize))
-        except ValueError as exc:
-            raise ScanToCADError(f"'{name}': the compressed body is damaged ({exc}).") from None
-        # binary_compressed stores each field's values contiguously (structure of arrays)
-        rec = np.empty(n, dtype=dtype)
-        pos = 0
-        for fn, t, c in zip(names, tcodes, counts):
-            nbytes = n * np.dtype(t).itemsize * c
-            vals = np.frombuffer(raw, dtype="<" + t, count=n * c, offset=pos)
-            rec[fn] = vals.reshape(n, c) if c > 1 else vals
-            pos += nbytes
-        short = "pcd-binary-compressed"
-    else:
-        raise ScanToCADError(f"'{name}': unknown PCD DATA kind '{data_kind}'.")
+        left = _remaining(f)
+        if data_kind == "ascii":
+            if n > left:  # a row takes at least 2 bytes
+                raise ScanToCADError(
+                    f"'{name}': the header promises {n} points but the file holds only {left} bytes "
+                    "after its header."
+                )
+            ncols = sum(counts)
+            rows = _Rows(name, ncols, n, what="point line")
+            for block in _text_blocks(f, name):
+                rows.add([ln for ln in block.split(b"\n") if ln.strip()])
+                if rows.full:
+                    break
+            if rows.n < n:
+                raise ScanToCADError(f"'{name}': the header promises {n} points but the file holds only {rows.n}.")
+            table = rows.table()
+            rec = np.empty(n, dtype=dtype)
+            col = 0
+            for fn, c in zip(names, counts):
+                vals = table[:, col:col + c]
+                if fn in ("rgb", "rgba"):  # ascii rgb is the float/uint whose bits hold the colour
+                    rec[fn] = vals[:, 0].astype(rec.dtype[fn])
+                else:
+                    rec[fn] = vals[:, 0] if c == 1 else vals
+                col += c
+            short = "pcd-ascii"
+        elif data_kind == "binary":
+            need = n * dtype.itemsize
+            if need > left:
+                raise ScanToCADError(
+                    f"'{name}' is truncated: the header promises {n} points but the file holds only "
+                    f"{left // dtype.itemsize}."
+                )
+            body = f.read(need)
+            if len(body) < need:
+                raise ScanToCADError(f"'{name}' is truncated: it ended while its points were read.")
+            rec = np.frombuffer(body, dtype=dtype, count=n)
+            short = "pcd-binary"
+        else:
+            sizes_ = f.read(8)
+            if len(sizes_) < 8:
+                raise ScanToCADError(f"'{name}' is truncated: the compressed body is missing.")
+            csize, usize = struct.unpack("<II", sizes_)
+            if usize != n * dtype.itemsize:
+                raise ScanToCADError(
+                    f"'{name}': the compressed body holds {usize} bytes but {n} points need {n * dtype.itemsize}."
+                )
+            if csize > left - 8:
+                raise ScanToCADError(
+                    f"'{name}' is truncated: the compressed body is shorter than its header says "
+                    f"({left - 8} of {csize} bytes)."
+                )
+            if usize > LZF_MAX_RATIO * csize:
+                raise ScanToCADError(
+                    f"'{name}': the compressed body claims {usize} bytes uncompressed, more than its "
+                    f"{csize} compressed bytes can hold."
+                )
+            packed = f.read(csize)
+            try:
+                raw = lzf_decompress(packed, usize)
+            except ValueError as exc:
+                raise ScanToCADError(f"'{name}': the compressed body is damaged ({exc}).") from None
+            # binary_compressed stores each field's values contiguously (structure of arrays)
+            rec = np.empty(n, dtype=dtype)
+            pos = 0
+            for fn, t, c in zip(names, tcodes, counts):
+                vals = np.frombuffer(raw, dtype="<" + t, count=n * c, offset=pos)
+                rec[fn] = vals.reshape(n, c) if c > 1 else vals
+                pos += n * np.dtype(t).itemsize * c
+            short = "pcd-binary-compressed"
 
-    present = set(names)
+    single = {fn for fn, c in zip(names, counts) if c == 1}  # only these can be a point's attribute
     dtypes = {fn: np.dtype(t) for fn, t in zip(names, tcodes)}
-    out = _fields_from_columns(lambda k: rec[k], present, dtypes)
-    for packed in ("rgb", "rgba"):
-        if packed in present and "colors" not in out:
-            out["colors"] = _unpack_rgb(np.ascontiguousarray(rec[packed]).astype(rec.dtype[packed]))
+    out = _fields_from_columns(lambda k: rec[k], single, dtypes)
+    for packed_name in ("rgb", "rgba"):
+        if packed_name in single and "colors" not in out:
+            out["colors"] = _unpack_rgb(np.ascontiguousarray(rec[packed_name]).astype(rec.dtype[packed_name]))
     return out, short
 
 
@@ -557,38 +833,50 @@ def _read_text(path: str, ext: str) -> tuple[dict, str]:
     """Whitespace- or comma-separated columns: x y z [r g b] [intensity].
 
     PTS (Leica) uses x y z intensity [r g b] and may start with a point count.
+    Parsed TEXT_BLOCK_BYTES at a time: memory is the table of numbers plus one block.
     """
     name = os.path.basename(path)
-    with open(path, "rb") as f:
-        body = f.read()
-    body = body.replace(b",", b" ").replace(b";", b" ")
-    lines = [ln for ln in (l.strip() for l in body.split(b"\n"))
-             if ln and not ln.startswith(b"#") and not ln.startswith(b"//")]
-    if not lines:
-        raise ScanToCADError(f"'{name}' holds no points.")
+    rows = None
     promised = None
-    first = lines[0].split()
-    if len(first) == 1:
-        try:
-            promised = int(first[0])
-        except ValueError:
-            raise ScanToCADError(f"'{name}' has text where numbers belong: '{first[0][:20].decode('latin-1')}'.") from None
-        lines = lines[1:]
-        if promised == 0 or not lines:
-            raise ScanToCADError(f"'{name}' holds 0 points.")
-        if len(lines) < promised:
-            raise ScanToCADError(f"'{name}': the header promises {promised} points but the file holds only {len(lines)}.")
-        lines = lines[:promised]
-    ncols = len(lines[0].split())
-    if ncols < 3:
-        raise ScanToCADError(f"'{name}': each line needs at least x y z (found {ncols} values).")
-    tokens = b" ".join(lines).split()
-    if len(tokens) != len(lines) * ncols:
-        bad = next(i for i, ln in enumerate(lines) if len(ln.split()) != ncols)
-        raise ScanToCADError(
-            f"'{name}': data line {bad + 1} has {len(lines[bad].split())} values; the first has {ncols}."
-        )
-    table = _parse_numbers(tokens, name).reshape(len(lines), ncols)
+    first_seen = False
+    with open(path, "rb") as f:
+        for block in _text_blocks(f, name):
+            block = block.replace(b",", b" ").replace(b";", b" ")
+            lines = [ln for ln in (l.strip() for l in block.split(b"\n"))
+                     if ln and not ln.startswith(b"#") and not ln.startswith(b"//")]
+            if rows is None:
+                if not lines:
+                    continue
+                if not first_seen:
+                    first_seen = True
+                    first = lines[0].split()
+                    if len(first) == 1:
+                        try:
+                            promised = int(first[0])
+                        except ValueError:
+                            raise ScanToCADError(
+                                f"'{name}' has text where numbers belong: '{first[0][:20].decode('latin-1')}'."
+                            ) from None
+                        if promised < 0:
+                            raise ScanToCADError(f"'{name}': the point count on its first line is {promised}.")
+                        if promised == 0:
+                            raise ScanToCADError(f"'{name}' holds 0 points.")
+                        lines = lines[1:]
+                        if not lines:
+                            continue
+                ncols = len(lines[0].split())
+                if ncols < 3:
+                    raise ScanToCADError(f"'{name}': each line needs at least x y z (found {ncols} values).")
+                rows = _Rows(name, ncols, promised)
+            rows.add(lines)
+            if rows.full:
+                break
+    if rows is None:
+        raise ScanToCADError(f"'{name}' holds {'0' if promised else 'no'} points.")
+    if promised is not None and rows.n < promised:
+        raise ScanToCADError(f"'{name}': the header promises {promised} points but the file holds only {rows.n}.")
+    table = rows.table()
+    ncols = rows.ncols
     out: dict = {"xyz": table[:, :3]}
     rgb = None
     if ext == ".pts" and ncols in (4, 7):
@@ -602,19 +890,102 @@ def _read_text(path: str, ext: str) -> tuple[dict, str]:
         if ncols == 7:
             out["intensity"] = table[:, 6]
     if rgb is not None:
-        out["colors"] = (rgb / 255.0 if np.nanmax(rgb) > 1.0 else rgb).astype(np.float32)
+        out["colors"] = (rgb / 255.0 if _finite_max(rgb) > 1.0 else rgb).astype(np.float32)
     return out, ext.lstrip(".")
 
 
 # --------------------------------------------------------------- LAS/LAZ
 
+#: The least header size of LAS 1.<minor>, and the size of each point format's record.
+_LAS_HEADER_SIZES = {0: 227, 1: 227, 2: 227, 3: 235, 4: 375}
+_LAS_POINT_SIZES = {0: 20, 1: 28, 2: 26, 3: 34, 4: 57, 5: 63, 6: 30, 7: 36, 8: 38, 9: 59, 10: 67}
+
+
+def _check_las_header(path: str, name: str) -> None:
+    """Every count and offset of a LAS/LAZ header against the file's size, before laspy
+    reads anything (laspy trusts them: a VLR count of 2^31 reads past the end forever)."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(375)
+    if head[:4] != b"LASF":
+        raise ScanToCADError(f"'{name}' is not a LAS file (it does not start with 'LASF').")
+    if len(head) < 227:
+        raise ScanToCADError(f"'{name}' is truncated: {len(head)} bytes, less than a LAS header (227).")
+    major, minor = head[24], head[25]
+    if major != 1 or minor not in _LAS_HEADER_SIZES:
+        raise ScanToCADError(f"'{name}': LAS version {major}.{minor} is not one of 1.0 to 1.4.")
+    header_size, point_offset, n_vlrs = struct.unpack_from("<HII", head, 94)
+    fmt_id, rec_len, count = struct.unpack_from("<BHI", head, 104)
+    least = _LAS_HEADER_SIZES[minor]
+    if header_size < least:
+        raise ScanToCADError(
+            f"'{name}': the LAS header size is {header_size} bytes; LAS 1.{minor} needs at least {least}."
+        )
+    if len(head) < least or header_size > size:
+        raise ScanToCADError(f"'{name}' is truncated: the file ends inside its LAS header.")
+    if not header_size <= point_offset <= size:
+        raise ScanToCADError(
+            f"'{name}': the LAS header puts the points at byte {point_offset}, outside the file's "
+            f"{header_size} to {size}."
+        )
+    room = point_offset - header_size
+    if n_vlrs > MAX_LAS_VLRS or n_vlrs * 54 > room:
+        raise ScanToCADError(
+            f"'{name}': the LAS header lists {n_vlrs} variable-length records, but only {room} bytes "
+            "lie between the header and the points (each record takes at least 54)."
+        )
+    base = fmt_id & 0x3F
+    compressed = bool(fmt_id & 0xC0) or name.lower().endswith(".laz")
+    if base not in _LAS_POINT_SIZES:
+        raise ScanToCADError(f"'{name}': LAS point format {base} is not one of 0 to 10.")
+    if rec_len < _LAS_POINT_SIZES[base]:
+        raise ScanToCADError(
+            f"'{name}': the LAS point record length is {rec_len} bytes; point format {base} needs "
+            f"{_LAS_POINT_SIZES[base]}."
+        )
+    if minor >= 4:
+        start_evlr, n_evlrs, count = struct.unpack_from("<QIQ", head, 235)
+        if n_evlrs and (n_evlrs > MAX_LAS_VLRS or start_evlr < point_offset
+                        or start_evlr + 60 * n_evlrs > size):
+            raise ScanToCADError(
+                f"'{name}': the LAS header lists {n_evlrs} extended records at byte {start_evlr}, "
+                f"which the file's {size} bytes cannot hold."
+            )
+    body = size - point_offset
+    if compressed:
+        if count * rec_len > LAZ_MAX_RATIO * body:
+            raise ScanToCADError(
+                f"'{name}': the LAS header promises {count} points, more than {body} compressed bytes can hold."
+            )
+    elif count * rec_len > body:
+        raise ScanToCADError(
+            f"'{name}' is truncated: the LAS header promises {count} points but the file holds only "
+            f"{body // rec_len}."
+        )
+
+
 def _read_las(path: str) -> tuple[dict, str]:
     name = os.path.basename(path)
+    _check_las_header(path, name)
     import laspy  # heavy; only when a LAS file is read
     from laspy.errors import LaspyException
 
     try:
         las = laspy.read(path)
+        n = len(las.points)
+        if n == 0:
+            raise ScanToCADError(f"'{name}' holds 0 points.")
+        out: dict = {"xyz": np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])}
+        dims = set(las.point_format.dimension_names)
+        if {"red", "green", "blue"} <= dims:
+            rgb = np.column_stack([np.asarray(las.red), np.asarray(las.green),
+                                   np.asarray(las.blue)]).astype(np.float32)
+            scale = 255.0 if rgb.size and rgb.max() <= 255 else 65535.0
+            out["colors"] = rgb / scale
+        if "intensity" in dims:
+            out["intensity"] = np.asarray(las.intensity).astype(np.float32)
+    except (ScanToCADError, MemoryError, PermissionError):
+        raise
     except LaspyException as exc:
         msg = str(exc)
         if "backend" in msg.lower() or "laz" in msg.lower():
@@ -622,17 +993,9 @@ def _read_las(path: str) -> tuple[dict, str]:
                 f"'{name}' is LAZ-compressed and no LAZ decoder is installed "
                 "(install the 'lazrs' or 'laszip' Python package)."
             ) from None
-        raise ScanToCADError(f"'{name}' is not a valid LAS file: {msg}") from None
-    except (ValueError, EOFError) as exc:
-        raise ScanToCADError(f"'{name}' is not a valid or complete LAS file: {exc}") from None
-    if len(las.points) == 0:
-        raise ScanToCADError(f"'{name}' holds 0 points.")
-    out: dict = {"xyz": np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])}
-    dims = set(las.point_format.dimension_names)
-    if {"red", "green", "blue"} <= dims:
-        rgb = np.column_stack([np.asarray(las.red), np.asarray(las.green), np.asarray(las.blue)]).astype(np.float32)
-        scale = 255.0 if rgb.size and rgb.max() <= 255 else 65535.0
-        out["colors"] = rgb / scale
-    if "intensity" in dims:
-        out["intensity"] = np.asarray(las.intensity).astype(np.float32)
+        raise ScanToCADError(f"'{name}' is not a valid LAS file: {msg[:200]}") from None
+    except Exception as exc:  # struct.error, OverflowError, ValueError, EOFError, ... from laspy
+        raise ScanToCADError(
+            f"'{name}' is not a valid or complete LAS file ({type(exc).__name__}: {str(exc)[:200]})."
+        ) from None
     return out, "laz" if path.lower().endswith(".laz") else "las"
