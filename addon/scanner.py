@@ -422,3 +422,116 @@ def mesh_bounds(V) -> tuple[np.ndarray, np.ndarray]:
 
 __all__: Sequence[str] = ["Sensor", "SENSORS", "get_sensor", "sample_surface", "look_at",
                           "random_sensor_poses", "scan_mesh", "hpr_scan", "resample", "mesh_bounds"]
+
+
+# ---------------------------------------------------------------- depth frames and fused (TSDF) scans
+#: Kinect v1 depth from disparity: z = b f / d, the disparity d in steps of 1/8 pixel
+#: (baseline b 7.5 cm, focal f 580 px): the depth step grows with z^2 (3 mm at 1 m, 2.6 cm at 3 m).
+_KINECT_BF = 0.075 * 580.0
+_KINECT_DISPARITY_STEP = 1.0 / 8.0
+
+
+def kinect_quantise(z) -> np.ndarray:
+    """Depth (m) rounded to the Kinect v1's disparity steps (coarser with range); 0 stays 0."""
+    z = np.asarray(z, dtype=np.float64)
+    out = np.zeros_like(z)
+    ok = z > 0
+    disp = np.round(_KINECT_BF / z[ok] / _KINECT_DISPARITY_STEP) * _KINECT_DISPARITY_STEP
+    out[ok] = np.where(disp > 0, _KINECT_BF / np.maximum(disp, 1e-9), 0.0)
+    return out
+
+
+def depth_image(V, F, pose, sensor: str | Sensor, rng: np.random.Generator, *, noise: bool = True,
+                quantise: bool = False, grazing: bool = True, scene=None) -> np.ndarray:
+    """One pinhole sensor's depth frame of a mesh: (height, width) float32 depth along the
+    optical axis (m), 0 where nothing is hit within the sensor's range (or the hit was dropped
+    as grazing). Noise sigma(z) along the axis as scan_mesh adds it; `quantise`: Kinect v1
+    disparity steps (kinect_quantise). `scene`: a RaycastingScene of (V, F) to reuse."""
+    import open3d as o3d
+
+    sensor = get_sensor(sensor)
+    if sensor.kind != "pinhole":
+        raise ScanToCADError(f"depth_image needs a pinhole sensor, '{sensor.name}' is {sensor.kind}")
+    if scene is None:
+        V, F = _check_mesh(V, F)
+        scene = _make_scene(V, F)
+    pose = np.asarray(pose, dtype=np.float64)
+    R, t = pose[:3, :3], pose[:3, 3]
+    d_cam = _pinhole_grid(sensor).reshape(-1, 3)
+    rays = np.empty((len(d_cam), 6), dtype=np.float32)
+    rays[:, :3] = t
+    np.matmul(d_cam, R.T.astype(np.float32), out=rays[:, 3:])
+    hit = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+    r = hit["t_hit"].numpy().astype(np.float64)
+    z = r * d_cam[:, 2]
+    ok = np.isfinite(r) & (r >= sensor.min_range) & (r <= sensor.max_range)
+    if grazing:
+        nrm = hit["primitive_normals"].numpy()
+        cosang = np.abs(np.einsum("ij,ij->i", nrm, rays[:, 3:]))
+        ang = np.degrees(np.arccos(np.minimum(cosang, 1.0)))
+        p_drop = np.clip((ang - sensor.grazing_deg) / (sensor.grazing_max_deg - sensor.grazing_deg), 0, 1)
+        ok &= rng.random(len(r)) >= p_drop
+    z = np.where(ok, z, 0.0)
+    if noise:
+        z = np.where(ok, z + rng.normal(0.0, 1.0, len(z)) * sensor.sigma(z), 0.0)
+    if quantise:
+        z = kinect_quantise(z)
+    return z.reshape(sensor.height, sensor.width).astype(np.float32)
+
+
+def fused_scan(V, F, poses, sensor: str | Sensor, rng: np.random.Generator, *, voxel: float = 0.015,
+               sdf_trunc: float | None = None, depth_trunc: float = 4.0, noise: bool = True,
+               quantise: bool = True, bounds=None) -> tuple[np.ndarray, dict]:
+    """A fused RGB-D reconstruction as capture apps make it: every pose's depth frame
+    (depth_image) integrated into a TSDF volume, then the extracted mesh's vertices as the
+    cloud (smooth, with holes where no view saw the surface).
+
+    open3d's ScalableTSDFVolume is tried first; where it integrates nothing (the open3d
+    0.20 CPU wheel of this project's environment extracts an empty mesh from it, even for
+    a flat wall at 1.5 m) a UniformTSDFVolume over the cube `bounds` ((lo (3,), hi (3,)),
+    default the mesh's box) is used, and only what lies in that cube is fused.
+
+    Returns points (N,3) float64 and info {"n_views", "n_points", "triangles" (M,3) int64,
+    "volume": "scalable" or "uniform"}."""
+    import open3d as o3d
+
+    sensor = get_sensor(sensor)
+    V, F = _check_mesh(V, F)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    scene = _make_scene(V, F)
+    f = sensor.focal
+    intr = o3d.camera.PinholeCameraIntrinsic(sensor.width, sensor.height, f, f,
+                                             0.5 * sensor.width - 0.5, 0.5 * sensor.height - 0.5)
+    integ = o3d.pipelines.integration
+    trunc = sdf_trunc or 4.0 * voxel
+    grey = o3d.geometry.Image(np.full((sensor.height, sensor.width, 3), 128, np.uint8))
+    frames = []
+    for pose in poses:
+        depth = depth_image(V, F, pose, sensor, rng, noise=noise, quantise=quantise, scene=scene)
+        frames.append(o3d.geometry.RGBDImage.create_from_color_and_depth(
+            grey, o3d.geometry.Image(depth), depth_scale=1.0, depth_trunc=depth_trunc,
+            convert_rgb_to_intensity=False))
+
+    def fuse(vol):
+        for rgbd, pose in zip(frames, poses):
+            vol.integrate(rgbd, intr, np.linalg.inv(pose))
+        return vol.extract_triangle_mesh()
+
+    kind = "scalable"
+    mesh = fuse(integ.ScalableTSDFVolume(voxel_length=voxel, sdf_trunc=trunc,
+                                         color_type=integ.TSDFVolumeColorType.NoColor))
+    if len(mesh.vertices) == 0:
+        kind = "uniform"
+        lo, hi = (V.min(axis=0), V.max(axis=0)) if bounds is None else \
+            (np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64))
+        length = float(np.max(hi - lo)) + 2.0 * trunc
+        res = max(8, int(np.ceil(length / voxel)))
+        mesh = fuse(integ.UniformTSDFVolume(length=res * voxel, resolution=res, sdf_trunc=trunc,
+                                            color_type=integ.TSDFVolumeColorType.NoColor,
+                                            origin=(lo - trunc).reshape(3, 1)))
+    pts = np.asarray(mesh.vertices, dtype=np.float64)
+    return pts, {"n_views": len(poses), "n_points": len(pts), "volume": kind,
+                 "triangles": np.asarray(mesh.triangles, dtype=np.int64)}
+
+
+__all__ = list(__all__) + ["kinect_quantise", "depth_image", "fused_scan"]
