@@ -71,8 +71,8 @@ def cmd_import(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- reconstruct
 
 def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    # Defaults (None) come from addon.reconstruct.ReconstructSettings, imported only when
-    # the command runs (the core loads open3d).
+    from .addon.reconstruct.settings import knobs  # the declaration alone (no open3d)
+
     p = sub.add_parser("reconstruct", help="reconstruct a scan into fitted parametric templates "
                                            "(.blend, optional .glb, JSON report, preview image)")
     p.add_argument("scan", help="scan file (ply/pcd/xyz/pts/txt/las/laz)")
@@ -80,23 +80,24 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--glb", help="also write the fitted objects as binary glTF (scan's original coordinates)")
     p.add_argument("--report", help="also write the JSON report (schema in README.md)")
     p.add_argument("--render", help="also render a preview .png (Cycles, headless)")
-    p.add_argument("--model", choices=["auto", "furniture", "robot"], default="auto",
-                   help="identification model (default auto: every installed model)")
     p.add_argument("--model-file", action="append", default=None, metavar="ONNX",
                    help="use this .onnx model (with its .json beside it) instead of onnx/*.onnx; repeatable")
-    p.add_argument("--no-refine", action="store_true", help="skip the parameter/pose refinement")
-    p.add_argument("--voxel", type=float, default=None,
-                   help="processing voxel size in metres (default 0.02)")
-    p.add_argument("--cluster-eps", type=float, default=None,
-                   help="clustering distance in metres (default 0.08)")
-    p.add_argument("--min-points", type=int, default=None,
-                   help="smallest cluster in processing points (default 120)")
-    p.add_argument("--confidence", type=float, default=None,
-                   help="confidence threshold in [0, 1] (default 0.5)")
-    p.add_argument("--up-axis", default="auto", choices=["auto", "+z", "-z", "+y", "-y", "+x", "-x"],
-                   help="up direction of the scan (default auto)")
+    # The settings with a flag of their own (ReconstructSettings metadata); None = the default.
+    for f in knobs():
+        m = f.metadata
+        if not m["cli"]:
+            continue
+        if m["kind"] is bool:
+            p.add_argument(m["cli"], dest=f.name, action="store_const", const=not f.default, default=None,
+                           help=f"{m['label'].lower()} {'off' if f.default else 'on'}: {m['doc'].lower()}")
+            continue
+        choices = [o[0] for o in m["options"]] or None
+        unit = " m" if m["unit"] == "m" else ""
+        p.add_argument(m["cli"], dest=f.name, type=m["kind"], default=None, choices=choices,
+                       help=f"{m['doc']} (default {f.default}{unit})")
     p.add_argument("--setting", action="append", default=[], metavar="NAME=VALUE",
-                   help="set any other pipeline setting (addon/reconstruct.py ReconstructSettings); repeatable")
+                   help="set any other pipeline setting (addon/reconstruct/settings.py ReconstructSettings, "
+                        "docs/tuning.md); repeatable")
     p.add_argument("--deviation-range", type=float, default=0.05,
                    help="deviation in metres shown red in the colour map (default 0.05)")
     p.add_argument("--radius", type=float, default=0.005, help="point radius in metres (default 0.005)")
@@ -116,23 +117,22 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     import json
     import time
 
-    from .addon.reconstruct import ReconstructSettings
+    from .addon.reconstruct.settings import ReconstructSettings, knobs, override_settings, setting_items
 
     _check_out(args.output, ".blend", "Output")
     _check_out(args.glb, ".glb", "--glb")
     _check_out(args.report, ".json", "--report")
     _check_out(args.render, ".png", "--render")
-    settings = ReconstructSettings(up_axis=args.up_axis, model=args.model, refine=not args.no_refine)
-    for name, value in (("voxel_size", args.voxel), ("cluster_eps", args.cluster_eps),
-                        ("min_cluster_points", args.min_points), ("confidence_threshold", args.confidence)):
+    settings = ReconstructSettings()
+    for f in knobs():
+        value = getattr(args, f.name, None) if f.metadata["cli"] else None
         if value is not None:
-            setattr(settings, name, value)
+            setattr(settings, f.name, value)
+    override_settings(settings, setting_items(args.setting))
+    settings.validate()  # before anything is read or created
     from .operators import export, jobs, reconstruct_ops  # imports bpy
 
-    jobs.override_settings(settings, jobs.setting_items(args.setting))
-    settings.validate()  # before anything is read or created
-
-    models = jobs.find_models(args.model, args.model_file)  # fails fast when no model is installed
+    models = jobs.find_models(settings.model, args.model_file)  # fails fast when no model is installed
     if not args.keep_scene:
         reset_blender()
     reconstruct_ops.ensure_properties()  # the results list is saved in the .blend

@@ -19,9 +19,7 @@ from .preprocess import preprocess_points, preprocess_variants, resolve_settings
 from .registry import PACKAGE_ROOT, Registry, TemplateClass, load_registry
 
 ONNX_DIR = os.path.join(PACKAGE_ROOT, "onnx")
-#: Rows per onnxruntime call (Model.run). 256 clouds x 4 variants of the furniture model in
-#: one call took 1.4 GB more peak memory, in calls of 32 rows 0.5 GB (most of it the inputs
-#: themselves), in the same time.
+#: Rows per onnxruntime call (Model.run): bounds the peak memory of a batch (docs/tuning.md).
 RUN_CHUNK = 32
 
 
@@ -274,11 +272,8 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
-    # No busy-waiting between calls: onnxruntime's worker threads otherwise spin after each
-    # run and take the second core from the numpy work that follows it (outlier removal,
-    # measuring, placement). On the 2-core machine, Model.predict at batch 1 in alternating
-    # blocks: 21.9 ms spinning against 14.2 ms not (docs/results.md); onnxruntime alone is
-    # not slower without it.
+    # No busy-waiting between calls: spinning threads take a core from the numpy work that
+    # follows each run (docs/tuning.md).
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         session = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])

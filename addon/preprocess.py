@@ -21,7 +21,7 @@ from .errors import ScanToCADError
 
 #: Default settings; stored verbatim in every model's metadata JSON.
 DEFAULT_SETTINGS: dict = {
-    "grid": 24,            # G: voxels per side (24: 5x faster to train than 32 on CPU)
+    "grid": 24,            # G: voxels per side (docs/tuning.md)
     "canonical_yaw": True,  # rotate about Z so the major horizontal axis is +X
     "channels": ["occupancy", "density", "height"],
     "min_points": 16,
@@ -236,12 +236,9 @@ def variant_points(pts: np.ndarray, k: int, mirror: bool = True) -> np.ndarray:
 #: With `subsets` (`preprocess_variants`), a cloud of at least 2 x SUBSET_POINTS finite
 #: points has as its test-time variants disjoint random subsets of SUBSET_POINTS points
 #: each, as many as it holds up to the number asked for, each cleaned of outliers on its
-#: own: each is a cloud like the 2048-point clouds the networks were trained on (outlier
-#: removal included: at 4x the density it keeps other points), and their sampling errors
-#: are independent. Where those dominate (an isolated object scanned densely) the average
-#: over subsets gains more than the mirrored and jittered copies of one cloud; on clusters
-#: cut out of rooms it gained nothing (docs/results.md, "Test-time variants from disjoint
-#: subsets"; ReconstructSettings.subset_models, off by default).
+#: own: each is a cloud like the 2048-point clouds the networks were trained on, and their
+#: sampling errors are independent (for densely scanned single objects; what it gains:
+#: docs/tuning.md, ReconstructSettings.subset_models).
 SUBSET_POINTS = 2048
 
 

@@ -142,57 +142,14 @@ def find_models(selected: str = "auto", paths=None, registry: Registry | None = 
     return models
 
 
-def setting_items(items) -> dict:
-    """["NAME=VALUE", ...] (the CLI's and the benchmark's --setting) -> {name: value} for
-    override_settings."""
-    overrides = {}
-    for item in items or ():
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ScanToCADError(f"--setting needs NAME=VALUE, got '{item}'.")
-        overrides[name.strip()] = value.strip()
-    return overrides
+def __getattr__(name: str):
+    # The settings' text parsing lives beside the settings (addon/reconstruct/settings.py);
+    # these names stay importable from here.
+    if name in ("setting_items", "override_settings", "parse_overrides"):
+        from ..addon.reconstruct import settings
 
-
-def override_settings(settings, overrides) -> object:
-    """Set ReconstructSettings fields from a mapping {name: value} (scripts, the
-    operator's Advanced field, the CLI's --setting), type-checked; returns settings."""
-    import dataclasses
-
-    fields = {f.name: f for f in dataclasses.fields(settings)}
-    for name, value in dict(overrides or {}).items():
-        if name not in fields:
-            raise ScanToCADError(f"Unknown setting '{name}'. Known: {', '.join(fields)}.")
-        kind = type(getattr(settings, name))
-        try:
-            if kind is bool and isinstance(value, str):
-                if value.lower() not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
-                    raise ValueError(value)
-                value = value.lower() in ("true", "1", "yes", "on")
-            elif kind is int and isinstance(value, float) and not value.is_integer():
-                raise ValueError(value)
-            elif kind in (list, dict) and isinstance(value, str):  # --setting refine_plateau=[]
-                value = json.loads(value)
-                if not isinstance(value, kind):
-                    raise ValueError(value)
-            value = kind(value)
-        except (TypeError, ValueError):
-            raise ScanToCADError(f"Setting {name} needs a {kind.__name__}, got {value!r}.") from None
-        setattr(settings, name, value)
-    return settings
-
-
-def parse_overrides(text: str) -> dict:
-    """The operator's Advanced field: a JSON object, or empty."""
-    if not text or not text.strip():
-        return {}
-    try:
-        out = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ScanToCADError(f"Advanced settings must be a JSON object like {{\"min_fitness\": 0.5}}: {exc}") from None
-    if not isinstance(out, dict):
-        raise ScanToCADError("Advanced settings must be a JSON object like {\"min_fitness\": 0.5}.")
-    return out
+        return getattr(settings, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass

@@ -16,77 +16,63 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
 from ..addon.errors import Cancelled, ScanToCADError
 from . import jobs
 
-MODEL_ITEMS = [
-    ("auto", "Auto", "Every installed model: furniture first, the robot where no furniture fits; the best fit wins"),
-    ("furniture", "Furniture", "Chairs and tables"),
-    ("robot", "Robot", "The 4-axis robot"),
-]
+def _settings():
+    # The settings' declaration alone (the stages, and open3d, load when a run starts).
+    from ..addon.reconstruct import settings
+
+    return settings
 
 
-def _defaults():
-    # The pipeline's own defaults (imported lazily: the core loads open3d).
-    from ..addon.reconstruct import ReconstructSettings
-
-    return ReconstructSettings()
+def _property(f):
+    """The Blender property of a ReconstructSettings field, from its metadata."""
+    m = f.metadata
+    common = dict(name=m["label"], description=m["doc"], default=f.default)
+    if m["options"]:
+        return EnumProperty(items=[tuple(o) for o in m["options"]], **common)
+    if m["kind"] is bool:
+        return BoolProperty(**common)
+    limits = {k: v for k, v in (("min", m["lo"]), ("max", m["hi"])) if v is not None}
+    if m["soft"]:
+        limits["soft_min"], limits["soft_max"] = m["soft"]
+    if m["kind"] is int:
+        return IntProperty(**common, **limits)
+    if m["unit"] == "m":
+        limits.update(unit="LENGTH", precision=3)
+    elif m["unit"] == "share":
+        limits["subtype"] = "FACTOR"
+    return FloatProperty(**common, **limits)
 
 
 def settings_properties() -> dict:
-    """The settings a user can change, with the pipeline's defaults; shared by the
-    scene's sidebar settings and the operator."""
-    d = _defaults()
-    return {
-        "model": EnumProperty(name="Model", items=MODEL_ITEMS, default="auto",
-                              description="Which identification model to use"),
-        "model_file": StringProperty(name="Model File", subtype="FILE_PATH", default="",
-                                     description="Optional .onnx model (with its .json) instead of the "
-                                                 "installed ones"),
-        "voxel_size": FloatProperty(name="Voxel Size", default=d.voxel_size, min=0.002, soft_max=0.1,
-                                    unit="LENGTH", precision=3,
-                                    description="Processing grid (the scan's points are never changed)"),
-        "cluster_eps": FloatProperty(name="Cluster Distance", default=d.cluster_eps, min=0.005, soft_max=0.3,
-                                     unit="LENGTH", precision=3,
-                                     description="DBSCAN neighbourhood: points closer than this join one object"),
-        "cluster_min_points": IntProperty(name="Min Neighbours", default=d.cluster_min_points, min=1,
-                                          soft_max=100, description="DBSCAN core-point neighbours"),
-        "min_cluster_points": IntProperty(name="Min Points", default=d.min_cluster_points, min=1,
-                                          soft_max=5000,
-                                          description="Clusters with fewer processing points are clutter"),
-        "confidence_threshold": FloatProperty(name="Confidence", default=d.confidence_threshold, min=0.0,
-                                              max=1.0, subtype="FACTOR",
-                                              description="Below this a cluster stays unidentified"),
-        "test_time_variants": IntProperty(name="Network Passes", default=d.test_time_variants, min=1, max=16,
-                                          description="Passes of the network per cluster, averaged: the "
-                                                      "cluster and variants of it (mirrored, subsets). "
-                                                      "1 is fastest, 4 estimates better"),
-        "refine": BoolProperty(name="Refine", default=d.refine,
-                               description="Adjust parameters and pose to minimise the point-to-mesh "
-                                           "distance after the network's estimate"),
-        "advanced": StringProperty(name="Advanced", default="",
-                                   description="JSON object overriding any other pipeline setting, "
-                                               "e.g. {\"refine_evaluations\": 50, \"min_extent\": 0.1}"),
+    """The settings a user can change (the fields of ReconstructSettings marked for the
+    sidebar, with its defaults, then the Blender-side ones), in the sidebar's order;
+    shared by the scene's sidebar settings and the operator."""
+    st = _settings()
+    props = {f.name: _property(f) for f in st.user_knobs()}
+    props.update({
         "deviation_range": FloatProperty(name="Colour Range", default=jobs.DEFAULT_DEVIATION_RANGE, min=0.0005,
                                          soft_max=0.5, unit="LENGTH", precision=3,
                                          description="Deviation shown as red (blue = on the surface)"),
-    }
+        "model_file": StringProperty(name="Model File", subtype="FILE_PATH", default="",
+                                     description="Optional .onnx model (with its .json) instead of the "
+                                                 "installed ones"),
+        "advanced": StringProperty(name="Advanced", default="",
+                                   description="JSON object overriding any other pipeline setting, "
+                                               f"e.g. {st.example_override()}"),
+    })
+    return props
 
 
-SETTING_NAMES = ["model", "model_file", "voxel_size", "cluster_eps", "cluster_min_points",
-                 "min_cluster_points", "confidence_threshold", "test_time_variants", "refine", "advanced",
-                 "deviation_range"]
+SETTING_NAMES = list(settings_properties())
 
 
 def build_settings(props):
     """ReconstructSettings from an object holding the properties above."""
-    d = _defaults()
-    d.model = props.model
-    d.voxel_size = float(props.voxel_size)
-    d.cluster_eps = float(props.cluster_eps)
-    d.cluster_min_points = int(props.cluster_min_points)
-    d.min_cluster_points = int(props.min_cluster_points)
-    d.confidence_threshold = float(props.confidence_threshold)
-    d.test_time_variants = int(props.test_time_variants)
-    d.refine = bool(props.refine)
-    return jobs.override_settings(d, jobs.parse_overrides(props.advanced))
+    st = _settings()
+    s = st.ReconstructSettings()
+    for f in st.user_knobs():
+        setattr(s, f.name, f.metadata["kind"](getattr(props, f.name)))
+    return st.override_settings(s, st.parse_overrides(props.advanced))
 
 
 def panel_scan(context):
@@ -402,17 +388,8 @@ class SCAN2CAD_PT_reconstruct(_Child, bpy.types.Panel):
         col = layout.column()
         col.use_property_split = True
         col.use_property_decorate = False
-        col.prop(s, "model")
-        col.prop(s, "voxel_size")
-        col.prop(s, "cluster_eps")
-        col.prop(s, "min_cluster_points")
-        col.prop(s, "cluster_min_points")
-        col.prop(s, "confidence_threshold")
-        col.prop(s, "test_time_variants")
-        col.prop(s, "refine")
-        col.prop(s, "deviation_range")
-        col.prop(s, "model_file")
-        col.prop(s, "advanced")
+        for name in SETTING_NAMES:
+            col.prop(s, name)
         op = layout.operator(SCAN2CAD_OT_reconstruct.bl_idname, icon="MOD_BUILD")
         for name in SETTING_NAMES:
             setattr(op, name, getattr(s, name))

@@ -11,7 +11,7 @@ that must not change behaviour (a refactor).
 Each scan (samples/room.ply and the benchmark rooms of tools/bench_reconstruct.py, seeds
 200000.., generated once into --rooms-dir with ``python -m scan_to_cad rooms`` and shared
 by both runs) goes through the CLI's ``reconstruct`` command in this process; its JSON
-report is written without the timing fields (sorted keys), followed by what the report
+report is written without the timing fields (in the report's own key order), then what it
 rounds: every fitted object's parameters, matrix and deviations at full precision, and
 the scan's per-point attributes (deviation, cluster row) as SHA-256 digests. Two runs
 agree when every file is byte-identical (--compare, or ``diff -r``).
@@ -105,7 +105,7 @@ def run(scans: list[str], out_dir: str) -> None:
             rep.pop("timings_s", None)
             rep["full_precision"] = _full(captured["job"], captured["scan"])
             with open(os.path.join(out_dir, name + ".json"), "w", encoding="utf-8") as fh:
-                json.dump(rep, fh, indent=1, sort_keys=True)
+                json.dump(rep, fh, indent=1)
                 fh.write("\n")
             print(f"{name}: {len(rep['objects'])} objects, {len(rep['unidentified'])} unidentified "
                   f"({time.perf_counter() - t:.1f} s)", flush=True)

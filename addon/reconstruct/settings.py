@@ -1,31 +1,235 @@
-"""Everything the pipeline can be told (ReconstructSettings) and its validation."""
+"""Everything the pipeline can be told: ReconstructSettings, one declaration per knob.
+
+Each field is declared once with `knob`: its default, its range, a label and a one-line
+description, its stage (GROUPS) and whether the sidebar shows it (`user`, its place
+there; the rest are reached through the Advanced field and ``--setting NAME=VALUE``).
+Validation, the sidebar's properties, the CLI's flags and the ``--setting`` names are all
+derived from that metadata. Why each default is what it is: docs/tuning.md.
+"""
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
-from typing import Mapping
+import json
+from dataclasses import dataclass, fields
 
 from ..errors import ScanToCADError
+from .knobs import GROUPS, check_knob, counts_by_group, give_up_pairs, knob, name_list, parameter_lists, plateau_pair
 
 # Likely up directions of the frames scans come in.
 _UP_PRIORS = {"+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0), "+y": (0.0, 1.0, 0.0),
               "-y": (0.0, -1.0, 0.0), "+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0)}
 
-
-# Parameters the refinement's objective moved the wrong way on average on the 80 tuning rooms
-# (seeds 240000.., 260000.., 270000.., 280000..: mean relative error before -> after, in
-# both halves of them): parts under a top or seat that a scan sees in part.
+# Parameters the refinement leaves at the estimate by default (docs/tuning.md, refine_fixed).
 REFINE_FIXED = {
-    "Chair_4": ("rail_seat",),                 # 0.153 -> 0.200
-    "Table_3": ("downLength",),                # 0.088 -> 0.145
-    "Table_4": ("u_len", "u_dia"),             # 0.091 -> 0.112, 0.115 -> 0.132
-    "Table_6": ("leg_angle",),                 # 0.054 -> 0.067
-    # with the parameter stage of 2026-12-16 20:00 (seeds 47/51/53, rooms 300000/310000/330000):
-    "Table_1": ("rail_high",),                 # 0.051 -> 0.062, 0.073 -> 0.122 (the two halves)
+    "Chair_4": ("rail_seat",),
+    "Table_3": ("downLength",),
+    "Table_4": ("u_len", "u_dia"),
+    "Table_6": ("leg_angle",),
+    "Table_1": ("rail_high",),
 }
 
+_MODELS = (("auto", "Auto", "Every installed model: furniture first, the robot where no furniture fits; "
+                            "the best fit wins"),
+           ("furniture", "Furniture", "Chairs and tables"),
+           ("robot", "Robot", "The 4-axis robot"))
+_UP_AXES = (("auto", "Auto", "From the scan: the floor plane, a depth camera's frame"),
+            *((k, k, f"The scan's {k} axis points up") for k in _UP_PRIORS))
 
-def fixed_indices(tc, settings: "ReconstructSettings") -> list[int]:
+
+M, DEG, SHARE = "m", "deg", "share"
+SEG, ID, FIT, REF, FILT = GROUPS
+
+
+@dataclass
+class ReconstructSettings:
+    """Everything the pipeline can be told. Distances in metres."""
+    voxel_size: float = knob(0.02, 0, 1, open_lo=True, unit=M, soft=(0.002, 0.1), user=2, cli="--voxel",
+                             label="Voxel Size", group=SEG,
+                             doc="Processing grid (the scan's points are never changed)")
+    outlier_neighbors: int = knob(16, 1, 1000, label="Outlier Neighbours", group=SEG,
+                                  doc="Statistical outlier removal: neighbours per voxel")
+    outlier_std_ratio: float = knob(2.5, 0, 100, open_lo=True, label="Outlier Ratio", group=SEG,
+                                    doc="Statistical outlier removal: standard deviations kept")
+    up_axis: str = knob("auto", options=_UP_AXES, strict=True, user=9, cli="--up-axis", label="Up Axis",
+                        group=SEG, doc="Up direction of the scan")
+    plane_voxel_size: float = knob(0.05, 0, 1, open_lo=True, unit=M, label="Plane Voxel Size", group=SEG,
+                                   doc="Coarser grid for RANSAC")
+    plane_distance: float = knob(0.025, 0, 1, open_lo=True, unit=M, label="Plane Distance", group=SEG,
+                                 doc="RANSAC inlier distance")
+    ransac_iterations: int = knob(1000, 1, 10000, label="RANSAC Iterations", group=SEG,
+                                  doc="Planes tried per RANSAC plane (each scored on 4000 points)")
+    max_planes: int = knob(10, 0, 100, label="Max Planes", group=SEG, doc="RANSAC planes of the whole scan")
+    min_plane_fraction: float = knob(0.02, 0, 1, unit=SHARE, label="Min Plane Share", group=SEG,
+                                     doc="Stop RANSAC when a plane holds less of the cloud")
+    wall_min_z: float = knob(1.2, 0, 100, unit=M, label="Wall Height", group=SEG,
+                             doc="Walls are searched among the points above this height")
+    max_walls: int = knob(8, 0, 100, label="Max Walls", group=SEG, doc="Walls searched above wall_min_z")
+    min_wall_fraction: float = knob(0.04, 0, 1, unit=SHARE, label="Min Wall Share", group=SEG,
+                                    doc="A wall holds at least this share of the points above wall_min_z")
+    min_wall_width: float = knob(0.7, 0, 100, unit=M, label="Min Wall Width", group=SEG,
+                                 doc="A wall piece reaching above wall_min_z this wide is structural")
+    max_wall_band: float = knob(0.12, 0, 1, unit=M, label="Max Wall Band", group=SEG,
+                                doc="Walls are removed within 3 sigma of their noise, at most this")
+    floor_band: float = knob(0.03, 0, 1, unit=M, label="Floor Band", group=SEG,
+                             doc="Points below this height count as floor (at least)")
+    max_floor_band: float = knob(0.08, 0, 1, unit=M, label="Max Floor Band", group=SEG,
+                                 doc="The floor band grows with the floor's local noise up to this")
+    floor_cell: float = knob(0.5, 0, 100, open_lo=True, unit=M, label="Floor Cell", group=SEG,
+                             doc="Cell size of the local floor-noise estimate")
+    id_floor_cut: float = knob(0.015, 0, 1, unit=M, label="Network Floor Cut", group=ID,
+                               doc="The network also sees a cluster's points down to this height")
+    id_floor_sigmas: float = knob(2.5, 0, 100, label="Network Floor Sigmas", group=ID,
+                                  doc="The same in local floor-noise sigmas, where higher")
+    id_floor_reach: float = knob(0.05, 0, 10, unit=M, label="Network Floor Reach", group=ID,
+                                 doc="Those low points within this (horizontally) of the cluster's own")
+    plane_axis_tolerance_deg: float = knob(10.0, 0, 90, unit=DEG, label="Plane Axis Tolerance", group=SEG,
+                                           doc="Walls, floors, ceilings: vertical or horizontal within this")
+    low_plane_height: float = knob(0.15, 0, 10, unit=M, label="Low Plane Height", group=SEG,
+                                   doc="Large horizontal planes below this are floor remnants")
+    low_plane_keep_reach: float = knob(0.12, 0, 10, unit=M, label="Low Plane Keep Reach", group=SEG,
+                                       doc="A low plane's points within this (horizontally) of points above it stay")
+    sparse_neighbors: int = knob(3, 0, 1000, label="Sparse Neighbours", group=SEG,
+                                 doc="Before DBSCAN, drop points with fewer neighbours within 2.5 voxels")
+    cluster_eps: float = knob(0.08, 0, 10, open_lo=True, unit=M, soft=(0.005, 0.3), user=3, cli="--cluster-eps",
+                              label="Cluster Distance", group=SEG,
+                              doc="DBSCAN neighbourhood: points closer than this join one object")
+    cluster_min_points: int = knob(6, 1, 10000, soft=(1, 100), user=5, label="Min Neighbours", group=SEG,
+                                   doc="DBSCAN core-point neighbours (a thin leg is a line of voxels)")
+    merge_gap: float = knob(0.10, 0, 10, unit=M, label="Merge Gap", group=SEG,
+                            doc="A small cluster this close (box to box) to a larger one joins it")
+    fragment_points: int = knob(400, 0, 10 ** 7, label="Fragment Points", group=SEG,
+                                doc="Clusters with fewer processing points may be merged as fragments")
+    float_merge_overlap: float = knob(0.3, 0, 1, unit=SHARE, label="Float Merge Overlap", group=SEG,
+                                      doc="A floating cluster joins the standing one whose box it overlaps more")
+    min_cluster_points: int = knob(120, 0, 10 ** 7, soft=(1, 5000), user=4, cli="--min-points",
+                                   label="Min Points", group=FILT,
+                                   doc="Clusters with fewer processing points are clutter")
+    min_extent: float = knob(0.15, 0, 100, open_lo=True, unit=M, label="Min Extent", group=FILT,
+                             doc="A cluster whose box's largest side is below this is too small")
+    max_extent: float = knob(2.5, 0, 100, open_lo=True, unit=M, label="Max Extent", group=FILT,
+                             doc="Wider is too large to be furniture (walls, rooms)")
+    max_height: float = knob(2.0, 0, 100, open_lo=True, unit=M, label="Max Height", group=FILT,
+                             doc="Taller is too tall to be furniture")
+    floor_contact: float = knob(0.15, 0, 10, unit=M, label="Floor Contact", group=SEG,
+                                doc="A cluster whose lowest point is higher does not touch the floor")
+    require_floor_contact: bool = knob(False, label="Require Floor Contact", group=FIT,
+                                       doc="Report floating clusters instead of fitting them as standing")
+    float_top_tolerance: float = knob(0.08, 0, 10, unit=M, label="Float Top Tolerance", group=FIT,
+                                      doc="A floating cluster's top lies within this of its template's")
+    poor_fit_every_class: bool = knob(True, label="Poor Fit: Every Class", group=FIT,
+                                      doc="Try every class on a standing cluster that no likely class fits")
+    every_class_min_fitness: float = knob(0.9, 0, 1, unit=SHARE, label="Every-Class Min Fitness", group=FIT,
+                                          doc="Fitness an every-class fit needs (the network's word is missing)")
+    every_class_polish: int = knob(2, 0, 1000, label="Every-Class Polish", group=FIT,
+                                   doc="Classes of the every-class retry finished by fine ICP (0: all)")
+    confidence_threshold: float = knob(0.5, 0, 1, unit=SHARE, user=6, cli="--confidence",
+                                       label="Confidence", group=ID,
+                                       doc="Below this (summed over the candidate classes) a cluster stays "
+                                           "unidentified")
+    max_class_candidates: int = knob(4, 1, 1000, label="Max Class Candidates", group=ID,
+                                     doc="Classes tried by ICP per cluster; the best fit wins")
+    candidate_probability: float = knob(0.1, 0, 1, unit=SHARE, label="Candidate Probability", group=ID,
+                                        doc="A runner-up class is tried from this probability on")
+    class_switch_margin: float = knob(0.2, 0, 1, open_hi=True, unit=SHARE, label="Class Switch Margin",
+                                      group=FIT, doc="A runner-up replaces the network's class if it fits "
+                                                     "this much better")
+    model_switch_margin: float = knob(0.5, 0, 1, open_hi=True, unit=SHARE, label="Model Switch Margin",
+                                      group=FIT, doc="A class of another model replaces the network's if it fits this "
+                                                     "much better")
+    min_extent_ratio: float = knob(0.5, 0, 10, label="Min Extent Ratio", group=FILT,
+                                   doc="A cluster lower or narrower than this x its fitted template is rejected")
+    min_depth_ratio: float = knob(0.25, 0, 10, label="Min Depth Ratio", group=FILT,
+                                  doc="A cluster spanning less than this of its template either way is rejected")
+    reject_distance: float = knob(0.05, 0, 1, unit=M, label="Reject Distance", group=FILT,
+                                  doc="A fit leaving fewer than min_fitness of the points within this is rejected")
+    min_fitness: float = knob(0.85, 0, 1, unit=SHARE, label="Min Fitness", group=FILT,
+                              doc="Share of the points a kept fit has within reject_distance")
+    min_inlier_fitness: float = knob(0.0, 0, 1, unit=SHARE, label="Min Inlier Fitness", group=FILT,
+                                     doc="Share a kept fit has within icp_inlier_distance (0: off)")
+    doubtful_fitness: float = knob(0.83, 0, 1, unit=SHARE, label="Doubtful Fitness", group=FILT,
+                                   doc="A final fit below this fitness is doubtful unless trusted")
+    trusted_confidence: float = knob(0.9, 0, 1, unit=SHARE, label="Trusted Confidence", group=FILT,
+                                     doc="The network's own first choice at this confidence is trusted")
+    duplicate_share: float = knob(0.5, 0, 1, unit=SHARE, label="Duplicate Share", group=FILT,
+                                  doc="A cluster this much on a larger fitted object's mesh is a second fit")
+    same_group_overlap: float = knob(0.5, 0, 1, unit=SHARE, label="Same Group Overlap", group=FILT,
+                                     doc="Of two same-group fits overlapping this much, the smaller is dropped")
+    model: str = knob("auto", options=_MODELS, user=1, cli="--model", label="Model", group=ID,
+                      doc="Identification model: auto (every given model, the best fit wins) or a name")
+    cascade_score: float = knob(0.04, 0, 10, unit=M, label="Cascade Score", group=ID,
+                                doc="Frame-bound models run only where no other model's placement scored "
+                                    "this (0: all)")
+    max_points_per_cluster: int = knob(4096, 1, 10 ** 6, label="Max Points per Cluster", group=ID,
+                                       doc="Points handed to the network per cluster")
+    subset_models: list = knob([], check=name_list, label="Subset Models", group=ID,
+                               doc="Models whose test-time variants are disjoint subsets of a large cluster")
+    test_time_variants: int = knob(4, 1, 16, user=7, label="Network Passes", group=ID,
+                                   doc="Passes of the network per cluster, averaged: the cluster and variants "
+                                       "of it (mirrored, subsets); 1 is fastest, 4 estimates better")
+    icp_yaw_starts: int = knob(6, 1, 360, label="ICP Yaw Starts", group=FIT, doc="ICP starts per class")
+    split_poor_fit_extent: float = knob(1.0, 0, 100, unit=M, label="Split Poor Fit Extent", group=FIT,
+                                        doc="A poorly fitting cluster this wide is split and tried again")
+    footprint_band: float = knob(0.08, 0, 1, unit=M, label="Footprint Band", group=ID,
+                                 doc="Frame-bound models (the robot): the lowest slab that shows the base")
+    footprint_reach: float = knob(0.3, 0, 10, unit=M, label="Footprint Reach", group=ID,
+                                  doc="The base is looked for this far (horizontally) around the cluster")
+    footprint_anchor_height: float = knob(0.3, 0, 10, unit=M, label="Footprint Anchor Height", group=ID,
+                                          doc="The base is looked for around the points below this (the turret), not the arm")
+    footprint_neighbors: int = knob(4, 0, 1000, label="Footprint Neighbours", group=ID,
+                                    doc="A base voxel has this many neighbours (floor noise is sparse)")
+    frame_yaw_tolerance_deg: float = knob(3.0, 0, 180, unit=DEG, label="Frame Yaw Tolerance", group=REF,
+                                          doc="How far the refinement may turn a frame-bound fit from its "
+                                              "measured yaw")
+    footprint_size_tolerance: float = knob(0.5, 0, 10, label="Footprint Size Tolerance", group=ID,
+                                           doc="A footprint outside 1/(1+x) to 1+x times the template's base "
+                                               "is not it")
+    footprint_fit_tolerance: float = knob(0.2, 0, 10, open_lo=True, label="Footprint Fit Tolerance", group=ID,
+                                          doc="A footprint longer than 1+x times the base that fits at "
+                                              "another yaw is the base seen in part")
+    icp_inlier_distance: float = knob(0.03, 0, 1, open_lo=True, unit=M, label="ICP Inlier Distance", group=FIT,
+                                      doc="Fitness: the share of points within this of the mesh")
+    refine: bool = knob(True, user=8, cli="--no-refine", label="Refine", group=REF,
+                        doc="Adjust parameters and pose to minimise the point-to-mesh distance after the "
+                            "network's estimate")
+    refine_evaluations: int = knob(80, 0, 100000, label="Refine Evaluations", group=REF,
+                                   doc="Objective evaluations per object (the speed/quality knob)")
+    refine_evaluations_by_group: dict = knob({"robot": 200}, check=counts_by_group,
+                                             label="Refine Evaluations by Group", group=REF,
+                                             doc="Evaluations for the templates of these groups instead")
+    refine_points: int = knob(6000, 1, 10 ** 6, label="Refine Points", group=REF,
+                              doc="Cluster points in the refinement's objective (a random draw)")
+    refine_fixed: dict = knob({k: list(v) for k, v in REFINE_FIXED.items()}, check=parameter_lists,
+                              label="Fixed Parameters", group=REF,
+                              doc="Parameters the refinement leaves at the estimate, by class")
+    min_fitness_to_refine: float = knob(0.4, 0, 1, unit=SHARE, label="Min Fitness to Refine", group=REF,
+                                        doc="A placed fit with less of its points within reject_distance is "
+                                            "not refined")
+    refine_give_up: list = knob([[20, 0.6], [30, 0.75]], check=give_up_pairs, label="Refine Give Up", group=REF,
+                                doc="[n, s] pairs: stop where no evaluation of the first n had the share s "
+                                    "within reject_distance")
+    refine_plateau: list = knob([2, 0.003], check=plateau_pair, label="Refine Plateau", group=REF,
+                                doc="[j, tol]: stop below tol improvement over the last j Jacobians' worth "
+                                    "([]: never)")
+    compare_points: int = knob(20000, 1, 10 ** 7, label="Compare Points", group=REF,
+                               doc="Points for the before/after mean deviation")
+    seed: int = knob(0, 0, 2 ** 63 - 2, label="Seed", group=SEG, doc="Every random draw of the pipeline")
+
+    def validate(self) -> None:
+        """Raises ScanToCADError naming the first setting outside its range."""
+        for f in fields(self):
+            check_knob(f, getattr(self, f.name))
+
+
+def knobs(group: str | None = None) -> list:
+    """The fields of ReconstructSettings (of one group), in declaration order."""
+    return [f for f in fields(ReconstructSettings) if group is None or f.metadata["group"] == group]
+
+
+def user_knobs() -> list:
+    """The fields the sidebar shows, in its order."""
+    return sorted((f for f in knobs() if f.metadata["user"]), key=lambda f: f.metadata["user"])
+
+
+def fixed_indices(tc, settings: ReconstructSettings) -> list[int]:
     """Indices of tc's parameters that settings.refine_fixed keeps at the estimate."""
     names = settings.refine_fixed.get(tc.name, ())
     unknown = [n for n in names if n not in tc.param_names]
@@ -35,234 +239,59 @@ def fixed_indices(tc, settings: "ReconstructSettings") -> list[int]:
     return [tc.param_names.index(n) for n in names]
 
 
-@dataclass
-class ReconstructSettings:
-    """Everything the pipeline can be told. Distances in metres."""
-    voxel_size: float = 0.02            # processing grid (the user's points are never changed)
-    outlier_neighbors: int = 16         # statistical outlier removal
-    outlier_std_ratio: float = 2.5
-    up_axis: str = "auto"               # "auto" or one of +z -z +y -y +x -x
-    plane_voxel_size: float = 0.05      # coarser grid for RANSAC
-    plane_distance: float = 0.025       # RANSAC inlier distance
-    ransac_iterations: int = 1000       # planes tried per RANSAC plane (each scored on 4000 points)
-    max_planes: int = 10
-    min_plane_fraction: float = 0.02    # stop RANSAC when a plane holds less of the cloud
-    wall_min_z: float = 1.2             # walls are searched among the points above this height
-    max_walls: int = 8
-    min_wall_fraction: float = 0.04     # of the points above wall_min_z
-    min_wall_width: float = 0.7         # a wall piece reaching above wall_min_z this wide is structural
-    max_wall_band: float = 0.12         # walls are removed within 3 sigma of their noise, at most this
-    floor_band: float = 0.03            # points below this height count as floor (at least)
-    max_floor_band: float = 0.08        # the band grows with the floor's local noise up to this
-    floor_cell: float = 0.5             # cell size (m) of the local floor-noise estimate
-    id_floor_cut: float = 0.015         # the network also sees a cluster's points down to this height
-    id_floor_sigmas: float = 2.5        # (or this many local floor-noise sigmas, if higher)
-    id_floor_reach: float = 0.05        # horizontally within this of the cluster's own points
-    plane_axis_tolerance_deg: float = 10.0  # walls / floors / ceilings: vertical or horizontal within this
-    low_plane_height: float = 0.15      # large horizontal planes below this are floor remnants
-    # ... except under an object: points of such a plane within this (horizontally) of the
-    # points above low_plane_height stay (a swivel chair's star feet at 6-9 cm, seen with
-    # the noisy floor's upper tail, made a "floor remnant" plane and were cut away).
-    low_plane_keep_reach: float = 0.12
-    sparse_neighbors: int = 3           # before DBSCAN, drop points with fewer neighbours within 2.5 voxels
-    cluster_eps: float = 0.08           # DBSCAN neighbourhood (m)
-    cluster_min_points: int = 6         # DBSCAN core-point neighbours (a thin leg is a line of voxels)
-    merge_gap: float = 0.10             # a small cluster this close (box to box, m) to a larger one joins it
-    fragment_points: int = 400          # processing points; clusters below this may be merged as fragments
-    # A cluster that does not reach the floor joins the floor-standing one whose box overlaps
-    # more than this share of the smaller box (horizontally): a seat seen from the side over
-    # its star base overlaps it by 0.4 (0.5 lost one such chair in the 20 tuning rooms).
-    float_merge_overlap: float = 0.3
-    min_cluster_points: int = 120       # processing points; fewer = clutter
-    min_extent: float = 0.15            # largest side of a cluster's box, below = too small
-    max_extent: float = 2.5             # above = too large to be furniture (walls, rooms)
-    max_height: float = 2.0
-    floor_contact: float = 0.15         # a cluster whose lowest point is higher is flagged
-    # Flagged ("floating") clusters are fitted as a template standing on the floor whose
-    # lower part went unseen (a swivel chair's base in the shadow of its seat, a pedestal
-    # table's column behind a chair), its top within float_top_tolerance of the
-    # cluster's; True: they are reported, never fitted.
-    require_floor_contact: bool = False
-    float_top_tolerance: float = 0.08
-    # The network never saw such partial objects in training (it names a swivel chair's
-    # seat and back a pedestal table): every class of the model is tried on a floating
-    # cluster, and on a standing one that no likely class fits (poor_fit_every_class);
-    # the fit must then be the closer (fitness, the share of points within
-    # icp_inlier_distance, at least this): the network's word is missing.
-    poor_fit_every_class: bool = True
-    every_class_min_fitness: float = 0.9
-    # The every-class retry runs each class's ICP yaw starts coarsely and finishes (the
-    # fine ICP) only the classes whose coarse score ranks among this many best; 0 = every
-    # class. On 59 clusters of 20 tuning rooms (240000-, 270000-) the class that fitted best
-    # finished was always among the two best coarse ones; the fine ICP was 60% of the
-    # retry's placement time.
-    every_class_polish: int = 2
-    confidence_threshold: float = 0.5  # (summed over the candidate classes)
-    max_class_candidates: int = 4       # classes tried by ICP per cluster; the best fit wins
-    # A runner-up class is tried from this probability on. With the 7-epoch model 0.01 was
-    # best (benchmark rooms: 0.05 -> recall 0.940, class accuracy 0.857; 0.01 -> 0.955,
-    # 0.867); the shipped model is surer, and on 40 tuning rooms the runners-up below 0.1
-    # that won were 5 clutter fits and 2 wrong classes against 1 right class (0.01 -> 0.1:
-    # precision 0.957 -> 0.969, recall 0.961 = 0.961, class accuracy 0.932 = 0.932).
-    candidate_probability: float = 0.1
-    class_switch_margin: float = 0.2    # a runner-up replaces the network's class if its fit is this much better
-    # ... and a class of another model (model "auto": the robot for a cluster the furniture
-    # network named) if its fit is this much better (a box stack had been placed as a robot)
-    model_switch_margin: float = 0.5
-    min_extent_ratio: float = 0.5       # a cluster lower or narrower than this x its fitted template is rejected
-    min_depth_ratio: float = 0.25       # ... or, in the template's axes, spanning less than this of it either way
-    reject_distance: float = 0.05       # a fit leaving fewer than min_fitness of the cluster's points
-    min_fitness: float = 0.85           # within reject_distance of the mesh is reported as unidentified
-    # ... as is one with fewer than this within icp_inlier_distance (fitness). Off (0): on 80
-    # tuning rooms 0.82 took 5 of the 13 false positives and 2 of the 462 true fits, but it
-    # also rejected the real Kinect scan's right Chair_4 (fitness below 0.82 at 20 mm noise)
-    # and sent more clusters into the retries (1M-point room 8.6 -> 11.3 s end to end).
-    min_inlier_fitness: float = 0.0
-    # After every retry: a fitted object with fewer than doubtful_fitness of its points
-    # within icp_inlier_distance is reported unidentified ("doubtful fit") unless it is the
-    # network's own first choice at trusted_confidence or more. On the 80 tuning rooms
-    # (0.83, 0.9) took 4 of the 13 false positives and 2 of the 462 true fits (both poor:
-    # fitness 0.67 and 0.72), while the real Kinect Chair_4 (fitness 0.76, the network's
-    # choice at 1.00) stays. Applied at the end, it sends nothing into the retries.
-    doubtful_fitness: float = 0.83
-    trusted_confidence: float = 0.9
-    # An object whose cluster lies this much (share of its points within reject_distance)
-    # on the mesh of a larger fitted object is a second fit of a piece of that object.
-    duplicate_share: float = 0.5
-    # Two pieces of the same group (two tables, two chairs) cannot stand in one place: of two
-    # fits whose footprints (the xy box of the fitted mesh) overlap by this share of the
-    # smaller one's, the one with fewer points is reported unidentified. A chair under a table
-    # is another group and stays.
-    same_group_overlap: float = 0.5
-    model: str = "auto"                 # "auto" = every given model (see cascade_score), the best fit wins
-    # Model "auto": a frame-bound model (the robot) is run on a cluster only where none of the
-    # other models' placed candidates scored this or better (ICP mean truncated distance, m);
-    # 0 = every model on every cluster. On 20 robot tuning rooms (seeds 211000..) the best
-    # furniture placement on the robot's own cluster scored 0.065 to 0.164; fitted furniture
-    # scores about 0.005 to 0.02.
-    cascade_score: float = 0.04
-    max_points_per_cluster: int = 4096  # points handed to the network per cluster
-    # Models whose test-time variants are disjoint subsets of a large cluster
-    # (preprocess.preprocess_variants with subsets): they get up to test_time_variants x
-    # preprocess.SUBSET_POINTS points per cluster (at least max_points_per_cluster). None
-    # by default (tools/bench_subsets): on isolated clouds of 8192 points it gained much
-    # (furniture Erm 0.0526 -> 0.0437, robot 2.81 -> 1.92 deg against this reading of 4096),
-    # on room clusters nothing: 178 furniture clusters of 30 tuning rooms (240000-29) Erm
-    # 0.0982 -> 0.1011 and two more misclassified; 12 tuning rooms reconstructed, Erm before
-    # refinement 0.0904 -> 0.0980; 20 tuning robot rooms (211000-9, 212000-9) A4 after
-    # refinement 3.74 -> 4.49 deg (docs/results.md, "Test-time variants from disjoint
-    # subsets"). An option for scans of single, densely scanned objects.
-    subset_models: list = field(default_factory=list)
-    # Network passes per cluster, averaged: the cluster and its test-time variants
-    # (preprocess.preprocess_variants; 4 passes: furniture Erm 0.0543 -> 0.0514 on the test
-    # set of seed 777000, robot 1.89 -> 1.77 deg). 1 = the cluster alone.
-    test_time_variants: int = 4
-    icp_yaw_starts: int = 6
-    split_poor_fit_extent: float = 1.0  # a poorly fitting cluster this wide is split and tried again
-    footprint_band: float = 0.08        # frame-bound models (the robot): the lowest slab that shows the base
-    footprint_reach: float = 0.3        # ... found this far (horizontally) around the cluster's
-    footprint_anchor_height: float = 0.3  # ... points below this (the robot's turret), not its arm
-    footprint_neighbors: int = 4        # ... among dense voxels (floor noise is sparse)
-    frame_yaw_tolerance_deg: float = 3.0  # ... and how far the refinement may turn it from the measured yaw
-    footprint_size_tolerance: float = 0.5  # ... and a footprint outside 1/1.5-1.5x the template's base is not it
-    # ... and where its smallest rectangle is longer than 1.2x the base but at another yaw it fits
-    # within that, it is the base seen in part: the yaw of the shortest longer side is taken
-    # (footprint_rect; tuning robot rooms 211000-19, 212000-19: 3 bases turned 31-44 deg put right)
-    footprint_fit_tolerance: float = 0.2
-    icp_inlier_distance: float = 0.03
-    refine: bool = True
-    refine_evaluations: int = 80        # objective evaluations per object (the speed/quality knob)
-    # Articulated templates need more (the robot: 200 finds 70% of robots in clutter, 80 finds 50%).
-    refine_evaluations_by_group: dict = field(default_factory=lambda: {"robot": 200})
-    # Cluster points in the refinement's objective (a random draw from the compare_points
-    # subset; the fit is kept by its mean deviation over all of that subset). On 24 tuning
-    # rooms (240000-11, 260000-11; 2026-12-19, paired) 800 / 2000 / 4000 / 6000 / 8000 points
-    # gave Erm after refinement 0.0577 / 0.0547 / 0.0533 / 0.0536 / 0.0506 and 0.0807 / - /
-    # 0.0794 / 0.0752 / 0.0739 (6000 found the same objects as 800; 4000 and 8000 one false
-    # positive more); a draw even over the surface (one point per 1 or 2 cm cell) was worse than
-    # a random one. Each point costs distance queries at every evaluation: 6000 add about a
-    # quarter to one (the template's 7 ms plus 1 ms of distances at 800, 3 ms at 6000), about
-    # 1 s to the 1M-point benchmark room (docs/results.md).
-    refine_points: int = 6000
-    # Parameters the refinement leaves at the estimate, by class: on the 80 tuning rooms its
-    # objective moved each of these the wrong way on average (relative error before -> after,
-    # 2026-12-16; a table's base under its top, a seat rail under the seat). Classes the
-    # registry lacks are ignored; an unknown parameter name of a known class is an error.
-    refine_fixed: dict = field(default_factory=lambda: {k: list(v) for k, v in REFINE_FIXED.items()})
-    # A placed fit with fewer than this share of its points within reject_distance is not
-    # refined (0: all are): on 20 tuning rooms (240000-, 280000-; 2026-12-17) none of the 62
-    # refinements starting below 0.4 ended with min_fitness (needed to keep a fit); the lowest
-    # start of one that did was 0.55.
-    min_fitness_to_refine: float = 0.4
-    # The refinement stops early where, after n evaluations, none of them had the share s of its
-    # points within reject_distance ([n, s] pairs; [] = never): on the 40 tuning rooms of seeds
-    # 240000 and 260000 (2026-12-17), 346 of 575 refinements ended in fits that were not kept;
-    # these two checks stopped 238 of them and none that was kept (the lowest share of a kept
-    # one was 0.84 by 20 evaluations, 0.92 by 30), saving 30% of the refinement time.
-    refine_give_up: list = field(default_factory=lambda: [[20, 0.6], [30, 0.75]])
-    # The refinement stops where its objective has levelled off: [j, tol], less than the
-    # share tol of improvement over the last j Jacobians' worth of evaluations ([] = never).
-    # On 89 refinements of 8 tuning rooms (260000-7) [2, 0.003] left 28% of the evaluations
-    # unspent, the objective 0.18% higher on average; on 40 tuning rooms (240000-, 270000-,
-    # 260000-, 280000-; paired runs) the same objects found, Erm 0.0690 -> 0.0682 and
-    # 0.0623 -> 0.0619, the refinement time 20% and 22% lower ([1, 0.003]: a third lower, but
-    # Erm 0.0638 on the second 20 and other objects found).
-    refine_plateau: list = field(default_factory=lambda: [2, 0.003])
-    compare_points: int = 20000         # points for the before/after mean deviation
-    seed: int = 0
+# ---------------------------------------------------------------- settings from text
+def setting_items(items) -> dict:
+    """["NAME=VALUE", ...] (the CLI's and the benchmark's --setting) -> {name: value} for
+    override_settings."""
+    overrides = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ScanToCADError(f"--setting needs NAME=VALUE, got '{item}'.")
+        overrides[name.strip()] = value.strip()
+    return overrides
 
-    def validate(self) -> None:
-        for name in ("voxel_size", "plane_voxel_size", "plane_distance", "cluster_eps",
-                     "min_extent", "max_extent", "max_height", "icp_inlier_distance", "footprint_fit_tolerance"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ScanToCADError(f"Setting {name} must be a positive number, got {v!r}")
-        if self.up_axis != "auto" and self.up_axis not in _UP_PRIORS:
-            raise ScanToCADError(f"Setting up_axis must be 'auto' or one of {list(_UP_PRIORS)}")
-        if not (0.0 <= self.class_switch_margin < 1.0 and 0.0 <= self.model_switch_margin < 1.0):
-            raise ScanToCADError("Settings class_switch_margin and model_switch_margin must lie in [0, 1)")
-        c = self.cascade_score
-        if isinstance(c, bool) or not isinstance(c, (int, float)) or not (math.isfinite(c) and c >= 0):
-            raise ScanToCADError(f"Setting cascade_score must be a number >= 0 (0: off), got {c!r}")
-        if not 0.0 <= self.confidence_threshold <= 1.0:
-            raise ScanToCADError("Setting confidence_threshold must lie in [0, 1]")
-        for name in ("float_merge_overlap", "min_fitness", "min_inlier_fitness", "every_class_min_fitness",
-                     "min_fitness_to_refine",
-                     "duplicate_share", "same_group_overlap", "candidate_probability", "doubtful_fitness",
-                     "trusted_confidence"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
-                raise ScanToCADError(f"Setting {name} must lie in [0, 1], got {v!r}")
-        if not isinstance(self.refine_evaluations_by_group, Mapping) or not all(
-                isinstance(v, int) and v >= 1 for v in self.refine_evaluations_by_group.values()):
-            raise ScanToCADError("Setting refine_evaluations_by_group must map group names to positive integers")
-        if not isinstance(self.refine_fixed, Mapping) or not all(
-                isinstance(v, (list, tuple)) and all(isinstance(n, str) for n in v)
-                for v in self.refine_fixed.values()):
-            raise ScanToCADError("Setting refine_fixed must map class names to lists of parameter names")
-        g = self.refine_give_up
-        if not isinstance(g, (list, tuple)) or not all(
-                isinstance(p, (list, tuple)) and len(p) == 2 and isinstance(p[0], int) and not isinstance(p[0], bool)
-                and p[0] >= 1 and isinstance(p[1], (int, float)) and not isinstance(p[1], bool) and 0.0 <= p[1] <= 1.0
-                for p in g):
-            raise ScanToCADError("Setting refine_give_up must be a list of [evaluations (a positive whole number), "
-                                 f"share (0 to 1)] pairs, got {g!r}")
-        pl = self.refine_plateau
-        if not isinstance(pl, (list, tuple)) or (len(pl) and not (
-                len(pl) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pl)
-                and pl[0] > 0 and 0.0 <= pl[1] < 1.0)):
-            raise ScanToCADError("Setting refine_plateau must be [] or [Jacobians (> 0), share (0 to 1)], "
-                                 f"got {pl!r}")
-        if not isinstance(self.ransac_iterations, int) or self.ransac_iterations < 1:
-            raise ScanToCADError("Setting ransac_iterations must be a positive integer")
-        if self.cluster_min_points < 1 or self.icp_yaw_starts < 1:
-            raise ScanToCADError("cluster_min_points and icp_yaw_starts must be at least 1")
-        n = self.every_class_polish
-        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-            raise ScanToCADError(f"Setting every_class_polish must be a whole number >= 0, got {n!r}")
-        v = self.test_time_variants
-        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 16:
-            raise ScanToCADError(f"Setting test_time_variants must be a whole number from 1 to 16, got {v!r}")
-        m = self.subset_models
-        if not isinstance(m, (list, tuple)) or not all(isinstance(x, str) for x in m):
-            raise ScanToCADError(f"Setting subset_models must be a list of model names, got {m!r}")
+
+def override_settings(settings: ReconstructSettings, overrides) -> ReconstructSettings:
+    """Set ReconstructSettings fields from a mapping {name: value} (scripts, the
+    operator's Advanced field, the CLI's --setting), type-checked; returns settings."""
+    by_name = {f.name: f for f in knobs()}
+    for name, value in dict(overrides or {}).items():
+        if name not in by_name:
+            raise ScanToCADError(f"Unknown setting '{name}'. Known: {', '.join(by_name)}.")
+        kind = by_name[name].metadata["kind"]
+        try:
+            if kind is bool and isinstance(value, str):
+                if value.lower() not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                    raise ValueError(value)
+                value = value.lower() in ("true", "1", "yes", "on")
+            elif kind is int and isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            elif kind in (list, dict) and isinstance(value, str):  # --setting NAME=[]
+                value = json.loads(value)
+                if not isinstance(value, kind):
+                    raise ValueError(value)
+            value = kind(value)
+        except (TypeError, ValueError):
+            raise ScanToCADError(f"Setting {name} needs a {kind.__name__}, got {value!r}.") from None
+        setattr(settings, name, value)
+    return settings
+
+
+def example_override() -> str:
+    """A JSON object setting one advanced knob (at its default), for help texts."""
+    f = next(f for f in knobs(REF) if not f.metadata["user"] and f.metadata["kind"] in (int, float))
+    return json.dumps({f.name: f.default})
+
+
+def parse_overrides(text: str) -> dict:
+    """The operator's Advanced field: a JSON object, or empty."""
+    if not text or not text.strip():
+        return {}
+    try:
+        out = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ScanToCADError(f"Advanced settings must be a JSON object like {example_override()}: {exc}") from None
+    if not isinstance(out, dict):
+        raise ScanToCADError(f"Advanced settings must be a JSON object like {example_override()}.")
+    return out
