@@ -753,7 +753,7 @@ def test_second_fit_on_a_piece_of_a_fitted_object_is_dropped():
     other = scan_mesh(small_V, small_F, (0.0, 2.0, 0.0), seed=2)  # a table of its own, 2 m away
 
     def obj(n, x, y):
-        return SimpleNamespace(n_points=n, position=np.array([x, y, 0.0]), class_name="Table_3", group="tables")
+        return SimpleNamespace(n_points=n, position=np.array([x, y, 0.0]), class_name="Table_3", group="tables", fit="close")
 
     def clus(n):
         return Cluster(np.zeros(3), np.zeros(3), np.ones(3), n, np.arange(n), True)
@@ -787,7 +787,7 @@ def test_second_piece_of_a_group_in_the_place_of_another_is_dropped_a_chair_unde
     assert footprint_overlap(small_V, (0.0, 1.3, 0.0), big_V, (0.0, 0.0, 0.0)) < 0.5
 
     def obj(n, x, y, name, group):
-        return SimpleNamespace(n_points=n, position=np.array([x, y, 0.0]), class_name=name, group=group)
+        return SimpleNamespace(n_points=n, position=np.array([x, y, 0.0]), class_name=name, group=group, fit="close")
 
     def clus(n):
         return Cluster(np.zeros(3), np.zeros(3), np.ones(3), n, np.arange(n), True)

@@ -12,7 +12,8 @@ classes (the network's choice and likely runners-up, from every model) placed
 by point-to-plane ICP from several yaw starts, the best fit kept -> parameter
 + pose refinement inside the registry ranges (kept when it lowers the mean
 deviation) -> rejection of poor fits (reported as unidentified, with the
-reason) -> per-point deviations for every input point of each fitted cluster.
+reason), except where the furniture gate takes the cluster for furniture: an
+approximate fit -> per-point deviations for every input point of each fitted cluster.
 
 Frames: *scan* = the input points' own frame; *levelled* = ``R @ p + t``,
 floor at z = 0, z up. Matrices reported map template space to the scan frame.
@@ -30,6 +31,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..fitting import Evaluate, check_mesh
+from ..gate import GROUPS, gate_cloud, gate_features, group_probabilities, load_gate
 from ..registry import Registry, load_registry
 from .clusters import split_cluster, split_pieces
 from .common import Cancel, Progress, _group_indices, _Stages
@@ -39,7 +41,7 @@ from .results import Cluster, FittedObject, ReconstructResult
 from .rounds import Round
 from .segmentation import Segmentation, _segment
 from .settings import ReconstructSettings, fixed_indices
-from .verdicts import drop_doubtful, drop_duplicates, size_verdict
+from .verdicts import drop_doubtful, drop_duplicates, keep_approximate, size_verdict
 
 
 def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
@@ -98,6 +100,8 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     # The verdicts over all fitted objects, then the result.
     objects, unidentified = drop_duplicates(objects, unidentified, run.fit_info, settings)
     objects, unidentified = drop_doubtful(objects, unidentified, run.fit_info, settings)
+    objects, unidentified = keep_approximate(objects, unidentified, run.fit_info, run.furniture_gate(messages),
+                                             settings)
     if not objects:
         messages.append("Clusters were found but none was identified above the confidence threshold")
     st.report(1.0, f"Done: {len(objects)} objects, {len(unidentified)} unidentified")
@@ -123,6 +127,29 @@ class Reconstruction:
         self.every_class = replace(settings, candidate_probability=0.0, max_class_candidates=1 << 30)
         self.predictions_of: dict = {}  # id(cluster): its predictions [(prediction, model name, frame hint)]
         self.entries = {id(c): (vidx, local) for c, vidx, local in seg.built}  # every cluster made
+
+    def furniture_gate(self, messages: list) -> "Reconstruction | None":
+        """self as the gate keep_approximate asks (judge), where a model has a furniture gate
+        beside it (addon/gate.py); None, with a message when it matters, where none has."""
+        for name, model in _model_items(self.models, self.settings.model):
+            gate = load_gate(model.path) if isinstance(getattr(model, "path", None), str) else None
+            if gate is not None:
+                self._gate = (name, model, gate)
+                return self
+        if any(c.approximate is not None for c, _, _ in self.seg.built):
+            messages.append("No furniture gate beside the model: approximate fits are not kept")
+        return None
+
+    def judge(self, c: Cluster) -> tuple[float, str]:
+        """(P(furniture), the network's group vote) of a cluster, from the gate's model."""
+        name, model, gate = self._gate
+        local = self.entries[id(c)][1]
+        lev = self.seg.pts[local] @ self.seg.R.T + self.seg.t
+        preds = [p for p, m, _ in self.predictions_of.get(id(c), []) if m == name]
+        probs = preds[0].probabilities if preds else np.zeros(len(model.classes))
+        gp = group_probabilities(probs, [tc.group for tc in model.classes])
+        p = float(gate.probability(gate_features(gate_cloud(lev, self.settings.seed), gp, c.touches_floor))[0])
+        return p, GROUPS[int(np.argmax(gp[:len(GROUPS)]))]
 
     def _frame_bound_bases(self) -> dict[str, list[np.ndarray]]:
         """The bases of the frame-bound models' templates (the robot's does not depend on its

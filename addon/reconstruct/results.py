@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -24,6 +25,10 @@ class Cluster:
     reason: str = ""            # why it stayed unidentified: low confidence, floating, poor fit
     fit_share: float = float("nan")  # for "poor fit": share of points within reject_distance
     tried: list = field(default_factory=list)  # [(class, probability, ICP mean truncated distance m)]
+    # The best fit that missed the close-fit rules, kept as an approximate fit where the
+    # furniture gate finds the cluster to be furniture (Reconstruction.keep_approximate).
+    approximate: Any = field(default=None, repr=False)
+    furniture_probability: float = float("nan")  # the gate's P(furniture), where it was asked
 
     def to_report_dict(self) -> dict:
         out = {"center": _r(self.center), "size": _r(self.size), "n_points": int(self.n_points),
@@ -31,6 +36,8 @@ class Cluster:
                "confidence": round(float(self.best_confidence), 4), "reason": self.reason}
         if math.isfinite(self.fit_share):
             out["fit_share"] = round(float(self.fit_share), 4)
+        if math.isfinite(self.furniture_probability):
+            out["furniture_probability"] = round(float(self.furniture_probability), 4)
         if self.tried:
             out["classes_tried"] = [{"class": n, "probability": round(float(p), 4), "icp_score": round(float(sc), 5)}
                                     for n, p, sc in self.tried]
@@ -61,6 +68,9 @@ class FittedObject:
     touches_floor: bool = True
     network_class: str = ""       # the network's first choice (class_name may be a runner-up that fits better)
     classes_tried: list = field(default_factory=list)  # [(class, probability, ICP score m)]
+    fit: str = "close"            # "close": passes the close-fit rules; "approximate": furniture, roughly fitted
+    fit_share: float = float("nan")  # share of its points within reject_distance of the fitted mesh
+    furniture_probability: float = float("nan")  # the gate's P(furniture), where it was asked
 
     @property
     def named_by_network(self) -> bool:
@@ -83,7 +93,10 @@ class FittedObject:
                 "network_class": self.network_class or self.class_name,
                 "classes_tried": [{"class": n, "probability": round(float(p), 4), "icp_score": round(float(sc), 5)}
                                   for n, p, sc in self.classes_tried],
-                "touches_floor": bool(self.touches_floor)}
+                "touches_floor": bool(self.touches_floor), "fit": self.fit,
+                **({"fit_share": round(float(self.fit_share), 4)} if math.isfinite(self.fit_share) else {}),
+                **({"furniture_probability": round(float(self.furniture_probability), 4)}
+                   if math.isfinite(self.furniture_probability) else {})}
 
 
 @dataclass
@@ -114,13 +127,15 @@ class ReconstructResult:
             out[obj.point_indices] = obj.deviations
         return out
 
-    def point_labels(self) -> np.ndarray:
-        """(N,) int32: i for points of objects[i], -2 - j for unidentified[j], -1 otherwise."""
+    def point_labels(self, rows: bool = False) -> np.ndarray:
+        """(N,) int32: i for points of objects[i], -1 for points in no cluster, and for
+        unidentified[j] -2 - j, or with `rows` len(objects) + j: the row of the results
+        list (objects first, then unidentified clusters), the scan's s2c_cluster attribute."""
         out = np.full(self.n_points, -1, dtype=np.int32)
         for i, obj in enumerate(self.objects):
             out[obj.point_indices] = i
         for j, c in enumerate(self.unidentified):
-            out[c.point_indices] = -2 - j
+            out[c.point_indices] = len(self.objects) + j if rows else -2 - j
         return out
 
     def to_report_dict(self) -> dict:

@@ -317,13 +317,6 @@ class Round:
         covers = covers_template(c.size, p_tpl, ext, s, None if c.touches_floor else float(V_fit[:, 2].max()))
         poor = share < s.min_fitness or fitness < s.min_inlier_fitness or \
             (any_class and fitness < s.every_class_min_fitness)
-        if poor or not covers:
-            # The best fit of the named template leaves much of the cluster far from it,
-            # or the cluster is a small piece of the template's size: not that template
-            # (clutter, or a misidentification); report, do not place.
-            c.reason = "poor fit" if poor else "smaller than the template"
-            c.fit_share = share
-            return None
         M = run.L_inv @ pose_matrix(*pose)
         obj = FittedObject(
             class_name=tc.name, group=tc.group, confidence=trial.candidate.probability, network_class=c.best_class,
@@ -333,6 +326,19 @@ class Round:
             mean_dev=float(d_fit.mean()), max_dev=float(d_fit.max()), std_dev=float(d_fit.std()),
             mean_dev_before_refine=float(d_before), refined=refined,
             n_points=c.n_points, point_indices=c.point_indices, deviations=d_fit.astype(np.float32),
-            network_params=tc.as_dict(params0), model=trial.candidate.model or "", touches_floor=c.touches_floor)
+            network_params=tc.as_dict(params0), model=trial.candidate.model or "", touches_floor=c.touches_floor,
+            fit_share=share)
+        if poor or not covers:
+            # The best fit of the named template leaves much of the cluster far from it,
+            # or the cluster is a small piece of the template's size: not that template
+            # (clutter, a misidentification, or a piece no template matches closely);
+            # report, do not place. A poor fit that still holds approximate_min_share is
+            # kept aside: the furniture gate may yet take it as an approximate fit.
+            c.reason = "poor fit" if poor else "smaller than the template"
+            c.fit_share = share
+            if poor and covers and share >= s.approximate_min_share:
+                obj.fit, c.approximate = "approximate", obj
+                run.fit_info[id(obj)] = (c, V_fit, F_fit, pose, sub[::max(1, len(sub) // 2000)])
+            return None
         run.fit_info[id(obj)] = (c, V_fit, F_fit, pose, sub[::max(1, len(sub) // 2000)])
         return obj

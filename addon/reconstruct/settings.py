@@ -153,6 +153,12 @@ class ReconstructSettings:
                                   doc="A cluster this much on a larger fitted object's mesh is a second fit")
     same_group_overlap: float = knob(0.5, 0, 1, unit=SHARE, label="Same Group Overlap", group=FILT,
                                      doc="Of two same-group fits overlapping this much, the smaller is dropped")
+    approximate_fits: bool = knob(True, user=10, cli="--hide-approximate", label="Approximate Fits", group=FILT,
+                                  doc="Show furniture that no template fits closely with its nearest template")
+    approximate_min_share: float = knob(0.3, 0, 1, unit=SHARE, label="Approximate Min Share", group=FILT,
+                                        doc="Share of the points an approximate fit has within reject_distance")
+    furniture_threshold: float = knob(0.5, 0, 1, unit=SHARE, label="Furniture Threshold", group=FILT,
+                                      doc="The furniture gate's P(furniture) an approximate fit needs")
     model: str = knob("auto", options=_MODELS, user=1, cli="--model", label="Model", group=ID,
                       doc="Identification model: auto (every given model, the best fit wins) or a name")
     cascade_score: float = knob(0.04, 0, 10, unit=M, label="Cascade Score", group=ID,

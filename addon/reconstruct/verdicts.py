@@ -63,12 +63,13 @@ def drop_duplicates(objects: list, unidentified: list, fit_info: dict, settings:
     trestle table split in two, its smaller part fitted as a pedestal table beside it);
     so are objects whose footprint lies (same_group_overlap of it) in the footprint of an
     object of the same group with more points (a table's base fitted as a second, smaller
-    table in its place). They are reported as unidentified instead. fit_info: {id(object):
-    (its cluster, V, F, pose, levelled points of its cluster)}."""
+    table in its place). They are reported as unidentified instead; close fits are kept
+    before approximate ones. fit_info: {id(object): (its cluster, V, F, pose, levelled
+    points of its cluster)}."""
     radius = {id(o): float(np.linalg.norm(fit_info[id(o)][1][:, :2], axis=1).max()) for o in objects}
     kept: list = []
     dropped = set()
-    for o in sorted(objects, key=lambda o: -o.n_points):
+    for o in sorted(objects, key=lambda o: (o.fit != "close", -o.n_points)):  # close fits win
         c, V, _, pose, pts = fit_info[id(o)]
         for k in kept:
             _, Vk, Fk, pose_k, _ = fit_info[id(k)]
@@ -95,7 +96,8 @@ def drop_doubtful(objects: list, unidentified: list, fit_info: dict, settings: R
     icp_inlier_distance, and that are not the network's own first choice at
     trusted_confidence or more (a runner-up, a class chosen by its fit, another model's
     template), are reported as unidentified ("doubtful fit"): clutter that some template
-    fits roughly. fit_info as for drop_duplicates."""
+    fits roughly, or a piece of furniture no template fits closely (keep_approximate tells
+    them apart). fit_info as for drop_duplicates."""
     kept = []
     for o in objects:
         trusted = o.named_by_network and o.confidence >= settings.trusted_confidence
@@ -103,6 +105,7 @@ def drop_doubtful(objects: list, unidentified: list, fit_info: dict, settings: R
             c = fit_info[id(o)][0]
             c.reason = "doubtful fit"
             c.fit_share = float(np.mean(o.deviations < settings.reject_distance)) if len(o.deviations) else 0.0
+            o.fit, c.approximate = "approximate", o  # the furniture gate may yet keep it
             unidentified.append(c)
         else:
             kept.append(o)
@@ -124,3 +127,39 @@ def size_verdict(points: np.ndarray, settings: ReconstructSettings) -> str | Non
     if not within_max_size(size, settings):
         return "too_large"
     return None
+
+
+def keep_approximate(objects: list, unidentified: list, fit_info: dict, gate, settings: ReconstructSettings
+                     ) -> tuple[list, list]:
+    """The unidentified clusters whose best fit missed the close-fit rules ("poor fit",
+    "doubtful fit") but that the furniture gate takes for furniture (gate.furniture: P of
+    at least furniture_threshold, and the network's group vote for the fitted template's
+    group) become approximate fits: a real chair with arms gets the chair template nearest
+    to it, its deviations showing where it departs. The rest stay unidentified with the
+    gate's probability. Then the duplicate rules run again over all fitted objects.
+    gate: None (no gate file: nothing is kept) or an object whose ``judge(cluster)`` gives
+    (P(furniture), group vote)."""
+    if gate is None:
+        return objects, unidentified
+    kept, rest = [], []
+    for c in unidentified:
+        o = c.approximate
+        if o is None or c.reason not in ("poor fit", "doubtful fit"):
+            rest.append(c)
+            continue
+        p, group = gate.judge(c)
+        c.furniture_probability = o.furniture_probability = p
+        if p >= settings.furniture_threshold and group == o.group:
+            kept.append(o)
+        else:
+            rest.append(c)
+    if not kept:
+        return objects, rest
+    objects, rest = drop_duplicates(objects + kept, rest, fit_info, settings)
+    if not settings.approximate_fits:  # the user hides them: reported, not placed
+        for o in [o for o in objects if o.fit == "approximate"]:
+            c = fit_info[id(o)][0]
+            c.reason = "approximate fit (hidden)"
+            rest.append(c)
+        objects = [o for o in objects if o.fit != "approximate"]
+    return objects, rest
