@@ -951,6 +951,19 @@ def _check_las_header(path: str, name: str) -> None:
                 f"'{name}': the LAS header lists {n_evlrs} extended records at byte {start_evlr}, "
                 f"which the file's {size} bytes cannot hold."
             )
+        # laspy reads each extended record's payload with one read() of its stated length
+        pos = start_evlr
+        with open(path, "rb") as f:
+            for k in range(n_evlrs):
+                f.seek(pos)
+                rec = f.read(60)
+                length = struct.unpack_from("<Q", rec, 20)[0] if len(rec) == 60 else size
+                if pos + 60 + length > size:
+                    raise ScanToCADError(
+                        f"'{name}': extended record {k + 1} of the LAS file claims {length} bytes, "
+                        "past the end of the file."
+                    )
+                pos += 60 + length
     body = size - point_offset
     if compressed:
         if count * rec_len > LAZ_MAX_RATIO * body:

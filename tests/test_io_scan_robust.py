@@ -235,6 +235,26 @@ def test_las_vlr_count_2_31_fails_fast(tmp_path):
     assert float(out.stdout.split("SECONDS")[1]) < 5.0
 
 
+def test_las_extended_record_longer_than_the_file(tmp_path):
+    """laspy reads an EVLR's payload with one read() of its stated length (2^40 here)."""
+    import laspy
+    from laspy.vlrs.vlrlist import VLRList
+
+    las = laspy.LasData(laspy.LasHeader(point_format=6, version="1.4"))
+    las.x = las.y = las.z = np.arange(5.0)
+    evlrs = VLRList()
+    evlrs.append(laspy.VLR("fuzz", 1, "test", b"12345678"))
+    las.evlrs = evlrs
+    p = tmp_path / "e.las"
+    las.write(str(p))
+    assert read_scan(str(p)).n_points == 5
+    raw = bytearray(p.read_bytes())
+    start = struct.unpack_from("<Q", raw, 235)[0]
+    raw[start + 20:start + 28] = struct.pack("<Q", 2 ** 40)
+    p.write_bytes(bytes(raw))
+    refused(p, "extended record 1 of the LAS file claims 1099511627776 bytes")
+
+
 def test_pcd_x_with_count_3(tmp_path):
     p = tmp_path / "x3.pcd"
     p.write_bytes(pcd_bytes(count="3 1 1", body=b"0 0 0 0 0\n1 1 1 1 1\n2 2 2 2 2\n"))
