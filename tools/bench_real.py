@@ -618,6 +618,24 @@ def frac(k_n) -> str:
     return f"{k}/{n}" if n else "-"
 
 
+def cell(st: dict) -> str:
+    """One truth's outcome in a few words."""
+    if st["status"] == "hit":
+        return f"hit {st.get('fitted', '')}"
+    if st["group"] == "sofas":
+        return st["status"] + (f" ({', '.join(st.get('fitted') or [])})" if st.get("fitted") else "")
+    why = st.get("why") or {}
+    if st["status"] == "wrong group":
+        return f"**wrong group** {st.get('fitted', '')}"
+    kind = why.get("kind", "miss")
+    bits = [kind]
+    if why.get("best_guess"):
+        bits.append(why["best_guess"])
+    if why.get("fit_share") is not None:
+        bits.append(f"{why['fit_share']:.0%}")
+    return " ".join(bits)
+
+
 def markdown(summary: dict, cases: list[dict], header: dict) -> str:
     L = ["## Real-world benchmark (tools/bench_real.py, issue 27)", "",
          f"`{header['cmd']}` — run {header['started']} UTC on {header['machine']}; {header['load_before']} at "
@@ -641,23 +659,52 @@ def markdown(summary: dict, cases: list[dict], header: dict) -> str:
                  f"{frac(s['chairs_no_arms'])} | {frac(s['tables'])} | "
                  f"{(str(s['sofas_ok']) + '/' + str(s['sofas'])) if s['sofas'] else '-'} | {s['wrong_group']} | "
                  f"{s['false_fits']} | {reasons} |")
+    for half in ("tuning", "reporting"):
+        rows = [c for c in cases if c["kind"] == "mesh" and c["half"] == half]
+        if not rows:
+            continue
+        modes = [m for m in MODES if any(c["mode"] == m for c in rows)]
+        L += ["", f"Per mesh, {half} half (hit: the class fitted; otherwise why, the best guess and its share of "
+                  "points within 5 cm):", "",
+              "| mesh | subtype | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]
+        for name in sorted({c["name"] for c in rows}):
+            cells, sub = [], ""
+            for m in modes:
+                c = next((c for c in rows if c["name"] == name and c["mode"] == m), None)
+                st = next(iter((c or {}).get("truth", {}).values()), None)
+                if st is None:
+                    cells.append("-")
+                    continue
+                sub = st.get("subtype", "")
+                cells.append(cell(st) + (f" +{len(c['false_fits'])} false" if c.get("false_fits") else ""))
+            L.append(f"| {name[:-4]} | {sub} | " + " | ".join(cells) + " |")
+    rooms = [c for c in cases if c["kind"] == "room"]
+    if rooms:
+        L += ["", f"Rooms ({ROOM_PIECES} meshes of the half, two clutter boxes, floor and two walls, kinect3):", ""]
+        for c in rooms:
+            L.append(f"- {c['half']} {c['name']}: " + "; ".join(f"{n[:-4]} {cell(st)}" for n, st in c.get("truth", {}).items())
+                     + f"; false fits: {', '.join(f['class'] for f in c.get('false_fits', [])) or 'none'}.")
+    clutter = [c for c in cases if c["kind"] == "clutter"]
+    if clutter:
+        L += ["", "Clutter only (three boxes, a bin, a shelf; target: nothing fitted): " + "; ".join(
+            f"{c['mode']} {', '.join(f['class'] for f in c.get('false_fits', [])) or 'nothing fitted'}" for c in clutter)
+            + "."]
     real = [c for c in cases if c["kind"] == "realdata"]
     if real:
         L += ["", "Real frames (../shared/realdata; hand ground truth in tools/bench_real.REALDATA_TRUTH):", ""]
         for c in real:
-            bits = [f"{st['subtype'].split(',')[0].split('(')[0].strip()}: {st['status']}"
-                    + (f" ({(st.get('why') or {}).get('kind')}"
-                       + (f", guess {st['why'].get('best_guess')}" if (st.get('why') or {}).get('best_guess') else "")
-                       + ")" if st["status"] != "hit" else "")
+            bits = [f"{st['subtype'].split(',')[0].split('(')[0].strip()}: {cell(st)}"
                     for st in c.get("truth", {}).values()]
             ff = ", ".join(f"{f['class']}" for f in c.get("false_fits", [])) or "none"
             L.append(f"- `{c['name']}` ({c['points']:,} points, {c.get('time_s', float('nan')):.1f} s): "
-                     + "; ".join(bits) + f". False fits: {ff}." + (f" Error: {c['error']}" if "error" in c else ""))
+                     + "; ".join(bits) + f". False fits: {ff}."
+                     + (f" In ignore zones: {', '.join(f['class'] for f in c['ignored'])}." if c.get("ignored") else "")
+                     + (f" Error: {c['error']}" if "error" in c else ""))
     scan = [c for c in cases if c["kind"] == "scan"]
     for c in scan:
         st = next(iter(c.get("truth", {}).values()), {})
         L += ["", f"Phone-LiDAR scan `{SCAN_FILE}` (mesh vertices, up_axis +y, {c['points']:,} points): "
-                  f"armchair {st.get('status')}" + (f" ({st.get('why')})" if st.get("why") else "")
+                  f"armchair: {cell(st) if st else '-'}"
               + f"; false fits: {', '.join(f['class'] for f in c.get('false_fits', [])) or 'none'}."]
     L += ["", "Targets (issue 27): >= 95% hits per mode on the reporting half, armchairs included; sofas never "
               "a table; no fit on clutter; every realdata chair and table fitted, nothing elsewhere."]
