@@ -462,7 +462,8 @@ def score(res, truths: list[dict], registry, ignore: list[dict] = ()) -> dict:
                 used.add(int(i))
                 st = status[t["name"]]
                 st.update(status="hit" if objs[i].group == t["group"] else "wrong group",
-                          fitted=objs[i].class_name, dist_cm=round(100 * (D[i, j] % 100.0), 1))
+                          fitted=objs[i].class_name, dist_cm=round(100 * (D[i, j] % 100.0), 1),
+                          fit=getattr(objs[i], "fit", "close"))
     for t in sofas:
         up = np.asarray(t["up"], np.float64)
         on = [i for i, p in enumerate(pos) if horizontal(p - np.asarray(t["centre"]), up) < t["radius"]]
@@ -477,7 +478,8 @@ def score(res, truths: list[dict], registry, ignore: list[dict] = ()) -> dict:
             continue
         zone = next((z for z in ignore if horizontal(pos[i] - np.asarray(z["centre"]),
                                                     np.asarray(z["up"], np.float64)) < z["radius"]), None)
-        entry = {"class": o.class_name, "group": o.group, "position": np.round(pos[i], 2).tolist()}
+        entry = {"class": o.class_name, "group": o.group, "position": np.round(pos[i], 2).tolist(),
+                 "fit": getattr(o, "fit", "close")}
         (ignored if zone is not None else false_fits).append(entry)
     # why each missed (or wrongly named) piece was not fitted
     for t in pieces:
@@ -542,7 +544,8 @@ class Runner:
             row["time_s"] = round(res.timings["total"], 2)
             row["floor_found"] = bool(res.floor_found)
             row["objects"] = [{"class": o.class_name, "group": o.group, "position": np.round(o.position, 2).tolist(),
-                               "fitness": round(float(o.fitness), 3)} for o in res.objects]
+                               "fitness": round(float(o.fitness), 3), "fit": getattr(o, "fit", "close")}
+                              for o in res.objects]
             row["messages"] = list(res.messages)
         except ScanToCADError as exc:
             row.update(error=str(exc), truth={t["name"]: {"status": "miss", "group": t["group"],
@@ -592,6 +595,8 @@ def summarise(cases: list[dict]) -> dict:
         rows = [c for c in cases if (c["half"], c["kind"], c["mode"]) == key]
         s = {"cases": len(rows)}
         s["hits"], s["total"] = tally(rows, lambda st: st["group"] != "sofas")
+        s["approximate_hits"] = sum(st["status"] == "hit" and st.get("fit") == "approximate"
+                                    for r in rows for st in r.get("truth", {}).values())
         s["armchairs"] = tally(rows, lambda st: st["armchair"])
         s["chairs_no_arms"] = tally(rows, lambda st: st["group"] == "chairs" and not st["armchair"])
         s["tables"] = tally(rows, lambda st: st["group"] == "tables")
@@ -621,7 +626,7 @@ def frac(k_n) -> str:
 def cell(st: dict) -> str:
     """One truth's outcome in a few words."""
     if st["status"] == "hit":
-        return f"hit {st.get('fitted', '')}"
+        return f"hit {st.get('fitted', '')}" + (" (approximate)" if st.get("fit") == "approximate" else "")
     if st["group"] == "sofas":
         return st["status"] + (f" ({', '.join(st.get('fitted') or [])})" if st.get("fitted") else "")
     why = st.get("why") or {}
@@ -638,7 +643,7 @@ def cell(st: dict) -> str:
 
 def markdown(summary: dict, cases: list[dict], header: dict) -> str:
     L = ["## Real-world benchmark (tools/bench_real.py, issue 27)", "",
-         f"`{header['cmd']}` — run {header['started']} UTC on {header['machine']}; {header['load_before']} at "
+         f"`{header['cmd']}` — run {header['started']} UTC ({header.get('code', '?')}) on {header['machine']}; {header['load_before']} at "
          f"the start, {header['load_after']} at the end; {header['minutes']:.1f} min. Models: {header['models']}. "
          f"Settings: ReconstructSettings defaults{header['overrides']}.", "",
          "Meshes of ../shared/realdev (human-modelled, not the project's templates), upright on a floor with two "
@@ -655,7 +660,8 @@ def markdown(summary: dict, cases: list[dict], header: dict) -> str:
     for key, s in summary.items():
         half, kind, mode = key.split("/")
         reasons = ", ".join(f"{k} {v}" for k, v in sorted(s["miss_reasons"].items(), key=lambda kv: -kv[1])) or "-"
-        L.append(f"| {half} | {kind} | {mode} | {frac((s['hits'], s['total']))} | {frac(s['armchairs'])} | "
+        approx = f" ({s['approximate_hits']} approximate)" if s.get("approximate_hits") else ""
+        L.append(f"| {half} | {kind} | {mode} | {frac((s['hits'], s['total']))}{approx} | {frac(s['armchairs'])} | "
                  f"{frac(s['chairs_no_arms'])} | {frac(s['tables'])} | "
                  f"{(str(s['sofas_ok']) + '/' + str(s['sofas'])) if s['sofas'] else '-'} | {s['wrong_group']} | "
                  f"{s['false_fits']} | {reasons} |")
@@ -730,6 +736,21 @@ def write_markdown(md: str, path: str = RESULTS_MD) -> None:
 
 
 # ---------------------------------------------------------------- main
+def code_state() -> str:
+    """HEAD and the tracked files changed in the working tree (others work in it too)."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.split("\n")
+        dirty = [ln[3:] for ln in dirty if ln.strip()]
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return f"HEAD {head}" + (f" with uncommitted changes in {', '.join(dirty)}" if dirty else "")
+
+
 def parse_settings(items, ap) -> tuple[ReconstructSettings, dict]:
     settings = ReconstructSettings()
     overrides = {}
@@ -774,10 +795,11 @@ def main(argv=None) -> int:
     if split_realdev(gt) != {k: sorted(v) for k, v in SPLIT.items()}:
         log("WARNING: gt.json no longer gives the recorded SPLIT (files added or renamed?): SPLIT is used as recorded")
     started = time.strftime("%Y-%m-%d %H:%M", time.gmtime())
+    code = code_state()
     t_start = time.perf_counter()
     load_before = cpu_load()
     cmd = "python tools/bench_real.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    log(f"bench_real: {started} UTC, {machine_info()}, {load_before}")
+    log(f"bench_real: {started} UTC, {code}, {machine_info()}, {load_before}")
     for h in ("tuning", "reporting"):
         log(f"split {h} ({len(SPLIT[h])}): {', '.join(SPLIT[h])}")
     registry = load_registry()
@@ -828,7 +850,7 @@ def main(argv=None) -> int:
             else:
                 log(f"{REALDATA} is absent: realdata skipped")
     summary = summarise(run.cases)
-    header = {"cmd": cmd, "started": started, "machine": machine_info(), "load_before": load_before,
+    header = {"cmd": cmd, "started": started, "code": code, "machine": machine_info(), "load_before": load_before,
               "load_after": cpu_load(), "minutes": (time.perf_counter() - t_start) / 60.0,
               "models": ", ".join(f"{k} `{os.path.relpath(os.path.realpath(v), ROOT) if v else '-'}`" for k, v in paths.items()),
               "overrides": (" with " + ", ".join(f"{k}={v}" for k, v in overrides.items())) if overrides else ""}
