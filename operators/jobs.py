@@ -16,11 +16,11 @@ import numpy as np
 
 from ..addon import colormap, io_scan
 from ..addon.errors import Cancelled, ScanToCADError
+from ..addon.models import MODEL_NAMES, find_models  # noqa: F401 (bpy-free; re-exported)
 from ..addon.registry import Registry, load_registry
 from . import bridge
 
 if TYPE_CHECKING:  # the core (open3d, onnxruntime) is imported when a reconstruction runs
-    from ..addon.inference import Model
     from ..addon.reconstruct import ReconstructResult, ReconstructSettings
 
 Progress = Callable[[float, str], None] | None
@@ -90,56 +90,11 @@ CLUSTER_ATTRIBUTE = "s2c_cluster"            # INT, row of the results list; -1 
 DEVIATION_COLOR_ATTRIBUTE = "s2c_deviation_color"  # FLOAT_COLOR, the colour map of s2c_deviation
 NO_DEVIATION = -1.0
 DEFAULT_DEVIATION_RANGE = 0.05  # metres shown as pure red
-MODEL_NAMES = ("furniture", "robot")
 
 
 def is_scan(obj) -> bool:
     """A point object made by import_scan (a vertex-only mesh with s2c_point_count)."""
     return obj is not None and obj.type == "MESH" and "s2c_point_count" in obj
-
-
-def _model_key(model: Model) -> str:
-    groups = {c.group for c in model.classes}
-    return "robot" if groups == {"robot"} else "furniture"
-
-
-def find_models(selected: str = "auto", paths=None, registry: Registry | None = None) -> dict[str, Model]:
-    """The identification models to use, {name: Model}.
-
-    paths: explicit .onnx files (each needs its .json beside it); their name is
-    "robot" when they cover only the robot group, else "furniture". Without
-    paths the add-on's onnx/furniture.onnx and onnx/robot.onnx are loaded, those
-    that exist. selected: "auto" (all) or a model name."""
-    from ..addon.inference import ONNX_DIR, load_model
-
-    registry = registry or load_registry()
-    if selected not in ("auto", *MODEL_NAMES):
-        raise ScanToCADError(f"Model must be auto, furniture or robot, got '{selected}'.")
-    models: dict[str, Model] = {}
-    if paths:
-        for p in paths:
-            m = load_model(os.path.abspath(p), registry)
-            key = _model_key(m)
-            if key in models:
-                key = os.path.splitext(os.path.basename(p))[0]
-            models[key] = m
-    else:
-        # Only the shipped names: other .onnx files there (baselines, experiments) would
-        # compete with them under "auto"; use them through `paths`.
-        for name in MODEL_NAMES:
-            p = os.path.join(ONNX_DIR, f"{name}.onnx")
-            if selected in ("auto", name) and os.path.isfile(p):
-                models[name] = load_model(p, registry)
-    if selected != "auto":
-        models = {k: v for k, v in models.items() if k == selected}
-    if not models:
-        if paths:
-            raise ScanToCADError(f"None of the given model files is a '{selected}' model.")
-        want = "" if selected == "auto" else f" '{selected}'"
-        raise ScanToCADError(f"No trained{want} identification model is installed in {ONNX_DIR} "
-                             f"(expected furniture.onnx / robot.onnx with their .json); "
-                             f"pass a model file instead.")
-    return models
 
 
 def __getattr__(name: str):
@@ -351,13 +306,8 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
         # Per-point results on the scan.
         dev = result.point_deviations()
         dev = np.where(np.isfinite(dev), dev, NO_DEVIATION).astype(np.float32)
-        labels = np.full(result.n_points, -1, dtype=np.int32)
-        for i, fo in enumerate(result.objects):
-            labels[fo.point_indices] = i
-        for j, c in enumerate(result.unidentified):
-            labels[c.point_indices] = len(result.objects) + j
         bridge.set_point_attribute(obj, DEVIATION_ATTRIBUTE, dev)
-        bridge.set_point_attribute(obj, CLUSTER_ATTRIBUTE, labels)
+        bridge.set_point_attribute(obj, CLUSTER_ATTRIBUTE, result.point_labels(rows=True))
         apply_deviation_colors(obj, job.deviation_range, show=True)
     except Exception:
         for o in made:
