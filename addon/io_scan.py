@@ -188,17 +188,22 @@ def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
         )
     keep = None if n_invalid == 0 else valid
 
-    def take(a, dtype, lo=-_F32_MAX, hi=_F32_MAX):
+    def take(a, dtype, lo=None, hi=None):
+        """An attribute of the kept points as `dtype`, finite (NaN -> 0, beyond float32 -> its
+        limit) and, where lo/hi are given, clipped to them."""
         if a is None:
             return None
         a = np.asarray(a)
         a = a if keep is None else a[keep]
-        a = np.ascontiguousarray(a, dtype=np.float64 if a.dtype.itemsize > 4 else a.dtype)
-        if a.dtype.kind == "f" and not np.isfinite(a).all():
-            a = np.nan_to_num(a, nan=0.0, posinf=hi, neginf=lo)
-        if a.dtype.kind == "f":
-            a = np.clip(a, lo, hi)
-        return np.ascontiguousarray(a, dtype=dtype)
+        a = np.ascontiguousarray(a, dtype=dtype)  # float64 beyond float32's range becomes inf here
+        if not a.flags.writeable:
+            a = a.copy()
+        if not np.isfinite(a).all():
+            np.nan_to_num(a, copy=False, nan=0.0, posinf=_F32_MAX if hi is None else hi,
+                          neginf=-_F32_MAX if lo is None else lo)
+        if lo is not None:
+            np.clip(a, lo, hi, out=a)
+        return a
 
     xyz = xyz if keep is None else xyz[keep]
     if scale != 1.0:
