@@ -160,7 +160,7 @@ def main(argv=None) -> int:
                          "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}}
     tmp = out + ".tmp"
     with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(meta, fh, separators=(",", ":"))
+        json.dump(meta, fh, separators=(",", ":"), default=lambda a: np.asarray(a).tolist())
     os.replace(tmp, out)
     print(f"wrote {out}")
     return 0
