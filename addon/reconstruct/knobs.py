@@ -15,18 +15,18 @@ GROUPS = ("segmentation", "identification", "fit", "refinement", "filters")
 
 def knob(default, lo: float | None = None, hi: float | None = None, *, label: str, doc: str, group: str,
          user: int = 0, unit: str = "", soft: tuple | None = None, open_lo: bool = False, open_hi: bool = False,
-         options: tuple = (), strict: bool = False, cli: str | None = None,
+         options: tuple = (), strict: bool = False, cli: str | None = None, inf_ok: bool = False,
          check: Callable[[str, Any], None] | None = None):
     """A ReconstructSettings field. lo, hi: the valid range (inclusive; open_lo / open_hi:
     exclusive); unit: "m", "deg", "share" (0 to 1) or ""; soft: the sidebar's slider range;
     options: ((value, label, description), ...) of a text knob, the only values allowed
     where strict; user: its place in the sidebar (0: advanced); cli: a flag of its own on
-    the reconstruct command; check(name, value): raises for a bad value of a structured
-    knob (a list or a mapping)."""
+    the reconstruct command; inf_ok: math.inf is allowed (the check it sets is off);
+    check(name, value): raises for a bad value of a structured knob (a list or a mapping)."""
     assert group in GROUPS, group
     meta = dict(kind=type(default), lo=lo, hi=hi, open_lo=open_lo, open_hi=open_hi, label=label, doc=doc,
                 group=group, user=user, unit=unit, soft=soft, options=options, strict=strict, cli=cli,
-                check=check)
+                inf_ok=inf_ok, check=check)
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -98,7 +98,8 @@ def check_knob(f, value) -> None:
         if m["strict"] and value not in allowed:
             raise _bad(name, f"one of {allowed}", value)
     else:
-        ok = _is_number(value) and (m["kind"] is float or isinstance(value, int)) and math.isfinite(value)
+        ok = _is_number(value) and (m["kind"] is float or isinstance(value, int)) and \
+            (math.isfinite(value) or (m["inf_ok"] and value == math.inf))
         lo, hi = m["lo"], m["hi"]
         if ok and lo is not None:
             ok = value > lo if m["open_lo"] else value >= lo

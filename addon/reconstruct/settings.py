@@ -172,8 +172,9 @@ class ReconstructSettings:
                                    doc="Passes of the network per cluster, averaged: the cluster and variants "
                                        "of it (mirrored, subsets); 1 is fastest, 4 estimates better")
     icp_yaw_starts: int = knob(6, 1, 360, label="ICP Yaw Starts", group=FIT, doc="ICP starts per class")
-    split_poor_fit_extent: float = knob(1.0, 0, 100, unit=M, label="Split Poor Fit Extent", group=FIT,
-                                        doc="A poorly fitting cluster this wide is split and tried again")
+    split_poor_fit_extent: float = knob(1.0, 0, None, inf_ok=True, unit=M, label="Split Poor Fit Extent",
+                                        group=FIT, doc="A poorly fitting cluster this wide is split and tried "
+                                                       "again (inf: never)")
     footprint_band: float = knob(0.08, 0, 1, unit=M, label="Footprint Band", group=ID,
                                  doc="Frame-bound models (the robot): the lowest slab that shows the base")
     footprint_reach: float = knob(0.3, 0, 10, unit=M, label="Footprint Reach", group=ID,
