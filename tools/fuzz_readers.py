@@ -29,6 +29,7 @@ import collections
 import json
 import os
 import random
+import re
 import select
 import signal
 import struct
@@ -179,11 +180,17 @@ class Worker:
         where = "?"
         try:
             frames = [ln.strip() for ln in open(self.fault_path) if ln.strip().startswith("File")]
-            if frames:  # faulthandler prints the innermost frame first
+            if frames:  # faulthandler prints the innermost frame first: 'File "/p/x.py", line 66 in f'
+                def short(fr, line=True):
+                    m = re.match(r'File "(.*)", line (\S+) in (.*)', fr)
+                    if not m:
+                        return fr
+                    base = os.path.basename(m.group(1))
+                    return f"{base}:{m.group(2)} {m.group(3)}" if line else f"{base} {m.group(3)}"
                 mine = [fr for fr in frames if "io_scan.py" in fr] or frames
-                where = mine[0].replace('File "', "").split("/")[-1].replace('", line ', ":")
-                if mine[0] is not frames[0]:
-                    where += " -> " + frames[0].replace('File "', "").split("/")[-1].replace('", line ', ":")
+                where = short(mine[0])
+                if mine[0] is not frames[0]:  # the library's frame without its line: one loop, one signature
+                    where += " -> " + short(frames[0], line=False)
         except OSError:
             pass
         return {"kind": "hang", "sig": f"hang in {where}", "s": None, "rss_mb": None}
