@@ -398,14 +398,26 @@ class SCAN2CAD_PT_reconstruct(_Child, bpy.types.Panel):
             op.scan = scan.name
 
 
-class SCAN2CAD_PT_results(_Child, bpy.types.Panel):
-    bl_idname = "SCAN2CAD_PT_results"
-    bl_label = "Results"
+class _ScanChild(_Child):
+    """A sidebar panel about the scan's results, shown when the scan has them."""
+
+    @staticmethod
+    def shows(scan) -> bool:
+        raise NotImplementedError
 
     @classmethod
     def poll(cls, context):
         scan = panel_scan(context)
-        return scan is not None and len(scan.s2c_results) > 0
+        return scan is not None and cls.shows(scan)
+
+
+class SCAN2CAD_PT_results(_ScanChild, bpy.types.Panel):
+    bl_idname = "SCAN2CAD_PT_results"
+    bl_label = "Results"
+
+    @staticmethod
+    def shows(scan) -> bool:
+        return len(scan.s2c_results) > 0
 
     def draw(self, context):
         layout = self.layout
@@ -435,14 +447,13 @@ class SCAN2CAD_PT_results(_Child, bpy.types.Panel):
                     col.label(text=f"Not fitted: {it.reason}", icon="INFO")
 
 
-class SCAN2CAD_PT_deviations(_Child, bpy.types.Panel):
+class SCAN2CAD_PT_deviations(_ScanChild, bpy.types.Panel):
     bl_idname = "SCAN2CAD_PT_deviations"
     bl_label = "Deviations"
 
-    @classmethod
-    def poll(cls, context):
-        scan = panel_scan(context)
-        return scan is not None and jobs.DEVIATION_ATTRIBUTE in scan.data.attributes
+    @staticmethod
+    def shows(scan) -> bool:
+        return jobs.DEVIATION_ATTRIBUTE in scan.data.attributes
 
     def draw(self, context):
         layout = self.layout
