@@ -76,7 +76,6 @@ def _single_thread_blas():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-
 def _reconstruct(points, models, evaluate, settings, progress, cancel, registry) -> ReconstructResult:
     settings = settings or ReconstructSettings()
     settings.validate()
