@@ -302,6 +302,8 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
             o["s2c_model"] = fo.model
             o["s2c_network_class"] = fo.network_class or fo.class_name  # differs: chosen by its fit
             o["s2c_touches_floor"] = bool(fo.touches_floor)  # False: fitted to a floating cluster
+            o["s2c_fit"] = fo.fit  # "close" or "approximate" (furniture no template fits closely)
+            o["s2c_fit_share"] = _finite(fo.fit_share)
             o["s2c_index"] = i
         # Per-point results on the scan.
         dev = result.point_deviations()
@@ -374,6 +376,7 @@ def _fill_results_list(obj, result: ReconstructResult, made) -> None:
         it.max_dev = fo.max_dev
         it.n_points = fo.n_points
         it.identified = True
+        it.reason = fo.fit
         it.object = o
     for c in result.unidentified:
         it = items.add()
@@ -388,7 +391,7 @@ def _fill_results_list(obj, result: ReconstructResult, made) -> None:
 
 
 def report_dict(job: ReconstructJob, obj=None) -> dict:
-    """The batch report (schema in README.md): the core's report plus the scan."""
+    """The batch report (schema in docs/report.md): the core's report plus the scan."""
     rep = job.result.to_report_dict()
     offset = [0.0, 0.0, 0.0]
     scan = {"name": job.scan_name, "n_points": int(len(job.points))}

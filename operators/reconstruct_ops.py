@@ -116,7 +116,8 @@ class SCAN2CAD_PG_result(bpy.types.PropertyGroup):
     max_dev: FloatProperty(name="Max Deviation", unit="LENGTH", precision=4)
     n_points: IntProperty(name="Points")
     identified: BoolProperty(name="Identified")
-    reason: StringProperty(name="Reason", description="Why an unidentified cluster was not fitted")
+    reason: StringProperty(name="Reason", description="How close a fitted object's template comes "
+                                                      "(close / approximate); why an unidentified cluster was not fitted")
     object: PointerProperty(name="Object", type=bpy.types.Object)
 
 
@@ -359,8 +360,8 @@ class SCAN2CAD_UL_results(bpy.types.UIList):
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
         row = layout.row(align=True)
-        if item.identified:
-            row.label(text=item.class_name, icon="MESH_DATA")
+        if item.identified:  # an approximate fit: real furniture with parts no template has
+            row.label(text=item.class_name, icon="MESH_DATA" if item.reason != "approximate" else "MOD_SMOOTH")
             row.label(text=f"{item.confidence:.2f}")
             row.label(text=f"{item.mean_dev * 100:.1f} cm")
         else:
@@ -435,6 +436,9 @@ class SCAN2CAD_PT_results(_ScanChild, bpy.types.Panel):
                 col.label(text=f"RMSE {o.get('s2c_rmse', 0) * 100:.2f} cm, "
                                f"max {o.get('s2c_max_dev', 0) * 100:.1f} cm")
                 col.label(text=f"{it.n_points:,} points, model {o.get('s2c_model', '')}")
+                if o.get("s2c_fit") == "approximate":
+                    col.label(text=f"Approximate: {o.get('s2c_fit_share', 0) * 100:.0f}% of the points "
+                                   "within 5 cm", icon="INFO")
                 named = o.get("s2c_network_class", it.class_name)
                 if named != it.class_name:
                     col.label(text=f"Chosen by its fit; the network said {named}", icon="INFO")
