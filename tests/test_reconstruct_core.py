@@ -1112,3 +1112,24 @@ def test_benchmark_compares_the_robots_turret_turn_modulo_its_bases_symmetry():
     np.testing.assert_allclose(parameter_errors(robot, np.array([53.6, 87, 87, 87]), truth), [33.4, 0, 0, 0])
     p = np.array(table.defaults)
     np.testing.assert_allclose(parameter_errors(table, p + 0.01, p), [0.01] * len(p))
+
+
+def test_a_scan_in_millimetres_gets_a_unit_hint_and_an_empty_scene_says_why():
+    """A room in millimetres is 1000x too large: nothing is fitted, and the messages say why
+    and suggest the unit."""
+    from scan_to_cad.addon.reconstruct import Cluster
+    from scan_to_cad.addon.reconstruct.verdicts import unit_hint, why_empty
+
+    assert "import it with the unit cm or mm" in unit_hint(np.array([5000.0, 4000.0, 2500.0]))
+    assert unit_hint(np.array([5.0, 4.0, 2.5])) is None
+    assert "in metres" in unit_hint(np.array([0.005, 0.004, 0.003]))
+    pts = make_scene()
+    res = reconstruct(pts * 1000.0, HeightPredictor(TRUTH), standin_evaluate)
+    assert not res.objects
+    assert any("import it with the unit cm or mm" in m for m in res.messages), res.messages
+    c = Cluster(np.zeros(3), np.zeros(3), np.ones(3), 10, np.arange(10), True, reason="poor fit",
+                furniture_probability=0.1)
+    line = why_empty([c, c, Cluster(np.zeros(3), np.zeros(3), np.ones(3), 5, np.arange(5), True,
+                                    reason="low confidence")], {"too_small": 2}, ReconstructSettings())
+    assert line == ("Clusters were found but none was fitted: 2 poor fit, not furniture by the gate, "
+                    "1 low confidence, 2 too small")

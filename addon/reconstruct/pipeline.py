@@ -41,7 +41,7 @@ from .results import Cluster, FittedObject, ReconstructResult
 from .rounds import Round
 from .segmentation import Segmentation, _segment
 from .settings import ReconstructSettings, fixed_indices
-from .verdicts import drop_doubtful, drop_duplicates, keep_approximate, size_verdict
+from .verdicts import drop_doubtful, drop_duplicates, keep_approximate, size_verdict, unit_hint, why_empty
 
 
 def reconstruct(points: np.ndarray, models, evaluate: Evaluate,
@@ -86,6 +86,9 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     st = _Stages(progress, cancel)
     messages: list[str] = []
     seg = _segment(points, settings, st, messages)
+    hint = unit_hint(np.ptp(seg.lev[seg.keep], axis=0) if seg.keep.any() else np.zeros(0))
+    if hint:
+        messages.append(hint)
     if not seg.built:
         messages.append("No object-sized clusters were found in the scan")
         st.total()
@@ -102,7 +105,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     objects, unidentified = keep_approximate(objects, unidentified, run.fit_info, run.furniture_gate(messages),
                                              settings)
     if not objects:
-        messages.append("Clusters were found but none was identified above the confidence threshold")
+        messages.append(why_empty(unidentified, seg.dropped, settings))
     st.report(1.0, f"Done: {len(objects)} objects, {len(unidentified)} unidentified")
     st.total()
     return ReconstructResult(objects, unidentified, st.timings, seg.R, seg.t, seg.floor_height,

@@ -163,3 +163,27 @@ def keep_approximate(objects: list, unidentified: list, fit_info: dict, gate, se
             rest.append(c)
         objects = [o for o in objects if o.fit != "approximate"]
     return objects, rest
+
+
+def why_empty(unidentified: list, dropped: dict, settings: ReconstructSettings) -> str:
+    """One line saying why a scan with clusters got no fitted object: the reasons counted."""
+    counts: dict[str, int] = {}
+    for c in unidentified:
+        key = c.reason if c.reason.startswith(("poor", "doubtful", "low", "smaller", "approximate")) else "other"
+        if key in ("poor fit", "doubtful fit") and c.furniture_probability < settings.furniture_threshold:
+            key += ", not furniture by the gate"  # the gate was asked and said no
+        counts[key] = counts.get(key, 0) + 1
+    parts = [f"{n} {k}" for k, n in sorted(counts.items(), key=lambda kv: -kv[1])]
+    parts += [f"{n} {k.replace('_', ' ')}" for k, n in dropped.items() if n]
+    return "Clusters were found but none was fitted: " + ", ".join(parts)
+
+
+def unit_hint(extent: np.ndarray) -> str | None:
+    """A message where a scan's size makes no sense in metres (a room in mm or cm)."""
+    span = float(np.max(extent)) if len(extent) else 0.0
+    if span > 100.0:
+        return (f"The scan spans {span:.0f} m: if its coordinates are centimetres or millimetres, "
+                "import it with the unit cm or mm")
+    if 0.0 < span < 0.3:
+        return f"The scan spans only {span * 100:.1f} cm: are its coordinates in metres?"
+    return None
