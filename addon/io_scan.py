@@ -632,8 +632,45 @@ _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("
               ("U", 8): "u8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8"}
 
 
+def _load_lzf_c():
+    """The C decoder of the optional package python-neo-lzf (module `lzf`; wheels on PyPI for
+    Linux x86_64, Windows amd64 and macOS universal2, cp311 and cp313), or None. A module of
+    that name that does not decode a known stream is not used."""
+    try:
+        import lzf
+    except ImportError:
+        return None
+    try:
+        ok = lzf.decompress(bytes([0x02]) + b"abc" + bytes([0x20, 0x02]), 6) == b"abcabc"
+    except Exception:  # noqa: BLE001 - another package named lzf
+        ok = False
+    return lzf if ok else None
+
+
+_LZF_C = _load_lzf_c()
+
+
 def lzf_decompress(data: bytes, out_len: int) -> bytes:
-    """Decompress an LZF block (the codec of PCD binary_compressed) of known output size."""
+    """Decompress an LZF block (the codec of PCD binary_compressed) of known output size;
+    ValueError on a damaged stream. With python-neo-lzf installed (optional) its C decoder
+    does the work (1.1M points in milliseconds), else the loop below (seconds)."""
+    if _LZF_C is not None and out_len > 0:
+        try:
+            out = _LZF_C.decompress(data, out_len)
+        except ValueError:
+            raise ValueError("LZF stream damaged") from None
+        except Exception:  # noqa: BLE001 - anything else: the loop's answer is the reference
+            return _lzf_decompress_loop(data, out_len)
+        if out is None:
+            raise ValueError(f"LZF output longer than {out_len} bytes")
+        if len(out) != out_len:
+            raise ValueError(f"LZF output has {len(out)} bytes, expected {out_len}")
+        return bytes(out)
+    return _lzf_decompress_loop(data, out_len)
+
+
+def _lzf_decompress_loop(data: bytes, out_len: int) -> bytes:
+    """LZF decoding in pure Python, one token at a time (the reference)."""
     out = bytearray(out_len)
     ip = op = 0
     n = len(data)

@@ -444,3 +444,69 @@ def test_unknown_unit_is_one_clear_error(tmp_path):
     write_ply(tmp_path / "u.ply", np.zeros((3, 3)))
     with pytest.raises(ScanToCADError, match="Unknown scan unit 'inch'"):
         read_scan(str(tmp_path / "u.ply"), unit="inch")
+
+
+def _lzf_stream(raw: bytes) -> bytes:
+    """A valid LZF stream of `raw`: literal runs, and back-references (distance 1 to 8) to
+    repeats, so overlapping and plain copies both occur."""
+    out, lit, i = bytearray(), bytearray(), 0
+
+    def flush():
+        for k in range(0, len(lit), 32):
+            out.append(len(lit[k:k + 32]) - 1)
+            out.extend(lit[k:k + 32])
+        lit.clear()
+
+    while i < len(raw):
+        best = (0, 0)
+        for dist in range(1, min(8, i) + 1):
+            run = 0
+            while i + run < len(raw) and run < 264 and raw[i + run] == raw[i + run - dist]:
+                run += 1
+            best = max(best, (run, dist))
+        run, dist = best
+        if run >= 3:
+            flush()
+            length = run - 2
+            off = dist - 1
+            out.extend([(length << 5) | (off >> 8)] if length < 7 else [(7 << 5) | (off >> 8), length - 7])
+            out.append(off & 0xFF)
+            i += run
+        else:
+            lit.append(raw[i])
+            i += 1
+    flush()
+    return bytes(out)
+
+
+def test_lzf_decoder_agrees_with_the_loop_on_valid_and_damaged_streams():
+    """lzf_decompress (python-neo-lzf's C decoder when that optional package is installed)
+    gives the pure-Python loop's bytes, or fails where it fails."""
+    rng = np.random.default_rng(11)
+    for trial in range(150):
+        raw = bytes(rng.choice([0, 1, 2, 255], size=int(rng.integers(1, 2000))).astype(np.uint8))
+        data = bytearray(_lzf_stream(raw))
+        assert io_scan._lzf_decompress_loop(bytes(data), len(raw)) == raw
+        assert lzf_decompress(bytes(data), len(raw)) == raw
+        if trial % 2:
+            for _ in range(int(rng.integers(1, 4))):
+                data[int(rng.integers(len(data)))] = int(rng.integers(256))
+        out_len = len(raw) + int(rng.choice([0, 0, 1, -1, 50]))
+        results = []
+        for fn in (io_scan._lzf_decompress_loop, lzf_decompress):
+            try:
+                results.append(fn(bytes(data), max(out_len, 1)))
+            except ValueError:
+                results.append("damaged")
+        assert results[0] == results[1]
+
+
+def test_lzf_c_decoder_when_installed(realdata_dir):
+    """With python-neo-lzf installed, the real compressed PCDs decode to the loop's bytes."""
+    pytest.importorskip("lzf")
+    assert io_scan._LZF_C is not None
+    raw = open(os.path.join(realdata_dir, "table_scene_mug_stereo_textured.pcd"), "rb").read()
+    i = raw.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n")
+    csize, usize = struct.unpack_from("<II", raw, i)
+    body = raw[i + 8:i + 8 + csize]
+    assert lzf_decompress(body, usize) == io_scan._lzf_decompress_loop(body, usize)
