@@ -198,7 +198,7 @@ def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
         a = np.ascontiguousarray(a, dtype=dtype)  # float64 beyond float32's range becomes inf here
         if not a.flags.writeable:
             a = a.copy()
-        if not np.isfinite(a).all():
+        if not np.isfinite(a.sum()):  # one pass, no temporary; a sum that overflows only costs the fix-up
             np.nan_to_num(a, copy=False, nan=0.0, posinf=_F32_MAX if hi is None else hi,
                           neginf=-_F32_MAX if lo is None else lo)
         if lo is not None:
@@ -219,7 +219,7 @@ def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
     offset = np.where(far, np.round(lo / 2.0 + hi / 2.0), 0.0)
     if far.any():
         xyz = xyz - offset
-    if not np.all(np.abs(xyz) <= _F32_MAX):  # cannot happen within MAX_COORDINATE; kept as the invariant
+    if max(np.abs(lo - offset).max(), np.abs(hi - offset).max()) > _F32_MAX:  # never within MAX_COORDINATE
         raise ScanToCADError(f"'{name}': the points span more than float32 can hold.")
     colors = take(fields.get("colors"), np.float32, 0.0, 1.0)
     return ScanData(
