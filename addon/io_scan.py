@@ -638,7 +638,7 @@ def _load_lzf_c():
     that name that does not decode a known stream is not used."""
     try:
         import lzf
-    except ImportError:
+    except Exception:  # noqa: BLE001 - absent, or a broken install: the loop does the work
         return None
     try:
         ok = lzf.decompress(bytes([0x02]) + b"abc" + bytes([0x20, 0x02]), 6) == b"abcabc"
