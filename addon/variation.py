@@ -164,6 +164,34 @@ def vary_table(V, F, rng: np.random.Generator):
     return _merge(parts)
 
 
+def upholstered_chair(rng: np.random.Generator, sofa: bool = False):
+    """An armchair (or, sofa: a two- or three-seat sofa) of upholstered blocks, as no
+    template is: a seat block on short legs or a plinth, thick arms, a thick back, and a
+    cushion on the seat; front towards -y, standing on z = 0, centred on the origin."""
+    w = rng.uniform(1.4, 2.2) if sofa else rng.uniform(0.65, 1.0)
+    d, zs = rng.uniform(0.7, 0.95), rng.uniform(0.38, 0.48)
+    back_top, arm_top = rng.uniform(0.72, 1.05), rng.uniform(0.52, 0.7)
+    arm_w, back_d = rng.uniform(0.08, 0.25), rng.uniform(0.12, 0.3)
+    foot = rng.uniform(0.0, 0.15)
+    foot = foot if foot > 0.02 else 0.0  # on legs, or a plinth on the floor
+    x0, x1, y0, y1 = -w / 2, w / 2, -d / 2, d / 2
+    parts = [_box([x0 + arm_w, y0, foot], [x1 - arm_w, y1 - back_d, zs - 0.08]),       # seat block
+             _box([x0 + arm_w, y0 + 0.02, zs - 0.08], [x1 - arm_w, y1 - back_d, zs]),  # cushion
+             _box([x0, y1 - back_d, foot], [x1, y1, back_top])]                          # back
+    for xa, xb in ((x0, x0 + arm_w), (x1 - arm_w, x1)):
+        parts.append(_box([xa, y0 + rng.uniform(0.0, 0.08), foot], [xb, y1, arm_top]))
+    if foot:
+        for x in (x0 + 0.05, x1 - 0.05):
+            for y in (y0 + 0.05, y1 - 0.05):
+                parts.append(_cylinder(0.025, 0.0, foot, (x, y), n=8))
+    V, F = _merge(parts)
+    if rng.random() < 0.5:  # rounded: the top corners pulled in
+        V = V.copy()
+        top = V[:, 2] > zs
+        V[top, :2] *= 1.0 - 0.12 * ((V[top, 2] - zs) / max(back_top - zs, 1e-3))[:, None]
+    return V, F
+
+
 def other_shape(shape: str, rng: np.random.Generator):
     """A non-furniture object standing on z = 0, centred on the origin."""
     if shape == "bin":

@@ -67,3 +67,14 @@ def test_varied_evaluate_is_a_function_of_its_call():
     assert va.VariedEvaluate(evaluate, groups, seed=6).kind_of("Chair_1", np.array([0.0, 0.2])) in va.KINDS
     # Other groups (the robot) are never replaced.
     assert all(ve.kind_of("Robot", np.array([float(k)])) == "template" for k in range(30))
+
+
+@pytest.mark.parametrize("sofa", [False, True])
+def test_upholstered_chairs_stand_on_the_floor_with_a_seat_below_the_back(sofa):
+    for seed in range(5):
+        V, F = va.upholstered_chair(np.random.default_rng(seed), sofa=sofa)
+        assert np.isfinite(V).all() and F.max() < len(V) and V[:, 2].min() == pytest.approx(0.0)
+        zs = va.seat_height(V, F)
+        assert zs is not None and 0.3 < zs < V[:, 2].max() - 0.2
+        width = np.ptp(V[:, 0])
+        assert (1.3 < width < 2.3) if sofa else (0.6 < width < 1.05)

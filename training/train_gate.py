@@ -76,7 +76,66 @@ def room_rows(seed: int, evaluate, model, registry, settings: ReconstructSetting
             "seed": np.full(len(y), seed, np.int64)}
 
 
-def rows_for(seeds, cache: str | None, log=print) -> dict:
+OBJECT_SEED = 390000
+
+
+def object_scene(seed: int):
+    """One isolated object on a floor between two walls, scanned: (points, labels 1 on the
+    object / 0 elsewhere, is furniture, group). Upholstered armchairs and sofas (furniture
+    no template resembles, addon.variation.upholstered_chair) against non-furniture shapes
+    and plain boxes and cabinets (blocks without a seat)."""
+    from scan_to_cad.addon import scanner, variation
+
+    rng = np.random.default_rng(seed)
+    u = rng.random()
+    if u < 0.5:
+        (V, F), furniture = variation.upholstered_chair(rng), True
+    elif u < 0.6:
+        (V, F), furniture = variation.upholstered_chair(rng, sofa=True), True
+    elif u < 0.8:
+        (V, F), furniture = variation.other_shape(str(rng.choice(variation.OTHER_SHAPES)), rng), False
+    else:
+        s = rng.uniform([0.3, 0.3, 0.3], [1.3, 0.7, 1.4])
+        (V, F), furniture = variation._box([-s[0] / 2, -s[1] / 2, 0.0], [s[0] / 2, s[1] / 2, s[2]]), False
+    a = rng.uniform(0, 2 * np.pi)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    V = V @ Rz.T
+    h = 2.0 + rng.uniform(0.3, 1.0)
+    shell = [variation._box([-h, -h, -0.02], [h, h, 0.0]), variation._box([-h, h, 0.0], [h, h + 0.1, 2.5]),
+             variation._box([-h - 0.1, -h, 0.0], [-h, h, 2.5])]
+    Vs, Fs = variation._merge([(V, F)] + shell)
+    poses = scanner.random_sensor_poses(rng, 0.5 * (V.min(0) + V.max(0)), int(rng.integers(1, 4)),
+                                        distance=(1.2, 2.6), height=(0.8, 1.9))
+    pts, info = scanner.scan_mesh(Vs, Fs, poses, "laser" if rng.random() < 0.15 else "kinect", rng)
+    prim = info["primitive_ids"]
+    return pts, ((prim >= 0) & (prim < len(F))).astype(np.int32), furniture
+
+
+def object_rows(seed: int, model, settings: ReconstructSettings) -> dict:
+    """The clusters of one object_scene, labelled as room_rows labels them (kind 'upholstered'
+    for furniture, 'object' for the rest)."""
+    pts, on_object, furniture = object_scene(seed)
+    seg = segment(pts, settings)
+    X, y, kind = [], [], []
+    if seg.built:
+        clouds, _ = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
+        preds = identify_all(clouds, {"furniture": model}, "auto", variants=settings.test_time_variants)
+        class_groups = [c.group for c in model.classes]
+        for (c, _, local), per_model in zip(seg.built, preds):
+            share = float(on_object[seg.valid_idx[local]].mean())
+            if LABEL_SHARE > share > 1 - LABEL_SHARE:
+                continue
+            lev = seg.pts[local] @ seg.R.T + seg.t
+            gp = gate_mod.group_probabilities(per_model[0][0].probabilities, class_groups)
+            X.append(gate_mod.gate_features(gate_mod.gate_cloud(lev, settings.seed), gp, c.touches_floor))
+            y.append(int(furniture and share >= LABEL_SHARE))
+            kind.append("upholstered" if y[-1] else "object")
+    return {"X": np.asarray(X, np.float64).reshape(-1, len(gate_mod.FEATURE_NAMES)), "y": np.asarray(y, np.int8),
+            "kind": np.asarray(kind, dtype="U11"), "group": np.asarray(["chairs" if v else "" for v in y], dtype="U8"),
+            "seed": np.full(len(y), seed, np.int64)}
+
+
+def rows_for(seeds, cache: str | None, log=print, objects: bool = False) -> dict:
     """Rows of every room in seeds, each read from the cache or made (and cached)."""
     from scan_to_cad.addon.inference import load_model
     from scan_to_cad.operators.templates import Evaluator
@@ -87,7 +146,7 @@ def rows_for(seeds, cache: str | None, log=print) -> dict:
     parts = []
     t0 = time.perf_counter()
     for k, seed in enumerate(seeds):
-        path = os.path.join(cache, f"room_{seed}.npz") if cache else None
+        path = os.path.join(cache, f"{'object' if objects else 'room'}_{seed}.npz") if cache else None
         if path and os.path.isfile(path):
             with np.load(path, allow_pickle=False) as z:
                 parts.append({key: z[key] for key in z.files})
@@ -96,7 +155,7 @@ def rows_for(seeds, cache: str | None, log=print) -> dict:
             model = load_model(os.path.join(os.path.dirname(os.path.dirname(__file__)), "onnx", "furniture.onnx"),
                                registry)
             evaluate = Evaluator(registry)
-        part = room_rows(seed, evaluate, model, registry, settings)
+        part = object_rows(seed, model, settings) if objects else room_rows(seed, evaluate, model, registry, settings)
         parts.append(part)
         if path:
             os.makedirs(cache, exist_ok=True)
@@ -104,7 +163,8 @@ def rows_for(seeds, cache: str | None, log=print) -> dict:
             os.replace(path + ".tmp.npz", path)
         log(f"room {seed} ({k + 1}/{len(seeds)}): {len(part['y'])} clusters, "
             f"{int(part['y'].sum())} furniture; {time.perf_counter() - t0:.0f} s")
-    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return {key: np.concatenate([p[key].astype(str) if p[key].dtype.kind == "U" else p[key] for p in parts])
+            for key in parts[0]}
 
 
 def report(name: str, p: np.ndarray, d: dict, threshold: float) -> dict:
@@ -127,6 +187,7 @@ def main(argv=None) -> int:
     ap.add_argument("--val-seed", type=int, default=VAL_SEED)
     ap.add_argument("--cache", default="data/gate_rooms")
     ap.add_argument("--threshold", type=float, default=0.5)
+    ap.add_argument("--objects", type=int, default=240, help="isolated object scenes (OBJECT_SEED..)")
     ap.add_argument("--out", default=None, help="gate file (default: beside onnx/furniture.onnx)")
     args = ap.parse_args(argv)
     from sklearn.ensemble import HistGradientBoostingClassifier
@@ -135,6 +196,12 @@ def main(argv=None) -> int:
 
     train = rows_for(range(args.seed, args.seed + args.rooms), args.cache)
     val = rows_for(range(args.val_seed, args.val_seed + args.val_rooms), args.cache)
+    if args.objects:  # isolated upholstered furniture and blocks, three quarters for training
+        n_train = args.objects * 3 // 4
+        obj_train = rows_for(range(OBJECT_SEED, OBJECT_SEED + n_train), args.cache, objects=True)
+        obj_val = rows_for(range(OBJECT_SEED + n_train, OBJECT_SEED + args.objects), args.cache, objects=True)
+        train = {k: np.concatenate([train[k], obj_train[k]]) for k in train}
+        val = {k: np.concatenate([val[k], obj_val[k]]) for k in val}
     t = time.perf_counter()
     clf = HistGradientBoostingClassifier(**HPARAMS).fit(train["X"], train["y"])
     fit_s = time.perf_counter() - t
@@ -154,6 +221,7 @@ def main(argv=None) -> int:
             "baseline": baseline, "trees": trees, "threshold": args.threshold,
             "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": HPARAMS,
                          "train_seeds": [args.seed, args.seed + args.rooms],
+                         "object_seeds": [OBJECT_SEED, OBJECT_SEED + args.objects],
                          "val_seeds": [args.val_seed, args.val_seed + args.val_rooms],
                          "label_share": LABEL_SHARE, "fit_s": round(fit_s, 2), "train": tr, "val": va,
                          "max_abs_diff_numpy_vs_sklearn": diff,
