@@ -1,0 +1,118 @@
+"""The furniture gate (addon/gate.py) shipped beside onnx/furniture.onnx, and what the
+reconstruction does with it: furniture that no template fits closely gets its nearest
+template as an approximate fit; things that are not furniture stay unidentified."""
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from scan_to_cad.addon import gate as gate_mod
+from scan_to_cad.addon import scanner, variation
+from scan_to_cad.addon.errors import ScanToCADError
+from scan_to_cad.addon.inference import load_model
+from scan_to_cad.addon.reconstruct import ReconstructSettings, network_clouds, reconstruct, segment
+from scan_to_cad.addon.registry import load_registry
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MODEL = os.path.join(ROOT, "onnx", "furniture.onnx")
+pytestmark = pytest.mark.blender
+
+
+@pytest.fixture
+def ev():
+    from scan_to_cad.operators.templates import Evaluator
+
+    return Evaluator(load_registry())
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(MODEL, load_registry())
+
+
+def _on_floor(V, F):
+    """The mesh on a 4 x 4 m floor (two triangles)."""
+    fV = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], float)
+    fF = np.array([[0, 1, 2], [0, 2, 3]])
+    return np.vstack([V, fV]), np.vstack([F, fF + len(V)])
+
+
+def _scan(V, F, seed: int, views: int = 3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    centre = 0.5 * (V.min(0) + V.max(0))
+    poses = scanner.random_sensor_poses(rng, centre, views, distance=(1.5, 2.5), height=(1.0, 1.8))
+    pts, _ = scanner.scan_mesh(*_on_floor(V, F), poses, "kinect", rng)
+    return pts
+
+
+def _armchair(ev, name: str, seed: int):
+    """A chair template with armrests and a cushion (always both), as no template is."""
+    reg = load_registry()
+    V, F = ev(name, reg.get(name).defaults)
+    rng = np.random.default_rng(seed)
+    V, F = np.asarray(V, float), np.asarray(F)
+    zs = variation.seat_height(V, F)
+    near = V[np.abs(V[:, 2] - zs) < 0.03]
+    lo, hi = near.min(0), near.max(0)
+    parts = [(V, F), variation._box([lo[0], lo[1], zs], [hi[0], hi[1] - 0.05, zs + 0.08])]
+    for sx in (-1, 1):
+        x = hi[0] if sx > 0 else lo[0]
+        parts.append(variation._box([min(x, x + sx * 0.07), lo[1], zs + 0.2], [max(x, x + sx * 0.07), hi[1], zs + 0.25]))
+        parts.append(variation._box([min(x, x + sx * 0.07), lo[1], zs], [max(x, x + sx * 0.07), lo[1] + 0.05, zs + 0.2]))
+    return variation._merge(parts)
+
+
+def test_shipped_gate_belongs_to_the_shipped_model():
+    gate = gate_mod.load_gate(MODEL)
+    assert gate is not None and 0.0 < gate.threshold < 1.0
+    assert gate.meta["features"] == list(gate_mod.FEATURE_NAMES)
+    p = gate.probability(np.zeros((3, len(gate_mod.FEATURE_NAMES))))
+    assert p.shape == (3,) and ((p >= 0) & (p <= 1)).all()
+
+
+def test_a_gate_beside_another_model_is_refused(tmp_path):
+    other = tmp_path / "furniture.onnx"
+    shutil.copy(MODEL, other)
+    with open(other, "ab") as fh:
+        fh.write(b"\0")
+    shutil.copy(gate_mod.gate_path(MODEL), gate_mod.gate_path(str(other)))
+    with pytest.raises(ScanToCADError, match="trained for another"):
+        gate_mod.load_gate(str(other))
+
+
+def test_gate_tells_scanned_furniture_from_other_things(ev, model):
+    gate = gate_mod.load_gate(MODEL)
+    groups = [c.group for c in model.classes]
+
+    def p_furniture(V, F, seed):
+        """The gate's answer on the largest cluster the pipeline's segmentation cuts."""
+        seg = segment(_scan(V, F, seed))
+        c, _, local = max(seg.built, key=lambda b: b[0].n_points)
+        lev = seg.pts[local] @ seg.R.T + seg.t
+        probs = model.predict(network_clouds(seg, [(c, _, local)], np.random.default_rng(0))[0])[0].probabilities
+        X = gate_mod.gate_features(gate_mod.gate_cloud(lev), gate_mod.group_probabilities(probs, groups),
+                                   c.touches_floor)
+        return float(gate.probability(X)[0])
+
+    chairs = [p_furniture(*_armchair(ev, n, k), 4200 + k) for k, n in enumerate(["Chair_1", "Chair_2", "Chair_3"])]
+    others = [p_furniture(*variation.other_shape(s, np.random.default_rng(k)), 4300 + k)
+              for k, s in enumerate(["bin", "plant", "person", "door"])]
+    assert min(chairs) >= gate.threshold, chairs
+    assert max(others) < gate.threshold, others
+
+
+def test_armchair_gets_its_nearest_chair_template(ev, model):
+    V, F = _armchair(ev, "Chair_2", 7)
+    pts = _scan(V, F, 4207)
+    res = reconstruct(pts, {"furniture": model}, ev, ReconstructSettings())
+    chairs = [o for o in res.objects if o.group == "chairs" and np.hypot(*o.position[:2]) < 0.25]
+    assert len(res.objects) == 1 and len(chairs) == 1, [(o.class_name, o.fit, o.position) for o in res.objects]
+    report = chairs[0].to_report_dict()
+    assert report["fit"] in ("close", "approximate") and 0.0 < report["fit_share"] <= 1.0
+    if chairs[0].fit == "approximate":  # the user can hide approximate fits: reported, not placed
+        hidden = reconstruct(pts, {"furniture": model}, ev, ReconstructSettings(approximate_fits=False))
+        assert not hidden.objects
+        assert [c.reason for c in hidden.unidentified].count("approximate fit (hidden)") == 1
