@@ -130,12 +130,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             setattr(settings, f.name, value)
     override_settings(settings, setting_items(args.setting))
     settings.validate()  # before anything is read or created
-    from .operators import export, jobs, reconstruct_ops  # imports bpy
+    from .operators import export, jobs, properties  # imports bpy
 
     models = jobs.find_models(settings.model, args.model_file)  # fails fast when no model is installed
     if not args.keep_scene:
         reset_blender()
-    reconstruct_ops.ensure_properties()  # the results list is saved in the .blend
+    properties.ensure_properties()  # the results list is saved in the .blend
     t0 = time.perf_counter()
     scan = jobs.import_scan(args.scan, progress=log_progress, radius=args.radius)
     t_import = time.perf_counter() - t0

@@ -1,9 +1,11 @@
 """Labelled training data from the templates themselves: object samples and synthetic rooms.
 
 Never imports bpy: template meshes come from an `evaluate(class_name, params) -> (V, F)`
-callable passed in (operators.templates.Evaluator on the Blender side). Multi-process
-generation spawns workers that build their own evaluate from `evaluate_factory`
-(a zero-argument callable, or its "module:attr" name, returning an evaluate).
+callable built by the caller's `evaluate_factory` (operators.templates.evaluate_factory on
+the Blender side). Multi-process generation spawns workers that build their own evaluate
+from it: a zero-argument callable, or its "module:attr" name, which a worker imports
+itself (a worker that cannot is reported, where an unpicklable reference would make the
+pool restart it for ever).
 """
 from __future__ import annotations
 
@@ -20,16 +22,14 @@ from typing import Callable, Sequence
 import numpy as np
 
 from . import scanner
-from .errors import Cancelled, ScanToCADError
+from .errors import Cancel, Cancelled, Progress, ScanToCADError
 from .registry import Registry, TemplateClass, load_registry
 
 Evaluate = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
-Progress = Callable[[float, str], None]
 
 MODES = ("as-scanned", "hpr", "full", "mixed")
 MIXED_AS_SCANNED = 0.4  # the paper: 40% of the virtually generated clouds replaced by as-scanned ones
 MAX_SENSORS = 3
-DEFAULT_FACTORY = "scan_to_cad.operators.templates:Evaluator"
 _MIN_HITS = 64
 _HPR_DENSE = 20000
 
@@ -116,7 +116,7 @@ def _shard_jobs(n_classes: int, count: int, shard_size: int) -> list[list[tuple[
 
 
 def _build_shard(classes: Sequence[TemplateClass], jobs, settings: dict, evaluate: Evaluate,
-                 cancel: Callable[[], bool] | None = None) -> dict[str, np.ndarray]:
+                 cancel: Cancel | None = None) -> dict[str, np.ndarray]:
     m, P = len(jobs), settings["n_points"]
     K = max(len(c.params) for c in classes)
     out = {"points": np.empty((m, P, 3), np.float32), "class_index": np.empty(m, np.int16),
@@ -198,10 +198,65 @@ def resolve_classes(spec: str | Sequence[str], registry: Registry | None = None)
     return [reg.get(n) for n in spec]
 
 
+def dataset_files(out_dir: str) -> list[str]:
+    """The files of a data set in out_dir (manifest.json, shards, shards half written)."""
+    if not os.path.isdir(out_dir):
+        return []
+    return sorted(os.path.join(out_dir, f) for f in os.listdir(out_dir)
+                  if f == "manifest.json" or (f.startswith("shard_") and (f.endswith(".npz")
+                                                                           or f.endswith(".npz.tmp"))))
+
+
+def remove_dataset(out_dir: str, strict: bool = True) -> None:
+    """Delete the data set files in out_dir; a file that cannot be removed is an error
+    (strict) or left (after a failed run, which must not hide its own error)."""
+    for path in dataset_files(out_dir):
+        try:
+            os.remove(path)
+        except OSError as exc:
+            if strict:
+                raise ScanToCADError(f"Cannot remove the old data set file '{path}': {exc.strerror or exc}.") from exc
+
+
+def check_dataset_request(out_dir: str, classes, count: int, seed: int, mode: str, n_points: int,
+                          workers: int, shard_size: int, sensor: str, overwrite: bool,
+                          registry: Registry) -> tuple[list[TemplateClass], str]:
+    """Every check of a data set request before anything is written (the arguments of
+    operators.jobs.generate_training_data) -> (the classes, the absolute output folder).
+    A folder that already holds a data set is refused unless `overwrite`."""
+    for name, value, low in (("count", count, 1), ("points", n_points, 1), ("workers", workers, 1),
+                             ("shard size", shard_size, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ScanToCADError(f"The {name} must be a whole number >= {low}, got {value!r}.")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScanToCADError(f"The seed must be a whole number >= 0, got {seed!r}.")
+    if mode not in MODES:
+        raise ScanToCADError(f"Unknown generation mode '{mode}'; choose one of {', '.join(MODES)}.")
+    scanner.get_sensor(sensor)
+    selected = resolve_classes(classes, registry)
+    names = [c.name for c in selected]
+    if not names:
+        raise ScanToCADError("No template classes selected.")
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ScanToCADError(f"Class(es) listed twice: {', '.join(dupes)}.")
+    if not out_dir or not str(out_dir).strip():
+        raise ScanToCADError("No output folder given.")
+    out_dir = os.path.abspath(os.path.expanduser(str(out_dir)))
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ScanToCADError(f"The output path '{out_dir}' is a file, not a folder.")
+    if dataset_files(out_dir) and not overwrite:
+        raise ScanToCADError(f"The folder '{out_dir}' already holds a data set; choose another folder "
+                             "or allow overwriting it (--overwrite).")
+    if os.path.isdir(out_dir) and not os.access(out_dir, os.W_OK):
+        raise ScanToCADError(f"Cannot write to folder '{out_dir}'.")
+    return selected, out_dir
+
+
 def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: int, out_dir: str,
                      seed: int = 0, mode: str = "mixed", n_points: int = 4096, workers: int = 2,
-                     shard_size: int = 256, evaluate_factory=DEFAULT_FACTORY, sensor: str = "kinect",
-                     progress: Progress | None = None, cancel: Callable[[], bool] | None = None,
+                     shard_size: int = 256, *, evaluate_factory, sensor: str = "kinect",
+                     progress: Progress | None = None, cancel: Cancel | None = None,
                      registry: Registry | None = None) -> dict:
     """Write shard_00000.npz ... + manifest.json (docs/DESIGN.md) into out_dir; returns the manifest.
 

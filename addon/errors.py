@@ -1,4 +1,13 @@
-"""The one error type for problems the user can fix, and the cancel signal."""
+"""The one error type for problems the user can fix, the cancel signal, and the types of
+the progress and cancel callbacks that long core functions take (docs/DESIGN.md)."""
+from __future__ import annotations
+
+from typing import Callable
+
+#: progress(fraction 0..1, status text)
+Progress = Callable[[float, str], None]
+#: cancel() -> True to stop; the core then raises Cancelled
+Cancel = Callable[[], bool]
 
 
 class ScanToCADError(Exception):

@@ -29,15 +29,13 @@ from typing import Callable, Sequence
 import numpy as np
 
 from . import scanner
-from .errors import Cancelled, ScanToCADError
+from .errors import Cancel, Cancelled, Progress, ScanToCADError
 from .registry import Registry, TemplateClass, load_registry
 
 Evaluate = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
-Progress = Callable[[float, str], None]
 
 FORMAT = "scan_to_cad.room/1"
 MANIFEST_FORMAT = "scan_to_cad.rooms/1"
-DEFAULT_FACTORY = "scan_to_cad.operators.templates:Evaluator"
 ROOM_SEED_MIN = 100000
 MARGIN = 0.3            # m, minimum gap between the footprints of any two pieces
 WALL_CLEARANCE = 0.12   # m, between a free-standing piece and a wall
@@ -973,11 +971,13 @@ def _resolve_factory(factory):
     return rf(factory)
 
 
-def generate_rooms(count: int, out_dir: str, seed: int = ROOM_SEED_MIN, evaluate_factory=DEFAULT_FACTORY,
-                   progress: Progress | None = None, cancel: Callable[[], bool] | None = None,
+def generate_rooms(count: int, out_dir: str, seed: int = ROOM_SEED_MIN, *, evaluate_factory,
+                   progress: Progress | None = None, cancel: Cancel | None = None,
                    **make_room_kwargs) -> list[str]:
     """`count` rooms with seeds seed, seed+1, ... as out_dir/room_<seed>.{ply,json,labels.npy},
-    plus out_dir/rooms.json listing them -> the JSON paths."""
+    plus out_dir/rooms.json listing them -> the JSON paths. `evaluate_factory()` (or its
+    "module:attr" name) gives the evaluate the rooms are built with (the caller's: the CLI
+    passes operators.templates.Evaluator)."""
     count = int(count)
     if count < 1:
         raise ScanToCADError(f"count must be at least 1, not {count}")

@@ -4,22 +4,22 @@ object data set (jobs.generate_training_data) from the template library.
 Run from the UI (invoke) the operator is modal: the samples are made in a background
 thread while Blender stays responsive, with a progress bar and status text; Esc cancels.
 bpy is not thread-safe, so the thread never calls it: every template evaluation it
-needs is queued and run on the main thread by the modal timer (GenerationRunner.pump).
+needs is queued and run on the main thread by the modal timer (GenerationRunner.pump,
+the main-thread queue of operators/worker.py that Reconstruct Scene uses too).
 Called as ``bpy.ops.scan_to_cad.generate_training_data(...)`` (EXEC) it runs
 synchronously in this process, which is what scripts and the tests use.
 """
 from __future__ import annotations
 
 import os
-import queue
-import threading
 import time
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..addon.errors import Cancelled, ScanToCADError
-from . import bridge, jobs
+from . import bridge, jobs, worker
+from .panels import SidebarChild
 
 MODE_ITEMS = [
     ("mixed", "Mixed", "40% as-scanned, 60% whole-surface clouds (the paper's training mix)"),
@@ -108,66 +108,33 @@ def job_arguments(settings) -> dict:
             "shard_size": int(settings.shard_size), "overwrite": bool(settings.overwrite)}
 
 
-class _Request:
-    __slots__ = ("class_name", "params", "result", "error", "done")
-
-    def __init__(self, class_name, params):
-        self.class_name, self.params = class_name, params
-        self.result = self.error = None
-        self.done = threading.Event()
-
-
-class GenerationRunner:
-    """jobs.generate_training_data in a background thread; bpy work stays on the main thread.
+class GenerationRunner(worker.Worker):
+    """jobs.generate_training_data in a background thread (worker.Worker); bpy work stays
+    on the main thread.
 
     start() launches the thread; the main thread calls pump() repeatedly (the modal
-    operator's timer does), which runs the template evaluations the thread asks for.
-    `fraction`/`text` follow the job's progress; `finished` turns True when the thread
-    has ended, then `manifest` or `error` (a ScanToCADError, Cancelled included) is set.
-    close() must be called on the main thread at the end (frees the evaluator's objects).
+    operator's timer does), which runs the template evaluations the thread asks for with
+    this runner's own Evaluator. `fraction`/`text` follow the job's progress; `finished`
+    turns True when the thread has ended, then `manifest` or `error` (a ScanToCADError,
+    Cancelled included) is set. close() must be called on the main thread at the end
+    (frees the evaluator's objects).
     """
 
+    name = "scan2cad-datagen"
+
     def __init__(self, **job_kwargs):
+        super().__init__()
         self.job_kwargs = dict(job_kwargs, workers=1)
-        self.requests: queue.Queue[_Request] = queue.Queue()
-        self.cancelled = threading.Event()
-        self.fraction, self.text = 0.0, "Starting"
         self.manifest = None
-        self.error: BaseException | None = None
-        self.thread: threading.Thread | None = None
         self.evaluator = None
-        self.started = self.ended = None
-        self.served = 0  # template evaluations run = samples started (one each)
         self.total = 0
 
-    # -- called from the generation thread
-    def _evaluate(self, class_name, params):
-        req = _Request(class_name, params)
-        self.requests.put(req)
-        while not req.done.wait(0.05):
-            if self.cancelled.is_set():
-                raise Cancelled()
-        if req.error is not None:
-            raise req.error
-        return req.result
+    def run(self) -> None:
+        self.manifest = jobs.generate_training_data(
+            progress=self._progress, cancel=self.cancelled.is_set,
+            evaluate_factory=lambda: self.evaluate, **self.job_kwargs)
 
-    def _progress(self, fraction: float, text: str) -> None:
-        self.fraction, self.text = float(fraction), text
-
-    def _run(self) -> None:
-        try:
-            self.manifest = jobs.generate_training_data(
-                progress=self._progress, cancel=self.cancelled.is_set,
-                evaluate_factory=lambda: self._evaluate, **self.job_kwargs)
-        except ScanToCADError as exc:
-            self.error = exc
-        except Exception as exc:  # a bug: report it rather than lose it in the thread
-            self.error = exc
-        finally:
-            self.ended = time.perf_counter()
-
-    # -- called from the main thread
-    def start(self) -> None:
+    def start(self):
         from .templates import Evaluator
 
         from ..addon.datagen import resolve_classes
@@ -177,35 +144,21 @@ class GenerationRunner:
         except (ScanToCADError, KeyError, TypeError, ValueError):
             self.total = 0  # the job itself reports the problem
         self.evaluator = Evaluator()
-        self.started = time.perf_counter()
-        self.thread = threading.Thread(target=self._run, name="scan2cad-datagen", daemon=True)
-        self.thread.start()
+        return super().start()
 
     @property
     def finished(self) -> bool:
-        return self.thread is not None and not self.thread.is_alive()
+        return self.done
+
+    @property
+    def served(self) -> int:
+        """Template evaluations run = samples started (one each)."""
+        return self.evaluate.served
 
     def pump(self, budget_s: float = 0.03, limit: int | None = None) -> int:
         """Run queued template evaluations for up to budget_s seconds (at most `limit`
         of them); returns how many."""
-        deadline = time.perf_counter() + budget_s
-        n = 0
-        while limit is None or n < limit:
-            remaining = deadline - time.perf_counter()
-            if remaining <= 0 or self.finished:
-                return n
-            try:
-                req = self.requests.get(timeout=min(remaining, 0.01))
-            except queue.Empty:
-                continue
-            try:
-                req.result = self.evaluator(req.class_name, req.params)
-            except BaseException as exc:  # handed to the thread, which raises it
-                req.error = exc
-            req.done.set()
-            n += 1
-            self.served += 1
-        return n
+        return super().pump(self.evaluator, budget_s, limit)
 
     @property
     def status(self) -> tuple[float, str]:
@@ -214,9 +167,6 @@ class GenerationRunner:
             done = max(self.served - 1, 0)  # the last one asked for is still being scanned
             return max(self.fraction, done / self.total), f"{done}/{self.total} samples"
         return self.fraction, self.text
-
-    def cancel(self) -> None:
-        self.cancelled.set()
 
     def wait(self, timeout: float = 30.0) -> None:
         """Pump until the thread has ended (after cancel(), or to finish synchronously)."""
@@ -233,12 +183,6 @@ class GenerationRunner:
         if self.evaluator is not None:
             self.evaluator.close()
             self.evaluator = None
-
-    @property
-    def seconds(self) -> float:
-        if self.started is None:
-            return 0.0
-        return (self.ended or time.perf_counter()) - self.started
 
 
 def summary(manifest: dict, out_dir: str, seconds: float) -> str:
@@ -342,13 +286,9 @@ class SCAN2CAD_PG_datagen(_DatagenSettings, bpy.types.PropertyGroup):
     """The sidebar's training data settings (Scene.scan2cad_datagen)."""
 
 
-class SCAN2CAD_PT_datagen(bpy.types.Panel):
+class SCAN2CAD_PT_datagen(SidebarChild, bpy.types.Panel):
     bl_idname = "SCAN2CAD_PT_datagen"
     bl_label = "Training Data"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Scan to CAD"
-    bl_parent_id = "SCAN2CAD_PT_sidebar"
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):

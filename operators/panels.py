@@ -1,16 +1,24 @@
 """The "Scan to CAD" tab in the 3D view sidebar. Other modules add child panels
-with ``bl_parent_id = "SCAN2CAD_PT_sidebar"``."""
+that derive from ``SidebarChild``."""
 from __future__ import annotations
 
 import bpy
 
 
-class SCAN2CAD_PT_sidebar(bpy.types.Panel):
-    bl_idname = "SCAN2CAD_PT_sidebar"
-    bl_label = "Scan to CAD"
+class _InSidebar:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Scan to CAD"
+
+
+class SidebarChild(_InSidebar):
+    """A panel inside the Scan to CAD tab."""
+    bl_parent_id = "SCAN2CAD_PT_sidebar"
+
+
+class SCAN2CAD_PT_sidebar(_InSidebar, bpy.types.Panel):
+    bl_idname = "SCAN2CAD_PT_sidebar"
+    bl_label = "Scan to CAD"
 
     def draw(self, context):
         layout = self.layout

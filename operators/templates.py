@@ -177,3 +177,13 @@ def evaluate(class_name: str, params, registry: Registry | None = None) -> tuple
     For many calls use `Evaluator` (same result, no set-up per call)."""
     with Evaluator(registry) as ev:
         return ev(class_name, params)
+
+
+def evaluate_factory(workers: int = 1):
+    """The `evaluate_factory` that the bpy-free generators (addon.datagen.generate_dataset,
+    addon.rooms.generate_rooms) build their evaluate from: in this process the Evaluator
+    class itself; for spawned workers (workers > 1) its "module:attr" import name under the
+    package name this add-on was loaded as, which each worker imports itself, so one that
+    cannot is reported as an error (a pickled reference would fail while the worker starts,
+    and the pool would start it again for ever)."""
+    return Evaluator if workers <= 1 else f"{__name__}:{Evaluator.__name__}"

@@ -1,4 +1,4 @@
-"""Shared test fixtures.
+"""Shared test fixtures and markers (the shared plain helpers: helpers.py).
 
 Blender state is reset before every test of a module that uses bpy (imports it,
 or is marked ``@pytest.mark.blender``); pure-core tests never load Blender.
@@ -6,16 +6,19 @@ or is marked ``@pytest.mark.blender``); pure-core tests never load Blender.
 from __future__ import annotations
 
 import os
-import sys
 
 import pytest
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-REALDATA = os.path.join(os.path.dirname(REPO_ROOT), "shared", "realdata")
+from helpers import REALDATA
+
+#: The acceptance tests that take more than about 20 s on the 2-core test machine; the
+#: whole suite (./scripts/test.sh) runs them, `-m "not slow"` leaves them out.
+SLOW = "slow: acceptance test of more than ~20 s (deselect with -m 'not slow')"
 
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "blender: test needs a fresh Blender scene (bpy)")
+    config.addinivalue_line("markers", SLOW)
 
 
 def _uses_bpy(request) -> bool:
@@ -38,21 +41,6 @@ def realdata_dir() -> str:
     if not os.path.isdir(REALDATA):
         pytest.skip("../shared/realdata is not present")
     return REALDATA
-
-
-def scene_snapshot() -> dict:
-    """Names of everything an import could add, to check a failed import left no trace."""
-    import bpy
-
-    return {
-        "objects": sorted(o.name for o in bpy.data.objects),
-        "meshes": sorted(m.name for m in bpy.data.meshes),
-        "pointclouds": sorted(p.name for p in bpy.data.pointclouds),
-        "materials": sorted(m.name for m in bpy.data.materials),
-        "node_groups": sorted(g.name for g in bpy.data.node_groups),
-        "collections": sorted(c.name for c in bpy.data.collections),
-        "scene_objects": sorted(o.name for o in bpy.context.scene.objects),
-    }
 
 
 @pytest.fixture

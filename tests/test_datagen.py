@@ -22,7 +22,7 @@ from scan_to_cad.addon.registry import load_registry
 from scan_to_cad.operators import jobs
 from scan_to_cad.operators import templates as T
 
-from conftest import REPO_ROOT, scene_snapshot
+from helpers import REPO_ROOT, scene_snapshot
 
 REG = load_registry()
 KINECT = scanner.SENSORS["kinect"]

@@ -12,7 +12,10 @@ from scan_to_cad.addon import detail
 from scan_to_cad.addon.datagen import generate_dataset, load_shard
 from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.inference import ONNX_DIR, _softmax, load_model
+from scan_to_cad.addon.metrics import relative_floor
 from scan_to_cad.addon.preprocess import preprocess
+
+from helpers import evaluate_factory
 
 SHIPPED = detail.detail_path(os.path.join(ONNX_DIR, "furniture.onnx"))
 FRESH_SEED = 900100  # never used in training (41, 42), tests (900000) nor evaluation (777000+)
@@ -178,7 +181,8 @@ def test_shipped_stage_beats_the_network_on_fresh_tables(tmp_path):
     if not os.path.exists(SHIPPED):
         pytest.skip("no detail stage shipped")
     d = str(tmp_path / "fresh")
-    generate_dataset("Table_1,Table_5", 60, d, seed=FRESH_SEED, mode="as-scanned", n_points=2048, workers=1)
+    generate_dataset("Table_1,Table_5", 60, d, seed=FRESH_SEED, mode="as-scanned", n_points=2048, workers=1,
+                     evaluate_factory=evaluate_factory())
     shards = [load_shard(os.path.join(d, f)) for f in sorted(os.listdir(d)) if f.startswith("shard_")]
     pts = [c for s in shards for c in s["points"]]
     truth = np.array([("Table_1", "Table_5")[i] for s in shards for i in s["class_index"]])
@@ -292,7 +296,8 @@ def test_shipped_param_stage_beats_the_network_on_fresh_clouds(tmp_path):
     if not os.path.exists(SHIPPED_PARAMS):
         pytest.skip("no parameter stage shipped")
     d = str(tmp_path / "fresh")
-    generate_dataset("furniture", 20, d, seed=FRESH_SEED + 1, mode="as-scanned", n_points=2048, workers=1)
+    generate_dataset("furniture", 20, d, seed=FRESH_SEED + 1, mode="as-scanned", n_points=2048, workers=1,
+                     evaluate_factory=evaluate_factory())
     with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
         classes = json.load(fh)["classes"]
     shards = [load_shard(os.path.join(d, f)) for f in sorted(os.listdir(d)) if f.startswith("shard_")]
@@ -307,7 +312,7 @@ def test_shipped_param_stage_beats_the_network_on_fresh_clouds(tmp_path):
     for ci, c in enumerate(model.classes):
         rows = (cls == c.name) & (out.probs.argmax(1) == ci)
         a, b = model.slices[ci]
-        floor = 0.1 * np.maximum(np.abs(c.lows), np.abs(c.highs))
+        floor = relative_floor(c)
         for key, p in (("network", out.network_params), ("stage", out.params)):
             raw = c.lows + np.clip(p[rows, a:b], 0, 1) * (c.highs - c.lows)
             t = true[rows, :b - a]

@@ -1,11 +1,10 @@
-"""Tests of addon/fitting.py and addon/colormap.py, plus the stand-in templates
-(real open3d box meshes) shared with test_reconstruct_core.py."""
+"""Tests of addon/fitting.py and addon/colormap.py, on the stand-in templates of
+tests/helpers.py (real open3d box meshes)."""
 from __future__ import annotations
 
 import math
 
 import numpy as np
-import open3d as o3d
 import pytest
 
 from scan_to_cad.addon.colormap import deviation_colors
@@ -14,70 +13,7 @@ from scan_to_cad.addon.fitting import (MeshDistance, place_at_yaw, place_by_icp,
                                        refine_fit, sample_surface, to_template, yaw_starts)
 from scan_to_cad.addon.registry import load_registry
 
-
-# ---------------------------------------------------------------- stand-in templates
-def _box(x0, x1, y0, y1, z0, z1) -> o3d.geometry.TriangleMesh:
-    m = o3d.geometry.TriangleMesh.create_box(x1 - x0, y1 - y0, z1 - z0)
-    m.translate((x0, y0, z0))
-    return m
-
-
-def _mesh(parts) -> tuple[np.ndarray, np.ndarray]:
-    out = o3d.geometry.TriangleMesh()
-    for p in parts:
-        out += p
-    return np.asarray(out.vertices, dtype=np.float64), np.asarray(out.triangles, dtype=np.int32)
-
-
-def standin_evaluate(class_name: str, params) -> tuple[np.ndarray, np.ndarray]:
-    """Box-built stand-ins for three registry classes, in template space (z = 0 floor,
-    footprint centred on the origin, chair front towards -Y). Every parameter
-    moves the geometry as its name says."""
-    tc = load_registry().get(class_name)
-    p = tc.as_dict(params)
-    if class_name == "Table_3":
-        top, half, h, leg = p["upLength"] / 2, p["downLength"] / 2, p["legHigh"], p["legDia"]
-        parts = [_box(-top, top, -top, top, h - 0.03, h)]
-        for sx in (-1, 1):
-            for sy in (-1, 1):
-                cx, cy = sx * (half - leg / 2), sy * (half - leg / 2)
-                parts.append(_box(cx - leg / 2, cx + leg / 2, cy - leg / 2, cy + leg / 2, 0, h - 0.03))
-        return _mesh(parts)
-    if class_name == "Chair_2":
-        w, l, hb, hf, rail = p["width"] / 2, p["seat_length"] / 2, p["backlegs_high"], \
-            p["frontLegs_high"], p["sideRails_length"] / 2
-        g = 0.04
-        parts = [_box(-w, w, -l, l, hf - 0.03, hf),
-                 _box(-w, -w + g, -l, -l + g, 0, hf - 0.03), _box(w - g, w, -l, -l + g, 0, hf - 0.03),
-                 _box(-w, -w + g, l - g, l, 0, hb), _box(w - g, w, l - g, l, 0, hb),
-                 _box(-w + g, w - g, l - 0.02, l, hf + 0.2, hb),
-                 _box(-w, -w + g, -rail, rail, 0.15, 0.19), _box(w - g, w, -rail, rail, 0.15, 0.19)]
-        return _mesh(parts)
-    if class_name == "Chair_1":  # a stool-like chair with a low back
-        w, h, r = p["p_seat"] / 2, p["leg_high"], p["u_shape_dia"]
-        parts = [_box(-w, w, -w, w, h - 0.03, h), _box(-w, w, w - 0.02, w, h + 0.1, h + 0.3)]
-        for sx in (-1, 1):
-            for sy in (-1, 1):
-                cx, cy = sx * (w - r), sy * (w - r)
-                parts.append(_box(cx - r, cx + r, cy - r, cy + r, 0, h - 0.03))
-        return _mesh(parts)
-    raise ScanToCADError(f"no stand-in for {class_name}")
-
-
-def scan_mesh(V, F, pose, n_per_m2=6000, noise=0.002, seed=0) -> np.ndarray:
-    """Surface samples of a mesh placed by pose (yaw, tx, ty) with Gaussian noise: (n, 3)."""
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
-    pts, _ = sample_surface(V, F, int(area * n_per_m2), seed)
-    M = pose_matrix(*pose)
-    pts = pts @ M[:3, :3].T + M[:3, 3]
-    return pts + np.random.default_rng(seed).normal(0, noise, pts.shape)
-
-
-def yaw_error_deg(a_rad: float, b_rad: float, symmetry: int) -> float:
-    period = 2 * math.pi / symmetry if symmetry > 0 else 2 * math.pi
-    d = (a_rad - b_rad) % period
-    return math.degrees(min(d, period - d))
+from helpers import box, mesh, scan_mesh, standin_evaluate, yaw_error_deg
 
 
 CHAIR = {"sideRails_length": 0.33, "seat_length": 0.44, "width": 0.46, "backlegs_high": 0.9,
@@ -96,7 +32,7 @@ def test_sample_surface_is_deterministic_and_on_the_mesh():
 
 
 def test_mesh_distance_of_a_unit_box():
-    V, F = _mesh([_box(0, 1, 0, 1, 0, 1)])
+    V, F = mesh([box(0, 1, 0, 1, 0, 1)])
     d = MeshDistance(V, F)(np.array([[0.5, 0.5, 2.0], [0.5, 0.5, 0.5], [1.0, 1.0, 1.0], [2, 2, 1]]))
     assert np.allclose(d, [1.0, 0.5, 0.0, math.sqrt(2)], atol=1e-5)
 
@@ -142,8 +78,8 @@ def test_icp_placement_is_the_same_every_run():
 def _plate_and_arm():
     """A square 0.42 m base plate with a column and a one-sided arm: the robot's layout
     (4-fold base, the arm breaking the symmetry)."""
-    return _mesh([_box(-0.21, 0.21, -0.21, 0.21, 0.0, 0.05), _box(-0.1, 0.1, -0.1, 0.1, 0.05, 0.4),
-                  _box(-0.05, 0.05, 0.0, 0.6, 0.35, 0.45)])
+    return mesh([box(-0.21, 0.21, -0.21, 0.21, 0.0, 0.05), box(-0.1, 0.1, -0.1, 0.1, 0.05, 0.4),
+                  box(-0.05, 0.05, 0.0, 0.6, 0.35, 0.45)])
 
 
 @pytest.mark.parametrize("true_yaw", [0.2, 1.3, 2.9])

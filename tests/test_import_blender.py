@@ -13,7 +13,7 @@ from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.io_scan import write_ply
 from scan_to_cad.operators import bridge, jobs
 
-from conftest import REPO_ROOT, scene_snapshot
+from helpers import REPO_ROOT, scene_snapshot
 
 
 def _scan(tmp_path, n=2000, colors=True, name="room.ply", **kw):

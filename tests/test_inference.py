@@ -14,28 +14,7 @@ from scan_to_cad.addon.inference import ONNX_DIR, load_model
 from scan_to_cad.addon.preprocess import preprocess_variants, resolve_settings, stack_prepared
 from scan_to_cad.addon.registry import load_registry
 
-FIXTURE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "tiny_furniture.onnx")
-
-
-def metadata(names: list[str]) -> dict:
-    reg = load_registry()
-    classes = [reg.get(n) for n in names]
-    slices, start = {}, 0
-    for c in classes:
-        slices[c.name] = [start, start + len(c.params)]
-        start += len(c.params)
-    return {"classes": names, "input": "voxels", "param_slices": slices,
-            "param_names": {c.name: c.param_names for c in classes},
-            "ranges": {c.name: [[p.min, p.max] for p in c.params] for c in classes},
-            "preprocess": resolve_settings({}), "registry_fingerprint": reg.fingerprint(names)}
-
-
-def write_tiny_model(path: str) -> None:
-    """Copy the fixture: a tiny real ONNX graph with the furniture model's inputs and
-    outputs, logits (B, 10) and params (B, 56) (regenerate with
-    `.venv-train/bin/python -m training.tests.tiny_onnx`)."""
-    shutil.copyfile(FIXTURE, path)
-
+from helpers import FIXTURE, metadata, write_tiny_model  # noqa: F401 (FIXTURE: used below)
 
 @pytest.fixture
 def tiny(tmp_path):
@@ -270,35 +249,3 @@ def test_identify_all_gives_a_subset_model_its_larger_clouds(tiny):
     want = model.predict(small, variants=4)
     assert [np.array_equal(p.params, w.params) for ((p, _, _),), w in zip(plain, want)] == [True] * 3
     assert not np.allclose(out[0][0][0].params, plain[0][0][0].params)
-
-
-def test_paired_speed_comparison_against_a_revision_runs_both_and_cleans_up(capsys):
-    """tools.ab_inference: the base revision in a temporary worktree, imported beside this
-    checkout; HEAD against the checkout gives the same outputs, and the worktree is gone after."""
-    import subprocess
-
-    from scan_to_cad.tools import ab_inference
-
-    repo = ab_inference.REPO
-    if subprocess.run(["git", "-C", repo, "rev-parse", "HEAD"], capture_output=True).returncode != 0:
-        pytest.skip("not a git checkout")
-    before = subprocess.run(["git", "-C", repo, "worktree", "list"], capture_output=True, text=True).stdout
-    assert ab_inference.main(["--base", "HEAD", "--model", "robot", "--calls", "4"]) == 0
-    out = capsys.readouterr().out
-    assert out.count("block pairs") == 2 and "DIFFERENT" not in out and "outputs the same" in out
-    after = subprocess.run(["git", "-C", repo, "worktree", "list"], capture_output=True, text=True).stdout
-    assert after == before
-    with pytest.raises(SystemExit):
-        ab_inference.main(["--base", "no-such-revision"])
-
-
-def test_subset_benchmark_compares_the_two_readings_on_fresh_dense_clouds(capsys):
-    if not os.path.exists(os.path.join(ONNX_DIR, "robot.onnx")):
-        pytest.skip("no shipped models")
-    from scan_to_cad.tools import bench_subsets
-
-    assert bench_subsets.main(["--isolated", "1", "--room-clusters", "0", "--pipeline-rooms", "0",
-                               "--robot-rooms", "0"]) == 0
-    out = capsys.readouterr().out
-    assert out.count("copies, 4096 points") == 3 and out.count("subsets, 8192 points") == 3
-    assert "A1-A4 mean abs error" in out

@@ -28,8 +28,7 @@ from scan_to_cad.addon.reconstruct import ReconstructSettings
 from scan_to_cad.addon.registry import load_registry
 from scan_to_cad.operators import bridge, jobs, templates
 
-from conftest import REPO_ROOT, scene_snapshot
-from test_inference import FIXTURE, metadata
+from helpers import FIXTURE, REPO_ROOT, metadata, scene_snapshot
 
 LAYOUT = [("Table_1", (0.3, 0.9, 0.5)), ("Chair_1", (2.0, -0.8, -0.5))]
 
@@ -281,6 +280,50 @@ def test_refine_through_worker(files):
     assert worker.error is None, worker.error
     for fo in job.result.objects:
         assert fo.mean_dev <= fo.mean_dev_before_refine + 1e-9
+
+
+def _made(scan) -> dict:
+    """What a reconstruction left in the scene: per object its class, parameters, placement
+    and deviations, the scan's per-point attributes, and the report without its timings."""
+    coll = jobs.cad_collection(scan)
+    objects = sorted(coll.objects, key=lambda o: o["s2c_index"])
+    report = json.loads(scan["s2c_report"])
+    report.pop("timings_s")
+    return {"objects": [(o.name, o["s2c_class"], o["s2c_params"], [list(r) for r in o.matrix_world],
+                         o["s2c_mean_dev"], o["s2c_max_dev"], o["s2c_fitness"]) for o in objects],
+            "deviation": _attr(scan, jobs.DEVIATION_ATTRIBUTE).tolist(),
+            "cluster": _attr(scan, jobs.CLUSTER_ATTRIBUTE, np.int32).tolist(),
+            "report": report}
+
+
+def test_operator_and_job_make_the_same_objects(files, registered_addon):
+    """The sidebar's Reconstruct Scene operator (EXEC, as scripts and the redo panel run it)
+    and the job function, on the same scan with the same settings, make the same objects,
+    attributes and report (as Molecular Nodes checks its operators against its API)."""
+    from scan_to_cad.addon.reconstruct.settings import knobs, user_knobs
+
+    scan = _scan(files)
+    settings, default = fast(), ReconstructSettings()
+    sidebar = {f.name for f in user_knobs()}
+    advanced = {f.name: getattr(settings, f.name) for f in knobs()
+                if f.name not in sidebar and getattr(settings, f.name) != getattr(default, f.name)}
+    job = jobs.reconstruct_scene(scan, settings, model_paths=[files["model"]])
+    assert job.objects
+    by_job = _made(scan)
+    assert bpy.ops.scan_to_cad.reconstruct(**{n: getattr(settings, n) for n in sidebar}, model_file=files["model"],
+                                           advanced=json.dumps(advanced)) == {"FINISHED"}
+    by_op = _made(scan)
+    # Blender keeps a FloatProperty in single precision: the sidebar's float settings reach
+    # the core rounded to float32 (voxel_size 0.02 -> 0.0199999996), which the report shows.
+    op_settings, job_settings = by_op["report"].pop("settings"), by_job["report"].pop("settings")
+    assert op_settings.keys() == job_settings.keys()
+    for name, value in job_settings.items():
+        if isinstance(value, float) and name in sidebar:
+            assert np.float32(op_settings[name]) == np.float32(value), name
+        else:
+            assert op_settings[name] == value, name
+    assert by_op == by_job
+    assert len(bpy.data.collections) == 1  # the operator's run replaced the job's collection
 
 
 def test_operator_results_list_and_colours(files, registered_addon):

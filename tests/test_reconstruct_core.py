@@ -1,6 +1,6 @@
 """End-to-end tests of the bpy-free reconstruction pipeline (addon/reconstruct.py).
 
-The scene is real geometry (open3d box meshes, see test_fitting.standin_evaluate)
+The scene is real geometry (open3d box meshes, see helpers.standin_evaluate)
 sampled into points with noise; the stand-in predictor identifies clusters by
 measuring them (height) and answers with perturbed true parameters. Every stage
 of the pipeline itself (levelling, plane removal, DBSCAN, ICP, refinement,
@@ -21,9 +21,7 @@ from scan_to_cad.addon.errors import Cancelled, ScanToCADError
 from scan_to_cad.addon.reconstruct import ReconstructSettings, network_clouds, reconstruct, segment, up_prior
 from scan_to_cad.addon.registry import load_registry
 
-from test_fitting import _box, _mesh, scan_mesh, standin_evaluate, yaw_error_deg
-
-REALDATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "realdata")
+from helpers import REALDATA, box, mesh, scan_mesh, standin_evaluate, yaw_error_deg
 
 # Ground truth: class, params, pose (yaw rad, x, y).
 TRUTH = [
@@ -85,7 +83,7 @@ def make_scene(seed=0, noise=0.002):
     for k, (name, params, pose) in enumerate(TRUTH):
         V, F = standin_evaluate(name, params)
         parts.append(scan_mesh(V, F, pose, seed=seed + k, noise=noise))
-    V, F = _mesh([_box(-0.15, 0.15, -0.15, 0.15, 0.0, 0.3)])
+    V, F = mesh([box(-0.15, 0.15, -0.15, 0.15, 0.0, 0.3)])
     parts.append(scan_mesh(V, F, (0.0, *CLUTTER), seed=seed + 9, noise=noise))
     return np.concatenate(parts)
 
@@ -729,7 +727,7 @@ def test_table_comes_free_of_a_box_the_fragment_rules_glued_to_it():
     table = ("Table_3", np.array([0.9, 0.5, 0.72, 0.08]), (0.0, 0.0, 0.0))
     rng = np.random.default_rng(11)
     fl = rng.uniform(-2.0, 2.0, (40000, 2))
-    box_v, box_f = _mesh([_box(0.32, 0.72, -0.2, 0.2, 0.3, 0.6)])
+    box_v, box_f = mesh([box(0.32, 0.72, -0.2, 0.2, 0.3, 0.6)])
     parts = [np.column_stack([fl, rng.normal(0, 0.002, len(fl))]),
              scan_mesh(*standin_evaluate(*table[:2]), table[2], seed=3),
              scan_mesh(box_v, box_f, (0.0, 0.0, 0.0), seed=4)]
@@ -863,7 +861,7 @@ def _floating_scene(seed=0, noise=0.002):
     for k, (name, params, pose) in enumerate(TRUTH[:2]):
         pts = scan_mesh(*standin_evaluate(name, params), pose, seed=seed + k, noise=noise)
         parts.append(pts if name == "Table_3" else pts[pts[:, 2] > 0.3])
-    V, F = _mesh([_box(-0.15, 0.15, -0.15, 0.15, 0.5, 0.8)])
+    V, F = mesh([box(-0.15, 0.15, -0.15, 0.15, 0.5, 0.8)])
     parts.append(scan_mesh(V, F, (0.0, *CLUTTER), seed=seed + 9, noise=noise))
     return np.concatenate(parts)
 
@@ -1056,62 +1054,6 @@ def test_a_hopeless_placement_is_not_refined(monkeypatch):
     assert _placed(runs[0.4][1]) == _placed(runs[0.0][1]) and [o.class_name for o in runs[0.4][1].objects] == ["Table_3"]
     assert [o.mean_dev for o in runs[0.4][1].objects] == [o.mean_dev for o in runs[0.0][1].objects]
     assert sum(c.reason == "poor fit" for c in runs[0.4][1].unidentified) >= 2
-
-
-def test_refinement_per_parameter_table_marks_what_it_pulls_the_wrong_way():
-    from scan_to_cad.tools.refine_per_parameter import table
-
-    rng = np.random.default_rng(0)
-    rows = []
-    for _ in range(30):
-        before = rng.uniform(0.02, 0.1, 4)  # Table_3: upLength, downLength, legHigh, legDia
-        after = before * [0.5, 1.0, 1.0, 1.0] + [0.0, 0.0, 0.0, 0.02]  # legDia worse, downLength held
-        rows.append(("Table_3", before, after))
-    lines = table(rows)
-    marked = [ln.split()[0] for ln in lines if ln.endswith("worse")]
-    assert marked == ["legDia"]
-    assert lines[0].startswith("Table_3 (n 30)") and lines[-1].startswith("Erm ")
-
-
-def test_refine_oracle_scores_sweeps_and_tabulates_on_a_scanned_template():
-    from scan_to_cad.tools.refine_oracle import fit_score, sweep_refine, table
-
-    reg = load_registry()
-    tc = reg.get("Table_3")
-    truth = np.array([0.9, 0.55, 0.72, 0.08])  # upLength, downLength, legHigh, legDia
-    pose = (0.3, 0.5, -0.2)
-    cloud = scan_mesh(*standin_evaluate("Table_3", truth), pose, seed=1)
-    wrong = truth - [0.0, 0.13, 0.0, 0.0]  # the legs set 6.5 cm in: a real miss
-    for two_sided in (False, True):
-        score = fit_score(standin_evaluate, tc, cloud, two_sided)
-        assert score(truth, pose) < 0.004 < score(wrong, pose)
-    # From the wrong start the sweep alone (a refinement of one evaluation after it) reaches the
-    # truth's leg spread; it keeps the pipeline's fit where that scores best.
-    score = fit_score(standin_evaluate, tc, cloud, True)
-    p = sweep_refine(standin_evaluate, tc, cloud, wrong, pose, wrong, pose, set(),
-                     ReconstructSettings(refine_evaluations=1), score)
-    assert abs(p[1] - truth[1]) < 0.02 and score(p, pose) < score(wrong, pose)
-    assert np.array_equal(sweep_refine(standin_evaluate, tc, cloud, wrong, pose, truth, pose, {0, 1, 2, 3},
-                                       ReconstructSettings(), score), truth)
-    rows = [{"class": "Table_3", "names": tc.param_names, "before": np.full(4, 0.1), "after": np.full(4, 0.05),
-             "oracle": np.zeros(4), "dev_fit": 0.006, "dev_truth": 0.005, "dev_oracle": 0.005, "truth_dz": 0.001}]
-    lines = table(rows)
-    assert lines[0].startswith("Table_3 (n 1): Er before 0.100, after 0.050, oracle 0.000")
-    assert "Erm before 0.1000, after 0.0500, oracle 0.0000" in lines[-3]
-    assert lines[-2].endswith("the truth fits better in 1.00")
-
-
-def test_benchmark_compares_the_robots_turret_turn_modulo_its_bases_symmetry():
-    from scan_to_cad.tools.bench_reconstruct import parameter_errors
-
-    reg = load_registry()
-    robot, table = reg.get("Robot"), reg.get("Table_3")
-    truth = np.array([87.0, 87.0, 87.0, 87.0])
-    # A1 = 3 deg in the frame a quarter turn on is the same pose: 6 deg off, not 84
-    np.testing.assert_allclose(parameter_errors(robot, np.array([3.0, 3.0, 3.0, 3.0]), truth), [6.0, 84, 84, 84])
-    np.testing.assert_allclose(parameter_errors(robot, np.array([53.6, 87, 87, 87]), truth), [33.4, 0, 0, 0])
-    p = np.array(table.defaults)
-    np.testing.assert_allclose(parameter_errors(table, p + 0.01, p), [0.01] * len(p))
 
 
 def test_a_scan_in_millimetres_gets_a_unit_hint_and_an_empty_scene_says_why():

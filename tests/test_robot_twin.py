@@ -38,6 +38,7 @@ def twins():
     return out
 
 
+@pytest.mark.slow
 def test_robot_is_found_in_its_base_frame_with_its_angles(twins):
     for room, res in twins:
         inst = next(i for i in room.instances if i.class_name == "Robot")

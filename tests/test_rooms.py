@@ -232,6 +232,7 @@ def _cli(*args, cwd):
                           cwd=cwd, timeout=180)
 
 
+@pytest.mark.slow
 def test_cli_rooms(tmp_path):
     out = tmp_path / "rooms"
     r = _cli("rooms", "--count", "2", "--out", str(out), "--seed", "100008", "--objects", "3",

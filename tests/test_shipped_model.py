@@ -20,6 +20,8 @@ from scan_to_cad.addon.inference import ONNX_DIR, load_model
 from scan_to_cad.addon.preprocess import resolve_settings
 from scan_to_cad.addon.registry import DEFAULT_REGISTRY, load_registry
 
+from helpers import evaluate_factory
+
 PER_CLASS = 40
 SEEDS = {"furniture": 900000, "robot": 900001}   # never used in training (<= 4) nor evaluation (777000+)
 FURNITURE_MIN_ACCURACY = 0.95
@@ -51,7 +53,7 @@ def fresh_sets(tmp_path_factory):
         if name not in cache:
             d = str(tmp_path_factory.mktemp(f"fresh_{name}"))
             generate_dataset(name, PER_CLASS, d, seed=SEEDS[name], mode="as-scanned", n_points=2048,
-                             workers=1, sensor="kinect")
+                             workers=1, sensor="kinect", evaluate_factory=evaluate_factory())
             with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
                 classes = json.load(fh)["classes"]
             shards = [load_shard(os.path.join(d, f)) for f in sorted(os.listdir(d)) if f.startswith("shard_")]
@@ -161,6 +163,7 @@ def test_changed_registry_refused(name, tmp_path):
         load_model(name, load_registry(str(reg_path)))
 
 
+@pytest.mark.slow
 def test_furniture_scores_above_floor(fresh_sets):
     model_path("furniture")
     model = load_model("furniture")

@@ -16,6 +16,8 @@ same outputs. Writes nothing.
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import os
 import subprocess
 import sys
@@ -31,6 +33,22 @@ from scan_to_cad.tools.bench_inference import SEED, bench_clouds
 from scan_to_cad.tools.results_doc import machine_info, speed_probe
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def import_tree(name: str, tree: str):
+    """The checkout `tree` as the package `name` (its modules import each other relatively),
+    without putting it on sys.path; forget_tree(name) unloads it."""
+    spec = importlib.util.spec_from_file_location(name, os.path.join(tree, "__init__.py"),
+                                                  submodule_search_locations=[tree])
+    package = importlib.util.module_from_spec(spec)
+    sys.modules[name] = package
+    spec.loader.exec_module(package)
+    return package
+
+
+def forget_tree(name: str) -> None:
+    for key in [k for k in sys.modules if k == name or k.startswith(name + ".")]:
+        del sys.modules[key]
 
 
 BLOCK, WARM = 24, 4
@@ -70,8 +88,8 @@ def main(argv=None) -> int:
         tree = os.path.join(tmp, "s2c_base")
         subprocess.run(["git", "-C", REPO, "worktree", "add", "--detach", "-q", tree, args.base], check=True)
         try:
-            sys.path.insert(0, tmp)
-            import s2c_base.addon.inference as base_inference
+            import_tree("s2c_base", tree)
+            base_inference = importlib.import_module("s2c_base.addon.inference")
 
             new_path = os.path.join(ONNX_DIR, f"{args.model}.onnx")
             base_path = os.path.join(tree, "onnx", f"{args.model}.onnx")
@@ -93,7 +111,7 @@ def main(argv=None) -> int:
                       f"block difference {np.median(diffs) * 1e3:+.2f} ms (positive: this checkout is faster); "
                       f"outputs {'the same' if same else 'DIFFERENT'} on all {len(clouds)} clouds")
         finally:
-            sys.path.remove(tmp)
+            forget_tree("s2c_base")
             subprocess.run(["git", "-C", REPO, "worktree", "remove", "--force", tree], check=False)
     return 0
 

@@ -21,9 +21,9 @@ import sys
 import tempfile
 import time
 
+from scan_to_cad.tools.results_doc import RESULTS, machine_info, update_section
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from tools.results_doc import RESULTS, machine_info, update_section  # noqa: E402
 
 
 def run(count: int, workers: int, points: int, mode: str, shard_size: int, seed: int = 0) -> dict:

@@ -19,8 +19,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from tools.results_doc import machine_info, update_section  # noqa: E402
+from scan_to_cad.tools.results_doc import machine_info, update_section
 
 
 def one(n: int, folder: str) -> dict:

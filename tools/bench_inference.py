@@ -33,8 +33,10 @@ SEED = 888000
 def bench_clouds(which: str, per_class: int, seed: int) -> tuple[list[np.ndarray], list[str]]:
     """Fresh as-scanned clouds and their true class names."""
     with tempfile.TemporaryDirectory() as tmp:
+        from scan_to_cad.operators.templates import Evaluator  # bpy
+
         m = generate_dataset(which, per_class, tmp, seed=seed, mode="as-scanned", n_points=2048, workers=1,
-                             sensor="kinect")
+                             sensor="kinect", evaluate_factory=Evaluator)
         shards = [load_shard(p) for p in sorted(glob.glob(os.path.join(tmp, "shard_*.npz")))]
     return ([c for s in shards for c in s["points"]],
             [m["classes"][int(i)] for s in shards for i in s["class_index"]])

@@ -46,14 +46,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from tools.results_doc import machine_info, speed_note, update_section  # noqa: E402
+from scan_to_cad.addon.errors import ScanToCADError
+from scan_to_cad.addon.inference import load_model
+from scan_to_cad.addon.metrics import relative_floor
+from scan_to_cad.addon.reconstruct import ReconstructSettings, reconstruct
+from scan_to_cad.addon.registry import load_registry
+from scan_to_cad.tools.results_doc import machine_info, speed_note, update_section
 
-from scan_to_cad.addon.errors import ScanToCADError  # noqa: E402
-from scan_to_cad.addon.inference import load_model  # noqa: E402
-from scan_to_cad.addon.reconstruct import ReconstructSettings, reconstruct  # noqa: E402
-from scan_to_cad.addon.registry import load_registry  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 REALDATA = os.path.join(os.path.dirname(ROOT), "shared", "realdata")
 DOCS = os.path.join(ROOT, "docs")
@@ -110,11 +110,6 @@ def make_room(seed, ev, registry, **kw):
 
 
 # ---------------------------------------------------------------- matching and metrics
-def relative_floor(tc) -> np.ndarray:
-    """As training/metrics.py: 10% of the largest |bound| per parameter."""
-    return 0.1 * np.maximum(np.abs(tc.lows), np.abs(tc.highs))
-
-
 def yaw_of(matrix: np.ndarray) -> float:
     """Yaw (deg) of the template's x axis in a z-up scan frame."""
     return math.degrees(math.atan2(matrix[1, 0], matrix[0, 0]))
@@ -650,7 +645,7 @@ def previous_parts(letters) -> dict:
     so a partial run (e.g. --parts c on a quiet machine) keeps the others."""
     import re
 
-    from tools.results_doc import read_section
+    from scan_to_cad.tools.results_doc import read_section
     section = read_section("bench_reconstruct")
     if section is None:
         return {}

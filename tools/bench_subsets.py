@@ -41,7 +41,7 @@ SMALL, LARGE = 4096, 8192
 
 def relative_error(tc, est: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Er per parameter, as bench_reconstruct and training/metrics.py (floored denominator)."""
-    from scan_to_cad.tools.bench_reconstruct import relative_floor
+    from scan_to_cad.addon.metrics import relative_floor
 
     return np.abs(est - true) / np.maximum(np.abs(true), relative_floor(tc))
 
@@ -67,6 +67,8 @@ def report(title: str, rows: dict) -> None:
 
 
 def isolated(per_class: int) -> None:
+    from scan_to_cad.operators import templates  # bpy: the templates are evaluated in Blender
+
     furniture, robot = load_model("furniture"), load_model("robot")
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -74,7 +76,8 @@ def isolated(per_class: int) -> None:
                                                      ("robot", robot, LARGE, 5 * per_class, 999200)):
             t = time.perf_counter()
             d = os.path.join(tmp, which)
-            generate_dataset(which, count, d, seed=seed, mode="as-scanned", n_points=n_points, workers=2)
+            generate_dataset(which, count, d, seed=seed, mode="as-scanned", n_points=n_points, workers=2,
+                             evaluate_factory=templates.evaluate_factory(2))
             shards = [load_shard(p) for p in sorted(glob.glob(os.path.join(d, "shard_*.npz")))]
             rows: dict = {}
             angles: dict = {}

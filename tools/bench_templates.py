@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     print(f"worst furniture template: {worst:.2f} ms per call (target <= 5 ms): "
           f"{'PASS' if worst <= 5 else 'MISS'}")
     if a.write:
-        from tools.results_doc import machine_info, update_section
+        from scan_to_cad.tools.results_doc import machine_info, update_section
         body = "\n".join(["## Template evaluation (issue 3)", "",
                           f"`.venv/bin/python -m tools.bench_templates --calls {a.calls}` on {machine_info()}:"
                           " random parameter sets, evaluated mesh as numpy arrays. Target: at most 5 ms per call"

@@ -19,7 +19,7 @@ import uuid
 import bpy
 
 from scan_to_cad.addon.registry import load_registry
-from tools.gn_dsl import Graph
+from scan_to_cad.tools.gn_dsl import Graph
 
 CATALOGS = {"chairs": "Scan to CAD/Chairs", "tables": "Scan to CAD/Tables", "robot": "Scan to CAD/Robot"}
 # Stable catalog ids so a rebuild gives the same files.

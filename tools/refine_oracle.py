@@ -100,7 +100,8 @@ def sweep_refine(ev, tc, cluster, params0, pose0, fit_params, fit_pose, fixed, s
 def collect(seed0: int, n_rooms: int, sweep: bool = False, log=print) -> list[dict]:
     from scan_to_cad.operators.templates import Evaluator
     from scan_to_cad.addon.reconstruct import fixed_indices
-    from scan_to_cad.tools.bench_reconstruct import match, make_room, parameter_errors, relative_floor
+    from scan_to_cad.addon.metrics import relative_floor
+    from scan_to_cad.tools.bench_reconstruct import match, make_room, parameter_errors
 
     reg = load_registry()
     models = {k: load_model(k, reg) for k in ("furniture", "robot")}

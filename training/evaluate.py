@@ -39,12 +39,12 @@ from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.inference import Model, Outputs, load_model
 from scan_to_cad.addon.reconstruct import ReconstructSettings
 from scan_to_cad.addon.registry import load_registry
-from scan_to_cad.tools.results_doc import RESULTS as RESULTS_MD, machine_info
-from scan_to_cad.tools.results_doc import update_section as write_section
 
 from . import export as export_mod
 from .data import Layout, Samples, dataset_is_current, layout_for, load_dataset, make_inputs
 from .metrics import compute_metrics, relative_floor
+from .results_doc import RESULTS as RESULTS_MD, machine_info
+from .results_doc import update_section as write_section
 from .room_clusters import ROOM_MODES
 from .train import build_model, predict
 
@@ -84,8 +84,10 @@ def test_set(which: str, count: int, seed: int, cache_dir: str, workers: int = 1
         return d
     log(f"test set {which}: generating {count} as-scanned clouds per class (seed {seed}) into {d}")
     t = time.perf_counter()
+    from scan_to_cad.operators import templates  # bpy: the templates are evaluated in Blender
+
     generate_dataset(which, count, d, seed=seed, mode="as-scanned", n_points=N_POINTS, workers=workers,
-                     sensor=SENSOR, registry=reg)
+                     sensor=SENSOR, registry=reg, evaluate_factory=templates.evaluate_factory(workers))
     log(f"test set {which}: {len(names) * count} clouds in {time.perf_counter() - t:.0f} s")
     return d
 

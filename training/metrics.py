@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from scan_to_cad.addon.metrics import relative_floor  # noqa: F401 (Er's floor, one definition; re-exported)
+
 from .data import Layout
 
 
@@ -10,12 +12,6 @@ def denormalise(params_norm: np.ndarray, layout: Layout) -> np.ndarray:
     """(B, P_total) normalised network output -> raw units, clipped to the registry ranges."""
     lows, highs = layout.lows, layout.highs
     return lows + np.clip(params_norm, 0.0, 1.0) * (highs - lows)
-
-
-def relative_floor(layout: Layout) -> np.ndarray:
-    """Denominator floor for relative errors, (P_total,): 10% of the largest |bound|,
-    so parameters whose true value may be 0 (offsets, angles from 0) stay finite."""
-    return 0.1 * np.maximum(np.abs(layout.lows), np.abs(layout.highs))
 
 
 def compute_metrics(cls_true: np.ndarray, logits: np.ndarray, params_norm: np.ndarray,

@@ -1,8 +1,11 @@
-"""docs/results.md is shared by every benchmark: each owns one section between
-``<!-- NAME:start -->`` and ``<!-- NAME:end -->`` and replaces only that.
+"""docs/results.md is shared by every benchmark and by the evaluation: each owns one
+section between ``<!-- NAME:start -->`` and ``<!-- NAME:end -->`` and replaces only that.
 
-    from tools.results_doc import update_section
+    from scan_to_cad.training.results_doc import update_section
     update_section("bench_import", markdown_text)
+
+It lives in training/ because training must not import tools/ (tools import training);
+tools/results_doc.py re-exports it for the benchmarks.
 """
 from __future__ import annotations
 
@@ -49,7 +52,7 @@ def speed_probe(repeats: int = 5) -> float:
 
 def speed_note() -> str:
     """The speed probe as the benches print it beside the load average."""
-    return f"speed probe {speed_probe():.1f} ms (tools/results_doc.speed_probe: lower is a faster moment)"
+    return f"speed probe {speed_probe():.1f} ms (results_doc.speed_probe: lower is a faster moment)"
 
 
 def _pattern(name: str) -> re.Pattern:

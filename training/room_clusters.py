@@ -24,19 +24,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 import numpy as np
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if REPO not in sys.path:
-    sys.path.insert(0, os.path.dirname(REPO))
+from scan_to_cad.addon import rooms, scanner
+from scan_to_cad.addon.datagen import write_manifest, write_npz
+from scan_to_cad.addon.reconstruct import ReconstructSettings, network_clouds, segment, voxel_downsample
+from scan_to_cad.addon.registry import MODEL_GROUPS, load_registry
 
-from scan_to_cad.addon import rooms, scanner  # noqa: E402
-from scan_to_cad.addon.datagen import write_manifest, write_npz  # noqa: E402
-from scan_to_cad.addon.reconstruct import ReconstructSettings, network_clouds, segment, voxel_downsample  # noqa: E402
-from scan_to_cad.addon.registry import MODEL_GROUPS, load_registry  # noqa: E402
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 FORMAT_SETTINGS = {"mode": "room-instances", "sensor": "kinect"}
 PIPELINE_MODE = "room-pipeline"

@@ -50,6 +50,7 @@ from scan_to_cad.addon import detail as detail_mod, preprocess as preprocess_mod
 from scan_to_cad.addon.datagen import generate_dataset, load_shard
 from scan_to_cad.addon.detail import FEATURE_NAMES, FORMAT, ParamStage, Trees, detail_path, features
 from scan_to_cad.addon.inference import load_model, resolve_model_path
+from scan_to_cad.addon.metrics import relative_floor
 from scan_to_cad.addon.registry import load_registry
 
 from .data import dataset_is_current
@@ -72,8 +73,10 @@ def dataset(out_dir: str, count: int, seed: int, workers: int, classes=PAIR, log
         log(f"reusing {out_dir}")
         return out_dir
     log(f"generating {count} as-scanned clouds per class of {', '.join(classes)} (seed {seed}) into {out_dir}")
+    from scan_to_cad.operators import templates  # bpy: the templates are evaluated in Blender
+
     generate_dataset(",".join(classes), count, out_dir, seed=seed, mode="as-scanned", n_points=N_POINTS,
-                     workers=workers, registry=reg)
+                     workers=workers, registry=reg, evaluate_factory=templates.evaluate_factory(workers))
     return out_dir
 
 
@@ -212,16 +215,11 @@ def pack(baselines: list[float], tree_lists: list[list[dict]]) -> dict:
     return out
 
 
-def er_floor(c) -> np.ndarray:
-    """Er's denominator floor of a class's parameters (training.metrics.relative_floor)."""
-    return 0.1 * np.maximum(np.abs(c.lows), np.abs(c.highs))
-
-
 def relative_error(model, ci: int, norm: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Er (training.metrics) of normalised estimates of class ci against true raw values."""
     c = model.classes[ci]
     raw = c.lows + np.clip(norm, 0.0, 1.0) * (c.highs - c.lows)
-    return np.abs(raw - true) / np.maximum(np.abs(true), er_floor(c))
+    return np.abs(raw - true) / np.maximum(np.abs(true), relative_floor(c))
 
 
 # Room-cloud validation sets: (key prefix in the validation record, name in the log).
@@ -314,7 +312,7 @@ def train_params(args) -> int:
         dw = T["domain_weight"][T["labels"] == c.name]
         Xv, nv, yv = rows(V)
         target = (yt - c.lows) / (c.highs - c.lows) - nt
-        floor = er_floor(c)
+        floor = relative_floor(c)
         baselines, tree_lists, sk = [], [], np.zeros_like(nv)
         t = time.perf_counter()
         for j in range(k):

@@ -3,15 +3,11 @@ cloud wrapper and the grouping of labelled points."""
 from __future__ import annotations
 
 import time
-from typing import Callable
 
 import numpy as np
 import open3d as o3d
 
-from ..errors import Cancelled
-
-Progress = Callable[[float, str], None]
-Cancel = Callable[[], bool]
+from ..errors import Cancel, Cancelled, Progress  # noqa: F401 (Cancel, Progress: re-exported)
 
 
 class _Stages:

@@ -1,5 +1,6 @@
-"""Build the extension zip, validate it with Blender's validator, install and enable it
-through Blender's extension mechanism (as a ``bl_ext`` module) and run its import operator."""
+"""tools/build_extension.py: build the extension zip, validate it with Blender's validator,
+install and enable it through Blender's extension mechanism (as a ``bl_ext`` module) and run
+its import operator."""
 from __future__ import annotations
 
 import json
@@ -12,11 +13,9 @@ import numpy as np
 import pytest
 
 from scan_to_cad.addon.io_scan import write_ply
+from scan_to_cad.tools import build_extension
 
-from conftest import REPO_ROOT
-
-sys.path.insert(0, os.path.join(REPO_ROOT, "tools"))
-import build_extension  # noqa: E402
+from helpers import REPO_ROOT
 
 INSTALL_SCRIPT = r"""
 import json, sys

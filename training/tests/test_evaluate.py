@@ -9,7 +9,7 @@ import os
 import pytest
 
 from scan_to_cad.addon.inference import load_model
-from scan_to_cad.tools.results_doc import update_section as write_section
+from scan_to_cad.training.results_doc import update_section as write_section
 
 from training import evaluate, train
 from training.data import layout_for, write_synthetic_dataset
@@ -43,6 +43,7 @@ def test_write_section_replaces_only_its_own(tmp_path):
     assert text.count("<!-- a:start -->") == 1 and text.index("<!-- a:end -->") < text.index("<!-- b:start -->")
 
 
+@pytest.mark.slow
 def test_evaluate_end_to_end(ckpts, tmp_path):
     onnx_dir, cache, results = tmp_path / "onnx", tmp_path / "cache", tmp_path / "results.md"
     results.write_text("# r\n\n<!-- other:start -->\nkeep me\n<!-- other:end -->\n")

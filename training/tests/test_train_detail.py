@@ -51,6 +51,7 @@ def test_tiny_training_writes_a_loadable_stage(tmp_path):
     assert load_model(model).detail is not None
 
 
+@pytest.mark.slow
 def test_exported_regressor_trees_match_sklearn():
     from sklearn.ensemble import HistGradientBoostingRegressor
 
@@ -66,6 +67,7 @@ def test_exported_regressor_trees_match_sklearn():
     np.testing.assert_allclose(trees.raw_outputs(Xt), np.stack([r.predict(Xt) for r in regs], 1), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_tiny_params_training_writes_a_loadable_stage(tmp_path):
     model = model_copy(tmp_path)
     rc = train_detail.main(["--params", "--model", model, "--count", "24", "--val-count", "3", "--seed", "900210",
@@ -140,6 +142,7 @@ def test_pipeline_room_clouds_are_the_reconstructions_clusters_of_one_instance(t
     assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(clouds, [c for _, c in got]))
 
 
+@pytest.mark.slow
 def test_tiny_params_training_with_room_clouds(tmp_path):
     model = model_copy(tmp_path)
     rc = train_detail.main(["--params", "--model", model, "--count", "24", "--val-count", "3", "--seed", "900220",
@@ -158,6 +161,7 @@ def test_tiny_params_training_with_room_clouds(tmp_path):
     assert load_model(model).params_stage is not None
 
 
+@pytest.mark.slow
 def test_tiny_pair_training_on_room_clusters_adds_a_stage(tmp_path):
     model = model_copy(tmp_path)
     common = ["--model", model, "--data-dir", str(tmp_path / "data"), "--workers", "1"]
