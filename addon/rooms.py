@@ -710,6 +710,50 @@ def check_room_args(classes="furniture", n_instances=None, n_sensors=None, senso
     return cls
 
 
+def _add_floor(L: _Layout, rng: np.random.Generator, W: float, D: float, walls) -> tuple:
+    """The floor, first of the room's parts, extending past the open sides
+    -> (x0, x1, y0, y1, floor kind)."""
+    ext = {s: (0.0 if s in walls else float(rng.uniform(0.8, 2.0))) for s in _SIDES}
+    x0, x1 = -W / 2 - (WALL_THICKNESS if "west" in walls else ext["west"]), W / 2 + (WALL_THICKNESS if "east" in walls else ext["east"])
+    y0, y1 = -D / 2 - (WALL_THICKNESS if "south" in walls else ext["south"]), D / 2 + (WALL_THICKNESS if "north" in walls else ext["north"])
+    floor_kind = str(rng.choice(["concrete", "tiles"]))
+    grey = rng.uniform(0.45, 0.62)
+    floor_rgb = np.clip(np.array([grey, grey, grey]) + rng.normal(0, 0.015, 3), 0, 1)
+    Vf = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
+    L.parts.insert(0, {"V": Vf, "F": np.array([[0, 1, 2], [0, 2, 3]]), "label": -1, "kind": "floor",
+                       "material": floor_rgb, "texture": floor_kind, "tile": float(rng.uniform(0.3, 0.6))})
+    return x0, x1, y0, y1, floor_kind
+
+
+def _dress_instances(L: _Layout, placed: list[dict], rng: np.random.Generator) -> list[Instance]:
+    """The placed pieces' meshes in the room with their materials (chairs at a table mostly
+    take the table's) -> their Instances."""
+    instances: list[Instance] = []
+    table_mats: dict[int, tuple] = {}
+    for i, p in enumerate(placed):
+        c = p["cls"]
+        M = pose_matrix(p["position"], p["yaw"])
+        Vw = p["V"] @ M[:3, :3].T + M[:3, 3]
+        zmax = float(p["V"][:, 2].max())
+        if c.group == "robot":
+            main, legs, split = MATERIALS["robot_orange"], MATERIALS["robot_base"], 0.18
+        else:
+            if p["role"] == "at_table" and p["table"] in table_mats and rng.random() < 0.8:
+                main, legs = table_mats[p["table"]]
+            else:
+                main = MATERIALS[str(rng.choice(_FURNITURE_MATERIALS))]
+                lm = str(rng.choice(_LEG_MATERIALS))
+                legs = main if lm == "same" else MATERIALS[lm]
+                if p["role"] == "at_table":
+                    table_mats[p["table"]] = (main, legs)
+            split = 0.88 * zmax if c.group == "tables" else 0.8 * min(0.5, zmax)
+        main = np.clip(np.asarray(main) * rng.uniform(0.9, 1.1), 0, 1)
+        L.add_part(Vw, p["F"], i, "instance", main, material2=np.asarray(legs), split_z=split)
+        instances.append(Instance(c.name, c.group, np.asarray(p["params"], np.float64).copy(),
+                                  np.array([p["position"][0], p["position"][1], 0.0]), float(p["yaw"])))
+    return instances
+
+
 def make_room(seed: int, evaluate: Evaluate, classes="furniture", n_instances: int | None = None,
               n_sensors: int | None = None, sensor: str = "kinect", registry: Registry | None = None,
               max_points: int | None = None, margin: float = MARGIN) -> Room:
@@ -785,41 +829,8 @@ def make_room(seed: int, evaluate: Evaluate, classes="furniture", n_instances: i
     for _ in range(n_stacks):
         _add_box_stack(L)
 
-    # ---- the floor (extends past the open sides)
-    ext = {s: (0.0 if s in walls else float(rng.uniform(0.8, 2.0))) for s in _SIDES}
-    x0, x1 = -W / 2 - (WALL_THICKNESS if "west" in walls else ext["west"]), W / 2 + (WALL_THICKNESS if "east" in walls else ext["east"])
-    y0, y1 = -D / 2 - (WALL_THICKNESS if "south" in walls else ext["south"]), D / 2 + (WALL_THICKNESS if "north" in walls else ext["north"])
-    floor_kind = str(rng.choice(["concrete", "tiles"]))
-    grey = rng.uniform(0.45, 0.62)
-    floor_rgb = np.clip(np.array([grey, grey, grey]) + rng.normal(0, 0.015, 3), 0, 1)
-    Vf = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
-    L.parts.insert(0, {"V": Vf, "F": np.array([[0, 1, 2], [0, 2, 3]]), "label": -1, "kind": "floor",
-                       "material": floor_rgb, "texture": floor_kind, "tile": float(rng.uniform(0.3, 0.6))})
-
-    # ---- the instances' meshes and materials
-    instances: list[Instance] = []
-    table_mats: dict[int, tuple] = {}
-    for i, p in enumerate(P.placed):
-        c = p["cls"]
-        M = pose_matrix(p["position"], p["yaw"])
-        Vw = p["V"] @ M[:3, :3].T + M[:3, 3]
-        zmax = float(p["V"][:, 2].max())
-        if c.group == "robot":
-            main, legs, split = MATERIALS["robot_orange"], MATERIALS["robot_base"], 0.18
-        else:
-            if p["role"] == "at_table" and p["table"] in table_mats and rng.random() < 0.8:
-                main, legs = table_mats[p["table"]]
-            else:
-                main = MATERIALS[str(rng.choice(_FURNITURE_MATERIALS))]
-                lm = str(rng.choice(_LEG_MATERIALS))
-                legs = main if lm == "same" else MATERIALS[lm]
-                if p["role"] == "at_table":
-                    table_mats[p["table"]] = (main, legs)
-            split = 0.88 * zmax if c.group == "tables" else 0.8 * min(0.5, zmax)
-        main = np.clip(np.asarray(main) * rng.uniform(0.9, 1.1), 0, 1)
-        L.add_part(Vw, p["F"], i, "instance", main, material2=np.asarray(legs), split_z=split)
-        instances.append(Instance(c.name, c.group, np.asarray(p["params"], np.float64).copy(),
-                                  np.array([p["position"][0], p["position"][1], 0.0]), float(p["yaw"])))
+    x0, x1, y0, y1, floor_kind = _add_floor(L, rng, W, D, walls)
+    instances = _dress_instances(L, P.placed, rng)
 
     V, F, part_of_face = _combine(L.parts)
     face_label = np.array([p["label"] for p in L.parts], dtype=np.int32)[part_of_face]
