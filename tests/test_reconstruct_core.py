@@ -1075,3 +1075,24 @@ def test_a_scan_in_millimetres_gets_a_unit_hint_and_an_empty_scene_says_why():
                                     reason="low confidence")], {"too_small": 2}, ReconstructSettings())
     assert line == ("Clusters were found but none was fitted: 2 poor fit, not furniture by the gate, "
                     "1 low confidence, 2 too small")
+
+
+@pytest.mark.parametrize("roll_deg", [0.0, 60.0, 180.0])
+def test_a_rolled_camera_frame_is_levelled_upright(roll_deg):
+    """A frame in its camera's own coordinates (x right, y down, z forward), the camera
+    rolled about its viewing axis: the floor found is the true floor (up within 3 deg)."""
+    from scan_to_cad.addon.reconstruct import voxel_downsample
+    from scan_to_cad.addon.reconstruct.floor import level_scan
+    from scan_to_cad.addon.scanner import look_at
+
+    world = make_scene()
+    to_cam = np.linalg.inv(look_at(np.array([0.3, -2.6, 1.4]), np.array([0.0, 0.2, 0.3])))
+    cam = world @ to_cam[:3, :3].T + to_cam[:3, 3]
+    cam = cam[(cam[:, 2] > 0.3) & (np.hypot(cam[:, 0], cam[:, 1]) < 0.7 * cam[:, 2])]  # the view cone
+    a = np.radians(roll_deg)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    vox, _ = voxel_downsample(cam @ Rz.T, 0.02)
+    R, _, _, found, _ = level_scan(vox, ReconstructSettings())
+    up_true = Rz @ to_cam[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    assert found
+    assert np.degrees(np.arccos(np.clip(up_true @ R.T[:, 2], -1, 1))) < 3.0

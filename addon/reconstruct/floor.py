@@ -49,6 +49,27 @@ def choose_floor(points: np.ndarray, planes: Sequence[Plane], prior: np.ndarray,
     return None if best is None else (best[0], best[1])
 
 
+def rolled_camera_floor(points: np.ndarray, planes: Sequence[Plane], prior: np.ndarray,
+                        camera_height=(0.2, 3.0)) -> tuple[np.ndarray, float] | None:
+    """A camera frame whose floor is not near its -y (+y) axis was taken with the camera
+    rolled about its viewing axis (held in portrait, or at a slant): the floor is sought
+    near the prior turned by a quarter, a half and three quarters of a turn about z, and of
+    those found, the one with the camera origin a plausible height above it and the most
+    inliers is taken."""
+    best = None
+    for k in (1, 2, 3):
+        a = 0.5 * math.pi * k
+        turned = np.array([prior[0] * math.cos(a) - prior[1] * math.sin(a),
+                           prior[0] * math.sin(a) + prior[1] * math.cos(a), prior[2]])
+        floor = choose_floor(points, planes, turned)
+        if floor is None or not camera_height[0] <= floor[1] <= camera_height[1]:
+            continue  # up . 0 + offset: the camera's height above that floor
+        n_in = max(pl.n_inliers for pl in planes if abs(abs(pl.normal @ floor[0]) - 1.0) < 1e-9)
+        if best is None or n_in > best[1]:
+            best = (floor, n_in)
+    return None if best is None else best[0]
+
+
 def refit_plane(points: np.ndarray, up: np.ndarray, offset: float, band: float) -> tuple[np.ndarray, float]:
     """Least-squares refit of the floor from the points (m, 3) within `band` of it."""
     h = points @ up + offset
@@ -85,6 +106,8 @@ def level_scan(points: np.ndarray, settings: ReconstructSettings) -> tuple[np.nd
     planes = find_planes(points, settings)
     prior = np.array(_UP_PRIORS[settings.up_axis]) if settings.up_axis != "auto" else up_prior(points)
     floor = choose_floor(points, planes, prior)
+    if floor is None and settings.up_axis == "auto" and abs(prior[1]) == 1.0:
+        floor = rolled_camera_floor(points, planes, prior)
     found = floor is not None
     if found:
         up, offset = refit_plane(points, floor[0], floor[1], settings.plane_distance)
