@@ -86,7 +86,7 @@ class _DatagenSettings:
                             default=False)
 
 
-SETTING_NAMES = ("classes", "count", "mode", "points", "sensor", "directory", "seed", "shard_size", "overwrite")
+SETTING_NAMES = tuple(_DatagenSettings.__annotations__)  # in their declaration order
 
 
 def output_folder(directory: str) -> str:
