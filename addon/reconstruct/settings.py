@@ -155,7 +155,7 @@ class ReconstructSettings:
                                      doc="Of two same-group fits overlapping this much, the smaller is dropped")
     approximate_fits: bool = knob(True, user=10, cli="--hide-approximate", label="Approximate Fits", group=FILT,
                                   doc="Show furniture that no template fits closely with its nearest template")
-    approximate_min_share: float = knob(0.3, 0, 1, unit=SHARE, label="Approximate Min Share", group=FILT,
+    approximate_min_share: float = knob(0.15, 0, 1, unit=SHARE, label="Approximate Min Share", group=FILT,
                                         doc="Share of the points an approximate fit has within reject_distance")
     furniture_threshold: float = knob(0.5, 0, 1, unit=SHARE, label="Furniture Threshold", group=FILT,
                                       doc="The furniture gate's P(furniture) an approximate fit needs")
