@@ -104,6 +104,7 @@ def test_gate_tells_scanned_furniture_from_other_things(ev, model):
     assert max(others) < gate.threshold, others
 
 
+@pytest.mark.slow
 def test_armchair_gets_its_nearest_chair_template(ev, model):
     V, F = _armchair(ev, "Chair_2", 7)
     pts = _scan(V, F, 4207)
