@@ -1,4 +1,4 @@
-"""Seeded fuzzing of the scan readers (addon/io_scan.py, issue 32).
+"""Seeded fuzzing of the scan readers (addon/io_scan/, issue 32).
 
 Mutates small valid files of every format (PLY ascii / little / big endian with faces,
 PCD ascii / binary / binary_compressed, XYZ / PTS / TXT, LAS 1.2 / 1.4, LAZ) and,
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import importlib.util
 import json
 import os
 import random
@@ -47,10 +48,29 @@ MARK_BEGIN, MARK_END = "<!-- fuzz_readers -->", "<!-- /fuzz_readers -->"
 # ------------------------------------------------------------------ worker
 
 def _import_root(root: str) -> None:
-    """Make `import scan_to_cad` load the tree at `root` (a link in a fresh folder)."""
-    pkg = tempfile.mkdtemp(prefix="fuzz_pkg_")
-    os.symlink(os.path.abspath(root), os.path.join(pkg, "scan_to_cad"))
-    sys.path.insert(0, pkg)
+    """Make `import scan_to_cad` load the tree at `root`: the installed package (the .venv
+    link) when it is that tree, else the tree loaded by path as `scan_to_cad` (importlib;
+    sys.path is left alone). Before any scan_to_cad import."""
+    root = os.path.realpath(root)
+    found = importlib.util.find_spec("scan_to_cad")
+    if found is not None and any(os.path.realpath(p) == root for p in found.submodule_search_locations or ()):
+        return
+    spec = importlib.util.spec_from_file_location("scan_to_cad", os.path.join(root, "__init__.py"),
+                                                  submodule_search_locations=[root])
+    package = importlib.util.module_from_spec(spec)
+    sys.modules["scan_to_cad"] = package
+    spec.loader.exec_module(package)
+
+
+def _reader_file(filename: str) -> str | None:
+    """'io_scan.py' or 'io_scan/<module>.py' for a frame in the readers (one module before
+    the split into a package, a package after), else None."""
+    parts = filename.replace(os.sep, "/").split("/")
+    if parts[-1] == "io_scan.py":
+        return "io_scan.py"
+    if len(parts) >= 2 and parts[-2] == "io_scan" and parts[-1].endswith(".py"):
+        return "io_scan/" + parts[-1]
+    return None
 
 
 def worker(root: str, mem_mb: int, fault_path: str) -> None:
@@ -76,12 +96,12 @@ def worker(root: str, mem_mb: int, fault_path: str) -> None:
 
     def where(exc: BaseException) -> str:
         frames = traceback.extract_tb(exc.__traceback__)
-        mine = [fr for fr in frames if fr.filename.endswith("io_scan.py")]
+        mine = [fr for fr in frames if _reader_file(fr.filename)]
         fr = (mine or frames or [None])[-1]
         if fr is None:
             return "?"
         inner = frames[-1]
-        at = f"io_scan.py:{fr.lineno} {fr.name}"
+        at = f"{_reader_file(fr.filename) or os.path.basename(fr.filename)}:{fr.lineno} {fr.name}"
         if inner is not fr:
             at += f" -> {os.path.basename(inner.filename)}:{inner.lineno} {inner.name}"
         return at
@@ -185,9 +205,9 @@ class Worker:
                     m = re.match(r'File "(.*)", line (\S+) in (.*)', fr)
                     if not m:
                         return fr
-                    base = os.path.basename(m.group(1))
+                    base = _reader_file(m.group(1)) or os.path.basename(m.group(1))
                     return f"{base}:{m.group(2)} {m.group(3)}" if line else f"{base} {m.group(3)}"
-                mine = [fr for fr in frames if "io_scan.py" in fr] or frames
+                mine = [fr for fr in frames if _reader_file(fr.split('"')[1] if '"' in fr else fr)] or frames
                 where = short(mine[0])
                 if mine[0] is not frames[0]:  # the library's frame without its line: one loop, one signature
                     where += " -> " + short(frames[0], line=False)

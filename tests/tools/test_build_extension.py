@@ -48,7 +48,7 @@ def built_zip(tmp_path_factory):
 def test_zip_contents(built_zip):
     names = zipfile.ZipFile(built_zip).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
-    assert "operators/import_scan.py" in names and "addon/io_scan.py" in names
+    assert "operators/import_scan.py" in names and "addon/io_scan/__init__.py" in names
     for excluded in ("tests/", "tools/", "training/", "scripts/", "docs/", ".venv", ".git/", "samples/"):
         assert not any(n.startswith(excluded) for n in names), excluded
 

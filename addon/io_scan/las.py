@@ -1,0 +1,134 @@
+"""LAS / LAZ: the header checked against the file's size, then read by laspy.
+
+Nothing here imports bpy.
+"""
+from __future__ import annotations
+
+import os
+import struct
+
+import numpy as np
+
+from ..errors import ScanToCADError
+
+#: A LAZ file's points may take at most this many times the file's compressed bytes.
+LAZ_MAX_RATIO = 200
+#: At most this many (extended) variable-length records in a LAS header.
+MAX_LAS_VLRS = 10000
+
+#: The least header size of LAS 1.<minor>, and the size of each point format's record.
+_LAS_HEADER_SIZES = {0: 227, 1: 227, 2: 227, 3: 235, 4: 375}
+_LAS_POINT_SIZES = {0: 20, 1: 28, 2: 26, 3: 34, 4: 57, 5: 63, 6: 30, 7: 36, 8: 38, 9: 59, 10: 67}
+
+
+def _check_las_header(path: str, name: str) -> None:
+    """Every count and offset of a LAS/LAZ header against the file's size, before laspy
+    reads anything (laspy trusts them: a VLR count of 2^31 reads past the end forever)."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(375)
+    if head[:4] != b"LASF":
+        raise ScanToCADError(f"'{name}' is not a LAS file (it does not start with 'LASF').")
+    if len(head) < 227:
+        raise ScanToCADError(f"'{name}' is truncated: {len(head)} bytes, less than a LAS header (227).")
+    major, minor = head[24], head[25]
+    if major != 1 or minor not in _LAS_HEADER_SIZES:
+        raise ScanToCADError(f"'{name}': LAS version {major}.{minor} is not one of 1.0 to 1.4.")
+    header_size, point_offset, n_vlrs = struct.unpack_from("<HII", head, 94)
+    fmt_id, rec_len, count = struct.unpack_from("<BHI", head, 104)
+    least = _LAS_HEADER_SIZES[minor]
+    if header_size < least:
+        raise ScanToCADError(
+            f"'{name}': the LAS header size is {header_size} bytes; LAS 1.{minor} needs at least {least}."
+        )
+    if len(head) < least or header_size > size:
+        raise ScanToCADError(f"'{name}' is truncated: the file ends inside its LAS header.")
+    if not header_size <= point_offset <= size:
+        raise ScanToCADError(
+            f"'{name}': the LAS header puts the points at byte {point_offset}, outside the file's "
+            f"{header_size} to {size}."
+        )
+    room = point_offset - header_size
+    if n_vlrs > MAX_LAS_VLRS or n_vlrs * 54 > room:
+        raise ScanToCADError(
+            f"'{name}': the LAS header lists {n_vlrs} variable-length records, but only {room} bytes "
+            "lie between the header and the points (each record takes at least 54)."
+        )
+    base = fmt_id & 0x3F
+    compressed = bool(fmt_id & 0xC0) or name.lower().endswith(".laz")
+    if base not in _LAS_POINT_SIZES:
+        raise ScanToCADError(f"'{name}': LAS point format {base} is not one of 0 to 10.")
+    if rec_len < _LAS_POINT_SIZES[base]:
+        raise ScanToCADError(
+            f"'{name}': the LAS point record length is {rec_len} bytes; point format {base} needs "
+            f"{_LAS_POINT_SIZES[base]}."
+        )
+    if minor >= 4:
+        start_evlr, n_evlrs, count = struct.unpack_from("<QIQ", head, 235)
+        if n_evlrs and (n_evlrs > MAX_LAS_VLRS or start_evlr < point_offset
+                        or start_evlr + 60 * n_evlrs > size):
+            raise ScanToCADError(
+                f"'{name}': the LAS header lists {n_evlrs} extended records at byte {start_evlr}, "
+                f"which the file's {size} bytes cannot hold."
+            )
+        # laspy reads each extended record's payload with one read() of its stated length
+        pos = start_evlr
+        with open(path, "rb") as f:
+            for k in range(n_evlrs):
+                f.seek(pos)
+                rec = f.read(60)
+                length = struct.unpack_from("<Q", rec, 20)[0] if len(rec) == 60 else size
+                if pos + 60 + length > size:
+                    raise ScanToCADError(
+                        f"'{name}': extended record {k + 1} of the LAS file claims {length} bytes, "
+                        "past the end of the file."
+                    )
+                pos += 60 + length
+    body = size - point_offset
+    if compressed:
+        if count * rec_len > LAZ_MAX_RATIO * body:
+            raise ScanToCADError(
+                f"'{name}': the LAS header promises {count} points, more than {body} compressed bytes can hold."
+            )
+    elif count * rec_len > body:
+        raise ScanToCADError(
+            f"'{name}' is truncated: the LAS header promises {count} points but the file holds only "
+            f"{body // rec_len}."
+        )
+
+
+def _read_las(path: str) -> tuple[dict, str]:
+    name = os.path.basename(path)
+    _check_las_header(path, name)
+    import laspy  # heavy; only when a LAS file is read
+    from laspy.errors import LaspyException
+
+    try:
+        las = laspy.read(path)
+        n = len(las.points)
+        if n == 0:
+            raise ScanToCADError(f"'{name}' holds 0 points.")
+        out: dict = {"xyz": np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])}
+        dims = set(las.point_format.dimension_names)
+        if {"red", "green", "blue"} <= dims:
+            rgb = np.column_stack([np.asarray(las.red), np.asarray(las.green),
+                                   np.asarray(las.blue)]).astype(np.float32)
+            scale = 255.0 if rgb.size and rgb.max() <= 255 else 65535.0
+            out["colors"] = rgb / scale
+        if "intensity" in dims:
+            out["intensity"] = np.asarray(las.intensity).astype(np.float32)
+    except (ScanToCADError, MemoryError, PermissionError):
+        raise
+    except LaspyException as exc:
+        msg = str(exc)
+        if "backend" in msg.lower() or "laz" in msg.lower():
+            raise ScanToCADError(
+                f"'{name}' is LAZ-compressed and no LAZ decoder is installed "
+                "(install the 'lazrs' or 'laszip' Python package)."
+            ) from None
+        raise ScanToCADError(f"'{name}' is not a valid LAS file: {msg[:200]}") from None
+    except Exception as exc:  # struct.error, OverflowError, ValueError, EOFError, ... from laspy
+        raise ScanToCADError(
+            f"'{name}' is not a valid or complete LAS file ({type(exc).__name__}: {str(exc)[:200]})."
+        ) from None
+    return out, "laz" if path.lower().endswith(".laz") else "las"
