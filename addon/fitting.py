@@ -306,6 +306,24 @@ class _GaveUp(_BudgetSpent):
     pass
 
 
+def _coverage_distances(V, F, area, pose, recipe: dict, tree, n_mesh_samples: int, seed: int,
+                        coverage_cap: float) -> np.ndarray:
+    """The refinement's coverage term: distances (capped) from mesh surface samples, posed,
+    to the cluster (tree), each weighted by how its triangle's area changed. The samples are
+    fixed on the triangles of the first mesh (recipe, filled on the first call and whenever
+    the face count changes), so the objective stays continuous in the parameters."""
+    if recipe.get("n_faces") != len(F):
+        tri, bary = surface_recipe(V, F, n_mesh_samples, seed)
+        recipe.update(n_faces=len(F), tri=tri, bary=bary, area0=np.maximum(area[tri], 1e-12))
+    tri, bary = recipe["tri"], recipe["bary"]
+    samples = np.einsum("nk,nkd->nd", bary, V[F[tri]])
+    w = area[tri] / recipe["area0"]
+    lev = pose_matrix(*pose)
+    # Beyond the cap every distance costs the cap: the search stops there (same result).
+    d_mesh, _ = tree.query(samples @ lev[:3, :3].T + lev[:3, 3], k=1, distance_upper_bound=coverage_cap)
+    return np.minimum(d_mesh, coverage_cap) * np.sqrt(w / w.mean())
+
+
 def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np.ndarray,
                evaluate: Evaluate, params0: np.ndarray, pose0: tuple[float, float, float],
                max_evaluations: int = 150, n_points: int = 1500, n_mesh_samples: int = 800,
@@ -388,18 +406,7 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         d_scan = mesh["dist"](to_template(pts, pose))
         if checks:
             state["share"] = max(state["share"], float(np.mean(d_scan < give_up_distance)))
-        # Samples fixed on the triangles of the first mesh, weighted by how each
-        # triangle's area changed: the objective stays continuous in the params.
-        if recipe.get("n_faces") != len(F):
-            tri, bary = surface_recipe(V, F, n_mesh_samples, seed)
-            recipe.update(n_faces=len(F), tri=tri, bary=bary, area0=np.maximum(area[tri], 1e-12))
-        tri, bary = recipe["tri"], recipe["bary"]
-        samples = np.einsum("nk,nkd->nd", bary, V[F[tri]])
-        w = area[tri] / recipe["area0"]
-        lev = pose_matrix(*pose)
-        # Beyond the cap every distance costs the cap: the search stops there (same result).
-        d_mesh, _ = tree.query(samples @ lev[:3, :3].T + lev[:3, 3], k=1, distance_upper_bound=coverage_cap)
-        d_mesh = np.minimum(d_mesh, coverage_cap) * np.sqrt(w / w.mean())
+        d_mesh = _coverage_distances(V, F, area, pose, recipe, tree, n_mesh_samples, seed, coverage_cap)
         r = np.concatenate([d_scan / math.sqrt(len(pts)),
                             d_mesh * math.sqrt(coverage_weight / len(d_mesh)),
                             (x[:k] - u0[free]) * math.sqrt(prior_weight) * robust_scale])

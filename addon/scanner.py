@@ -237,6 +237,23 @@ def _make_scene(V, F):
     return scene
 
 
+def _with_outliers(pts, prim, t, d, r, box, fraction: float, rng: np.random.Generator):
+    """One view's hits plus fraction x as many outliers: half flying pixels along the rays
+    (short of their hit), half scattered in the mesh's box grown by 15 cm -> (points,
+    primitive ids with -1 for the outliers, outlier mask)."""
+    n_out = int(round(fraction * len(pts)))
+    outl = np.zeros(len(pts), dtype=bool)
+    if n_out:
+        n_fly = n_out // 2
+        pick = rng.integers(0, len(pts), n_fly)
+        fly = t + d[pick] * (r[pick] * rng.uniform(0.3, 0.98, n_fly))[:, None]
+        scattered = rng.uniform(box[0] - 0.15, box[1] + 0.15, (n_out - n_fly, 3))
+        pts = np.concatenate([pts, fly, scattered])
+        prim = np.concatenate([prim, np.full(n_out, -1, dtype=np.int64)])
+        outl = np.concatenate([outl, np.ones(n_out, dtype=bool)])
+    return pts, prim, outl
+
+
 def scan_mesh(V, F, poses, sensor: str | Sensor, rng: np.random.Generator, *,
               window: bool = True, noise: bool = True, outliers: bool = True,
               grazing: bool = True, nthreads: int = 0,
@@ -337,17 +354,8 @@ def scan_mesh(V, F, poses, sensor: str | Sensor, rng: np.random.Generator, *,
                 r = r * (z + rng.normal(0.0, 1.0, len(z)) * sensor.sigma(z)) / z
             else:
                 r = r + rng.normal(0.0, 1.0, len(r)) * sensor.sigma(r)
-        pts = t + d * r[:, None]
-        n_out = int(round(sensor.outlier_fraction * len(pts))) if outliers else 0
-        outl = np.zeros(len(pts), dtype=bool)
-        if n_out:
-            n_fly = n_out // 2
-            pick = rng.integers(0, len(pts), n_fly)
-            fly = t + d[pick] * (r[pick] * rng.uniform(0.3, 0.98, n_fly))[:, None]
-            box = rng.uniform(lo - 0.15, hi + 0.15, (n_out - n_fly, 3))
-            pts = np.concatenate([pts, fly, box])
-            prim = np.concatenate([prim, np.full(n_out, -1, dtype=np.int64)])
-            outl = np.concatenate([outl, np.ones(n_out, dtype=bool)])
+        pts, prim, outl = _with_outliers(t + d * r[:, None], prim, t, d, r, (lo, hi),
+                                         sensor.outlier_fraction if outliers else 0.0, rng)
         pts_all.append(pts)
         prim_all.append(prim)
         out_all.append(outl)
