@@ -73,6 +73,10 @@ class Gate:
                                  "retrain it (python -m training.train_gate)")
         try:
             self.trees = Trees(meta["baseline"], meta["trees"])
+            # P(chairs) of a cluster that is furniture (optional): the group an approximate
+            # fit must have, learnt from the same shapes (the network never saw an armchair).
+            group = meta.get("group")
+            self.group_trees = None if group is None else Trees(group["baseline"], group["trees"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ScanToCADError(f"Furniture-gate file {source} is malformed: {exc}") from None
         self.threshold = float(meta.get("threshold", 0.5))
@@ -81,6 +85,10 @@ class Gate:
     def probability(self, X: np.ndarray) -> np.ndarray:
         """(B,) P(furniture) for rows of gate_features."""
         return self.trees.proba(np.atleast_2d(X))
+
+    def chair_probability(self, X: np.ndarray) -> np.ndarray | None:
+        """(B,) P(chairs) of furniture for rows of gate_features, or None without group trees."""
+        return None if self.group_trees is None else self.group_trees.proba(np.atleast_2d(X))
 
 
 def gate_path(model_path: str) -> str:

@@ -214,17 +214,36 @@ def main(argv=None) -> int:
         raise SystemExit(f"the numpy evaluation of the exported trees differs from scikit-learn by {diff:g}")
     tr = report("train", gate.probability(train["X"]), train, args.threshold)
     va = report("val", p_val, val, args.threshold)
+    # The group of furniture (P(chairs)), on the furniture rows alone.
+    ftr, fva = train["y"] == 1, val["y"] == 1
+    t = time.perf_counter()
+    gclf = HistGradientBoostingClassifier(**HPARAMS).fit(train["X"][ftr], train["group"][ftr] == "chairs")
+    group_fit_s = time.perf_counter() - t
+    g_baseline, g_trees = export_trees(gclf)
+    from scan_to_cad.addon.detail import Trees
+
+    pg = Trees(g_baseline, g_trees).proba(val["X"][fva])
+    if float(np.abs(pg - gclf.predict_proba(val["X"][fva])[:, 1]).max()) > 1e-9:
+        raise SystemExit("the numpy evaluation of the exported group trees differs from scikit-learn")
+    want = val["group"][fva] == "chairs"
+    group_val = {"n": int(fva.sum()), "accuracy": float(np.mean((pg >= 0.5) == want))}
+    for kind in np.unique(val["kind"][fva]):
+        m = val["kind"][fva] == kind
+        group_val[f"{kind}_right"] = float(np.mean((pg[m] >= 0.5) == want[m]))
+    print("val group", json.dumps(group_val))
     model_path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "onnx", "furniture.onnx")
     out = args.out or gate_mod.gate_path(model_path)
     meta = {"format": gate_mod.FORMAT, "model": os.path.basename(model_path),
             "model_sha256": model_sha256(model_path), "features": list(gate_mod.FEATURE_NAMES),
             "baseline": baseline, "trees": trees, "threshold": args.threshold,
+            "group": {"baseline": g_baseline, "trees": g_trees, "positive": "chairs"},
             "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": HPARAMS,
                          "train_seeds": [args.seed, args.seed + args.rooms],
                          "object_seeds": [OBJECT_SEED, OBJECT_SEED + args.objects],
                          "val_seeds": [args.val_seed, args.val_seed + args.val_rooms],
                          "label_share": LABEL_SHARE, "fit_s": round(fit_s, 2), "train": tr, "val": va,
-                         "max_abs_diff_numpy_vs_sklearn": diff,
+                         "max_abs_diff_numpy_vs_sklearn": diff, "group_val": group_val,
+                         "group_fit_s": round(group_fit_s, 2),
                          "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}}
     tmp = out + ".tmp"
     with open(tmp, "w", encoding="utf-8") as fh:

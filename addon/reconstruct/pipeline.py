@@ -143,15 +143,18 @@ class Reconstruction:
         return None
 
     def judge(self, c: Cluster) -> tuple[float, str]:
-        """(P(furniture), the network's group vote) of a cluster, from the gate's model."""
+        """(P(furniture), its group: the gate's P(chairs) where the gate has one, else the
+        network's group vote) of a cluster, from the gate's model."""
         name, model, gate = self._gate
         local = self.entries[id(c)][1]
         lev = self.seg.pts[local] @ self.seg.R.T + self.seg.t
         preds = [p for p, m, _ in self.predictions_of.get(id(c), []) if m == name]
         probs = preds[0].probabilities if preds else np.zeros(len(model.classes))
         gp = group_probabilities(probs, [tc.group for tc in model.classes])
-        p = float(gate.probability(gate_features(gate_cloud(lev, self.settings.seed), gp, c.touches_floor))[0])
-        return p, GROUPS[int(np.argmax(gp[:len(GROUPS)]))]
+        X = gate_features(gate_cloud(lev, self.settings.seed), gp, c.touches_floor)
+        chairs = gate.chair_probability(X)  # the gate's own group where it has one, else the network's
+        vote = GROUPS[int(np.argmax(gp[:len(GROUPS)]))] if chairs is None else GROUPS[int(chairs[0] < 0.5)]
+        return float(gate.probability(X)[0]), vote
 
     def _frame_bound_bases(self) -> dict[str, list[np.ndarray]]:
         """The bases of the frame-bound models' templates (the robot's does not depend on its
