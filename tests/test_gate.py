@@ -71,6 +71,8 @@ def test_shipped_gate_belongs_to_the_shipped_model():
     assert gate.meta["features"] == list(gate_mod.FEATURE_NAMES)
     p = gate.probability(np.zeros((3, len(gate_mod.FEATURE_NAMES))))
     assert p.shape == (3,) and ((p >= 0) & (p <= 1)).all()
+    g = gate.chair_probability(np.zeros((3, len(gate_mod.FEATURE_NAMES))))  # the group of furniture
+    assert g is not None and g.shape == (3,) and ((g >= 0) & (g <= 1)).all()
 
 
 def test_a_gate_beside_another_model_is_refused(tmp_path):
@@ -95,13 +97,14 @@ def test_gate_tells_scanned_furniture_from_other_things(ev, model):
         probs = model.predict(network_clouds(seg, [(c, _, local)], np.random.default_rng(0))[0])[0].probabilities
         X = gate_mod.gate_features(gate_mod.gate_cloud(lev), gate_mod.group_probabilities(probs, groups),
                                    c.touches_floor)
-        return float(gate.probability(X)[0])
+        return float(gate.probability(X)[0]), float(gate.chair_probability(X)[0])
 
     chairs = [p_furniture(*_armchair(ev, n, k), 4200 + k) for k, n in enumerate(["Chair_1", "Chair_2", "Chair_3"])]
     others = [p_furniture(*variation.other_shape(s, np.random.default_rng(k)), 4300 + k)
               for k, s in enumerate(["bin", "plant", "person", "door"])]
-    assert min(chairs) >= gate.threshold, chairs
-    assert max(others) < gate.threshold, others
+    assert min(p for p, _ in chairs) >= gate.threshold, chairs
+    assert min(g for _, g in chairs) >= 0.5, chairs  # furniture of the chairs group
+    assert max(p for p, _ in others) < gate.threshold, others
 
 
 @pytest.mark.slow
