@@ -66,6 +66,7 @@ SHARED = os.path.join(os.path.dirname(ROOT), "shared")
 REALDEV = os.path.join(SHARED, "realdev")
 REALDATA = os.path.join(SHARED, "realdata")
 RESULTS_MD = os.path.join(ROOT, "docs", "results.md")
+DETAIL_MD = os.path.join(ROOT, "docs", "results_real.md")
 MARK_START, MARK_END = "<!-- bench_real -->", "<!-- /bench_real -->"
 
 RADIUS = 0.25            # m, horizontal: a fit counts within this of the truth's centre
@@ -718,21 +719,29 @@ def markdown(summary: dict, cases: list[dict], header: dict) -> str:
 
 
 def write_markdown(md: str, path: str = RESULTS_MD) -> None:
-    """Replace the text between MARK_START and MARK_END (append the section if missing);
-    nothing else in the file is touched (read, modify, write at once)."""
+    """The summary table (md up to its per-mesh tables) replaces the text between MARK_START
+    and MARK_END of results.md (appended if missing; nothing else there is touched), and the
+    whole of md, the per-mesh, per-room and per-frame detail included, is DETAIL_MD. Both
+    written to a temporary file and renamed into place."""
+    cut = md.find("\nPer mesh, ")
+    summary = md if cut < 0 else md[:cut].rstrip() + (
+        f"\n\nPer mesh, per room and per frame: [{os.path.basename(DETAIL_MD)}]({os.path.basename(DETAIL_MD)}).")
     try:
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
     except FileNotFoundError:
         text = ""
-    block = f"{MARK_START}\n{md.rstrip()}\n{MARK_END}"
+    block = f"{MARK_START}\n{summary.rstrip()}\n{MARK_END}"
     i, j = text.find(MARK_START), text.find(MARK_END)
     if i >= 0 and j > i:
         text = text[:i] + block + text[j + len(MARK_END):]
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(text)
+    for target, body in ((os.path.join(os.path.dirname(path), os.path.basename(DETAIL_MD)),
+                          "# Real-world benchmark, in detail\n\n" + md.rstrip() + "\n"), (path, text)):
+        with open(target + ".tmp", "w", encoding="utf-8") as fh:
+            fh.write(body)
+        os.replace(target + ".tmp", target)
 
 
 # ---------------------------------------------------------------- main

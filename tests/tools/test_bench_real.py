@@ -217,3 +217,13 @@ def test_main_exits_cleanly_without_shared(monkeypatch, capsys):
     monkeypatch.setattr(br, "REALDEV", "/nonexistent/realdev")
     assert br.main(["--parts", "meshes"]) == 0
     assert "absent" in capsys.readouterr().out
+
+
+def test_markdown_detail_goes_beside_the_summary(tmp_path):
+    p = tmp_path / "results.md"
+    p.write_text("# head\n", encoding="utf-8")
+    br.write_markdown("| summary |\n\nPer mesh, tuning half:\n\n| detail |", str(p))
+    text, detail = p.read_text(encoding="utf-8"), (tmp_path / "results_real.md").read_text(encoding="utf-8")
+    assert "| summary |" in text and "| detail |" not in text and "(results_real.md)" in text
+    assert "| summary |" in detail and "| detail |" in detail
+    assert not list(tmp_path.glob("*.tmp"))
