@@ -44,11 +44,19 @@ def save_blend(path: str) -> str:
 
 # ---------------------------------------------------------------- import
 
+def add_unit(p: argparse.ArgumentParser) -> None:
+    from .addon.io_scan import UNITS
+
+    p.add_argument("--unit", choices=list(UNITS), default="m",
+                   help="length unit of the file's coordinates (default m); the scan is scaled to metres")
+
+
 def add_import(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("import", help="import a scan (ply/pcd/xyz/pts/txt/las/laz) and save a .blend")
     p.add_argument("scan", help="scan file")
     p.add_argument("-o", "--output", required=True, help="output .blend file")
     p.add_argument("--radius", type=float, default=0.005, help="point radius in metres (default 0.005)")
+    add_unit(p)
     p.add_argument("--keep-scene", action="store_true",
                    help="add to the current Blender scene instead of an empty one (inside Blender)")
     return p
@@ -61,7 +69,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
     if not args.keep_scene:
         reset_blender()
-    obj = jobs.import_scan(args.scan, progress=log_progress, radius=args.radius)
+    obj = jobs.import_scan(args.scan, progress=log_progress, radius=args.radius, unit=args.unit)
     out = save_blend(args.output)
     print(f"Imported {len(obj.data.vertices)} points into '{obj.name}'"
           f" (dropped {obj['s2c_invalid_dropped']} invalid); saved {out}")
@@ -77,6 +85,7 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                                            "(.blend, optional .glb, JSON report, preview image)")
     p.add_argument("scan", help="scan file (ply/pcd/xyz/pts/txt/las/laz)")
     p.add_argument("-o", "--output", required=True, help="output .blend file")
+    add_unit(p)
     p.add_argument("--glb", help="also write the fitted objects as binary glTF (scan's original coordinates)")
     p.add_argument("--report", help="also write the JSON report (schema in README.md)")
     p.add_argument("--render", help="also render a preview .png (Cycles, headless)")
@@ -137,7 +146,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         reset_blender()
     properties.ensure_properties()  # the results list is saved in the .blend
     t0 = time.perf_counter()
-    scan = jobs.import_scan(args.scan, progress=log_progress, radius=args.radius)
+    scan = jobs.import_scan(args.scan, progress=log_progress, radius=args.radius, unit=args.unit)
     t_import = time.perf_counter() - t0
     job = jobs.reconstruct_scene(scan, settings, models=models, progress=log_progress,
                                  deviation_range=args.deviation_range)

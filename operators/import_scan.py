@@ -4,11 +4,11 @@ from __future__ import annotations
 import os
 
 import bpy
-from bpy.props import FloatProperty, StringProperty
+from bpy.props import EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
 from ..addon.errors import ScanToCADError
-from ..addon.io_scan import SUPPORTED_EXTENSIONS
+from ..addon.io_scan import SUPPORTED_EXTENSIONS, UNITS
 from . import bridge, jobs
 
 FILTER_GLOB = ";".join(f"*{ext}" for ext in SUPPORTED_EXTENSIONS)
@@ -29,6 +29,11 @@ class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
         default=0.005, min=0.0001, soft_max=0.1, unit="LENGTH",
     )
 
+    unit: EnumProperty(
+        name="Unit", description="Length unit of the file's coordinates; the scan is scaled to metres",
+        items=[(u, u, f"The file's coordinates are in {u}") for u in UNITS], default="m",
+    )
+
     def invoke(self, context, event):
         if self.filepath:  # drag and drop: the FileHandler already set the path
             return self.execute(context)
@@ -38,7 +43,7 @@ class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
         try:
             with bridge.ui_progress(context) as progress:
                 obj = jobs.import_scan(self.filepath, context=context, progress=progress,
-                                       radius=self.point_radius)
+                                       radius=self.point_radius, unit=self.unit)
         except ScanToCADError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -36,13 +36,15 @@ def import_scan(
     context: bpy.types.Context | None = None,
     progress: Progress | None = None,
     radius: float = 0.005,
+    unit: str = "m",
 ) -> bpy.types.Object:
-    """Read a scan file and add it to the scene as one coloured point object.
+    """Read a scan file whose coordinates are in `unit` (m, cm, mm) and add it to the scene,
+    in metres, as one coloured point object.
 
     The file is read and checked completely before anything is created, so a
     bad file raises ScanToCADError and leaves the scene as it was.
     """
-    scan = io_scan.read_scan(path, progress=progress)
+    scan = io_scan.read_scan(path, progress=progress, unit=unit)
     context = context or bpy.context
     if collection is None:
         collection = context.scene.collection

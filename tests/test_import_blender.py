@@ -197,3 +197,16 @@ def test_cli_import_and_user_error(tmp_path):
     assert r.returncode == 2
     assert "empty" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x.blend").exists()
+
+
+def test_a_scan_in_millimetres_is_imported_in_metres(tmp_path, registered_addon):
+    """The import's unit option (operator and CLI) scales the file's coordinates to metres."""
+    path, pts, _ = _scan(tmp_path)
+    write_ply(path, pts * 1000.0, coord_type="double")
+    assert bpy.ops.scan_to_cad.import_scan(filepath=path, unit="mm") == {"FINISHED"}
+    np.testing.assert_allclose(bridge.object_points(bpy.context.scene.objects["room"]), pts, atol=1e-6)
+    out = tmp_path / "mm.blend"
+    r = _cli("import", path, "-o", str(out), "--unit", "mm", cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    np.testing.assert_allclose(bridge.object_points(bpy.data.objects["room"]), pts, atol=1e-6)
