@@ -30,6 +30,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..errors import ScanToCADError
 from ..fitting import Evaluate, check_mesh
 from ..gate import GROUPS, gate_cloud, gate_features, group_probabilities, load_gate
 from ..registry import Registry, load_registry
@@ -151,7 +152,10 @@ class Reconstruction:
         preds = [p for p, m, _ in self.predictions_of.get(id(c), []) if m == name]
         probs = preds[0].probabilities if preds else np.zeros(len(model.classes))
         gp = group_probabilities(probs, [tc.group for tc in model.classes])
-        X = gate_features(gate_cloud(lev, self.settings.seed), gp, c.touches_floor)
+        try:
+            X = gate_features(gate_cloud(lev, self.settings.seed), gp, c.touches_floor)
+        except ScanToCADError:  # too few points left to measure: not taken for furniture
+            return 0.0, GROUPS[int(np.argmax(gp[:len(GROUPS)]))]
         chairs = gate.chair_probability(X)  # the gate's own group where it has one, else the network's
         vote = GROUPS[int(np.argmax(gp[:len(GROUPS)]))] if chairs is None else GROUPS[int(chairs[0] < 0.5)]
         return float(gate.probability(X)[0]), vote
