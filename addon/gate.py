@@ -62,6 +62,14 @@ def gate_features(levelled: np.ndarray, group_probs: np.ndarray, touches_floor: 
     return np.concatenate([measure(local), extra, np.asarray(group_probs, np.float64)])
 
 
+def cluster_features(levelled: np.ndarray, probabilities, class_groups: list[str], touches_floor: bool,
+                     seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(gate_features row, group_probabilities) of one cluster from its levelled points and
+    one network's class probabilities: what the pipeline and train_gate both measure."""
+    gp = group_probabilities(probabilities, class_groups)
+    return gate_features(gate_cloud(levelled, seed), gp, touches_floor), gp
+
+
 class Gate:
     """P(furniture) of clusters, from a gate file's trees."""
 

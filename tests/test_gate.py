@@ -95,8 +95,7 @@ def test_gate_tells_scanned_furniture_from_other_things(ev, model):
         c, _, local = max(seg.built, key=lambda b: b[0].n_points)
         lev = seg.pts[local] @ seg.R.T + seg.t
         probs = model.predict(network_clouds(seg, [(c, _, local)], np.random.default_rng(0))[0])[0].probabilities
-        X = gate_mod.gate_features(gate_mod.gate_cloud(lev), gate_mod.group_probabilities(probs, groups),
-                                   c.touches_floor)
+        X = gate_mod.cluster_features(lev, probs, groups, c.touches_floor)[0]
         return float(gate.probability(X)[0]), float(gate.chair_probability(X)[0])
 
     chairs = [p_furniture(*_armchair(ev, n, k), 4200 + k) for k, n in enumerate(["Chair_1", "Chair_2", "Chair_3"])]

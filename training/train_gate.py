@@ -37,6 +37,22 @@ HPARAMS = {"max_iter": 250, "learning_rate": 0.05, "max_leaf_nodes": 15, "l2_reg
 MARGINS = (0.3, 0.12, 0.04)
 
 
+def cluster_rows(seg, model, settings: ReconstructSettings):
+    """(cluster, its rows of seg.pts, features()) of every cluster of a segmentation, the
+    network run as the pipeline runs it (identify_all, its test-time variants) and the gate
+    features measured as the pipeline measures them, when features() is called."""
+    clouds, _ = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
+    preds = identify_all(clouds, {"furniture": model}, "auto", variants=settings.test_time_variants)
+    groups = [c.group for c in model.classes]
+
+    def measured(c, local, probabilities):
+        return lambda: gate_mod.cluster_features(seg.pts[local] @ seg.R.T + seg.t, probabilities, groups,
+                                                 c.touches_floor, settings.seed)[0]
+
+    for (c, _, local), per_model in zip(seg.built, preds):
+        yield c, local, measured(c, local, per_model[0][0].probabilities)
+
+
 def room_rows(seed: int, evaluate, model, registry, settings: ReconstructSettings) -> dict:
     """One generated room's clusters: gate features, label (1 furniture / 0 not), the kind
     ('template', 'varied', 'other', 'clutter') and, for furniture, its group."""
@@ -51,11 +67,8 @@ def room_rows(seed: int, evaluate, model, registry, settings: ReconstructSetting
     seg = segment(room.points.astype(np.float64), settings)
     X, y, kind, group = [], [], [], []
     if seg.built:
-        clouds, _ = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
-        preds = identify_all(clouds, {"furniture": model}, "auto", variants=settings.test_time_variants)
-        class_groups = [c.group for c in model.classes]
         labels = np.asarray(room.labels)
-        for (c, _, local), per_model in zip(seg.built, preds):
+        for c, local, features in cluster_rows(seg, model, settings):
             lab = labels[seg.valid_idx[local]]
             counts = np.bincount(lab[lab >= 0], minlength=len(room.instances))
             j = int(np.argmax(counts)) if len(counts) else -1
@@ -64,9 +77,7 @@ def room_rows(seed: int, evaluate, model, registry, settings: ReconstructSetting
             off_furniture = len(lab) - furniture_points >= LABEL_SHARE * len(lab)
             if not (on_furniture or off_furniture):
                 continue
-            lev = seg.pts[local] @ seg.R.T + seg.t
-            gp = gate_mod.group_probabilities(per_model[0][0].probabilities, class_groups)
-            X.append(gate_mod.gate_features(gate_mod.gate_cloud(lev, settings.seed), gp, c.touches_floor))
+            X.append(features())
             y.append(int(on_furniture))
             kind.append(kinds[j] if on_furniture or (j >= 0 and counts[j] >= LABEL_SHARE * len(lab))
                         else "clutter")
@@ -118,16 +129,11 @@ def object_rows(seed: int, model, settings: ReconstructSettings) -> dict:
     seg = segment(pts, settings)
     X, y, kind = [], [], []
     if seg.built:
-        clouds, _ = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
-        preds = identify_all(clouds, {"furniture": model}, "auto", variants=settings.test_time_variants)
-        class_groups = [c.group for c in model.classes]
-        for (c, _, local), per_model in zip(seg.built, preds):
+        for c, local, features in cluster_rows(seg, model, settings):
             share = float(on_object[seg.valid_idx[local]].mean())
             if LABEL_SHARE > share > 1 - LABEL_SHARE:
                 continue
-            lev = seg.pts[local] @ seg.R.T + seg.t
-            gp = gate_mod.group_probabilities(per_model[0][0].probabilities, class_groups)
-            X.append(gate_mod.gate_features(gate_mod.gate_cloud(lev, settings.seed), gp, c.touches_floor))
+            X.append(features())
             y.append(int(furniture and share >= LABEL_SHARE))
             kind.append("upholstered" if y[-1] else "object")
     return {"X": np.asarray(X, np.float64).reshape(-1, len(gate_mod.FEATURE_NAMES)), "y": np.asarray(y, np.int8),

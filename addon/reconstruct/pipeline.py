@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import ScanToCADError
 from ..fitting import Evaluate, check_mesh
-from ..gate import GROUPS, gate_cloud, gate_features, group_probabilities, load_gate
+from ..gate import GROUPS, cluster_features, group_probabilities, load_gate
 from ..registry import Registry, load_registry
 from .clusters import split_cluster, split_pieces
 from .common import Cancel, Progress, _group_indices, _Stages
@@ -151,11 +151,11 @@ class Reconstruction:
         lev = self.seg.pts[local] @ self.seg.R.T + self.seg.t
         preds = [p for p, m, _ in self.predictions_of.get(id(c), []) if m == name]
         probs = preds[0].probabilities if preds else np.zeros(len(model.classes))
-        gp = group_probabilities(probs, [tc.group for tc in model.classes])
+        groups = [tc.group for tc in model.classes]
         try:
-            X = gate_features(gate_cloud(lev, self.settings.seed), gp, c.touches_floor)
+            X, gp = cluster_features(lev, probs, groups, c.touches_floor, self.settings.seed)
         except ScanToCADError:  # too few points left to measure: not taken for furniture
-            return 0.0, GROUPS[int(np.argmax(gp[:len(GROUPS)]))]
+            return 0.0, GROUPS[int(np.argmax(group_probabilities(probs, groups)[:len(GROUPS)]))]
         chairs = gate.chair_probability(X)  # the gate's own group where it has one, else the network's
         vote = GROUPS[int(np.argmax(gp[:len(GROUPS)]))] if chairs is None else GROUPS[int(chairs[0] < 0.5)]
         return float(gate.probability(X)[0]), vote
