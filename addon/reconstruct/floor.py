@@ -64,7 +64,8 @@ def rolled_camera_floor(points: np.ndarray, planes: Sequence[Plane], prior: np.n
         floor = choose_floor(points, planes, turned)
         if floor is None or not camera_height[0] <= floor[1] <= camera_height[1]:
             continue  # up . 0 + offset: the camera's height above that floor
-        n_in = max(pl.n_inliers for pl in planes if abs(abs(pl.normal @ floor[0]) - 1.0) < 1e-9)
+        n_in = next(pl.n_inliers for pl in planes  # the plane choose_floor took (its normal and offset, signed)
+                    if abs(abs(pl.normal @ floor[0]) - 1.0) < 1e-9 and abs(abs(pl.offset) - abs(floor[1])) < 1e-9)
         if best is None or n_in > best[1]:
             best = (floor, n_in)
     return None if best is None else best[0]
