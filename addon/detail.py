@@ -32,14 +32,11 @@ and for inference (`features`).
 """
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
 import os
-import zipfile
 
 import numpy as np
 
+from . import model_files
 from .errors import ScanToCADError
 from .preprocess import _canonicalise, _valid_points, resolve_settings
 
@@ -602,16 +599,12 @@ def params_path(model_path: str) -> str:
 
 def load_params_stage(model_path: str, class_names: list[str], slices: list[tuple[int, int]]) -> ParamStage | None:
     """The parameter stage beside a model (`<model>.params.npz`: node arrays plus a JSON
-    "meta" entry, read without pickle), or None when there is none."""
+    "meta" entry, read without pickle, each array's header checked before it is read:
+    model_files.read_params_file), or None when there is none."""
     path = params_path(model_path)
     if not os.path.isfile(path):
         return None
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        meta = json.loads(str(arrays.pop("meta")))
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as exc:
-        raise ScanToCADError(f"Parameter-stage file {path} is unreadable: {exc}") from None
+    meta, arrays = model_files.read_params_file(path)
     _check_owner(meta, "Parameter-stage", path, model_path, "python -m training.train_detail --params")
     return ParamStage(meta, arrays, class_names, slices, path)
 
@@ -625,11 +618,8 @@ def load_detail(model_path: str, class_names: list[str]) -> DetailStages | None:
     path = detail_path(model_path)
     if not os.path.isfile(path):
         return None
-    try:
-        with open(path, encoding="utf-8") as fh:
-            meta = json.load(fh)
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ScanToCADError(f"Detail-stage file {path} is unreadable: {exc}") from exc
+    meta = model_files.read_json(path, "Detail-stage")
+    model_files.check_detail_file(meta, path)
     _check_owner(meta, "Detail-stage", path, model_path, "python -m training.train_detail")
     return DetailStages(meta, class_names, path)
 
@@ -646,19 +636,6 @@ def _check_owner(meta, kind: str, path: str, model_path: str, retrain: str) -> N
 
 
 def model_sha256(model_path: str) -> str | None:
-    """SHA-256 of a model file (hex), or None when it cannot be read. Remembered per
-    (path, modification time, size), so the two stages beside one model hash it once."""
-    try:
-        st = os.stat(model_path)
-    except OSError:
-        return None
-    return _file_sha256(os.path.abspath(model_path), st.st_mtime_ns, st.st_size)
-
-
-@functools.lru_cache(maxsize=8)
-def _file_sha256(path: str, _mtime_ns: int, _size: int) -> str | None:
-    try:
-        with open(path, "rb") as fh:
-            return hashlib.sha256(fh.read()).hexdigest()
-    except OSError:
-        return None
+    """SHA-256 of a model file (hex), or None when it cannot be read; hashed once per
+    file version (model_files.file_sha256), however many files beside it ask."""
+    return model_files.file_sha256(model_path)

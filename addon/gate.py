@@ -14,11 +14,11 @@ boosted trees evaluated in numpy (addon.detail.Trees), no scikit-learn at run ti
 from __future__ import annotations
 
 import functools
-import json
 import os
 
 import numpy as np
 
+from . import model_files
 from .detail import MEASURED_NAMES, Trees, _check_owner, measure
 from .errors import ScanToCADError
 from .preprocess import _canonicalise, _valid_points, resolve_settings
@@ -115,10 +115,7 @@ def load_gate(model_path: str) -> Gate | None:
 
 @functools.lru_cache(maxsize=4)
 def _load(path: str, model_path: str, _mtime_ns: int, _size: int) -> Gate:
-    try:
-        with open(path, encoding="utf-8") as fh:
-            meta = json.load(fh)
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
-        raise ScanToCADError(f"Furniture-gate file {path} is unreadable: {exc}") from None
+    meta = model_files.read_json(path, "Furniture-gate")
+    model_files.check_gate_file(meta, path)
     _check_owner(meta, "Furniture-gate", path, model_path, "python -m training.train_gate")
     return Gate(meta, path)

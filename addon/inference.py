@@ -6,13 +6,13 @@ add-on runs with, so a parameter is never read into the wrong slot.
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from . import model_files
 from .detail import DetailStages, ParamStage, load_detail, load_params_stage, measure
 from .errors import ScanToCADError
 from .preprocess import preprocess_points, preprocess_variants, resolve_settings, stack_prepared
@@ -97,6 +97,24 @@ def check_metadata(meta: dict, registry: Registry, source: str) -> list[Template
         raise ScanToCADError(f"Model {source} was trained with a different template registry (parameter "
                              f"ranges or classes changed); it does not match this add-on version")
     return out
+
+
+def check_integrity(path: str, meta: dict, source: str) -> None:
+    """Raise ScanToCADError unless the .onnx file is the one its metadata describes: its
+    size within model_files.MAX_ONNX_BYTES and, where the metadata records it (every
+    export since issue 32), its sha256 (hashed once per file version)."""
+    size = os.path.getsize(path)
+    if size > model_files.MAX_ONNX_BYTES:
+        raise ScanToCADError(f"Model file {path} is {size} bytes, over the {model_files.MAX_ONNX_BYTES // 2 ** 20} MB "
+                             f"a model may have")
+    want = meta.get("model_sha256")
+    if want is None:
+        return
+    got = model_files.file_sha256(path)
+    if got != want:
+        raise ScanToCADError(f"Model file {path} is not the network its metadata {source} describes (sha256 "
+                             f"{(got or 'unreadable')[:12]}..., the metadata records {want[:12]}...); put the "
+                             f"matching .onnx and .json together or re-export the model")
 
 
 class Model:
@@ -259,16 +277,12 @@ def load_model(name_or_path: str, registry: Registry | None = None, threads: int
     meta_path = os.path.splitext(path)[0] + ".json"
     if not os.path.isfile(path):
         raise ScanToCADError(f"Model file not found: {path}")
-    try:
-        with open(meta_path, encoding="utf-8") as fh:
-            meta = json.load(fh)
-    except FileNotFoundError:
-        raise ScanToCADError(f"Model metadata not found: {meta_path} (it must sit beside the .onnx file)") from None
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ScanToCADError(f"Model metadata {meta_path} is unreadable: {exc}") from exc
-    if not isinstance(meta, dict):
-        raise ScanToCADError(f"Model metadata {meta_path} is not a JSON object")
+    if not os.path.isfile(meta_path):
+        raise ScanToCADError(f"Model metadata not found: {meta_path} (it must sit beside the .onnx file)")
+    meta = model_files.read_json(meta_path, "Model metadata")
+    model_files.check_metadata_file(meta, meta_path)
     classes = check_metadata(meta, registry or load_registry(), meta_path)
+    check_integrity(path, meta, meta_path)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1

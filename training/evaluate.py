@@ -46,7 +46,7 @@ from .metrics import compute_metrics, relative_floor
 from .results_doc import RESULTS as RESULTS_MD, machine_info
 from .results_doc import update_section as write_section
 from .room_clusters import ROOM_MODES
-from .train import build_model, predict
+from .train import build_model, load_checkpoint, predict
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MIN_SEED = 777000
@@ -167,7 +167,7 @@ def check_predict_consistent(model: Model, clouds: list, scores: np.ndarray) -> 
 def maybe_export(ckpt: str | None, onnx_path: str, which: str, log=print) -> None:
     if not ckpt:
         return
-    c = torch.load(ckpt, map_location="cpu", weights_only=False)["config"]
+    c = load_checkpoint(ckpt)["config"]
     if c["which"] != which or c["kind"] != "smanet":
         raise ScanToCADError(f"{ckpt} is a {c['kind']}/{c['which']} checkpoint, expected smanet/{which}")
     meta = export_mod.export(ckpt, onnx_path)
@@ -238,7 +238,7 @@ def _abs_err(params: np.ndarray, samples: Samples, layout: Layout) -> np.ndarray
 
 
 def evaluate_baseline(ckpt_path: str, samples: Samples, layout: Layout, log=print) -> dict:
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(ckpt_path)
     config = ckpt["config"]
     if config["which"] != "furniture":
         raise ScanToCADError(f"{ckpt_path} is a {config['which']} checkpoint, expected furniture")
@@ -592,7 +592,7 @@ def main(argv=None) -> int:
                 if os.path.isdir(os.path.join(REPO, "data")) else []
             for ck in (args.furniture, args.baseline, args.robot):
                 if ck:
-                    cfg = torch.load(ck, map_location="cpu", weights_only=False)["config"]
+                    cfg = load_checkpoint(ck)["config"]
                     train_dirs += named_data_sets(cfg)
             checked = check_disjoint(d, train_dirs, log)
             absent = absent_training_sets(os.path.join(args.onnx_dir, f"{which}.json"))

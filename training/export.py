@@ -12,11 +12,12 @@ import sys
 import numpy as np
 import torch
 
+from scan_to_cad.addon.model_files import sha256_of
 from scan_to_cad.addon.preprocess import resolve_settings
 from scan_to_cad.addon.registry import load_registry
 
 from .data import layout_for, make_inputs
-from .train import build_model
+from .train import build_model, load_checkpoint
 
 TOLERANCE = 1e-4
 
@@ -48,6 +49,16 @@ def metadata_for(ckpt: dict) -> dict:
     }
 
 
+def with_sha256(meta: dict, sha256: str) -> dict:
+    """The metadata with the .onnx file's sha256 after "model" (load_model refuses another network)."""
+    out = {}
+    for k, v in meta.items():
+        out[k] = v
+        if k == "model":
+            out["model_sha256"] = sha256
+    return out
+
+
 def example_inputs(config: dict, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Random box-and-slab clouds run through the real preprocessing."""
     rng = np.random.default_rng(seed)
@@ -64,7 +75,7 @@ def export(ckpt_path: str, out_path: str) -> dict:
     RuntimeError if onnxruntime and torch disagree by more than TOLERANCE."""
     import onnxruntime as ort
 
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(ckpt_path)
     config = ckpt["config"]
     model = build_model(config)
     model.load_state_dict(ckpt["model"])
@@ -86,7 +97,7 @@ def export(ckpt_path: str, out_path: str) -> dict:
     diff = float(max(np.abs(t_logits - o_logits).max(), np.abs(t_params - o_params).max()))
     if diff > TOLERANCE:
         raise RuntimeError(f"onnxruntime and torch disagree by {diff:.2e} (> {TOLERANCE})")
-    meta = metadata_for(ckpt)
+    meta = with_sha256(metadata_for(ckpt), sha256_of(out_path))
     meta["export_check"] = {"max_abs_diff": diff, "n": len(x)}
     json_path = os.path.splitext(out_path)[0] + ".json"
     if os.path.exists(json_path):

@@ -9,6 +9,11 @@ scaled), on-the-fly augmentation (flip, rotation about Z, jitter), validation
 on the as-scanned clouds of --val. Checkpoints runs/NAME/last.pt every epoch
 and every --checkpoint-min minutes, best.pt by the validation score
 (1 - accuracy) + Erm; --resume continues from last.pt. Log: runs/NAME/train.log.
+
+Data-parallel on several processes (training/distributed.py; gloo on CPU, NCCL on CUDA):
+    torchrun --nproc_per_node N -m training.train ... --batch B
+--batch is the global batch (B / N per process); rank 0 validates, logs and writes the
+checkpoints; the weights are those of one process at batch B.
 """
 from __future__ import annotations
 
@@ -16,14 +21,17 @@ import argparse
 import json
 import math
 import os
+import pickle
 import sys
 import time
 
 import numpy as np
 import torch
 
+from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.preprocess import resolve_settings
 
+from . import distributed
 from .baseline import PointNetBaseline
 from .data import Layout, augment_for, concat_samples, layout_for, load_dataset, make_inputs
 from .metrics import compute_metrics
@@ -44,32 +52,63 @@ def build_model(config: dict) -> torch.nn.Module:
 
 
 class Logger:
-    def __init__(self, path: str):
-        self.path = path
+    def __init__(self, path: str, enabled: bool = True):
+        self.path, self.enabled = path, enabled  # only rank 0 logs
 
     def __call__(self, msg: str) -> None:
+        if not self.enabled:
+            return
         line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}"
         print(line, flush=True)
         with open(self.path, "a", encoding="utf-8") as fh:
             fh.write(line + "\n")
 
 
-def predict(model: torch.nn.Module, inputs: tuple[np.ndarray, np.ndarray], batch: int = 64):
+def predict(model: torch.nn.Module, inputs: tuple[np.ndarray, np.ndarray], batch: int = 64,
+            device: torch.device | str = "cpu"):
     """Batched no-grad forward -> logits (M, n), params (M, P_total) numpy."""
     model.eval()
     logits, params = [], []
     with torch.no_grad():
         for i in range(0, len(inputs[0]), batch):
-            lo, pa = model(torch.from_numpy(inputs[0][i:i + batch]), torch.from_numpy(inputs[1][i:i + batch]))
-            logits.append(lo.numpy())
-            params.append(pa.numpy())
+            lo, pa = model(torch.from_numpy(inputs[0][i:i + batch]).to(device),
+                           torch.from_numpy(inputs[1][i:i + batch]).to(device))
+            logits.append(lo.cpu().numpy())
+            params.append(pa.cpu().numpy())
     return np.concatenate(logits), np.concatenate(params)
+
+
+def _plain(obj):
+    """numpy scalars and arrays (metrics, history) as Python numbers and lists, so the checkpoint
+    loads with weights_only=True; tensors, dicts, lists and Python values as they are."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_plain(v) for v in obj)
+    if isinstance(obj, (np.ndarray, np.generic)):
+        return obj.tolist()
+    return obj
 
 
 def save_checkpoint(path: str, state: dict) -> None:
     tmp = path + ".tmp"
-    torch.save(state, tmp)
+    torch.save(_plain(state), tmp)
     os.replace(tmp, path)
+
+
+def load_checkpoint(path: str) -> dict:
+    """A checkpoint read with torch.load(weights_only=True): tensors and plain values only, so a
+    hostile file cannot run code. Raises ScanToCADError for one that holds anything else."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise ScanToCADError(f"Checkpoint {path} holds more than weights and plain values (refused, "
+                             f"torch.load weights_only): {str(exc).splitlines()[0][:200]}") from None
+    except (OSError, RuntimeError, EOFError) as exc:
+        raise ScanToCADError(f"Checkpoint {path} is unreadable: {str(exc).splitlines()[0][:200]}") from None
+    if not isinstance(ckpt, dict) or "config" not in ckpt:
+        raise ScanToCADError(f"Checkpoint {path} is not a training checkpoint (no config)")
+    return ckpt
 
 
 def data_record(dirs: list[str]) -> str | list[str]:
@@ -90,8 +129,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--epochs", type=int, default=None, help="default 20; with --resume, extends the run")
     ap.add_argument("--time-budget-min", type=float, default=75.0,
                     help="stop gracefully after this much training time (total over resumes)")
-    ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=32, help="global batch (split over torchrun's processes)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads per process")
+    ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                    help="auto: CUDA where present, else the CPU")
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
@@ -111,8 +152,19 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    d = distributed.setup(args.device)
+    try:
+        return _train(args, d)
+    finally:
+        distributed.teardown(d)
+
+
+def _train(args: argparse.Namespace, d: distributed.Dist) -> int:
     os.makedirs(args.out, exist_ok=True)
-    log = Logger(os.path.join(args.out, "train.log"))
+    log = Logger(os.path.join(args.out, "train.log"), enabled=d.main)
+    if args.batch % d.world:
+        log(f"--batch {args.batch} does not split over {d.world} processes")
+        return 2
     last_path = os.path.join(args.out, "last.pt")
     best_path = os.path.join(args.out, "best.pt")
 
@@ -121,7 +173,7 @@ def main(argv=None) -> int:
         if not os.path.exists(last_path):
             log(f"--resume given but {last_path} does not exist")
             return 2
-        ckpt = torch.load(last_path, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(last_path)
         config = ckpt["config"]
         # Settings added since the checkpoint was written are recorded with their values.
         config["preprocess"] = resolve_settings(config["preprocess"])
@@ -156,12 +208,14 @@ def main(argv=None) -> int:
     n_points = config["hparams"]["n_points"]
     torch.manual_seed(config["seed"])
     model = build_model(config)
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+    model = distributed.prepare_model(model, d)
     opt = torch.optim.Adam(model.parameters(), lr=config["lr"])
     step = max(1, round(config["epochs"] / 10))
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=step, gamma=0.7)
     start_epoch, best_score, elapsed0, history = 0, math.inf, 0.0, []
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         # The decay step follows the (possibly extended) epoch count, not the saved one.
@@ -174,7 +228,7 @@ def main(argv=None) -> int:
         elapsed0, history = ckpt["elapsed_s"], ckpt["history"]
 
     t_load = time.perf_counter()
-    train = concat_samples([load_dataset(d, layout, limit=args.limit) for d in args.data])
+    train = concat_samples([load_dataset(folder, layout, limit=args.limit) for folder in args.data])
     val = load_dataset(args.val, layout, only_scanned=True, limit=args.val_limit)
     val_inputs = make_inputs(val.points, kind, settings, n_points)
     config["data_manifest_settings"] = train.manifest.get("settings", {})
@@ -194,38 +248,10 @@ def main(argv=None) -> int:
                 "epoch": epoch, "best_score": best_score, "elapsed_s": elapsed0 + time.perf_counter() - t0,
                 "history": history, "config": config}
 
-    out_of_time = False
-    for epoch in range(start_epoch, epochs):
-        rng = np.random.default_rng([config["seed"], epoch])
-        order = rng.permutation(len(train.points))
-        model.train()
-        t_ep = time.perf_counter()
-        sums: dict[str, float] = {}
-        nb = 0
-        for i in range(0, len(order) - args.batch + 1 if len(order) >= args.batch else 1, args.batch):
-            idx = order[i:i + args.batch]
-            clouds = [aug(train.points[j], rng) for j in idx]
-            x, s = make_inputs(clouds, kind, settings, n_points)
-            logits, params = model(torch.from_numpy(x), torch.from_numpy(s))
-            loss, parts = multitask_loss(logits, params, torch.from_numpy(train.cls[idx]),
-                                         torch.from_numpy(train.target[idx]), torch.from_numpy(train.mask[idx]),
-                                         group_of_class, len(layout.groups), lambdas)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            nb += 1
-            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
-            for k, v in parts.items():
-                sums[k] = sums.get(k, 0.0) + v
-            now = time.perf_counter()
-            if elapsed0 + now - t0 >= budget_s:
-                out_of_time = True
-                break
-            if now - last_ckpt_t >= args.checkpoint_min * 60:
-                save_checkpoint(last_path, state(epoch))  # resumes at the start of this epoch
-                last_ckpt_t = now
-        sched.step()
-        logits, params = predict(model, val_inputs)
+    def end_of_epoch(epoch: int, sums: dict, nb: int, t_ep: float) -> None:
+        """Validate, record, checkpoint and log an epoch (rank 0)."""
+        nonlocal best_score
+        logits, params = predict(model, val_inputs, device=d.device)
         m = compute_metrics(val.cls, logits, params, val.raw, layout)
         score = (1.0 - m["accuracy"]) + m["Erm"]
         ep_s = time.perf_counter() - t_ep
@@ -241,7 +267,6 @@ def main(argv=None) -> int:
             best_score = score
         st = state(epoch + 1)
         save_checkpoint(last_path, st)
-        last_ckpt_t = time.perf_counter()
         if improved:
             st["val_metrics"] = m
             save_checkpoint(best_path, st)
@@ -249,9 +274,57 @@ def main(argv=None) -> int:
         log(f"epoch {epoch + 1}/{epochs} loss {rec.get('loss', float('nan')):.4f} ({parts_txt}) "
             f"val_acc {m['accuracy']:.4f} val_Erm {m['Erm']:.4f} val_Eam {m['Eam']:.2f} lr {rec['lr']:.2e} "
             f"epoch {ep_s:.0f} s elapsed {elapsed / 60:.1f} min ETA {eta / 60:.1f} min{' *best' if improved else ''}")
+
+    out_of_time = False
+    per_rank = args.batch // d.world
+    for epoch in range(start_epoch, epochs):
+        full, share = distributed.epoch_order(len(train.points), config["seed"], epoch, d)
+        n_batches = len(full) // args.batch if d.active or len(full) >= args.batch else 1
+        model.train()
+        t_ep = time.perf_counter()
+        sums: dict[str, float] = {}
+        nb = 0
+        for k in range(n_batches):
+            gidx = np.asarray(full[k * args.batch:(k + 1) * args.batch])  # the global batch
+            idx = np.asarray(share[k * per_rank:(k + 1) * per_rank]) if d.active else gidx  # = gidx[rank::world]
+            # one generator per sample and epoch: the same augmentation on whichever rank it lands
+            clouds = [aug(train.points[j], np.random.default_rng([config["seed"], epoch, int(j)])) for j in idx]
+            x, s = make_inputs(clouds, kind, settings, n_points)
+            logits, params = model(torch.from_numpy(x).to(d.device), torch.from_numpy(s).to(d.device))
+            totals = None
+            if d.active:  # this rank's share of the global batch's loss
+                totals = (len(gidx), np.bincount(group_of_class[train.cls[gidx]].numpy(),
+                                                 minlength=len(layout.groups)).tolist())
+            tgt = [torch.from_numpy(a[idx]).to(d.device) for a in (train.cls, train.target, train.mask)]
+            loss, parts = multitask_loss(logits, params, *tgt, group_of_class.to(d.device), len(layout.groups),
+                                         lambdas, totals=totals)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            now = time.perf_counter()
+            # rank 0's clock decides for all, carried in the gradients' all-reduce
+            out_of_time = distributed.sum_gradients(model, d, flag=float(elapsed0 + now - t0 >= budget_s))
+            opt.step()
+            nb += 1
+            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
+            for key, v in parts.items():
+                sums[key] = sums.get(key, 0.0) + v
+            if out_of_time:
+                break
+            if d.main and now - last_ckpt_t >= args.checkpoint_min * 60:
+                save_checkpoint(last_path, state(epoch))  # resumes at the start of this epoch
+                last_ckpt_t = now
+        sched.step()
+        sums = distributed.all_sum(sums, d)  # the ranks' shares add up to the global batches' losses
+        if d.main:
+            end_of_epoch(epoch, sums, nb, t_ep)
+            last_ckpt_t = time.perf_counter()
+        distributed.barrier(d)
         if out_of_time:
-            log(f"time budget of {args.time_budget_min} min reached; stopped after epoch {epoch + 1} (partial)")
+            if d.main:
+                log(f"time budget of {args.time_budget_min} min reached; stopped after epoch {epoch + 1} (partial)")
             break
+    if not d.main:
+        return 0
     with open(os.path.join(args.out, "history.json"), "w", encoding="utf-8") as fh:
         json.dump(history, fh, indent=1)
     log(f"done; best score {best_score:.4f}; checkpoints in {args.out}")

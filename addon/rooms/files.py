@@ -68,6 +68,18 @@ def save_room(room: Room, path_without_ext: str, registry: Registry | None = Non
     return ply, js
 
 
+def _inside(folder: str, name, json_path: str) -> str:
+    """A file a room file names, resolved (links followed) only inside the room's folder."""
+    if not isinstance(name, str) or not name or "\x00" in name:
+        raise ScanToCADError(f"{json_path}: labels_file must be the name of a file beside it, got {name!r}"[:300])
+    root = os.path.realpath(folder or ".")
+    path = os.path.realpath(os.path.join(root, name))
+    if os.path.commonpath([root, path]) != root or path == root:
+        raise ScanToCADError(f"{json_path}: labels_file {name!r} lies outside the room's folder {root}; "
+                             f"a room file may only name files beside it"[:400])
+    return path
+
+
 def load_room(json_path: str, registry: Registry | None = None) -> Room:
     """Read a room written by save_room (JSON + PLY + labels) back."""
     from ..io_scan import read_scan
@@ -75,15 +87,16 @@ def load_room(json_path: str, registry: Registry | None = None) -> Room:
     try:
         with open(json_path, encoding="utf-8") as fh:
             meta = json.load(fh)
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise ScanToCADError(f"Cannot read the room file {json_path}: {exc}") from exc
-    if meta.get("format") != FORMAT:
-        raise ScanToCADError(f"{json_path} is not a room file (format {meta.get('format')!r}, expected {FORMAT})")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise ScanToCADError(f"{json_path} is not a room file (format {got!r}, expected {FORMAT})")
     folder = os.path.dirname(json_path)
     base = os.path.splitext(json_path)[0]
     scan = read_scan(base + ".ply")
     try:
-        labels = np.load(os.path.join(folder, meta["labels_file"]), allow_pickle=False).astype(np.int32)
+        labels = np.load(_inside(folder, meta.get("labels_file"), json_path), allow_pickle=False).astype(np.int32)
     except (OSError, ValueError, KeyError) as exc:
         raise ScanToCADError(f"Cannot read the labels of {json_path}: {exc}") from exc
     if len(labels) != scan.n_points:

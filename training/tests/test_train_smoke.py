@@ -41,7 +41,7 @@ def test_train_resume_export(tiny_data, tmp_path, kind):
     data, val = tiny_data
     out = str(tmp_path / kind)
     run_train(data, val, out, kind, "--epochs", "1")
-    last = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=False)
+    last = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=True)
     assert last["epoch"] == 1 and len(last["history"]) == 1
     rec = last["history"][0]
     assert np.isfinite(rec["loss"]) and 0.0 <= rec["val_acc"] <= 1.0 and np.isfinite(rec["val_Erm"])
@@ -50,7 +50,7 @@ def test_train_resume_export(tiny_data, tmp_path, kind):
 
     # Resume: continues at epoch 2 from the saved weights and optimiser state.
     run_train(data, val, out, kind, "--epochs", "2", "--resume")
-    last2 = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=False)
+    last2 = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=True)
     assert last2["epoch"] == 2
     assert [h["epoch"] for h in last2["history"]] == [1, 2]
     assert last2["history"][0] == last["history"][0]
@@ -72,7 +72,7 @@ def test_train_resume_export(tiny_data, tmp_path, kind):
     assert model.class_names == layout_for("furniture").names
 
     # Independent agreement check on other clouds, through the add-on's own preprocessing.
-    ckpt = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=False)
+    ckpt = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=True)
     net = train.build_model(ckpt["config"])
     net.load_state_dict(ckpt["model"])
     net.eval()
@@ -103,7 +103,7 @@ def test_resume_with_a_second_data_set(tiny_data, tmp_path):
     rc = train.main(["--data", data, "--data", extra, "--val", val, "--model", "smanet", "--which", "furniture",
                      "--out", out, *FAST, "--limit", "0", "--epochs", "2", "--resume"])
     assert rc == 0
-    cfg = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=False)["config"]
+    cfg = torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=True)["config"]
     assert cfg["data"] == [os.path.abspath(data), os.path.abspath(extra)]
     assert cfg["data_history"] == [{"until_epoch": 1, "data": os.path.abspath(data)}]
     with open(os.path.join(out, "train.log"), encoding="utf-8") as fh:
