@@ -1,6 +1,10 @@
 """``python -m scan_to_cad ...`` (runs on the bpy module)."""
 import sys
 
-from .cli import main
+from .addon import interrupts
+
+interrupts.install()  # first: Ctrl-C or SIGTERM from here on gives one line and exit 130 / 143
+
+from .cli import main  # noqa: E402
 
 sys.exit(main())

@@ -23,25 +23,6 @@ def log_progress(fraction: float, text: str) -> None:
     print(f"[{fraction * 100:5.1f}%] {text}", flush=True)
 
 
-def reset_blender() -> None:
-    """Start from an empty scene (factory settings, no user preferences)."""
-    import bpy
-
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-
-
-def save_blend(path: str) -> str:
-    import bpy
-
-    from .addon.io_scan import check_output_path
-
-    path = check_output_path(path, ".blend", "output")
-    result = bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False)
-    if "FINISHED" not in result:
-        raise ScanToCADError(f"Blender could not save '{path}'.")
-    return path
-
-
 # ---------------------------------------------------------------- import
 
 def add_unit(p: argparse.ArgumentParser) -> None:
@@ -63,16 +44,13 @@ def add_import(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    if not args.output.lower().endswith(".blend"):
-        raise ScanToCADError(f"Output must be a .blend file, got '{args.output}'.")
-    from .operators import jobs  # imports bpy
+    from .operators import files_job  # imports bpy
 
-    if not args.keep_scene:
-        reset_blender()
-    obj = jobs.import_scan(args.scan, progress=log_progress, radius=args.radius, unit=args.unit)
-    out = save_blend(args.output)
+    res = files_job.import_to_blend(args.scan, args.output, radius=args.radius, unit=args.unit,
+                                    keep_scene=args.keep_scene, progress=log_progress)
+    obj = res.scan
     print(f"Imported {len(obj.data.vertices)} points into '{obj.name}'"
-          f" (dropped {obj['s2c_invalid_dropped']} invalid); saved {out}")
+          f" (dropped {obj['s2c_invalid_dropped']} invalid); saved {res.written[0]}")
     return 0
 
 
@@ -117,21 +95,9 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
-def _check_out(path: str | None, ext: str, what: str) -> None:
-    if path is not None and not path.lower().endswith(ext):
-        raise ScanToCADError(f"{what} must be a {ext} file, got '{path}'.")
-
-
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    import json
-    import time
-
     from .addon.reconstruct.settings import ReconstructSettings, knobs, override_settings, setting_items
 
-    _check_out(args.output, ".blend", "Output")
-    _check_out(args.glb, ".glb", "--glb")
-    _check_out(args.report, ".json", "--report")
-    _check_out(args.render, ".png", "--render")
     settings = ReconstructSettings()
     for f in knobs():
         value = getattr(args, f.name, None) if f.metadata["cli"] else None
@@ -139,38 +105,18 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             setattr(settings, f.name, value)
     override_settings(settings, setting_items(args.setting))
     settings.validate()  # before anything is read or created
-    from .operators import export, jobs, properties  # imports bpy
+    from .operators import files_job, jobs  # imports bpy
 
-    models = jobs.find_models(settings.model, args.model_file)  # fails fast when no model is installed
-    if not args.keep_scene:
-        reset_blender()
-    properties.ensure_properties()  # the results list is saved in the .blend
-    t0 = time.perf_counter()
-    scan = jobs.import_scan(args.scan, progress=log_progress, radius=args.radius, unit=args.unit)
-    t_import = time.perf_counter() - t0
-    job = jobs.reconstruct_scene(scan, settings, models=models, progress=log_progress,
-                                 deviation_range=args.deviation_range)
-    job.timings["import"] = t_import
-    out = save_blend(args.output)
-    written = [out]
-    if args.glb:
-        if job.objects:
-            written.append(export.export_glb(args.glb, job.objects, scan))
-        else:
-            print("warning: no objects were fitted; no .glb written", file=sys.stderr)
-    if args.report:
-        path = os.path.abspath(args.report)
-        try:
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            with open(path, "w", encoding="utf-8") as fh:
-                json.dump(jobs.report_dict(job, scan), fh, indent=1, allow_nan=False)
-        except OSError as exc:
-            raise ScanToCADError(f"Cannot write the report '{path}': {exc.strerror or exc}.") from exc
-        written.append(path)
-    if args.render:
-        t = time.perf_counter()
-        written.append(export.render_preview(args.render, scan, job.objects, resolution=tuple(args.render_size)))
-        print(f"Rendered the preview in {time.perf_counter() - t:.1f} s")
+    files = files_job.ReconstructFiles(blend=args.output, glb=args.glb, report=args.report, render=args.render,
+                                       render_size=tuple(args.render_size))
+    res = files_job.reconstruct_to_files(args.scan, files, settings, model_paths=args.model_file, unit=args.unit,
+                                         radius=args.radius, deviation_range=args.deviation_range,
+                                         keep_scene=args.keep_scene, progress=log_progress)
+    job, written = res.job, res.written
+    if "render" in res.timings:
+        print(f"Rendered the preview in {res.timings['render']:.1f} s")
+    for w in res.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     r = job.result
     stages = ", ".join(f"{k} {v:.2f}" for k, v in {**job.timings, **r.timings}.items())
     print(f"{jobs.summary(job)}; stages (s): {stages}")
@@ -216,6 +162,9 @@ def cmd_rooms(args: argparse.Namespace) -> int:
         from .operators.templates import Evaluator  # imports bpy
         return Evaluator()
 
+    from .addon import interrupts
+
+    interrupts.raise_interrupts()  # generate_rooms removes its partial room files itself
     paths = rooms.generate_rooms(args.count, args.out, args.seed, evaluate_factory=factory,
                                  progress=log_progress, **kwargs)
     for p in paths:
@@ -277,17 +226,20 @@ def cmd_generate(args: argparse.Namespace) -> int:
     shard_size = _whole("shard-size", args.shard_size, 1)
     if args.mode not in GENERATE_MODES:
         raise ScanToCADError(f"--mode must be one of {', '.join(GENERATE_MODES)}, got '{args.mode}'.")
+    from .addon import interrupts
     from .operators import jobs  # imports bpy
 
+    interrupts.raise_interrupts()  # the job deletes its shards and stops its workers itself
     t0 = time.perf_counter()
     try:
         manifest = jobs.generate_training_data(
             args.out, classes=args.classes, count=count, seed=seed, mode=args.mode, n_points=points,
             sensor=args.sensor, workers=workers, shard_size=shard_size, overwrite=args.overwrite,
             progress=log_progress)
-    except KeyboardInterrupt:
-        print("error: interrupted; the shards written so far were deleted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        line, code = interrupts.message(exc)
+        print(f"{line}; the shards written so far were deleted", file=sys.stderr)
+        return code
     dt = time.perf_counter() - t0
     n = manifest["count"]
     if not jobs.workers_can_start():
@@ -298,12 +250,73 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- batch
+
+def add_batch(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("batch", help="reconstruct many scans into OUT_DIR/<name>/ with an index (docs/batch.md)",
+                       description="Reconstruct every scan of the INPUTs (files, folders searched recursively, "
+                                   "globs) on a pool of workers that load Blender and the models once. Exit status "
+                                   "0: all done; 1: any failed; 2: a usage error; 130/143: interrupted.")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="scan file, folder or glob")
+    p.add_argument("-o", "--out-dir", required=True, help="output folder: <name>/<name>.blend/.json/..., index.*")
+    p.add_argument("--workers", type=int, default=None,
+                   help="workers (default: one per CPU here, or per --cpus-per-worker CPUs of the Ray cluster)")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: worker processes here (default); ray: Ray actors")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster: auto or HEAD:PORT (default: start a local Ray for this batch)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the scans done before with the same input bytes and settings")
+    p.add_argument("--glb", action="store_true", help="also write <name>.glb (the fitted objects)")
+    p.add_argument("--render", action="store_true", help="also render <name>.png (the contact sheet shows it)")
+    p.add_argument("--render-size", type=int, nargs=2, default=(480, 360), metavar=("W", "H"),
+                   help="preview size in pixels (default 480 360)")
+    add_unit(p)
+    p.add_argument("--setting", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a pipeline setting (as for reconstruct); repeatable")
+    p.add_argument("--model-file", action="append", default=None, metavar="ONNX",
+                   help="use this .onnx model (its .json beside it) instead of onnx/*.onnx; repeatable")
+    p.add_argument("--cpus-per-worker", type=int, default=1, help="CPUs (threads) per worker (default 1)")
+    p.add_argument("--worker-memory", type=float, default=None, metavar="GB",
+                   help="memory declared per Ray worker (default: one worker's measured need, docs/batch.md)")
+    p.set_defaults(blender=False)  # the parent never loads Blender; its workers do
+    return p
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from .addon import interrupts
+    from .addon.reconstruct.settings import setting_items
+    from .batch.run import BatchOptions, run_batch
+
+    for name in ("workers", "cpus_per_worker"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            raise ScanToCADError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}.")
+    if args.address and args.engine != "ray":
+        raise ScanToCADError("--address needs --engine ray.")
+    if args.worker_memory is not None and not args.worker_memory > 0:
+        raise ScanToCADError(f"--worker-memory must be a positive number of GB, got {args.worker_memory}.")
+    opt = BatchOptions(inputs=args.inputs, out_dir=args.out_dir, workers=args.workers, engine=args.engine,
+                       address=args.address, resume=args.resume, glb=args.glb, render=args.render,
+                       render_size=tuple(args.render_size), unit=args.unit, settings=setting_items(args.setting),
+                       model_files=args.model_file, cpus_per_worker=args.cpus_per_worker,
+                       worker_memory=int(args.worker_memory * 1024 ** 3) if args.worker_memory else None)
+    interrupts.raise_interrupts()  # the batch stops its workers and keeps its index itself
+    try:
+        return run_batch(opt)
+    except KeyboardInterrupt as exc:
+        line, code = interrupts.message(exc)
+        print(f"{line}; the finished scans and the index in {os.path.abspath(args.out_dir)} are kept",
+              file=sys.stderr)
+        return code
+
+
 # Other engineers: add (add_<name>, cmd_<name>) pairs here.
 SUBCOMMANDS: list[tuple[Callable, Callable]] = [
     (add_import, cmd_import),
     (add_generate, cmd_generate),
     (add_rooms, cmd_rooms),
     (add_reconstruct, cmd_reconstruct),
+    (add_batch, cmd_batch),
 ]
 
 
@@ -324,8 +337,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "--" in sys.argv:
             argv = sys.argv[sys.argv.index("--") + 1:]
     args = build_parser().parse_args(list(argv))
+    if getattr(args, "blender", True):
+        _import_blender()
     try:
         return int(args.func(args) or 0)
     except ScanToCADError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except KeyboardInterrupt as exc:  # the jobs that asked for it (interrupts.raise_interrupts)
+        from .addon import interrupts
+
+        line, code = interrupts.message(exc)
+        print(line, file=sys.stderr)
+        return code
+
+
+def _import_blender() -> None:
+    """Load Blender before any work: a signal during its start-up then exits cleanly (the handler
+    of addon.interrupts), and Blender's own handlers, if it installs any, are replaced by ours."""
+    from .addon import interrupts
+
+    import bpy  # noqa: F401
+
+    interrupts.reinstall()

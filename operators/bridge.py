@@ -24,6 +24,11 @@ MODIFIER = "S2C Points"
 NEUTRAL_GREY = (0.6, 0.6, 0.6)
 
 
+def blender_text(text: str) -> str:
+    """`text` as Blender can store it: a file name's undecodable bytes (surrogate escapes) become U+FFFD."""
+    return text.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+
+
 def points_to_object(
     name: str,
     points: np.ndarray,
@@ -41,6 +46,7 @@ def points_to_object(
     """
     pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
     n = pts.shape[0]
+    name = blender_text(name)
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(n)
     mesh.vertices.foreach_set("co", pts.ravel())
@@ -66,7 +72,7 @@ def points_to_object(
     _set_modifier_input(mod, "Radius", float(radius))
     _set_modifier_input(mod, "Material", material)
     obj["s2c_offset"] = [float(v) for v in offset]
-    obj["s2c_source"] = source_path
+    obj["s2c_source"] = blender_text(source_path)
     obj["s2c_point_count"] = n
     (collection or bpy.context.scene.collection).objects.link(obj)
     return obj
