@@ -7,33 +7,38 @@ from typing import Sequence
 
 import bpy
 import numpy as np
-from mathutils import Matrix, Vector
+from mathutils import Matrix
 
 from ..addon import io_scan
+from ..addon.io_scan import glb
 from ..addon.errors import ScanToCADError
 from . import bridge
 
 
-def _offset_matrix(scan) -> Matrix:
-    """World -> the scan file's own coordinates (undo the scan's placement, add its offset)."""
-    off = Vector([float(v) for v in scan.get("s2c_offset", (0.0, 0.0, 0.0))]) if scan is not None else Vector()
+def _offset_matrix(scan) -> tuple[Matrix, np.ndarray]:
+    """(world -> the scan's local coordinates (its placement undone), the scan's offset (3,)
+    float64): the file's coordinates are local + offset. The offset stays out of the matrix,
+    which Blender keeps in float32 (5e6 m there is 0.5 m apart)."""
+    off = np.array([float(v) for v in scan.get("s2c_offset", (0.0, 0.0, 0.0))] if scan is not None else [0.0] * 3,
+                   dtype=np.float64)
     inv = scan.matrix_world.inverted() if scan is not None else Matrix.Identity(4)
-    return Matrix.Translation(off) @ inv
+    return inv, off
 
 
 def export_glb(path: str, objects: Sequence[bpy.types.Object], scan: bpy.types.Object | None = None,
                context=None) -> str:
     """Write `objects` (the fitted templates) to a binary glTF with modifiers applied
-    and their materials, placed in the scan file's original coordinates (the scan's
-    s2c_offset added back; glTF is y-up, the exporter converts). Selection, active
-    object and transforms are restored afterwards."""
+    and their materials, placed in the scan file's original coordinates: meshes and nodes
+    in the scan's local coordinates, under a root node that carries the scan's s2c_offset
+    in float64 (translation and extras; io_scan.glb). glTF is y-up, the exporter converts.
+    Selection, active object and transforms are restored afterwards."""
     path = io_scan.check_output_path(path, ".glb", "glTF output")
     objects = [o for o in objects if o is not None and o.name in bpy.data.objects]
     if not objects:
         raise ScanToCADError("Nothing to export to glTF: the reconstruction fitted no objects.")
     context = context or bpy.context
     view_layer = context.view_layer
-    to_file = _offset_matrix(scan)
+    to_file, offset = _offset_matrix(scan)
     saved = {o.name: o.matrix_world.copy() for o in objects}
     selected = [o for o in view_layer.objects if o.select_get(view_layer=view_layer)]
     active = view_layer.objects.active
@@ -53,6 +58,7 @@ def export_glb(path: str, objects: Sequence[bpy.types.Object], scan: bpy.types.O
                                                export_yup=True, export_extras=True)
         if "FINISHED" not in result or not os.path.isfile(path):
             raise ScanToCADError(f"Blender's glTF exporter could not write '{path}'.")
+        glb.set_root_offset(path, offset)
     except RuntimeError as exc:
         raise ScanToCADError(f"glTF export failed: {exc}") from exc
     finally:

@@ -85,7 +85,7 @@ def test_ply_large_coordinates_get_offset(tmp_path):
     local = np.round(local, 3)  # millimetre grid
     write_ply(tmp_path / "geo.ply", base + local, coord_type="double")
     scan = read_scan(str(tmp_path / "geo.ply"))
-    assert scan.offset[0] != 0 and scan.offset[1] != 0 and scan.offset[2] == 0
+    assert scan.offset[0] != 0 and scan.offset[1] != 0 and scan.offset[2] == 130  # the height is centred too
     as32 = scan.points.astype(np.float32)  # what Blender stores
     restored = as32.astype(np.float64) + scan.offset
     assert np.abs(restored - (base + local)).max() < 0.001

@@ -57,7 +57,9 @@ from .text import _read_text  # noqa: F401
 SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".pts", ".txt", ".las", ".laz")
 
 # Coordinates beyond this (metres) are shifted so float32 keeps millimetres:
-# float32 spacing is 0.5 mm between 4096 and 8192.
+# float32 spacing is 0.5 mm between 4096 and 8192. A scan with such an axis is in a
+# survey frame, never a sensor's own: its other axes are centred too where all their
+# points lie on one side of 0, so no height above the datum looks like a camera's depth.
 OFFSET_THRESHOLD = 4096.0
 #: The length units a scan file's coordinates can be in, as metres per unit.
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -219,6 +221,8 @@ def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
             "reach (a damaged file, or the wrong unit)."
         )
     far = np.maximum(np.abs(lo), np.abs(hi)) > OFFSET_THRESHOLD
+    if far.any():  # a survey frame: every axis whose points all lie off 0 (a height of 120 m) moves too
+        far |= (lo > 0.0) | (hi < 0.0)
     offset = np.where(far, np.round(lo / 2.0 + hi / 2.0), 0.0)
     if far.any():
         xyz = xyz - offset

@@ -1,4 +1,5 @@
-"""LAS / LAZ: the header checked against the file's size, then read by laspy.
+"""LAS / LAZ: the header checked against the file's size, then read by laspy (LAZ through its
+lazrs backend, a requirement).
 
 Nothing here imports bpy.
 """
@@ -127,7 +128,12 @@ def _read_las(path: str) -> tuple[dict, str]:
                 "(install the 'lazrs' or 'laszip' Python package)."
             ) from None
         raise ScanToCADError(f"'{name}' is not a valid LAS file: {msg[:200]}") from None
-    except Exception as exc:  # struct.error, OverflowError, ValueError, EOFError, ... from laspy
+    except Exception as exc:  # struct.error, OverflowError, ValueError, EOFError, LazrsError, ... from laspy
+        if type(exc).__name__ == "LazrsError":  # lazrs' one error type: the compressed chunks are cut or damaged
+            raise ScanToCADError(
+                f"'{name}': its LAZ-compressed points could not be decoded; the file is truncated or damaged "
+                f"({str(exc)[:200]})."
+            ) from None
         raise ScanToCADError(
             f"'{name}' is not a valid or complete LAS file ({type(exc).__name__}: {str(exc)[:200]})."
         ) from None
