@@ -324,6 +324,10 @@ _N_PAIR = len(FEATURE_NAMES)
 
 # --------------------------------------------------------------------------- classifier
 
+#: Deepest tree read (the shipped trees, of at most 15 leaves, have at most 14 levels).
+MAX_TREE_DEPTH = 64
+
+
 class Trees:
     """Boosted regression trees stored as node arrays, for one or several outputs.
 
@@ -391,6 +395,8 @@ class Trees:
                 return depth
             if depth >= n:
                 raise ValueError("tree arrays are inconsistent (a cycle)")
+            if depth >= MAX_TREE_DEPTH:  # the walk costs a pass over every node per level
+                raise ValueError(f"a tree is deeper than {MAX_TREE_DEPTH} levels")
             t, k = np.nonzero(inner)
             level = np.zeros((T, n), bool)
             level[t, self.left[t, k]] = True
@@ -473,6 +479,9 @@ class DetailStage:
             self.index = tuple(class_names.index(c) for c in self.pair)
             self.uses_logit = bool(meta.get("uses_logit_difference", True))
             self.trees = Trees(meta["baseline"], meta["trees"])
+            n_inputs = len(MEASURED_NAMES if self.measured else FEATURE_NAMES) + int(self.uses_logit)
+            if self.trees.n_features > n_inputs:  # else the walk would index past a row when it runs
+                raise ValueError(f"its trees read feature {self.trees.n_features - 1} of {n_inputs} inputs")
         except ScanToCADError:
             raise
         except (KeyError, TypeError, ValueError) as exc:

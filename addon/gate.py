@@ -85,6 +85,9 @@ class Gate:
             # fit must have, learnt from the same shapes (the network never saw an armchair).
             group = meta.get("group")
             self.group_trees = None if group is None else Trees(group["baseline"], group["trees"])
+            for trees in (self.trees, self.group_trees):
+                if trees is not None and trees.n_features > len(FEATURE_NAMES):
+                    raise ValueError(f"its trees read feature {trees.n_features - 1} of {len(FEATURE_NAMES)}")
         except (KeyError, TypeError, ValueError) as exc:
             raise ScanToCADError(f"Furniture-gate file {source} is malformed: {exc}") from None
         self.threshold = float(meta.get("threshold", 0.5))

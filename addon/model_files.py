@@ -34,11 +34,14 @@ MAX_DEPTH = 32
 #: parameter stage: 4 MB, 91 arrays, 10 MB).
 MAX_NPZ_BYTES = 256 * 2 ** 20
 MAX_NPZ_MEMBERS = 4096
-MAX_NPZ_ARRAY_BYTES = 512 * 2 ** 20
+MAX_NPZ_ARRAY_BYTES = 128 * 2 ** 20
 #: Largest .onnx file (protobuf's own limit is 2 GB; the shipped models are 2.4 MB).
 MAX_ONNX_BYTES = 1024 * 2 ** 20
 #: Longest list in a model file (a tree's nodes, a stage's trees, a model's classes).
 MAX_LIST = 1_000_000
+#: Most cells (trees x the largest tree's nodes) of one set of trees: detail.Trees packs them
+#: into arrays of that size (the shipped sets have at most 29,000).
+MAX_TREE_CELLS = 2 ** 21
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
 
@@ -62,7 +65,7 @@ def read_json(path: str, kind: str) -> dict:
         size = os.stat(path).st_size
         if size > MAX_JSON_BYTES:
             raise ScanToCADError(f"{kind} file {path} is unreadable: {size} bytes, over the "
-                                 f"{MAX_JSON_BYTES // 2 ** 20} MB a model file may have")
+                                 f"{MAX_JSON_BYTES} bytes a model file may have")
         with open(path, "rb") as fh:
             raw = fh.read(MAX_JSON_BYTES + 1)
     except OSError as exc:
@@ -108,7 +111,7 @@ def read_npz(path: str, kind: str) -> dict[str, np.ndarray]:
         raise ScanToCADError(f"{kind} file {path} is unreadable: {exc}") from None
     if size > MAX_NPZ_BYTES:
         raise ScanToCADError(f"{kind} file {path} is unreadable: {size} bytes, over the "
-                             f"{MAX_NPZ_BYTES // 2 ** 20} MB a model file may have")
+                             f"{MAX_NPZ_BYTES} bytes a model file may have")
     arrays: dict[str, np.ndarray] = {}
     total = 0
     member = "?"
@@ -374,6 +377,10 @@ class TreeList(_Spec):
             lengths = {k: len(t[k]) for k in keys}
             if len(set(lengths.values())) > 1:
                 where(f"{field}[{i}]", f"has node lists of different lengths {lengths}")
+        cells = len(v) * max((len(t["is_leaf"]) for t in v), default=0)
+        if cells > MAX_TREE_CELLS:
+            where(field, f"has {len(v)} trees of up to {cells // max(len(v), 1)} nodes, over the "
+                         f"{MAX_TREE_CELLS} cells a set of trees may have")
         for k in keys:
             flat = [x for t in v for x in t[k]]
             try:
@@ -438,4 +445,7 @@ def read_params_file(path: str) -> tuple[dict, dict[str, np.ndarray]]:
                                                          f"has dtype {a.dtype} and shape {a.shape}")
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 _fail(kind, path, f"array {name}/{key}", "holds a number that is not finite")
+            if a.size > MAX_TREE_CELLS:
+                _fail(kind, path, f"array {name}/{key}", f"has {a.size} cells, over the {MAX_TREE_CELLS} "
+                                                         f"a set of trees may have")
     return meta, arrays
