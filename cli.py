@@ -33,7 +33,7 @@ def add_unit(p: argparse.ArgumentParser) -> None:
 
 
 def add_import(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("import", help="import a scan (ply/pcd/xyz/pts/txt/las/laz) and save a .blend")
+    p = sub.add_parser("import", help="import a scan (ply/pcd/xyz/pts/txt/las/laz/e57) and save a .blend")
     p.add_argument("scan", help="scan file")
     p.add_argument("-o", "--output", required=True, help="output .blend file")
     p.add_argument("--radius", type=float, default=0.005, help="point radius in metres (default 0.005)")
@@ -61,7 +61,7 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
     p = sub.add_parser("reconstruct", help="reconstruct a scan into fitted parametric templates "
                                            "(.blend, optional .glb, JSON report, preview image)")
-    p.add_argument("scan", help="scan file (ply/pcd/xyz/pts/txt/las/laz)")
+    p.add_argument("scan", help="scan file (ply/pcd/xyz/pts/txt/las/laz/e57)")
     p.add_argument("-o", "--output", required=True, help="output .blend file")
     add_unit(p)
     p.add_argument("--glb", help="also write the fitted objects as binary glTF (scan's original coordinates)")

@@ -12,7 +12,7 @@ from ..addon.io_scan import SUPPORTED_EXTENSIONS, UNITS
 from . import bridge, jobs
 
 FILTER_GLOB = ";".join(f"*{ext}" for ext in SUPPORTED_EXTENSIONS)
-MENU_LABEL = "Point Cloud Scan (.ply/.pcd/.xyz/.pts/.txt/.las/.laz)"
+MENU_LABEL = "Point Cloud Scan (.ply/.pcd/.xyz/.pts/.txt/.las/.laz/.e57)"
 
 
 class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):

@@ -6,6 +6,7 @@ operators/report.py, the worker thread of the modal operators operators/worker.p
 names callers use are importable from here too."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -63,6 +64,8 @@ def import_scan(
         raise ScanToCADError(f"Not enough memory to create {scan.n_points} points in Blender.") from exc
     obj["s2c_invalid_dropped"] = scan.n_invalid
     obj["s2c_format"] = scan.source_format
+    if scan.up_axis:  # the format defines its up axis (E57: +z); reconstruct's "auto" takes it
+        obj["s2c_up_axis"] = scan.up_axis
     if scan.normals is not None:
         bridge.set_point_attribute(obj, "s2c_normal", scan.normals)
     if scan.intensity is not None:
@@ -123,6 +126,8 @@ def prepare_reconstruction(obj, settings: ReconstructSettings | None = None, mod
 
     t0 = time.perf_counter()
     settings = settings or ReconstructSettings()
+    if settings.up_axis == "auto" and obj is not None and obj.get("s2c_up_axis") in ("+x", "-x", "+y", "-y", "+z", "-z"):
+        settings = dataclasses.replace(settings, up_axis=obj["s2c_up_axis"])  # the file's own (E57: z-up)
     settings.validate()
     if not (isinstance(deviation_range, (int, float)) and math.isfinite(deviation_range)
             and deviation_range > 0):

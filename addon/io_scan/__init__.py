@@ -1,10 +1,11 @@
-"""Scan readers: PLY, PCD, XYZ/PTS/TXT and LAS/LAZ files -> ScanData.
+"""Scan readers: PLY, PCD, XYZ/PTS/TXT, LAS/LAZ and E57 files -> ScanData.
 
 Why own readers for PLY and PCD: open3d's reader returns an empty cloud instead
 of an error on a damaged file, drops intensity and other scalar fields, and
 cannot say how many points were invalid. The binary bodies are read with
 ``numpy.frombuffer`` so a million points take milliseconds. LAS/LAZ go through
-laspy, which does that format well, after its header has been checked here.
+laspy, which does that format well, after its header has been checked here; E57
+through pye57's libE57 (e57.py), after its physical header has been.
 
 The promise to the caller (issue 32): a reader raises nothing but ScanToCADError,
 with one message naming the file and the field at fault; it never hangs; it never
@@ -38,7 +39,7 @@ import numpy as np
 
 from ..errors import Progress, ScanToCADError
 from ..preprocess import bounds
-from . import common, las, pcd, ply, text
+from . import common, e57, las, pcd, ply, text
 from .common import (  # noqa: F401  (re-exported: callers, tests and tools use them from here)
     MAX_HEADER_BYTES, MAX_LINE_BYTES, TEXT_BLOCK_BYTES, UnexpectedReaderError, _color_scale,
     _fields_from_columns, _finite_max, _header_int, _header_text, _INTENSITY_NAMES, _parse_numbers,
@@ -54,7 +55,7 @@ from .pcd import (  # noqa: F401
 from .ply import _parse_ply_header, _PLY_FORMATS, _PLY_TYPES, _read_ply, write_ply  # noqa: F401
 from .text import _read_text  # noqa: F401
 
-SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".pts", ".txt", ".las", ".laz")
+SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".pts", ".txt", ".las", ".laz", ".e57")
 
 # Coordinates beyond this (metres) are shifted so float32 keeps millimetres:
 # float32 spacing is 0.5 mm between 4096 and 8192. A scan with such an axis is in a
@@ -79,6 +80,7 @@ class ScanData:
     normals: (N, 3) float32, or None
     offset: (3,) float64
     n_invalid: points dropped because a coordinate was NaN or infinite
+    up_axis: the up axis the file's format defines ("+z" for E57), or "" where it says none
     """
 
     points: np.ndarray
@@ -89,6 +91,7 @@ class ScanData:
     n_invalid: int = 0
     source_format: str = ""
     path: str = ""
+    up_axis: str = ""
 
     @property
     def n_points(self) -> int:
@@ -124,6 +127,8 @@ def read_scan(path: str, progress: Progress | None = None, unit: str = "m") -> S
                 fields, fmt = _read_pcd(path)
             elif ext in (".las", ".laz"):
                 fields, fmt = _read_las(path)
+            elif ext == ".e57":
+                fields, fmt = e57._read_e57(path)
             else:
                 fields, fmt = _read_text(path, ext)
             _report(progress, 0.8, "Checking points")
@@ -238,6 +243,7 @@ def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
         n_invalid=n_invalid,
         source_format=fmt,
         path=os.path.abspath(path),
+        up_axis=e57.E57_UP_AXIS if fmt == "e57" else "",
     )
 
 
@@ -260,7 +266,7 @@ def check_output_path(path: str, ext: str, what: str) -> str:
 
 # ------------------------------------------------ one namespace, as before the split
 
-_SUBMODULES = (common, ply, pcd, text, las)
+_SUBMODULES = (common, ply, pcd, text, las, e57)
 _MISSING = object()
 
 
