@@ -203,15 +203,20 @@ def size_features(size: torch.Tensor) -> torch.Tensor:
 
 def multitask_loss(logits: torch.Tensor, params: torch.Tensor, target_class: torch.Tensor,
                    target_params: torch.Tensor, mask: torch.Tensor, group_of_class: torch.Tensor,
-                   n_groups: int, lambdas: Sequence[float] | None = None
-                   ) -> tuple[torch.Tensor, dict]:
+                   n_groups: int, lambdas: Sequence[float] | None = None,
+                   totals: tuple[int, Sequence[int]] | None = None) -> tuple[torch.Tensor, dict]:
     """L = CE + sum_g lambda_g L_reg,g.
 
     params, target_params, mask: (B, P_total); mask is 1 on the true class's
     slice. L_reg,g is the smooth-L1 residual on normalised parameters (the
     paper's Eq. 10 in spirit), averaged over the true class's parameters of the
-    samples of group g."""
-    ce = F.cross_entropy(logits, target_class)
+    samples of group g. `totals` (the global batch's size, its samples per group) where
+    this batch is one rank's share of it: the means are then the global batch's, so the
+    ranks' losses sum to its loss (training/distributed.py)."""
+    if totals is None:
+        ce = F.cross_entropy(logits, target_class)
+    else:
+        ce = F.cross_entropy(logits, target_class, reduction="sum") / totals[0]
     resid = F.smooth_l1_loss(params, target_params, reduction="none", beta=0.02) * mask
     per_sample = resid.sum(1) / mask.sum(1).clamp(min=1)
     g = group_of_class[target_class]
@@ -219,8 +224,12 @@ def multitask_loss(logits: torch.Tensor, params: torch.Tensor, target_class: tor
     parts = {"ce": float(ce.detach())}
     for gi in range(n_groups):
         sel = g == gi
-        if sel.any():
+        if totals is not None and totals[1][gi]:
+            lg = per_sample[sel].sum() / totals[1][gi]
+        elif totals is None and sel.any():
             lg = per_sample[sel].mean()
-            total = total + (1.0 if lambdas is None else lambdas[gi]) * lg
-            parts[f"reg{gi}"] = float(lg.detach())
+        else:
+            continue
+        total = total + (1.0 if lambdas is None else lambdas[gi]) * lg
+        parts[f"reg{gi}"] = float(lg.detach())
     return total, parts
