@@ -114,7 +114,7 @@ def read_npz(path: str, kind: str) -> dict[str, np.ndarray]:
                              f"{MAX_NPZ_BYTES} bytes a model file may have")
     arrays: dict[str, np.ndarray] = {}
     total = 0
-    member = "?"
+    member = None
     try:
         with zipfile.ZipFile(path) as z:
             infos = z.infolist()
@@ -151,7 +151,8 @@ def read_npz(path: str, kind: str) -> dict[str, np.ndarray]:
     except (OSError, ValueError, EOFError, SyntaxError, UnicodeDecodeError, OverflowError, zipfile.BadZipFile,
             NotImplementedError, RuntimeError, zlib.error, lzma.LZMAError) as exc:
         text = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
-        raise ScanToCADError(f"{kind} file {path} is unreadable (array {member!r}): {text}") from None
+        at = "" if member is None else f" (array {member!r})"
+        raise ScanToCADError(f"{kind} file {path} is unreadable{at}: {text}") from None
     return arrays
 
 
@@ -439,7 +440,7 @@ def read_params_file(path: str) -> tuple[dict, dict[str, np.ndarray]]:
         for key, (kinds, ndim) in PARAM_ARRAYS.items():
             a = arrays.get(f"{name}/{key}")
             if a is None:
-                continue  # ParamStage names the missing array
+                _fail(kind, path, f"array {name}/{key}", f"is missing (classes names {name})")
             if a.dtype.kind not in kinds or a.ndim != ndim:
                 _fail(kind, path, f"array {name}/{key}", f"must be {ndim}-D of kind {kinds!r}, "
                                                          f"has dtype {a.dtype} and shape {a.shape}")
