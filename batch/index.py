@@ -51,10 +51,10 @@ def load_index(out_dir: str) -> dict[str, dict]:
 
 
 def resumable(old: dict | None, scan, shash: str, out_dir: str) -> bool:
-    """--resume keeps a scan whose earlier row is done, for the same input bytes and settings,
-    with every output it lists still in place."""
+    """--resume keeps a scan whose earlier row is done, for the same input bytes (wherever the file
+    is now) and settings, with every output it lists still in place."""
     return bool(old and old.get("status") == "done" and old.get("sha256") == scan.sha256 and scan.sha256
-                and old.get("settings_hash") == shash and old.get("input") == scan.path
+                and old.get("settings_hash") == shash
                 and all(os.path.isfile(os.path.join(out_dir, rel)) for rel in old.get("outputs", {}).values()))
 
 

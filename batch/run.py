@@ -62,7 +62,7 @@ def plan_batch(opt: BatchOptions) -> Plan:
     rows, todo, kept = {}, [], 0
     for s in scans:
         if index.resumable(old.get(s.name), s, shash, out_dir):
-            rows[s.name] = old[s.name]
+            rows[s.name] = {**old[s.name], "input": s.path}
             kept += 1
             continue
         rows[s.name] = index.pending_row(s, shash)

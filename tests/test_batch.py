@@ -1,0 +1,228 @@
+"""python -m scan_to_cad batch (batch/): the index and its rows, the outputs, --resume, a worker
+killed mid-scan, SIGTERM then --resume, usage errors, and the Ray engine's reports equal to the
+local engine's. Every batch runs as the real command in a subprocess (its exit status, its signals)."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from scan_to_cad.addon import io_scan
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOM = os.path.join(REPO_ROOT, "samples", "room.ply")
+SAMPLE = os.path.join(REPO_ROOT, "samples", "sample_scan.ply")
+CHAIR_AND_TABLE = (-0.22, -0.08, 0.7)  # a square of the bundled room: one chair, one table, floor (centre, half side m)
+BROKEN_MESSAGE = "'broken.ply' is truncated: the header promises 30000 points but the file holds only 119."
+
+
+def _batch(*args, timeout=300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "scan_to_cad", "batch", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=REPO_ROOT)
+
+
+def _crop(path, cx, cy, half) -> None:
+    scan = io_scan.read_scan(ROOM)
+    m = (np.abs(scan.points[:, 0] - cx) < half) & (np.abs(scan.points[:, 1] - cy) < half)
+    io_scan.write_ply(str(path), scan.points[m] + scan.offset, colors=scan.colors[m])
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    """chairs.ply (a chair and a table: 2 objects), plain.ply (the sample scan: none found),
+    broken.ply (truncated)."""
+    d = tmp_path_factory.mktemp("scans")
+    _crop(d / "chairs.ply", *CHAIR_AND_TABLE)
+    shutil.copy(SAMPLE, d / "plain.ply")
+    (d / "broken.ply").write_bytes(open(SAMPLE, "rb").read()[:2000])
+    return d
+
+
+def _index(out) -> dict:
+    with open(os.path.join(out, "index.json"), encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def _rows(out) -> dict[str, dict]:
+    return {r["name"]: r for r in _index(out)["scans"]}
+
+
+def _temporaries(folder) -> list[str]:
+    return [os.path.join(r, f) for r, _d, fs in os.walk(folder) for f in fs if ".s2c-" in f]
+
+
+def _comparable(row: dict) -> dict:
+    """A row without what differs from run to run (timings, which worker, how many attempts)."""
+    return {k: v for k, v in row.items() if k not in ("seconds", "worker", "attempts")}
+
+
+@pytest.fixture(scope="module")
+def local_run(scans, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local") / "out"
+    return out, _batch(scans, "-o", out, "--workers", "2")
+
+
+def test_local_batch_rows_outputs_and_exit_status(scans, local_run):
+    out, r = local_run
+    assert r.returncode == 1, r.stderr
+    rows = _rows(out)
+    assert sorted(rows) == ["broken", "chairs", "plain"]
+    assert rows["broken"]["status"] == "failed" and rows["broken"]["message"] == BROKEN_MESSAGE
+    assert rows["broken"]["outputs"] == {} and not os.path.exists(out / "broken")
+    c, p = rows["chairs"], rows["plain"]
+    assert c["status"] == p["status"] == "done"
+    assert c["classes"] == {"Chair_2": 1, "Table_2": 1} and c["objects"] == 2
+    assert p["objects"] == 0 and p["classes"] == {}
+    assert len({c["worker"], p["worker"], rows["broken"]["worker"]}) == 2  # two workers served three scans
+    for name, row in rows.items():
+        size = os.path.getsize(scans / f"{name}.ply")
+        assert row["size_bytes"] == size and len(row["sha256"]) == 64 and row["attempts"] == 1
+    assert c["outputs"] == {"blend": "chairs/chairs.blend", "report": "chairs/chairs.json"}
+    report = json.load(open(out / "chairs" / "chairs.json"))
+    assert sorted(o["class"] for o in report["objects"]) == ["Chair_2", "Table_2"]
+    assert len(report["unidentified"]) == c["unidentified"]
+    assert os.path.getsize(out / "chairs" / "chairs.blend") > 0
+    with open(out / "index.csv", newline="") as fh:
+        table = {row["name"]: row for row in csv.DictReader(fh)}
+    assert table["chairs"]["classes"] == "Chair_2=1 Table_2=1" and table["broken"]["message"] == BROKEN_MESSAGE
+    assert "chairs" in (out / "index.html").read_text() and _index(out)["counts"] == {"done": 2, "failed": 1,
+                                                                                     "skipped": 0}
+    assert re.search(r"\[\d/3\] failed broken", r.stdout) and "Batch of 3: 2 done, 1 failed" in r.stdout
+    assert _temporaries(out) == []
+
+
+def test_resume_keeps_the_done_scans_and_redoes_a_changed_one(scans, local_run, tmp_path):
+    src, _ = local_run
+    out = tmp_path / "out"
+    shutil.copytree(src, out)
+    inputs = tmp_path / "in"
+    shutil.copytree(scans, inputs)
+    before = _rows(src)
+    plain = io_scan.read_scan(str(inputs / "plain.ply"))
+    io_scan.write_ply(str(inputs / "plain.ply"), plain.points, colors=plain.colors, big_endian=True)  # new bytes
+    r = _batch(inputs, "-o", out, "--resume", "--workers", "2")
+    assert r.returncode == 1, r.stderr
+    assert "Resuming: 1 scan(s) done before are kept, 2 to run" in r.stdout
+    after = _rows(out)
+    assert after["chairs"] == {**before["chairs"], "input": str(inputs / "chairs.ply")}  # kept: timings and all
+    assert after["plain"]["sha256"] != before["plain"]["sha256"] and after["plain"]["status"] == "done"
+    assert after["plain"]["worker"] != before["plain"]["worker"]
+    assert after["broken"]["status"] == "failed"  # a failed scan is tried again
+    from scan_to_cad.batch.run import BatchOptions, plan_batch
+
+    same = plan_batch(BatchOptions([str(inputs)], str(out), resume=True))
+    assert same.kept == 2 and [s.name for s in same.todo] == ["broken"]
+    other = plan_batch(BatchOptions([str(inputs)], str(out), resume=True, settings={"seed": "1"}))
+    assert other.kept == 0 and len(other.todo) == 3  # other settings: all redone
+    (out / "plain" / "plain.blend").unlink()
+    assert [s.name for s in plan_batch(BatchOptions([str(inputs)], str(out), resume=True)).todo] == ["broken", "plain"]
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_scan_costs_only_a_retry(scans, tmp_path):
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "scan_to_cad", "batch", scans / "chairs.ply", scans / "plain.ply",
+                          "-o", out, "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         cwd=REPO_ROOT)
+    killed, deadline = None, time.monotonic() + 120
+    while killed is None and time.monotonic() < deadline and p.poll() is None:
+        for log in (out / "logs").glob("worker-*.log") if (out / "logs").is_dir() else ():
+            m = re.search(r"\[worker (\d+)\] start chairs", log.read_text(errors="replace"))
+            if m:
+                killed = int(m.group(1))
+                os.kill(killed, signal.SIGKILL)  # mid-scan: reading and reconstructing take seconds
+                break
+        time.sleep(0.05)
+    stdout, stderr = p.communicate(timeout=300)
+    assert killed is not None, stderr
+    assert p.returncode == 0, stderr
+    rows = _rows(out)
+    assert rows["chairs"]["status"] == "done" and rows["chairs"]["attempts"] == 2
+    assert rows["chairs"]["worker"] != killed and rows["chairs"]["classes"] == {"Chair_2": 1, "Table_2": 1}
+    assert rows["plain"]["status"] == "done" and rows["plain"]["attempts"] == 1
+    assert "after 1 retry" in stdout and _temporaries(out) == []
+
+
+@pytest.mark.slow
+def test_sigterm_keeps_a_consistent_index_and_resume_finishes_it(scans, local_run, tmp_path):
+    out = tmp_path / "out"
+    args = [scans / "plain.ply", scans / "chairs.ply", scans / "broken.ply"]
+    p = subprocess.Popen([sys.executable, "-m", "scan_to_cad", "batch", *args, "-o", out, "--workers", "1"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and p.poll() is None:
+        if (out / "index.json").exists() and _rows(out)["plain"]["status"] == "done":
+            p.send_signal(signal.SIGTERM)  # chairs is being reconstructed now
+            break
+        time.sleep(0.05)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 143, stderr
+    assert "error: terminated (SIGTERM); the finished scans and the index" in stderr
+    rows = _rows(out)
+    assert rows["plain"]["status"] == "done" and rows["chairs"]["status"] == "skipped"
+    assert not os.path.exists(out / "chairs" / "chairs.json") and _temporaries(out) == []
+    plain_before = rows["plain"]
+    r = _batch(*args, "-o", out, "--resume", "--workers", "1")
+    assert r.returncode == 1 and "Resuming: 1 scan(s) done before are kept, 2 to run" in r.stdout
+    rows = _rows(out)
+    assert rows["plain"] == plain_before  # not redone
+    whole = _rows(local_run[0])  # the uninterrupted batch of the same scans
+    assert {k: _comparable(v) for k, v in rows.items()} == {k: _comparable(v) for k, v in whole.items()}
+
+
+def test_usage_errors_exit_2_with_one_line(scans, tmp_path):
+    cases = [((tmp_path / "missing.ply", "-o", tmp_path / "o"), "No such scan file or folder"),
+             ((tmp_path / "*.nothing", "-o", tmp_path / "o"), "No scan matches"),
+             ((scans, "-o", tmp_path / "o", "--address", "auto"), "--address needs --engine ray"),
+             ((scans, "-o", tmp_path / "o", "--setting", "voxel_size=-1"), "voxel_size"),
+             ((scans, "-o", tmp_path / "o", "--workers", "0"), "--workers must be at least 1")]
+    for args, text in cases:
+        r = _batch(*args, timeout=60)
+        assert r.returncode == 2 and text in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+    assert not os.path.exists(tmp_path / "o")
+    (tmp_path / "empty").mkdir()
+    r = _batch(tmp_path / "empty", "-o", tmp_path / "o", timeout=60)
+    assert r.returncode == 2 and "No scans found" in r.stderr
+
+
+def test_folders_globs_and_names(tmp_path):
+    from scan_to_cad.batch.inputs import collect_paths, scan_names
+
+    (tmp_path / "a" / "deep").mkdir(parents=True)
+    (tmp_path / "b").mkdir()
+    for rel in ("a/x.ply", "a/deep/y.pcd", "a/notes.md", "a/.hidden.ply", "b/x.ply", "b/z.xyz"):
+        (tmp_path / rel).write_text("")
+    found = collect_paths([str(tmp_path / "a"), str(tmp_path / "b" / "*.ply"), str(tmp_path / "a" / "x.ply")])
+    assert [os.path.relpath(p, tmp_path) for p in found] == ["a/x.ply", "a/deep/y.pcd", "b/x.ply"]
+    names = scan_names(found)
+    assert names[1] == "y" and names[0] != names[2] and names[0].startswith("x-") and names[2].startswith("x-")
+
+
+@pytest.mark.slow
+def test_ray_engine_gives_the_reports_of_the_local_engine(scans, local_run):
+    pytest.importorskip("ray")
+    local_out, _ = local_run
+    out = local_out.parent / "ray"
+    r = _batch(scans, "-o", out, "--engine", "ray", "--workers", "2")  # a local Ray with 2 CPUs
+    assert r.returncode == 1, r.stderr
+    local, ray_rows = _rows(local_out), _rows(out)
+    assert {k: _comparable(v) for k, v in ray_rows.items()} == {k: _comparable(v) for k, v in local.items()}
+    for name in ("chairs", "plain"):
+        a = json.load(open(local_out / name / f"{name}.json"))
+        b = json.load(open(out / name / f"{name}.json"))
+        assert [o["class"] for o in a["objects"]] == [o["class"] for o in b["objects"]]
+        for oa, ob in zip(a["objects"], b["objects"]):
+            assert oa["parameters"].keys() == ob["parameters"].keys()
+            np.testing.assert_allclose([oa["parameters"][k] for k in oa["parameters"]],
+                                       [ob["parameters"][k] for k in oa["parameters"]], atol=1e-6)
+            np.testing.assert_allclose(oa["position"], ob["position"], atol=1e-6)
+        assert len(a["unidentified"]) == len(b["unidentified"])
