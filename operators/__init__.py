@@ -10,9 +10,11 @@ import importlib
 import bpy
 
 _MODULE_NAMES = [
+    "preferences",
     "import_scan",
     "panels",
     "reconstruct_ops",
+    "export_ops",
     "datagen_ops",
 ]
 

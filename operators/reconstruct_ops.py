@@ -13,7 +13,7 @@ import bpy
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..addon.errors import Cancelled, ScanToCADError
-from . import jobs
+from . import jobs, preferences
 from .panels import SidebarChild
 from .properties import (SETTING_NAMES, build_settings, ensure_properties,  # noqa: F401 (re-exported)
                          remove_properties, settings_properties)
@@ -29,6 +29,13 @@ def panel_scan(context):
         if jobs.is_scan(scan):
             return scan
     return None
+
+
+def report_run(report, job) -> None:
+    """The run's summary and each of its messages (what the CLI prints as notes) as reports."""
+    report({"INFO"}, jobs.summary(job))
+    for message in job.result.messages:
+        report({"WARNING"}, message)
 
 
 # ---------------------------------------------------------------- operators
@@ -67,7 +74,7 @@ class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
 
     def _prepare(self, context):
         return jobs.prepare_reconstruction(self._scan(context), build_settings(self),
-                                           model_paths=[bpy.path.abspath(self.model_file)] if self.model_file else None,
+                                           model_paths=preferences.model_paths(self.model_file, context),
                                            deviation_range=self.deviation_range)
 
     # Synchronous path: scripts, background mode, redo panel.
@@ -75,12 +82,12 @@ class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
         try:
             scan = self._scan(context)
             job = jobs.reconstruct_scene(scan, build_settings(self), context=context,
-                                         model_paths=[bpy.path.abspath(self.model_file)] if self.model_file else None,
+                                         model_paths=preferences.model_paths(self.model_file, context),
                                          deviation_range=self.deviation_range)
         except ScanToCADError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"}, jobs.summary(job))
+        report_run(self.report, job)
         return {"FINISHED"}
 
     # Interactive path: worker thread + modal timer (ModalRun does the work).
@@ -190,7 +197,7 @@ class ModalRun:
                 self.report({"ERROR"}, f"Reconstruction failed: {error!r}")
             self.state = "CANCELLED"
         else:
-            self.report({"INFO"}, jobs.summary(self.job))
+            report_run(self.report, self.job)
             self.state = "FINISHED"
         return self.state
 

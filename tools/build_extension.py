@@ -1,14 +1,20 @@
-"""Build the installable extension zip with Blender's own extension tool.
+"""Build the installable extension zips, one per platform, with Blender's own extension tool.
 
-    .venv/bin/python tools/build_extension.py                  # zip with wheels (downloads them into ./wheels/)
-    .venv/bin/python tools/build_extension.py --no-wheels      # zip without wheels (tests, quick checks)
-    .venv/bin/python tools/build_extension.py --update-manifest  # re-resolve the wheel list into the manifest
+    .venv/bin/python tools/build_extension.py                       # every platform's zip, with wheels
+    .venv/bin/python tools/build_extension.py --platform linux-x64  # that platform's zip only
+    .venv/bin/python tools/build_extension.py --no-wheels           # one zip without wheels (tests, quick checks)
+    .venv/bin/python tools/build_extension.py --update-manifest     # re-resolve the wheel list into the manifest
+    .venv/bin/python tools/build_extension.py --check dist/*.zip    # check built zips (tags, Pythons, versions)
 
-The wheel list is resolved by pip for linux-x64 / CPython 3.11 from the exact
-versions installed in .venv (so the add-on runs with what the tests ran with),
-leaving out numpy, which Blender ships. The zip is built from a staging copy of
-the repository (only tracked-style source files, never .venv or data), then
-checked with ``blender_ext.py validate``.
+Only the distributions the add-on imports at run time are bundled (RUNTIME, measured by
+running it: scikit-learn, joblib, IPython, jupyter and the rest of open3d's declared
+dependencies are never loaded), at the versions installed in .venv, as wheels for every
+platform in PLATFORM_TAGS and every Python of a supported Blender (PYTHON_OF_BLENDER),
+numpy left out (Blender ships it). A platform where one of them has no wheel for one of
+those Pythons gets no zip (the manifest's `platforms` leaves it out). Wheels are
+downloaded once into the gitignored ./wheels/ cache. The zips are made by
+``blender_ext.py build --split-platforms`` from a staging copy of the sources, then
+checked with ``check_zip`` and ``blender_ext.py validate``.
 """
 from __future__ import annotations
 
@@ -20,17 +26,45 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import zipfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MANIFEST = os.path.join(ROOT, "blender_manifest.toml")
 WHEEL_DIR = os.path.join(ROOT, "wheels")
-# Top-level packages the add-on imports; their dependency closure is bundled.
-TOP_LEVEL = ("onnxruntime", "open3d-cpu", "scikit-learn", "scipy", "laspy")
+DIST_DIR = os.path.join(ROOT, "dist")
+
+#: The distributions imported at run time (import, reconstruct, export of the sample with
+#: every other package blocked: tests/test_install_zip.py). `import open3d` loads dash,
+#: plotly, werkzeug and narwhals (and dash's pydantic, janus, typing helpers), never flask,
+#: nbformat, ipywidgets or configargparse; threadpoolctl keeps the fitting's BLAS single-
+#: threaded (it came with scikit-learn, which only training uses); laspy + lazrs read
+#: LAS/LAZ, pye57 E57.
+RUNTIME = ("onnxruntime", "open3d-cpu", "scipy", "threadpoolctl", "laspy", "lazrs", "pye57",
+           "dash", "plotly", "werkzeug", "markupsafe", "narwhals", "janus", "pydantic", "pydantic-core",
+           "annotated-types", "typing-inspection", "typing-extensions")
+#: The same module under another distribution name: open3d-cpu is built for Linux only,
+#: the Windows and macOS builds of open3d have no CUDA anyway.
+DIST_ON_PLATFORM = {("open3d-cpu", "windows-x64"): "open3d", ("open3d-cpu", "macos-arm64"): "open3d",
+                    ("open3d-cpu", "macos-x64"): "open3d"}
 SHIPPED_BY_BLENDER = ("numpy",)
-PLATFORMS = ("manylinux_2_35_x86_64", "manylinux_2_28_x86_64", "manylinux2014_x86_64")
+#: The Python of each Blender release the manifest allows (blender_version_min to
+#: blender_version_max, exclusive).
+PYTHON_OF_BLENDER = {(5, 0): "3.11", (5, 1): "3.13", (5, 2): "3.13", (5, 3): "3.13"}
+#: pip's platform tags per Blender platform, most specific first.
+PLATFORM_TAGS = {
+    "linux-x64": tuple(f"manylinux_2_{v}_x86_64" for v in range(35, 16, -1))
+    + ("manylinux2014_x86_64", "manylinux2010_x86_64", "manylinux1_x86_64"),
+    "windows-x64": ("win_amd64",),
+    "macos-arm64": tuple(f"macosx_{v}_0_arm64" for v in range(15, 10, -1))
+    + tuple(f"macosx_{v}_0_universal2" for v in range(15, 10, -1)) + ("macosx_10_9_universal2",),
+    "macos-x64": tuple(f"macosx_{v}_0_x86_64" for v in range(15, 10, -1))
+    + tuple(f"macosx_10_{v}_x86_64" for v in range(15, 8, -1))
+    + tuple(f"macosx_{v}_0_universal2" for v in range(15, 10, -1)) + ("macosx_10_9_universal2",),
+}
 # Never copied into the staging folder (big or not part of the extension).
-STAGING_IGNORE = (".git", ".venv", ".venv-train", "data", "runs", "out", "wheels", "build", "dist",
-                  "__pycache__", ".pytest_cache", "training", "tests", "tools", "scripts", "docs", "samples")
+STAGING_IGNORE = (".git", ".venv", ".venv-train", "data", "runs", "out", "wheels", "build", "dist", "batch",
+                  "__pycache__", ".pytest_cache", ".hypothesis", "training", "tests", "tools", "scripts", "docs",
+                  "samples")
 
 
 def blender_ext_script() -> str:
@@ -49,64 +83,253 @@ def blender_ext_script() -> str:
 
 
 def installed_versions() -> dict[str, str]:
-    from importlib.metadata import version
+    """{distribution: version in this Python} of RUNTIME."""
+    from importlib.metadata import PackageNotFoundError, version
 
-    return {name: version(name) for name in TOP_LEVEL + SHIPPED_BY_BLENDER}
+    out = {}
+    for name in RUNTIME:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            raise SystemExit(f"{name} is not installed in this Python; run scripts/setup.sh first") from None
+    return out
 
 
-def _pip_platform_args() -> list[str]:
-    args = ["--only-binary=:all:", "--python-version", "3.11", "--implementation", "cp"]
-    for p in PLATFORMS:
-        args += ["--platform", p]
+def pythons() -> list[str]:
+    return sorted(set(PYTHON_OF_BLENDER.values()), key=lambda v: tuple(map(int, v.split("."))))
+
+
+def _pip_args(platform: str, python: str) -> list[str]:
+    args = ["--only-binary=:all:", "--no-deps", "--python-version", python, "--implementation", "cp"]
+    for tag in PLATFORM_TAGS[platform]:
+        args += ["--platform", tag]
     return args
 
 
-def resolve_wheels() -> list[str]:
-    """Wheel file names of the runtime dependency closure (without numpy), via pip's resolver."""
-    pins = [f"{n}=={v}" for n, v in installed_versions().items()]
+def _pins(platform: str, versions: dict[str, str]) -> list[str]:
+    return [f"{DIST_ON_PLATFORM.get((n, platform), n)}=={v}" for n, v in versions.items()]
+
+
+def _resolve_pins(platform: str, python: str, pins: list[str]) -> list[str] | None:
+    """Wheel file names pip picks for `pins` on platform/python, or None if one has none."""
     with tempfile.TemporaryDirectory() as tmp:
         report = os.path.join(tmp, "report.json")
         cmd = [sys.executable, "-m", "pip", "install", "--dry-run", "--ignore-installed", "-q",
-               "--target", os.path.join(tmp, "t"), "--report", report, *_pip_platform_args(), *pins]
-        subprocess.run(cmd, check=True)
+               "--target", os.path.join(tmp, "t"), "--report", report, *_pip_args(platform, python), *pins]
+        if subprocess.run(cmd, capture_output=True, text=True).returncode != 0:
+            return None
         with open(report) as f:
-            items = json.load(f)["install"]
-    names = []
-    for item in items:
-        fname = item["download_info"]["url"].rsplit("/", 1)[-1]
-        if item["metadata"]["name"].lower() not in SHIPPED_BY_BLENDER:
-            names.append(fname)
-    return sorted(names, key=str.lower)
+            return [i["download_info"]["url"].rsplit("/", 1)[-1] for i in json.load(f)["install"]]
 
 
+def resolve_wheels(versions: dict[str, str] | None = None) -> tuple[dict[str, list[str]], dict[str, list[str]]]:
+    """({platform: wheel names for every Python}, {platform: what has no wheel}) of RUNTIME."""
+    versions = versions or installed_versions()
+    found, missing = {}, {}
+    for platform in PLATFORM_TAGS:
+        names, lacking = set(), []
+        for python in pythons():
+            pins = _pins(platform, versions)
+            got = _resolve_pins(platform, python, pins)
+            if got is None:  # name the pins without a wheel
+                lacking += [f"{p} (Python {python})" for p in pins if _resolve_pins(platform, python, [p]) is None]
+                continue
+            names.update(got)
+        if lacking:
+            missing[platform] = lacking
+        else:
+            found[platform] = sorted(names, key=str.lower)
+    return found, missing
+
+
+# ---------------------------------------------------------------- wheel tags
+def parse_wheel(filename: str) -> tuple[str, str, str, str, str]:
+    """(distribution, version, python tag, abi tag, platform tag) of a wheel file name."""
+    parts = os.path.basename(filename)[:-4].split("-")
+    if not filename.endswith(".whl") or len(parts) not in (5, 6):
+        raise ValueError(f"not a wheel file name: {filename}")
+    return parts[0], parts[1], parts[-3], parts[-2], parts[-1]
+
+
+def wheel_platforms(platform_tag: str) -> set[str]:
+    """Blender platforms a wheel's platform tag (possibly compressed: a.b) runs on; "any" -> {"any"}."""
+    out = set()
+    for tag in platform_tag.split("."):
+        if tag == "any":
+            out.add("any")
+        elif tag.startswith(("manylinux", "musllinux", "linux")) and tag.endswith("_x86_64"):
+            out.add("linux-x64")
+        elif tag.startswith(("manylinux", "linux")) and tag.endswith("_aarch64"):
+            out.add("linux-arm64")
+        elif tag == "win_amd64":
+            out.add("windows-x64")
+        elif tag.startswith("macosx_") and tag.endswith("_arm64"):
+            out.add("macos-arm64")
+        elif tag.startswith("macosx_") and tag.endswith("_x86_64"):
+            out.add("macos-x64")
+        elif tag.startswith("macosx_") and tag.endswith("_universal2"):
+            out |= {"macos-arm64", "macos-x64"}
+        else:
+            out.add(tag)
+    return out
+
+
+def wheel_runs_on_python(python_tag: str, abi_tag: str, python: str) -> bool:
+    """Whether CPython `python` ("3.11") loads a wheel with these tags (Blender's own rule:
+    cpXY exactly, abi3 from its version on, pyX / pyXY any)."""
+    major, minor = (int(v) for v in python.split("."))
+    for tag in python_tag.split("."):
+        m = re.fullmatch(r"(cp|py)(\d)(\d*)", tag)
+        if m is None or int(m.group(2)) != major:
+            continue
+        if not m.group(3) or m.group(1) == "py":
+            return True
+        if int(m.group(3)) == minor or ("abi3" in abi_tag.split(".") and int(m.group(3)) <= minor):
+            return True
+    return False
+
+
+def _version(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.split("."))
+
+
+def supported_pythons(manifest: dict) -> list[str]:
+    """The Pythons of the Blender releases from blender_version_min to blender_version_max
+    (exclusive); raises ValueError where PYTHON_OF_BLENDER does not know one of them."""
+    lo = _version(manifest["blender_version_min"])[:2]
+    hi = _version(manifest.get("blender_version_max", "99.0.0"))
+    releases = [r for r in PYTHON_OF_BLENDER if lo <= r and r + (0,) < hi]
+    if lo not in PYTHON_OF_BLENDER or "blender_version_max" not in manifest:
+        raise ValueError(f"blender_version_min {manifest['blender_version_min']} to blender_version_max "
+                         f"{manifest.get('blender_version_max')} is not within the known releases "
+                         f"{sorted(PYTHON_OF_BLENDER)} (PYTHON_OF_BLENDER)")
+    last = max(PYTHON_OF_BLENDER)
+    if hi > (last[0], last[1] + 1, 0):
+        raise ValueError(f"blender_version_max {manifest['blender_version_max']} allows releases after "
+                         f"{last[0]}.{last[1]} whose Python PYTHON_OF_BLENDER does not know")
+    return sorted({PYTHON_OF_BLENDER[r] for r in releases}, key=_version)
+
+
+def check_wheels(platform: str, wheels: list[str], manifest: dict) -> list[str]:
+    """Problems of a platform's wheel set: a wheel for another platform or for no supported
+    Python, numpy bundled, or a RUNTIME distribution missing for one supported Python."""
+    problems = []
+    try:
+        wanted = supported_pythons(manifest)
+    except ValueError as exc:
+        return [str(exc)]
+    have: dict[str, set[str]] = {}
+    for w in wheels:
+        dist, _, py, abi, plat = parse_wheel(w)
+        dist = re.sub(r"[-_.]+", "-", dist).lower()
+        if dist in SHIPPED_BY_BLENDER:
+            problems.append(f"{w}: Blender ships {dist}; it must not be bundled")
+        runs = wheel_platforms(plat)
+        if "any" not in runs and platform not in runs:
+            problems.append(f"{w}: built for {', '.join(sorted(runs))}, not {platform}")
+        ok = [p for p in wanted if wheel_runs_on_python(py, abi, p)]
+        if not ok:
+            problems.append(f"{w}: for none of the supported Pythons {', '.join(wanted)}")
+        for p in ok:
+            have.setdefault(p, set()).add(dist)
+    for p in wanted:
+        for name in RUNTIME:
+            dist = DIST_ON_PLATFORM.get((name, platform), name)
+            if dist not in have.get(p, set()):
+                problems.append(f"no wheel of {dist} for Python {p} on {platform}")
+    return problems
+
+
+def check_zip(path: str) -> list[str]:
+    """Problems of a built platform zip: its manifest names one platform, the wheels it lists
+    are the ones it holds, and they pass check_wheels for that platform."""
+    import tomllib
+
+    with zipfile.ZipFile(path) as z:
+        names = z.namelist()
+        manifest = tomllib.loads(z.read("blender_manifest.toml").decode("utf-8"))
+    manifest.update(manifest.get("build", {}).get("generated", {}))  # what a split build wrote for this zip
+    platforms = manifest.get("platforms", [])
+    if len(platforms) != 1:
+        return [f"{os.path.basename(path)}: names platforms {platforms}, not one"]
+    listed = sorted(os.path.basename(w) for w in manifest.get("wheels", []))
+    held = sorted(os.path.basename(n) for n in names if n.startswith("wheels/") and n.endswith(".whl"))
+    problems = [f"listed but not in the zip: {w}" for w in sorted(set(listed) - set(held))]
+    problems += [f"in the zip but not listed: {w}" for w in sorted(set(held) - set(listed))]
+    return problems + check_wheels(platforms[0], held, manifest)
+
+
+# ---------------------------------------------------------------- manifest
 def manifest_wheels(text: str) -> list[str]:
     m = re.search(r"^wheels = \[(.*?)^\]", text, re.S | re.M)
     return re.findall(r'"([^"]+)"', m.group(1)) if m else []
 
 
+def manifest_platforms(text: str) -> list[str]:
+    m = re.search(r"^platforms = \[(.*?)\]", text, re.S | re.M)
+    return re.findall(r'"([^"]+)"', m.group(1)) if m else []
+
+
 def set_manifest_wheels(text: str, wheels: list[str]) -> str:
-    body = "".join(f'  "./wheels/{w}",\n' for w in wheels)
+    body = "".join(f'  "./wheels/{os.path.basename(w)}",\n' for w in wheels)
     new, n = re.subn(r"^wheels = \[.*?^\]", "wheels = [\n" + body + "]", text, flags=re.S | re.M)
     if n != 1:
         raise SystemExit("blender_manifest.toml has no 'wheels = [...]' block")
     return new
 
 
+def set_manifest_platforms(text: str, platforms: list[str]) -> str:
+    body = ", ".join(f'"{p}"' for p in platforms)
+    new, n = re.subn(r"^platforms = \[.*?\]", f"platforms = [{body}]", text, flags=re.S | re.M)
+    if n != 1:
+        raise SystemExit("blender_manifest.toml has no 'platforms = [...]' line")
+    return new
+
+
+def wheels_for(platform: str, wheels: list[str]) -> list[str]:
+    """The wheels of `wheels` that run on `platform`."""
+    return [w for w in wheels if {"any", platform} & wheel_platforms(parse_wheel(os.path.basename(w))[4])]
+
+
+def update_manifest() -> dict[str, list[str]]:
+    """Resolve RUNTIME for every platform and Python into the manifest's wheels and platforms;
+    returns what has no wheel, per platform left out."""
+    with open(MANIFEST) as f:
+        text = f.read()
+    found, missing = resolve_wheels()
+    wheels = sorted({w for ws in found.values() for w in ws}, key=str.lower)
+    text = set_manifest_platforms(set_manifest_wheels(text, wheels), list(found))
+    with open(MANIFEST, "w") as f:
+        f.write(text)
+    return missing
+
+
+# ---------------------------------------------------------------- build
 def download_wheels(wheels: list[str]) -> None:
+    """Fetch the listed wheels that are not yet in ./wheels/ (pip, per platform and Python)."""
     os.makedirs(WHEEL_DIR, exist_ok=True)
-    missing = [w for w in wheels if not os.path.isfile(os.path.join(WHEEL_DIR, os.path.basename(w)))]
-    if not missing:
-        return
-    specs = []
-    for w in missing:
-        name, ver = os.path.basename(w).split("-")[:2]
-        specs.append(f"{name}=={ver}")
-    subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "-d", WHEEL_DIR,
-                    *_pip_platform_args(), *specs], check=True)
+    missing = {os.path.basename(w) for w in wheels} - set(os.listdir(WHEEL_DIR))
+    for platform in PLATFORM_TAGS:
+        for python in pythons():
+            group = sorted(w for w in missing if platform in wheel_platforms(parse_wheel(w)[4])
+                           and wheel_runs_on_python(*parse_wheel(w)[2:4], python))
+            if group:
+                specs = [f"{parse_wheel(w)[0]}=={parse_wheel(w)[1]}" for w in group]
+                subprocess.run([sys.executable, "-m", "pip", "download", "-q", "-d", WHEEL_DIR,
+                                *_pip_args(platform, python), *specs], check=True)
+                missing -= set(group)
+    if missing:  # the pure-Python ones are fetched with the first group that needs them
+        specs = [f"{parse_wheel(w)[0]}=={parse_wheel(w)[1]}" for w in sorted(missing)]
+        subprocess.run([sys.executable, "-m", "pip", "download", "-q", "-d", WHEEL_DIR, "--only-binary=:all:",
+                        "--no-deps", *specs], check=True)
+    still = {os.path.basename(w) for w in wheels} - set(os.listdir(WHEEL_DIR))
+    if still:
+        raise SystemExit(f"pip did not fetch {sorted(still)}; run --update-manifest")
 
 
-def stage(dest: str, with_wheels: bool) -> None:
-    """Copy the extension sources into dest (and the wheels, or a manifest without them)."""
+def stage(dest: str, wheels: list[str], platforms: list[str]) -> None:
+    """Copy the extension sources into dest, with `wheels` (hard links into the cache) and a
+    manifest listing them and `platforms`."""
     def ignore(folder, names):
         top = os.path.abspath(folder) == ROOT
         return [n for n in names if (top and n in STAGING_IGNORE) or n == "__pycache__" or n.endswith(".pyc")]
@@ -114,10 +337,15 @@ def stage(dest: str, with_wheels: bool) -> None:
     shutil.copytree(ROOT, dest, ignore=ignore, symlinks=False)
     with open(MANIFEST) as f:
         text = f.read()
-    if with_wheels:
-        shutil.copytree(WHEEL_DIR, os.path.join(dest, "wheels"))
-    else:
-        text = set_manifest_wheels(text, [])
+    if wheels:
+        os.makedirs(os.path.join(dest, "wheels"))
+        for w in wheels:
+            src, dst = os.path.join(WHEEL_DIR, os.path.basename(w)), os.path.join(dest, "wheels", os.path.basename(w))
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copyfile(src, dst)
+    text = set_manifest_platforms(set_manifest_wheels(text, wheels), platforms)
     with open(os.path.join(dest, "blender_manifest.toml"), "w") as f:
         f.write(text)
 
@@ -126,19 +354,49 @@ def run_blender_ext(*args: str) -> None:
     subprocess.run([sys.executable, blender_ext_script(), *args], check=True)
 
 
-def build(output: str, with_wheels: bool = True) -> str:
-    """Build (and validate) the extension zip; returns its path."""
-    output = os.path.abspath(output)
-    os.makedirs(os.path.dirname(output), exist_ok=True)
-    if with_wheels:
-        with open(MANIFEST) as f:
-            wheels = manifest_wheels(f.read())
-        if not wheels:
-            raise SystemExit("the manifest lists no wheels: run with --update-manifest first")
-        download_wheels([os.path.basename(w) for w in wheels])
+def build(out_dir: str = DIST_DIR, platforms: list[str] | None = None) -> list[str]:
+    """Build, check and validate one zip per platform (default: the manifest's) with its
+    wheels; returns their paths."""
+    with open(MANIFEST) as f:
+        text = f.read()
+    wheels, known = manifest_wheels(text), manifest_platforms(text)
+    if not wheels:
+        raise SystemExit("the manifest lists no wheels: run with --update-manifest first")
+    platforms = platforms or known
+    unknown = [p for p in platforms if p not in known]
+    if unknown:
+        raise SystemExit(f"the manifest has no wheels for {unknown} (its platforms: {known})")
+    wheels = sorted({w for p in platforms for w in wheels_for(p, wheels)}, key=str.lower)
+    download_wheels(wheels)
+    out_dir = os.path.abspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         src = os.path.join(tmp, "scan_to_cad")
-        stage(src, with_wheels)
+        stage(src, wheels, platforms)
+        run_blender_ext("build", "--source-dir", src, "--output-dir", out_dir, "--split-platforms")
+    version = re.search(r'^version = "([^"]+)"', text, re.M).group(1)
+    paths = [os.path.join(out_dir, zip_name(version, p)) for p in platforms]
+    for path in paths:
+        problems = check_zip(path)
+        if problems:
+            raise SystemExit(f"{path}:\n  " + "\n  ".join(problems))
+        run_blender_ext("validate", path)
+    return paths
+
+
+def zip_name(version: str, platform: str) -> str:
+    """File name blender_ext.py build --split-platforms gives a platform's zip."""
+    return f"scan_to_cad-{version}-{platform.replace('-', '_')}.zip"
+
+
+def build_without_wheels(output: str) -> str:
+    """One zip of the sources only (every platform, no wheels), validated; returns its path."""
+    output = os.path.abspath(output)
+    os.makedirs(os.path.dirname(output), exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = os.path.join(tmp, "scan_to_cad")
+        with open(MANIFEST) as f:
+            stage(src, [], manifest_platforms(f.read()))
         run_blender_ext("build", "--source-dir", src, "--output-filepath", output)
     run_blender_ext("validate", output)
     return output
@@ -146,21 +404,38 @@ def build(output: str, with_wheels: bool = True) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("-o", "--output", default=os.path.join(ROOT, "dist", "scan_to_cad.zip"))
-    ap.add_argument("--no-wheels", action="store_true", help="leave the third-party wheels out")
+    ap.add_argument("-o", "--output", default=None,
+                    help="output folder of the platform zips (default dist/); with --no-wheels the zip's path")
+    ap.add_argument("--platform", action="append", choices=sorted(PLATFORM_TAGS),
+                    help="build only this platform's zip (repeatable; default every platform of the manifest)")
+    ap.add_argument("--no-wheels", action="store_true", help="one zip without the third-party wheels")
     ap.add_argument("--update-manifest", action="store_true",
                     help="resolve the wheel list from .venv's versions and write it into the manifest")
+    ap.add_argument("--check", nargs="+", metavar="ZIP", help="check built zips and exit")
     args = ap.parse_args(argv)
+    if args.check:
+        bad = 0
+        for path in args.check:
+            problems = check_zip(path)
+            print(f"{path}: " + ("ok" if not problems else "\n  " + "\n  ".join(problems)))
+            bad += bool(problems)
+        return 1 if bad else 0
     if args.update_manifest:
+        missing = update_manifest()
         with open(MANIFEST) as f:
             text = f.read()
-        wheels = resolve_wheels()
-        with open(MANIFEST, "w") as f:
-            f.write(set_manifest_wheels(text, wheels))
-        print(f"wrote {len(wheels)} wheels into {MANIFEST}")
+        print(f"wrote {len(manifest_wheels(text))} wheels for {manifest_platforms(text)} into {MANIFEST}")
+        for platform, lacking in missing.items():
+            print(f"left out {platform}: no wheel of " + ", ".join(lacking))
         return 0
-    path = build(args.output, with_wheels=not args.no_wheels)
-    print(f"built {path} ({os.path.getsize(path) / 1e6:.1f} MB)")
+    if args.no_wheels:
+        path = build_without_wheels(args.output or os.path.join(DIST_DIR, "scan_to_cad.zip"))
+        print(f"built {path} ({os.path.getsize(path) / 1e6:.1f} MB)")
+        return 0
+    for path in build(args.output or DIST_DIR, args.platform):
+        with zipfile.ZipFile(path) as z:
+            n = sum(1 for i in z.namelist() if i.endswith(".whl"))
+        print(f"built {path} ({os.path.getsize(path) / 1e6:.1f} MB, {n} wheels)")
     return 0
 
 

@@ -1,0 +1,226 @@
+"""Exports from the UI (operators/export_ops.py), the add-on preferences and the templates'
+asset library (operators/preferences.py), the run's messages as reports.
+
+The scan is real template geometry on a floor, reconstructed with the tiny ONNX fixture
+(lenient settings, as in test_reconstruct_blender); the files written by the operators
+are read back by Blender's glTF importer, the project's reader and open3d's."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import bpy
+import numpy as np
+import pytest
+
+from scan_to_cad.addon import io_scan
+from scan_to_cad.addon.errors import ScanToCADError
+from scan_to_cad.addon.fitting import pose_matrix, sample_surface
+from scan_to_cad.addon.reconstruct import ReconstructSettings
+from scan_to_cad.addon.registry import load_registry
+from scan_to_cad.operators import export_ops, jobs, preferences, reconstruct_ops, templates
+
+from helpers import FIXTURE, metadata
+
+OFFSET = np.array([500000.0, 5000000.0, 120.0])
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A table on a floor (PLY, double coordinates far from the origin) and the tiny model."""
+    d = tmp_path_factory.mktemp("export")
+    reg = load_registry()
+    shutil.copyfile(FIXTURE, d / "tiny.onnx")
+    (d / "tiny.json").write_text(json.dumps(metadata([c.name for c in reg.subset("furniture")])))
+    rng = np.random.default_rng(7)
+    with templates.Evaluator(reg) as ev:
+        V, F = ev("Table_1", reg.get("Table_1").defaults)
+    p, _ = sample_surface(V, F, 6000, seed=1)
+    M = pose_matrix(0.3, 0.4, 0.6)
+    fl = rng.uniform(-2.0, 2.0, (12000, 2))
+    pts = np.concatenate([p @ M[:3, :3].T + M[:3, 3], np.column_stack([fl, np.zeros(len(fl))])])
+    pts = pts + rng.normal(0, 0.002, pts.shape) + OFFSET
+    cols = rng.uniform(0, 1, pts.shape)
+    io_scan.write_ply(d / "room.ply", pts, cols, coord_type="double")
+    io_scan.write_ply(d / "floor.ply", np.column_stack([fl, rng.normal(0, 0.002, len(fl))]))
+    return {"dir": d, "scan": str(d / "room.ply"), "floor": str(d / "floor.ply"), "model": str(d / "tiny.onnx"),
+            "points": pts, "colors": cols}
+
+
+def _settings() -> ReconstructSettings:
+    return ReconstructSettings(confidence_threshold=0.0, refine=False, icp_yaw_starts=4, min_fitness=0.0,
+                               min_inlier_fitness=0.0, doubtful_fitness=0.0)
+
+
+def _reconstructed(files):
+    scan = jobs.import_scan(files["scan"])
+    job = jobs.reconstruct_scene(scan, _settings(), model_paths=[files["model"]])
+    assert job.objects, "the fixture must fit at least one object"
+    return scan, job
+
+
+def _leftovers(folder) -> list[str]:
+    return [n for n in os.listdir(folder) if n.startswith(".")]
+
+
+def test_export_glb_operator_writes_a_file_the_gltf_importer_reads(files, registered_addon, tmp_path):
+    scan, job = _reconstructed(files)
+    out = tmp_path / "room.glb"
+    assert bpy.ops.scan_to_cad.export_glb(filepath=str(out), scan=scan.name) == {"FINISHED"}
+    assert out.is_file() and not _leftovers(tmp_path)
+    expected = {o.name: np.array(o.matrix_world.translation) + OFFSET for o in job.objects}
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(out))
+    meshes = {o.name: o for o in bpy.data.objects if o.type == "MESH"}
+    assert set(meshes) == set(expected)
+    for name, pos in expected.items():
+        assert len(meshes[name].data.vertices) > 0
+        # float32 node matrices in Blender: within a few cm at 5e6 m until the root carries the offset
+        np.testing.assert_allclose(np.array(meshes[name].matrix_world.translation), pos, atol=1.0)
+
+
+def test_export_deviations_ply_csv_txt_read_back(files, registered_addon, tmp_path):
+    import open3d as o3d
+
+    scan, job = _reconstructed(files)
+    dev = np.empty(len(scan.data.vertices), dtype=np.float32)
+    scan.data.attributes[jobs.DEVIATION_ATTRIBUTE].data.foreach_get("value", dev)
+    cluster = np.empty(len(dev), dtype=np.int32)
+    scan.data.attributes[jobs.CLUSTER_ATTRIBUTE].data.foreach_get("value", cluster)
+    assert (dev >= 0).any() and (dev < 0).any()
+    for fmt in (".ply", ".csv", ".txt"):
+        assert bpy.ops.scan_to_cad.export_deviations(filepath=str(tmp_path / f"dev{fmt}"), file_format=fmt,
+                                                     scan=scan.name) == {"FINISHED"}
+    assert not _leftovers(tmp_path)
+    # The project's reader: the points in the file's coordinates (float64), the colours.
+    back = io_scan.read_scan(str(tmp_path / "dev.ply"))
+    np.testing.assert_allclose(back.points + back.offset, files["points"], atol=1e-4)
+    np.testing.assert_allclose(back.colors, np.round(files["colors"] * 255) / 255, atol=1e-6)
+    # open3d reads the scalar fields as CloudCompare does (by name).
+    pc = o3d.t.io.read_point_cloud(str(tmp_path / "dev.ply"))
+    got_dev = pc.point["scalar_deviation"].numpy().ravel()
+    np.testing.assert_array_equal(np.isnan(got_dev), dev < 0)
+    np.testing.assert_allclose(got_dev[dev >= 0], dev[dev >= 0])
+    np.testing.assert_array_equal(pc.point["scalar_cluster"].numpy().ravel(), cluster)
+    for fmt, sep in ((".csv", ","), (".txt", None)):
+        text = (tmp_path / f"dev{fmt}").read_text().splitlines()
+        assert text[0].lower().lstrip("/") == (sep or " ").join(export_ops.DEVIATION_COLUMNS)
+        table = np.loadtxt(tmp_path / f"dev{fmt}", delimiter=sep, skiprows=1)
+        np.testing.assert_allclose(table[:, :3], files["points"], atol=1e-4)
+        np.testing.assert_array_equal(table[:, 3:6], np.round(files["colors"] * 255))
+        np.testing.assert_array_equal(np.isnan(table[:, 6]), dev < 0)
+        np.testing.assert_allclose(table[dev >= 0, 6], dev[dev >= 0], atol=1e-6)
+        np.testing.assert_array_equal(table[:, 7], cluster)
+
+
+def test_exports_refuse_cleanly_and_never_leave_half_a_file(files, registered_addon, tmp_path, monkeypatch):
+    scan = jobs.import_scan(files["scan"])
+    with pytest.raises(ScanToCADError, match="no deviations yet"):
+        export_ops.export_deviations(str(tmp_path / "a.ply"), scan)
+    with pytest.raises(ScanToCADError, match="no fitted objects"):
+        export_ops.export_reconstruction_glb(str(tmp_path / "a.glb"), scan)
+    bpy.context.view_layer.objects.active = scan
+    assert not bpy.ops.scan_to_cad.export_deviations.poll()
+    with pytest.raises(ScanToCADError, match="must be one of"):
+        export_ops.export_deviations(str(tmp_path / "a.las"), scan)
+    scan, _ = _reconstructed(files)
+    target = tmp_path / "kept.ply"
+    target.write_bytes(b"the user's old file")
+
+    def dies(path, *table):
+        with open(path, "wb") as f:
+            f.write(b"ply\nformat binary_little_endian 1.0\n")
+        raise ScanToCADError("disk full")
+
+    monkeypatch.setattr(export_ops, "write_deviations", dies)
+    with pytest.raises(ScanToCADError, match="disk full"):
+        export_ops.export_deviations(str(target), scan)
+    assert target.read_bytes() == b"the user's old file" and not _leftovers(tmp_path)
+    monkeypatch.undo()
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if not os.access(ro, os.W_OK):  # root writes anywhere: nothing to check then
+            with pytest.raises(ScanToCADError, match="Cannot write"):
+                export_ops.export_deviations(str(ro / "d.ply"), scan)
+    finally:
+        ro.chmod(0o700)
+
+
+def test_menus_panel_and_preferences_register_and_unregister_cleanly():
+    import scan_to_cad
+
+    before = [(lib.name, lib.path) for lib in bpy.context.preferences.filepaths.asset_libraries]
+    scan_to_cad.register()
+    try:
+        assert preferences.SCAN2CAD_AP_preferences.is_registered and export_ops.SCAN2CAD_PT_export.is_registered
+        assert preferences.SCAN2CAD_AP_preferences.bl_idname == "scan_to_cad"
+        draw = bpy.types.TOPBAR_MT_file_export._dyn_ui_initialize()
+        assert export_ops._menu_export in draw
+        lib = preferences.find_asset_library()
+        assert lib is not None and lib.name == preferences.ASSET_LIBRARY
+        assert os.path.samefile(lib.path, preferences.TEMPLATES_DIR)
+        # the add-on is registered, not enabled: the preferences' defaults answer
+        assert preferences.get().deviations_format == ".ply" and preferences.model_paths() is None
+    finally:
+        scan_to_cad.unregister()
+    assert not preferences.SCAN2CAD_AP_preferences.is_registered and not export_ops.SCAN2CAD_PT_export.is_registered
+    assert export_ops._menu_export not in bpy.types.TOPBAR_MT_file_export._dyn_ui_initialize()
+    assert [(lib.name, lib.path) for lib in bpy.context.preferences.filepaths.asset_libraries] == before
+
+
+def test_a_library_the_user_made_is_neither_doubled_nor_removed():
+    import scan_to_cad
+
+    libs = bpy.context.preferences.filepaths.asset_libraries
+    mine = libs.new(name="My Templates", directory=preferences.TEMPLATES_DIR)
+    try:
+        scan_to_cad.register()
+        scan_to_cad.unregister()
+        hits = [lib.name for lib in libs if os.path.realpath(lib.path) == os.path.realpath(preferences.TEMPLATES_DIR)]
+        assert hits == ["My Templates"]
+    finally:
+        libs.remove(mine)
+
+
+def test_the_library_holds_the_templates_as_assets():
+    reg = load_registry()
+    blends = sorted(n for n in os.listdir(preferences.TEMPLATES_DIR) if n.endswith(".blend"))
+    assert blends and os.path.isfile(os.path.join(preferences.TEMPLATES_DIR, "blender_assets.cats.txt"))
+    names = set()
+    for b in blends:
+        with bpy.data.libraries.load(os.path.join(preferences.TEMPLATES_DIR, b), assets_only=True) as (src, _):
+            names |= set(src.node_groups) | set(src.objects)
+    assert {c.node_group for c in reg.subset("furniture")} <= names
+
+
+def test_model_folder_of_the_preferences(files, tmp_path):
+    class Prefs:
+        model_folder = str(tmp_path)
+
+    real = preferences.get
+    preferences.get = lambda context=None: Prefs()
+    try:
+        with pytest.raises(ScanToCADError, match="holds no furniture.onnx or robot.onnx"):
+            preferences.model_paths()
+        shutil.copyfile(files["model"], tmp_path / "furniture.onnx")
+        assert preferences.model_paths() == [str(tmp_path / "furniture.onnx")]
+        assert preferences.model_paths("//x.onnx") == [bpy.path.abspath("//x.onnx")]
+    finally:
+        preferences.get = real
+
+
+def test_reconstruct_reports_the_runs_messages(files, registered_addon, capfd):
+    scan = jobs.import_scan(files["floor"])
+    capfd.readouterr()
+    assert bpy.ops.scan_to_cad.reconstruct(scan=scan.name, model_file=files["model"]) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "Info: Reconstructed 0 object(s)" in out  # Blender prints an operator's reports in background mode
+    assert "Warning: No object-sized clusters were found in the scan" in out
+    reports = []
+    job = jobs.reconstruct_scene(scan, _settings(), model_paths=[files["model"]])
+    reconstruct_ops.report_run(lambda kind, text: reports.append((kind, text)), job)
+    assert job.result.messages and reports == [({"INFO"}, jobs.summary(job))] + [
+        ({"WARNING"}, m) for m in job.result.messages]
