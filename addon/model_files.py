@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import itertools
 import json
 import lzma
 import math
@@ -44,6 +45,7 @@ MAX_LIST = 1_000_000
 MAX_TREE_CELLS = 2 ** 21
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
 
 
 # ------------------------------------------------------------------ reading
@@ -54,9 +56,8 @@ def _fail(kind: str, source: str, field: str, what: str) -> None:
 
 def json_depth(raw: bytes) -> int:
     """Deepest nesting of [ ] and { } in JSON text, brackets inside strings aside (numpy, no recursion)."""
-    a = np.frombuffer(_STRING.sub(b'""', raw), np.uint8)
-    step = ((a == 91) | (a == 123)).astype(np.int64) - ((a == 93) | (a == 125))
-    return int(np.cumsum(step).max(initial=0))
+    a = np.frombuffer(_STRING.sub(b'""', raw).translate(None, _NOT_BRACKETS), np.uint8)
+    return int(np.cumsum(np.where((a == 91) | (a == 123), 1, -1)).max(initial=0))
 
 
 def read_json(path: str, kind: str) -> dict:
@@ -267,8 +268,8 @@ class List(_Spec):
 
 
 class Numbers(_Spec):
-    """A flat list of numbers (whole, or booleans where `whole` is "bool01": 0/1/true/false),
-    checked with numpy: the trees' node lists hold thousands."""
+    """A flat list of numbers (whole ones with `whole`; "bool01": 0 / 1 / false / true), checked
+    in C loops (type set, numpy.fromiter): the trees' node lists hold tens of thousands."""
     def __init__(self, whole: bool | str = False, max_len: int = MAX_LIST):
         self.whole, self.max_len = whole, max_len
 
@@ -277,17 +278,18 @@ class Numbers(_Spec):
             where(field, f"must be a list of numbers, got {_kind_of(v)}")
         if len(v) > self.max_len:
             where(field, f"must have at most {self.max_len} entries, has {len(v)}")
+        allowed = {int, bool} if self.whole else {int, bool, float}
+        kind = "whole numbers" if self.whole else "numbers"
+        if not set(map(type, v)) <= allowed:
+            bad = next(x for x in v if type(x) not in allowed)
+            where(field, f"must be a list of {kind}, one entry is {_kind_of(bad)}")
         try:
-            a = np.asarray(v)
-        except (ValueError, TypeError, OverflowError):
-            a = None
-        if a is None or a.ndim != 1 or (len(v) and a.dtype.kind not in ("biu" if self.whole else "biuf")):
-            bad = [x for x in v if not isinstance(x, int if self.whole else (int, float))][:1]
-            what = _kind_of(bad[0]) if bad else "a number beyond 64 bits"
-            where(field, f"must be a list of {'whole numbers' if self.whole else 'numbers'}, one entry is {what}")
-        if len(v) and a.dtype.kind == "f" and not np.isfinite(a).all():
+            a = np.fromiter(v, np.int64 if self.whole else np.float64, len(v))
+        except OverflowError:
+            where(field, f"must be a list of {kind}, one entry is beyond 64 bits")
+        if not self.whole and not np.isfinite(a).all():
             where(field, "holds a number that is not finite")
-        if self.whole == "bool01" and len(v) and not ((a == 0) | (a == 1)).all():
+        if self.whole == "bool01" and not ((a == 0) | (a == 1)).all():
             where(field, "must hold only 0 / 1 (false / true)")
 
 
@@ -383,7 +385,7 @@ class TreeList(_Spec):
             where(field, f"has {len(v)} trees of up to {cells // max(len(v), 1)} nodes, over the "
                          f"{MAX_TREE_CELLS} cells a set of trees may have")
         for k in keys:
-            flat = [x for t in v for x in t[k]]
+            flat = list(itertools.chain.from_iterable(t[k] for t in v))
             try:
                 TREE.fields[k].check(flat, f"{field}[*].{k}", where)
             except ScanToCADError:
