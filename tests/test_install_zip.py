@@ -1,0 +1,108 @@
+"""The real Linux zip, as a user gets it: tools/build_extension.py builds linux-x64 with its
+wheels (downloaded once into ./wheels/), Blender's own extension installer puts it into a
+temporary user repository, and the installed copy (bl_ext.user_default.scan_to_cad)
+imports the sample scan, reconstructs it and exports the .glb.
+
+The Blender that installs it is a Python that sees nothing but the standard library, bpy
+and numpy (``-S``, PYTHONPATH at links to those two): every other module the add-on loads
+must come from the zip's wheels, so a run-time dependency left out of RUNTIME fails here."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from scan_to_cad.tools import build_extension
+
+from helpers import REPO_ROOT
+
+pytestmark = pytest.mark.slow
+
+INSTALL_SCRIPT = r"""
+import json, os, sys, time
+zip_path, scan, out = sys.argv[1:4]
+import bpy
+t = time.perf_counter()
+result = {"install": sorted(bpy.ops.extensions.package_install_files(
+    repo="user_default", filepath=zip_path, enable_on_install=True))}
+result["install_s"] = time.perf_counter() - t
+name = "bl_ext.user_default.scan_to_cad"
+result["enabled"] = name in bpy.context.preferences.addons
+result["module_file"] = getattr(sys.modules.get(name), "__file__", None)
+jobs = sys.modules[name + ".operators.jobs"]
+t = time.perf_counter()
+result["import"] = sorted(bpy.ops.scan_to_cad.import_scan(filepath=scan))
+scan_obj = bpy.context.view_layer.objects.active
+result["reconstruct"] = sorted(bpy.ops.scan_to_cad.reconstruct(scan=scan_obj.name))
+result["reconstruct_s"] = time.perf_counter() - t
+coll = jobs.cad_collection(scan_obj)
+result["classes"] = sorted(o["s2c_class"] for o in coll.objects) if coll else []
+result["export"] = sorted(bpy.ops.scan_to_cad.export_glb(filepath=out, scan=scan_obj.name))
+result["modules"] = {m: getattr(sys.modules[m], "__file__", None) or "" for m in
+                     ("open3d", "scipy", "onnxruntime", "threadpoolctl", "numpy")}
+print("RESULT " + json.dumps(result))
+"""
+
+
+def _only_bpy_and_numpy(folder) -> str:
+    """A folder with links to this Python's bpy and numpy (and numpy's libraries), nothing else."""
+    os.makedirs(folder)
+    for name in ("bpy", "numpy"):
+        pkg = list(importlib.util.find_spec(name).submodule_search_locations)[0]
+        for path in (pkg, pkg + ".libs"):
+            if os.path.isdir(path):
+                os.symlink(path, os.path.join(folder, os.path.basename(path)))
+    return str(folder)
+
+
+def test_linux_zip_installs_enables_and_reconstructs_the_sample(tmp_path):
+    t0 = time.perf_counter()
+    dist = tmp_path / "dist"
+    r = subprocess.run([sys.executable, os.path.join(REPO_ROOT, "tools", "build_extension.py"),
+                        "--platform", "linux-x64", "-o", str(dist)], capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    (zip_path,) = dist.glob("scan_to_cad-*-linux_x64.zip")
+    assert build_extension.check_zip(str(zip_path)) == []
+    t_build = time.perf_counter() - t0
+    user = tmp_path / "blender_user"
+    user.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
+    env.update(BLENDER_USER_RESOURCES=str(user), PYTHONPATH=_only_bpy_and_numpy(tmp_path / "path"),
+               PYTHONNOUSERSITE="1")
+    glb = tmp_path / "room.glb"
+    r = subprocess.run([sys.executable, "-S", "-c", INSTALL_SCRIPT, str(zip_path),
+                        os.path.join(REPO_ROOT, "samples", "room.ply"), str(glb)],
+                       capture_output=True, text=True, env=env, timeout=900, cwd=str(tmp_path))
+    lines = [line for line in r.stdout.splitlines() if line.startswith("RESULT ")]
+    assert r.returncode == 0 and lines, r.stdout[-4000:] + r.stderr[-4000:]
+    result = json.loads(lines[-1][len("RESULT "):])
+    installed = str(user / "extensions")
+    assert result["install"] == ["FINISHED"] and result["enabled"]
+    assert result["module_file"].startswith(os.path.join(installed, "user_default", "scan_to_cad"))
+    assert result["import"] == ["FINISHED"] and result["reconstruct"] == ["FINISHED"]
+    truth = json.load(open(os.path.join(REPO_ROOT, "samples", "room.json")))
+    assert len(result["classes"]) >= len(truth["instances"]) // 2, result["classes"]
+    assert result["export"] == ["FINISHED"] and glb.stat().st_size > 1000
+    for mod in ("open3d", "scipy", "onnxruntime", "threadpoolctl"):  # from the zip's wheels
+        assert result["modules"][mod].startswith(os.path.join(installed, ".local")), result["modules"]
+    assert not result["modules"]["numpy"].startswith(installed)  # Blender's own
+    print(f"build {t_build:.0f} s, install {result['install_s']:.0f} s, import + reconstruct "
+          f"{result['reconstruct_s']:.0f} s, total {time.perf_counter() - t0:.0f} s")
+
+
+def test_the_isolated_python_really_sees_no_third_party_package(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
+    env.update(PYTHONPATH=_only_bpy_and_numpy(tmp_path / "path"), PYTHONNOUSERSITE="1")
+    code = ("import importlib.util as u, json; print(json.dumps({m: u.find_spec(m) is not None for m in "
+            "('bpy', 'numpy', 'scipy', 'open3d', 'onnxruntime', 'sklearn', 'scan_to_cad', 'pytest')}))")
+    r = subprocess.run([sys.executable, "-S", "-c", code], capture_output=True, text=True, env=env, timeout=60,
+                       cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == {"bpy": True, "numpy": True, "scipy": False, "open3d": False,
+                                    "onnxruntime": False, "sklearn": False, "scan_to_cad": False,
+                                    "pytest": False}
