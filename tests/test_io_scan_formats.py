@@ -62,6 +62,27 @@ def test_damaged_laz_is_one_clear_error(tmp_path):
             assert label == "noise" and np.isfinite(scan.points).all() and scan.n_points >= 2
 
 
+def test_laz_chunk_table_is_checked_before_lazrs(tmp_path):
+    """A chunk count of 2^30 made lazrs allocate 22 GB for the table and abort the process
+    (found by tools/fuzz_readers.py under its memory cap); it is refused before lazrs runs."""
+    import struct
+
+    _write_laz(tmp_path / "s.laz", n=500)
+    raw = bytearray((tmp_path / "s.laz").read_bytes())
+    point_offset = struct.unpack_from("<I", raw, 96)[0]
+    table = struct.unpack_from("<q", raw, point_offset)[0]
+    bad = bytearray(raw)
+    struct.pack_into("<I", bad, table + 4, 1 << 30)
+    (tmp_path / "chunks.laz").write_bytes(bytes(bad))
+    with pytest.raises(ScanToCADError, match="chunk table lists 1073741824 chunks"):
+        read_scan(str(tmp_path / "chunks.laz"))
+    bad = bytearray(raw)
+    struct.pack_into("<q", bad, point_offset, len(raw) + 100)
+    (tmp_path / "where.laz").write_bytes(bytes(bad))
+    with pytest.raises(ScanToCADError, match="chunk table is at byte"):
+        read_scan(str(tmp_path / "where.laz"))
+
+
 # ------------------------------------------------------------------ E57
 
 def _e57_scan(n=1500, seed=0):

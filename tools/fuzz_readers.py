@@ -1,7 +1,8 @@
 """Seeded fuzzing of the scan readers (addon/io_scan/, issue 32).
 
 Mutates small valid files of every format (PLY ascii / little / big endian with faces,
-PCD ascii / binary / binary_compressed, XYZ / PTS / TXT, LAS 1.2 / 1.4, LAZ) and,
+PCD ascii / binary / binary_compressed, XYZ / PTS / TXT, LAS 1.2 / 1.4, LAZ 1.2 / 1.4
+written by laspy with lazrs, E57 with one scan and with two posed scans written by pye57) and,
 when ../shared/realdata is there, real PCL files: bit flips, byte edits, truncations,
 insertions, deletions, header lines duplicated or dropped, header tokens replaced by
 hostile values (negative, 2^31, 2^63, 1.7e308, empty, non-UTF-8), binary integers
@@ -82,6 +83,10 @@ def worker(root: str, mem_mb: int, fault_path: str) -> None:
     _import_root(root)
     import numpy as np
     import laspy  # noqa: F401  (imported before the cap and the clock)
+    try:
+        import pye57  # noqa: F401  (the same, for E57)
+    except ImportError:  # an environment without it: its E57 cases are refused
+        pass
     from scan_to_cad.addon import io_scan
     from scan_to_cad.addon.errors import ScanToCADError
 
@@ -276,6 +281,26 @@ def _lzf_runs(raw: bytes) -> bytes:
     return bytes(out)
 
 
+def _e57_seeds(tmp: str, pts, cols, inten) -> list[tuple[str, str, bytes, float]]:
+    """E57 files written by pye57: one scan with colours and intensity; two scans with poses."""
+    import numpy as np
+    import pye57
+
+    raw = {"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2],
+           "colorRed": (cols[:, 0] * 255).astype(np.uint8), "colorGreen": (cols[:, 1] * 255).astype(np.uint8),
+           "colorBlue": (cols[:, 2] * 255).astype(np.uint8), "intensity": inten.astype(np.float32)}
+    out = []
+    for label, poses in (("e57-one", [None]), ("e57-two-poses", [([0.9, 0.0, 0.0, 0.43589], [2.0, -1.0, 0.5]),
+                                                                   ([1.0, 0.0, 0.0, 0.0], [500000.0, 5e6, 120.0])])):
+        p = os.path.join(tmp, label + ".e57")
+        with pye57.E57(p, mode="w") as f:
+            for pose in poses:
+                kw = {} if pose is None else {"rotation": np.array(pose[0]), "translation": np.array(pose[1])}
+                f.write_scan_raw(raw, **kw)
+        out.append((label, ".e57", open(p, "rb").read(), 0.6))
+    return out
+
+
 def seeds(tmp: str) -> list[tuple[str, str, bytes, float]]:
     """[(label, extension, bytes, weight)] of valid files."""
     import numpy as np
@@ -355,6 +380,10 @@ def seeds(tmp: str) -> list[tuple[str, str, bytes, float]]:
             laz = bytearray(raw)
             laz[104] |= 0x80
             out.append(("laz-flag", ".laz", bytes(laz), 0.3))
+        p = os.path.join(tmp, label + ".laz")
+        las.write(p)  # really compressed (lazrs)
+        out.append((label.replace("las", "laz"), ".laz", open(p, "rb").read(), 0.7))
+    out += _e57_seeds(tmp, pts, cols, inten)
     # real files (PCL's samples): an ascii one cut to 300 points, the compressed ones whole (slow: rare)
     if os.path.isdir(REALDATA):
         for fn in sorted(os.listdir(REALDATA)):

@@ -187,8 +187,11 @@ def _finish(fields: dict, fmt: str, path: str, scale: float = 1.0) -> ScanData:
                 raise UnexpectedReaderError(
                     f"'{name}': the reader produced {key} of shape {np.shape(a)} for {n_total} points."
                 )
-    valid = np.isfinite(xyz).all(axis=1)
-    n_valid = int(valid.sum())
+    if np.isfinite(xyz.sum()):  # one pass: a NaN or infinity anywhere makes the sum non-finite
+        valid, n_valid = None, n_total
+    else:
+        valid = np.isfinite(xyz).all(axis=1)
+        n_valid = int(valid.sum())
     n_invalid = n_total - n_valid
     if n_valid < 2:
         extra = f" ({n_invalid} had NaN or infinite coordinates)" if n_invalid else ""

@@ -91,10 +91,37 @@ def _check_las_header(path: str, name: str) -> None:
             raise ScanToCADError(
                 f"'{name}': the LAS header promises {count} points, more than {body} compressed bytes can hold."
             )
+        _check_laz_chunk_table(path, name, size, point_offset, count)
     elif count * rec_len > body:
         raise ScanToCADError(
             f"'{name}' is truncated: the LAS header promises {count} points but the file holds only "
             f"{body // rec_len}."
+        )
+
+
+def _check_laz_chunk_table(path: str, name: str, size: int, point_offset: int, count: int) -> None:
+    """The LAZ chunk table's place and chunk count against the file: lazrs allocates the table
+    from its stated count before reading it, and a failed allocation aborts the process."""
+    with open(path, "rb") as f:
+        f.seek(point_offset)
+        start = f.read(8)
+        if len(start) < 8:
+            raise ScanToCADError(f"'{name}' is truncated: the LAZ points end before their chunk table's offset.")
+        table = struct.unpack("<q", start)[0]
+        if table == -1:  # written at the end by a streaming writer: its offset is the file's last 8 bytes
+            f.seek(max(0, size - 8))
+            table = struct.unpack("<q", f.read(8).rjust(8, b"\0"))[0]
+        if not point_offset + 8 <= table <= size - 8:
+            raise ScanToCADError(
+                f"'{name}': the LAZ chunk table is at byte {table}, outside the compressed points "
+                f"({point_offset + 8} to {size - 8})."
+            )
+        f.seek(table)
+        version, n_chunks = struct.unpack("<II", f.read(8))
+    if n_chunks > max(count, 1) or n_chunks > table - point_offset:
+        raise ScanToCADError(
+            f"'{name}': the LAZ chunk table lists {n_chunks} chunks, more than the {count} points in "
+            f"{table - point_offset} compressed bytes can make (version {version})."
         )
 
 

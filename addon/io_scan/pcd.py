@@ -238,8 +238,9 @@ def _pcd_binary(f, name: str, lay: _PcdLayout, left: int) -> np.ndarray:
     return np.frombuffer(body, dtype=dtype, count=n)
 
 
-def _pcd_compressed(f, name: str, lay: _PcdLayout, left: int) -> np.ndarray:
-    """The points of a binary_compressed body (sizes, then LZF of each field's values in turn)."""
+def _pcd_compressed(f, name: str, lay: _PcdLayout, left: int) -> dict:
+    """The points of a binary_compressed body (sizes, then LZF of each field's values in turn),
+    as {field: its values} (views of the decoded bytes, no copy)."""
     n, dtype = lay.n, lay.dtype
     sizes_ = f.read(8)
     if len(sizes_) < 8:
@@ -265,13 +266,13 @@ def _pcd_compressed(f, name: str, lay: _PcdLayout, left: int) -> np.ndarray:
     except ValueError as exc:
         raise ScanToCADError(f"'{name}': the compressed body is damaged ({exc}).") from None
     # binary_compressed stores each field's values contiguously (structure of arrays)
-    rec = np.empty(n, dtype=dtype)
+    cols = {}
     pos = 0
     for fn, t, c in zip(lay.names, lay.tcodes, lay.counts):
         vals = np.frombuffer(raw, dtype="<" + t, count=n * c, offset=pos)
-        rec[fn] = vals.reshape(n, c) if c > 1 else vals
+        cols[fn] = vals.reshape(n, c) if c > 1 else vals
         pos += n * np.dtype(t).itemsize * c
-    return rec
+    return cols
 
 
 _PCD_BODIES = {"ascii": (_pcd_ascii, "pcd-ascii"), "binary": (_pcd_binary, "pcd-binary"),
@@ -291,16 +292,13 @@ def _read_pcd(path: str) -> tuple[dict, str]:
     out = _fields_from_columns(lambda k: rec[k], single, dtypes)
     for packed_name in ("rgb", "rgba"):
         if packed_name in single and "colors" not in out:
-            out["colors"] = _unpack_rgb(np.ascontiguousarray(rec[packed_name]).astype(rec.dtype[packed_name]))
+            out["colors"] = _unpack_rgb(np.ascontiguousarray(rec[packed_name]))
     return out, short
 
 
 def _unpack_rgb(packed: np.ndarray) -> np.ndarray:
     """PCL's packed rgb/rgba (float32 or uint32 bits) -> (N, 3) float32 in [0, 1]."""
-    bits = np.ascontiguousarray(packed).view(np.uint32)
-    rgb = np.empty((bits.shape[0], 3), dtype=np.float32)
-    rgb[:, 0] = (bits >> 16) & 0xFF
-    rgb[:, 1] = (bits >> 8) & 0xFF
-    rgb[:, 2] = bits & 0xFF
+    bits = np.ascontiguousarray(packed).view(np.uint32).astype("<u4", copy=False)
+    rgb = bits.view(np.uint8).reshape(-1, 4)[:, 2::-1].astype(np.float32)  # little-endian bytes: b, g, r, a
     rgb /= 255.0
     return rgb
