@@ -271,3 +271,237 @@ class VariedEvaluate:
             return V, F
         V, F = np.asarray(V, float), np.asarray(F)
         return vary_chair(V, F, rng) if self.groups[class_name] == "chairs" else vary_table(V, F, rng)
+
+
+# ------------------------------------------------- training-set variation (generate --variation)
+#: What vary_piece can add or change (a sample's `variation` lists those it applied).
+CHAIR_CHANGES = ("arms_cushion_headrest_castors", "upholstery", "swivel_base", "thickness",
+                 "extra_rail", "missing_rail", "bag", "clothes")
+TABLE_CHANGES = ("drawers_things", "pedestal", "thickness", "extra_rail", "missing_rail")
+
+
+def parts_of(V: np.ndarray, F: np.ndarray) -> list[np.ndarray]:
+    """The mesh's connected parts (faces joined by shared vertices) -> one face-index array each."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(V)
+    rows = np.repeat(F[:, 0], 2)
+    cols = F[:, 1:].ravel()
+    _, lab = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)), directed=False)
+    face_lab = lab[F[:, 0]]
+    order = np.argsort(face_lab, kind="stable")
+    cuts = np.flatnonzero(np.diff(face_lab[order])) + 1
+    return np.split(order, cuts)
+
+
+def _rounded_box(lo, hi, roundness: float, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """An upholstered block: a superellipsoid filling the box lo..hi, its edges rounded more
+    as `roundness` (0..1) grows (0 is nearly a box)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    e = 0.1 + 0.5 * float(roundness)  # superellipsoid exponent: small = boxy
+    u = np.linspace(-np.pi / 2, np.pi / 2, n)
+    v = np.linspace(-np.pi, np.pi, 2 * n, endpoint=False)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+
+    def f(w):
+        return np.sign(w) * np.abs(w) ** e
+
+    x, y, z = f(np.cos(uu)) * f(np.cos(vv)), f(np.cos(uu)) * f(np.sin(vv)), f(np.sin(uu))
+    unit = np.c_[x.ravel(), y.ravel(), z.ravel()]
+    V = 0.5 * (lo + hi) + 0.5 * (hi - lo) * unit
+    F, m = [], 2 * n
+    for a in range(n - 1):
+        for b in range(m):
+            p, q = a * m + b, a * m + (b + 1) % m
+            F += [[p, q + m, p + m], [p, q, q + m]]
+    return V, np.asarray(F, np.int32)
+
+
+def _bar(p0, p1, thickness: float, z0: float) -> tuple[np.ndarray, np.ndarray]:
+    """A horizontal bar of square section from p0 to p1 (x, y) with its underside at z0."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    V, F = _box([0.0, -thickness / 2, 0.0], [1.0, thickness / 2, thickness])
+    d = p1 - p0
+    length = float(np.hypot(*d))
+    c, s = d / max(length, 1e-9)
+    V = V * [length, 1.0, 1.0]
+    V = np.c_[p0[0] + c * V[:, 0] - s * V[:, 1], p0[1] + s * V[:, 0] + c * V[:, 1], z0 + V[:, 2]]
+    return V, F
+
+
+def _part_boxes(V, F, parts):
+    lo = np.array([V[np.unique(F[p])].min(0) for p in parts])
+    hi = np.array([V[np.unique(F[p])].max(0) for p in parts])
+    return lo, hi
+
+
+def _legs(lo, hi, below: float) -> np.ndarray:
+    """Indices of the parts that are legs: on the floor, thin, ending below `below`."""
+    ext = hi - lo
+    return np.flatnonzero((lo[:, 2] < 0.03) & (hi[:, 2] < below) & (ext[:, 2] > 0.15)
+                          & (np.max(ext[:, :2], axis=1) < 0.12))
+
+
+def _rails(lo, hi, below: float) -> np.ndarray:
+    """Indices of the parts that are rails: horizontal bars off the floor, under `below`."""
+    ext = hi - lo
+    return np.flatnonzero((lo[:, 2] > 0.04) & (hi[:, 2] < below) & (ext[:, 2] < 0.07)
+                          & (np.max(ext[:, :2], axis=1) > 0.2) & (np.min(ext[:, :2], axis=1) < 0.07))
+
+
+def _thicken(V, F, parts, rng) -> np.ndarray:
+    """Per part: its thin dimensions (under 60% of its longest) scaled by 0.75-1.35 and the
+    others by 0.98-1.02, about the part's centre (the piece's size, and so its label, kept)."""
+    V = V.copy()
+    for p in parts:
+        vi = np.unique(F[p])
+        if len(vi) < 4:
+            continue
+        pts = V[vi]
+        c = 0.5 * (pts.min(0) + pts.max(0))
+        ext = np.ptp(pts, axis=0)
+        thin = ext < 0.6 * ext.max()
+        scale = np.where(thin, rng.uniform(0.75, 1.35, 3), rng.uniform(0.98, 1.02, 3))
+        V[vi] = c + (pts - c) * scale
+        if pts[:, 2].min() < 0.01:  # a part on the floor stays on it
+            V[vi, 2] += pts[:, 2].min() - V[vi, 2].min()
+    return V
+
+
+def _swivel_base(V, F, parts, plo, phi, zs: float, rng):
+    """An office chair's base in place of the legs: every leg (a thin part on the floor) cut
+    short under the seat (its vertices below it raised to it), then a column, five spokes and
+    castors. None where the piece has no legs."""
+    legs = _legs(plo, phi, np.inf)
+    if len(legs) < 3:
+        return None
+    V = V.copy()
+    cut = zs - 0.03
+    for i in legs:
+        vi = np.unique(F[parts[i]])
+        V[vi, 2] = np.maximum(V[vi, 2], cut)
+    r = rng.uniform(0.26, 0.34)
+    pieces = [(V, F), _cylinder(rng.uniform(0.025, 0.04), 0.08, cut, n=12)]
+    a0 = rng.uniform(0, 2 * np.pi)
+    for k in range(5):
+        a = a0 + 2 * np.pi * k / 5
+        end = np.array([r * np.cos(a), r * np.sin(a)])
+        pieces.append(_bar([0.0, 0.0], end, 0.04, 0.06))
+        pieces.append(_cylinder(0.03, 0.0, 0.06, tuple(end), n=8))
+    return pieces
+
+
+def _upholstery(V, F, zs: float, slo, shi, rng):
+    """A rounded seat block and a padded back: upholstered, as no template is."""
+    th = rng.uniform(0.05, 0.12)
+    out = [_rounded_box([slo[0] - 0.01, slo[1] - 0.02, zs - 0.02], [shi[0] + 0.01, shi[1], zs + th], rng.random())]
+    hi = V.max(0)
+    back = V[(V[:, 1] > hi[1] - 0.12) & (V[:, 2] > zs + 0.1)]
+    if len(back) > 3:
+        blo, bhi = back.min(0), back.max(0)
+        d = rng.uniform(0.04, 0.1)
+        out.append(_rounded_box([blo[0], blo[1] - d, max(blo[2], zs + th)], [bhi[0], bhi[1] + 0.01, bhi[2]],
+                                rng.random()))
+    return out
+
+
+def _clothes(V, zs: float, rng):
+    """A jacket over the back: a thin sheet on each side of the back's top and one over it."""
+    hi = V.max(0)
+    back = V[V[:, 1] > hi[1] - 0.12]
+    if len(back) < 3:
+        return []
+    blo, bhi = back.min(0), back.max(0)
+    w = min(0.5 * (bhi[0] - blo[0]), rng.uniform(0.15, 0.28))  # half its width
+    cx = rng.uniform(-0.05, 0.05)
+    top, drop = bhi[2], rng.uniform(0.25, 0.5)
+    zlow = max(zs + 0.02, top - drop)
+    return [_box([cx - w, blo[1] - 0.03, zlow], [cx + w, blo[1] - 0.015, top + 0.01]),
+            _box([cx - w, bhi[1] + 0.015, zlow - 0.05], [cx + w, bhi[1] + 0.03, top + 0.01]),
+            _box([cx - w, blo[1] - 0.03, top], [cx + w, bhi[1] + 0.03, top + 0.015])]
+
+
+def vary_piece(V, F, group: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """A template mesh varied beyond its template, for training and test sets (datagen
+    --variation): chairs get some of armrests / a cushion / a headrest / castors (vary_chair),
+    upholstered seat and back, an office swivel base, per-part thickness, an extra or a missing
+    rail, a bag on the seat, clothes over the back; tables a drawer unit or things on the top
+    (vary_table), a drawer pedestal on the floor, per-part thickness, an extra or a missing rail.
+    The piece keeps its size, so its label (the template's class and parameters) stays; it
+    stands on z = 0. Returns (V, F, the changes applied, names of CHAIR_/TABLE_CHANGES)."""
+    V, F = np.asarray(V, float), np.asarray(F, np.int64)
+    changes = CHAIR_CHANGES if group == "chairs" else TABLE_CHANGES
+    pick = rng.random(len(changes)) < (0.3 if group == "chairs" else 0.35)
+    if not pick.any():
+        pick[int(rng.integers(len(changes)))] = True
+    chosen = [c for c, p in zip(changes, pick) if p]
+    parts = parts_of(V, F)
+    plo, phi = _part_boxes(V, F, parts)
+    top = V[:, 2].max()
+    zs = (seat_height(V, F) or 0.45) if group == "chairs" else top
+    near = V[np.abs(V[:, 2] - zs) < 0.03]
+    slo, shi = (near.min(0), near.max(0)) if len(near) else (V.min(0), V.max(0))
+    applied: list[str] = []
+    base_F = F
+    extra: list = []
+    if "missing_rail" in chosen:
+        rails = _rails(plo, phi, zs - 0.05 if group == "chairs" else top - 0.08)
+        if len(rails):
+            drop = np.zeros(len(F), bool)
+            drop[parts[int(rng.choice(rails))]] = True
+            base_F = F[~drop]
+            applied.append("missing_rail")
+    if "thickness" in chosen:
+        V = _thicken(V, F, parts, rng)
+        applied.append("thickness")
+    legs = _legs(plo, phi, zs + 0.01 if group == "chairs" else top - 0.02)
+    if "extra_rail" in chosen and len(legs) >= 2:
+        a, b = rng.choice(legs, 2, replace=False)
+        ca, cb = 0.5 * (plo[a] + phi[a]), 0.5 * (plo[b] + phi[b])
+        extra.append(_bar(ca[:2], cb[:2], rng.uniform(0.015, 0.03), rng.uniform(0.08, 0.3)))
+        applied.append("extra_rail")
+    pieces = [(V, base_F)]
+    if "swivel_base" in chosen:
+        swivel = _swivel_base(V, F, parts, plo, phi, zs, rng) if base_F is F else None
+        if swivel is not None:  # (not with a rail gone: the parts' face ids are the whole mesh's)
+            pieces = swivel
+            applied.append("swivel_base")
+    if "upholstery" in chosen:
+        extra += _upholstery(V, F, zs, slo, shi, rng)
+        applied.append("upholstery")
+    if "bag" in chosen:
+        Vb, Fb = other_shape("bag", rng)
+        Vb = Vb * rng.uniform(0.5, 0.8)
+        Vb[:, :2] += [rng.uniform(slo[0] + 0.1, shi[0] - 0.1) if shi[0] - slo[0] > 0.2 else 0.0,
+                      rng.uniform(slo[1] + 0.05, shi[1] - 0.15) if shi[1] - slo[1] > 0.2 else 0.0]
+        Vb[:, 2] += zs
+        extra.append((Vb, Fb))
+        applied.append("bag")
+    if "clothes" in chosen:
+        c = _clothes(V, zs, rng)
+        extra += c
+        applied += ["clothes"] if c else []
+    if "pedestal" in chosen:  # a drawer unit on castors under one end of the top
+        w = rng.uniform(0.3, 0.42)
+        side = rng.choice([-1, 1])
+        lo, hi = V.min(0), V.max(0)
+        if hi[0] - lo[0] > 2.5 * w:
+            x0 = hi[0] - 0.1 - w if side > 0 else lo[0] + 0.1
+            h = top - rng.uniform(0.08, 0.2)
+            extra.append(_box([x0, lo[1] + 0.05, 0.05], [x0 + w, min(hi[1] - 0.05, lo[1] + 0.6), h]))
+            extra += [_cylinder(0.025, 0.0, 0.05, (x, lo[1] + y), n=8) for x in (x0 + 0.04, x0 + w - 0.04)
+                      for y in (0.09, 0.5)]
+            applied.append("pedestal")
+    Vv, Fv = _merge(pieces + extra)
+    if "arms_cushion_headrest_castors" in chosen:
+        Vv, Fv = vary_chair(Vv, Fv, rng)
+        applied.append("arms_cushion_headrest_castors")
+    if "drawers_things" in chosen:
+        Vv, Fv = vary_table(Vv, Fv, rng)
+        applied.append("drawers_things")
+    if not applied:  # what was drawn did not apply (no rail to remove, no legs to swap)
+        Vv, applied = _thicken(Vv, Fv, parts_of(Vv, Fv), rng), ["thickness"]
+    Vv = Vv.copy()
+    Vv[:, 2] -= Vv[:, 2].min()  # castors lift it, a thinner part may not reach the floor: it stands on z = 0
+    return Vv, Fv.astype(np.int32), applied

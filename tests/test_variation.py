@@ -78,3 +78,63 @@ def test_upholstered_chairs_stand_on_the_floor_with_a_seat_below_the_back(sofa):
         assert zs is not None and 0.3 < zs < V[:, 2].max() - 0.2
         width = np.ptp(V[:, 0])
         assert (1.3 < width < 2.3) if sofa else (0.6 < width < 1.05)
+
+
+def _table():
+    """A four-legged stand-in table: legs, a top at 0.75 m, a rail between the front legs."""
+    parts = [va._box([x - 0.03, y - 0.03, 0.0], [x + 0.03, y + 0.03, 0.72])
+             for x in (-0.7, 0.7) for y in (-0.35, 0.35)]
+    parts.append(va._box([-0.75, -0.4, 0.72], [0.75, 0.4, 0.75]))
+    parts.append(va._box([-0.67, -0.37, 0.2], [0.67, -0.33, 0.24]))
+    return va._merge(parts)
+
+
+def _railed_chair():
+    """The stand-in chair with a side rail between its left legs."""
+    return va._merge([_chair(), va._box([-0.21, -0.18, 0.15], [-0.19, 0.18, 0.18])])
+
+
+def test_parts_of_finds_the_connected_parts():
+    V, F = _chair()
+    parts = va.parts_of(V, F)
+    assert len(parts) == 6 and sorted(len(p) for p in parts) == [12] * 6
+    assert np.array_equal(np.sort(np.concatenate(parts)), np.arange(len(F)))
+
+
+@pytest.mark.parametrize("group, make", [("chairs", _railed_chair), ("tables", _table)])
+def test_vary_piece_keeps_the_piece_and_is_seeded(group, make):
+    V, F = make()
+    seen = set()
+    for seed in range(40):
+        V2, F2, applied = va.vary_piece(V, F, group, np.random.default_rng(seed))
+        again = va.vary_piece(V, F, group, np.random.default_rng(seed))
+        assert np.array_equal(V2, again[0]) and np.array_equal(F2, again[1]) and applied == again[2]
+        assert applied and set(applied) <= set(va.CHAIR_CHANGES if group == "chairs" else va.TABLE_CHANGES)
+        assert np.isfinite(V2).all() and F2.min() >= 0 and F2.max() < len(V2)
+        assert V2[:, 2].min() == pytest.approx(0.0, abs=1e-9)  # stands on the floor
+        lo, hi = V2.min(0), V2.max(0)
+        # the same footprint give or take arms and a swivel base; above it, things on the top
+        assert (lo[:2] > V.min(0)[:2] - 0.2).all() and (hi[:2] < V.max(0)[:2] + 0.2).all()
+        assert V.max(0)[2] - 0.05 < hi[2] < V.max(0)[2] + 0.5
+        seen.update(applied)
+        if "missing_rail" in applied and group == "tables":
+            assert not ((V2[:, 2] > 0.19) & (V2[:, 2] < 0.25) & (V2[:, 1] < -0.32)
+                        & (np.abs(V2[:, 0]) < 0.6)).any()  # the front rail is gone
+    changes = va.CHAIR_CHANGES if group == "chairs" else va.TABLE_CHANGES
+    assert seen == set(changes), set(changes) - seen  # 40 seeds reach every change
+
+
+def test_swivel_base_replaces_the_legs_with_five_castors():
+    V, F = _chair()
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        V2, F2, applied = va.vary_piece(V, F, "chairs", rng)
+        if applied == ["swivel_base"]:
+            break
+    else:
+        pytest.fail("no seed gave the swivel base alone")
+    low = V2[V2[:, 2] < 0.061]
+    r = np.hypot(low[:, 0], low[:, 1])
+    assert r.max() == pytest.approx(0.3, abs=0.08)  # the castors' ring
+    legs_left = V2[(V2[:, 2] > 0.1) & (V2[:, 2] < 0.38) & (np.hypot(V2[:, 0], V2[:, 1]) > 0.1)]
+    assert len(legs_left) == 0  # only the column stands between the base and the seat
