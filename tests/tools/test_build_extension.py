@@ -1,8 +1,11 @@
-"""tools/build_extension.py: build the extension zip, validate it with Blender's validator,
-install and enable it through Blender's extension mechanism (as a ``bl_ext`` module) and run
-its import operator."""
+"""tools/build_extension.py: build the extension zip (sources only), validate it with
+Blender's validator, install and enable it through Blender's extension mechanism (as a
+``bl_ext`` module) and run its import operator; the wheel list of every platform against
+check_wheels (tags, Pythons, Blender versions, run-time imports only). The real zip with
+its wheels is installed by tests/test_install_zip.py."""
 from __future__ import annotations
 
+import ast
 import json
 import os
 import subprocess
@@ -84,3 +87,88 @@ def test_install_enable_and_run_operator(built_zip, tmp_path):
     assert result["has_panel"]
     assert result["cli_rc"] == 0 and out.is_file()
     assert result["cli_bad_rc"] == 2
+
+
+def _manifest() -> tuple[str, dict]:
+    import tomllib
+
+    text = open(os.path.join(REPO_ROOT, "blender_manifest.toml")).read()
+    return text, tomllib.loads(text)
+
+
+def test_every_platforms_wheels_pass_the_check():
+    text, manifest = _manifest()
+    assert build_extension.manifest_platforms(text) == ["linux-x64", "windows-x64", "macos-arm64"]
+    assert build_extension.supported_pythons(manifest) == ["3.11", "3.13"]
+    wheels = [os.path.basename(w) for w in build_extension.manifest_wheels(text)]
+    for platform in manifest["platforms"]:
+        mine = build_extension.wheels_for(platform, wheels)
+        assert build_extension.check_wheels(platform, mine, manifest) == [], platform
+        # both Pythons get each compiled package
+        for py in ("cp311", "cp313"):
+            assert any(w.startswith(("open3d-", "open3d_cpu-")) and f"-{py}-" in w for w in mine), (platform, py)
+    never_loaded = ("scikit_learn", "joblib", "ipython", "ipywidgets", "nbformat", "jedi", "jupyter", "flask",
+                    "configargparse", "numpy-")
+    assert not [w for w in wheels if w.lower().startswith(never_loaded)]
+
+
+def test_check_wheels_names_each_problem():
+    _, manifest = _manifest()
+    good = [w for w in build_extension.wheels_for("linux-x64", build_extension.manifest_wheels(_manifest()[0]))]
+    good = [os.path.basename(w) for w in good]
+    assert build_extension.check_wheels("linux-x64", good, manifest) == []
+    bad = good + ["foo-1.0-cp311-cp311-win_amd64.whl", "bar-1.0-cp312-cp312-manylinux_2_28_x86_64.whl",
+                  "numpy-1.26.4-cp311-cp311-manylinux_2_17_x86_64.whl"]
+    bad = [w for w in bad if not (w.startswith("scipy-") and "-cp313-" in w)]
+    problems = build_extension.check_wheels("linux-x64", bad, manifest)
+    assert any("foo-1.0" in p and "not linux-x64" in p for p in problems)
+    assert any("bar-1.0" in p and "none of the supported Pythons" in p for p in problems)
+    assert any("numpy" in p and "Blender ships" in p for p in problems)
+    assert "no wheel of scipy for Python 3.13 on linux-x64" in problems
+    # abi3 wheels serve later Pythons, pure ones every Python 3
+    assert build_extension.wheel_runs_on_python("cp310", "abi3", "3.13")
+    assert not build_extension.wheel_runs_on_python("cp311", "cp311", "3.13")
+    assert build_extension.wheel_runs_on_python("py2.py3", "none", "3.11")
+    assert build_extension.wheel_platforms("macosx_10_9_universal2") == {"macos-arm64", "macos-x64"}
+
+
+def test_blender_versions_and_pythons_agree():
+    _, manifest = _manifest()
+    assert manifest["blender_version_min"] == "5.0.0" and manifest["blender_version_max"] == "5.4.0"
+    for lo, hi in (("4.2.0", "5.4.0"), ("5.0.0", "5.5.0")):
+        with pytest.raises(ValueError):
+            build_extension.supported_pythons({"blender_version_min": lo, "blender_version_max": hi})
+    assert build_extension.supported_pythons({"blender_version_min": "5.1.0", "blender_version_max": "5.2.0"}) \
+        == ["3.13"]
+    problems = build_extension.check_wheels("linux-x64", [], {"blender_version_min": "5.0.0"})
+    assert problems and "blender_version_max" in problems[0]
+
+
+def _third_party_imports() -> set[str]:
+    """Top-level modules the add-on's own code imports (the packaged sources), stdlib left out."""
+    found = set()
+    for top in ("addon", "operators", "cli.py", "__init__.py", "__main__.py"):
+        path = os.path.join(REPO_ROOT, top)
+        files = [path] if path.endswith(".py") else [os.path.join(d, f) for d, _, fs in os.walk(path)
+                                                     for f in fs if f.endswith(".py")]
+        for f in files:
+            for node in ast.walk(ast.parse(open(f, encoding="utf-8").read())):
+                if isinstance(node, ast.Import):
+                    found |= {a.name.split(".")[0] for a in node.names}
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    found.add(node.module.split(".")[0])
+    return {m for m in found if m not in sys.stdlib_module_names and m != "__future__"}
+
+
+def test_the_wheels_cover_every_import_of_the_add_on():
+    from importlib.metadata import packages_distributions
+
+    dists = packages_distributions()
+    blender = {"bpy", "bpy_extras", "mathutils", "numpy", "addon_utils", "gpu", "bmesh"}
+    optional = {"lzf"}  # io_scan/pcd.py: python-neo-lzf's C decoder where installed, else numpy's
+    wanted = _third_party_imports() - blender - optional
+    assert {"open3d", "scipy", "onnxruntime", "laspy", "threadpoolctl"} <= wanted
+    runtime = {n.lower() for n in build_extension.RUNTIME}
+    for module in sorted(wanted):
+        names = {d.lower() for d in dists.get(module, [])}
+        assert names & runtime, f"{module} is imported by the add-on but no RUNTIME wheel provides it"
