@@ -17,7 +17,7 @@ FORMAT = "scan_to_cad.batch/1"
 NOT_RUN = "not run: the batch stopped before this scan"
 CSV_COLUMNS = ("name", "status", "message", "objects", "classes", "unidentified", "seconds_total",
                "seconds_import", "seconds_reconstruct", "seconds_write", "seconds_render", "attempts",
-               "size_bytes", "sha256", "settings_hash", "input")
+               "peak_memory_mb", "size_bytes", "sha256", "settings_hash", "input")
 OUTPUT_KINDS = {"blend": ".blend", "glb": ".glb", "report": ".json", "preview": ".png"}
 
 
@@ -29,7 +29,8 @@ def settings_hash(settings, options: dict) -> str:
 
 def output_paths(out_dir: str, name: str, options: dict) -> dict[str, str]:
     """{kind: absolute path} of the outputs a scan's job writes (blend and report always)."""
-    wanted = ["blend", "report"] + (["glb"] if options.get("glb") else []) + (["preview"] if options.get("render") else [])
+    wanted = ["blend", "report", *(["glb"] if options.get("glb") else []),
+              *(["preview"] if options.get("render") else [])]
     return {k: os.path.join(out_dir, name, f"{name}{OUTPUT_KINDS[k]}") for k in wanted}
 
 

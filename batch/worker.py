@@ -4,6 +4,7 @@ engine runs it in a worker process (serve), the Ray engine as an actor (engines.
 from __future__ import annotations
 
 import os
+import resource
 import signal
 import sys
 import time
@@ -75,6 +76,7 @@ class Worker:
             row["seconds"] = {"import": res.timings.get("import", 0.0), "reconstruct": r.timings.get("total", 0.0),
                               "write": res.timings.get("write", 0.0), "render": res.timings.get("render", 0.0)}
         row["seconds"]["total"] = time.perf_counter() - t0
+        row["peak_memory_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # the worker's so far
         row["seconds"] = {k: round(v, 3) for k, v in row["seconds"].items()}
         self.served += 1
         print(f"[worker {os.getpid()}] {row['status']} {name} in {row['seconds']['total']:.1f} s"

@@ -61,8 +61,8 @@ def _temporaries(folder) -> list[str]:
 
 
 def _comparable(row: dict) -> dict:
-    """A row without what differs from run to run (timings, which worker, how many attempts)."""
-    return {k: v for k, v in row.items() if k not in ("seconds", "worker", "attempts")}
+    """A row without what differs from run to run (timings, which worker, attempts, its memory)."""
+    return {k: v for k, v in row.items() if k not in ("seconds", "worker", "attempts", "peak_memory_mb")}
 
 
 @pytest.fixture(scope="module")
@@ -189,6 +189,11 @@ def test_usage_errors_exit_2_with_one_line(scans, tmp_path):
         r = _batch(*args, timeout=60)
         assert r.returncode == 2 and text in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
     assert not os.path.exists(tmp_path / "o")
+    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "scan_to_cad", "batch", str(tmp_path / "missing.ply"),
+                        "-o", str(tmp_path / "o")], capture_output=True, text=True, timeout=60, cwd=REPO_ROOT)
+    imported = {line.rsplit("|", 1)[-1].strip() for line in r.stderr.splitlines() if "|" in line}
+    assert r.returncode == 2 and "numpy" in imported  # the parent checks its arguments without these:
+    assert not imported & {"bpy", "open3d", "onnxruntime", "ray"}
     (tmp_path / "empty").mkdir()
     r = _batch(tmp_path / "empty", "-o", tmp_path / "o", timeout=60)
     assert r.returncode == 2 and "No scans found" in r.stderr
