@@ -156,6 +156,7 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
     old = cad_collection(obj)
     coll = bpy.data.collections.new(f"{obj.name} CAD")
     coll["s2c_scan"] = obj.name
+    coll["s2c_offset"] = [float(v) for v in obj.get("s2c_offset", (0.0, 0.0, 0.0))]  # file = local + offset
     made = []
     try:
         for i, fo in enumerate(result.objects):

@@ -129,5 +129,13 @@ def test_shifted_sample_round_trip(tmp_path):
     root = g_doc["nodes"][g_doc["scenes"][0]["nodes"][0]]
     assert root["extras"][glb.OFFSET_KEY] == offset.tolist()
     assert np.abs(g_glb - l_glb - offset).max() < 0.001  # georeferencing adds nothing
+    # the .blend keeps the offset on the scan and on its CAD collection
+    probe = ("import bpy, json, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); "
+             "print(json.dumps([list(bpy.data.objects['geo']['s2c_offset']), "
+             "list(bpy.data.collections['geo CAD']['s2c_offset'])]))")
+    r = subprocess.run([sys.executable, "-c", probe, str(tmp_path / "geo" / "r.blend")], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == [offset.tolist(), offset.tolist()]
     # against the unshifted room: the same objects, as far as the pipeline is translation-invariant
     assert np.abs(g_pos - SHIFT - np.array([o["position_file"] for o in u["objects"]])).max() < 0.01

@@ -122,7 +122,10 @@ _INTENSITY_NAMES = ("intensity", "scalar_intensity", "i", "reflectance")
 
 def _fields_from_columns(get, names: set, dtypes: dict) -> dict:
     """Pick xyz / colours / normals / intensity from named columns (each (N,))."""
-    out: dict = {"xyz": np.column_stack([get("x"), get("y"), get("z")]).astype(np.float64)}
+    xyz = np.empty((len(get("x")), 3), dtype=np.float64)  # filled column by column: one copy, not two
+    for j, k in enumerate("xyz"):
+        xyz[:, j] = get(k)
+    out: dict = {"xyz": xyz}
     for trio in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
         if all(t in names for t in trio):
             out["colors"] = np.column_stack([_color_scale(get(t), dtypes[t]) for t in trio])
