@@ -174,7 +174,7 @@ def cmd_rooms(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------- generate
 
-GENERATE_MODES = ("as-scanned", "hpr", "full", "mixed")
+GENERATE_MODES = ("as-scanned", "hpr", "full", "mixed", "fused")
 
 
 def add_generate(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -197,6 +197,13 @@ def add_generate(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--sensor", default="kinect", metavar="kinect|laser", help="virtual sensor (default kinect)")
     p.add_argument("--shard-size", default="256", metavar="M", help="samples per shard file (default 256)")
     p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
+    p.add_argument("--variation", default="0", metavar="SHARE",
+                   help="share of chairs and tables varied beyond their template (arms, upholstery, swivel "
+                        "bases, rails, things on them), labelled as the template (default 0)")
+    p.add_argument("--realism", default="", metavar="LIST",
+                   help="as-scanned frames with Kinect v1 effects: all, or any of quantise,flying,dropout")
+    p.add_argument("--coords", default="template", metavar="template|camera",
+                   help="camera: single frames in the camera's own axes (x right, y down, z forward)")
 
     def one_line_error(message: str):  # a missing option, say: one line, exit 2
         print(f"error: generate: {message} (see python -m scan_to_cad generate --help)", file=sys.stderr)
@@ -226,6 +233,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
     shard_size = _whole("shard-size", args.shard_size, 1)
     if args.mode not in GENERATE_MODES:
         raise ScanToCADError(f"--mode must be one of {', '.join(GENERATE_MODES)}, got '{args.mode}'.")
+    try:
+        variation = float(args.variation)
+    except ValueError:
+        raise ScanToCADError(f"--variation must be a number from 0 to 1, got '{args.variation}'.") from None
+    realism = [r.strip() for r in args.realism.split(",") if r.strip()]
+    if realism == ["all"]:
+        from .addon.scanner import REALISM as realism
     from .addon import interrupts
     from .operators import jobs  # imports bpy
 
@@ -235,7 +249,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         manifest = jobs.generate_training_data(
             args.out, classes=args.classes, count=count, seed=seed, mode=args.mode, n_points=points,
             sensor=args.sensor, workers=workers, shard_size=shard_size, overwrite=args.overwrite,
-            progress=log_progress)
+            progress=log_progress, variation=variation, realism=realism, coords=args.coords)
     except KeyboardInterrupt as exc:
         line, code = interrupts.message(exc)
         print(f"{line}; the shards written so far were deleted", file=sys.stderr)

@@ -21,13 +21,15 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from . import scanner
+from . import scanner, variation as variation_mod
 from .errors import Cancel, Cancelled, Progress, ScanToCADError
 from .registry import Registry, TemplateClass, load_registry
 
 Evaluate = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
-MODES = ("as-scanned", "hpr", "full", "mixed")
+MODES = ("as-scanned", "hpr", "full", "mixed", "fused")
+COORDS = ("template", "camera")
+FUSED_VOXEL = 0.015  # TSDF voxel (m) of the fused mode, as tools/bench_real fuses its real-world scans
 MIXED_AS_SCANNED = 0.4  # the paper: 40% of the virtually generated clouds replaced by as-scanned ones
 MAX_SENSORS = 3
 _MIN_HITS = 64
@@ -41,18 +43,33 @@ def sample_seed(seed: int, class_index: int, sample_index: int) -> int:
 
 
 def make_object_sample(cls: TemplateClass, evaluate: Evaluate, seed: int, mode: str = "as-scanned",
-                       n_points: int = 4096, sensor: str = "kinect", nthreads: int = 0) -> dict:
+                       n_points: int = 4096, sensor: str = "kinect", nthreads: int = 0, *,
+                       variation: float = 0.0, realism: Sequence[str] = (), coords: str = "template") -> dict:
     """One labelled object cloud.
 
-    Returns {"points" (P,3) float32 template space, "class_name", "group", "params" (k,)
-    float64 (registry order), "sensor_poses" (s,4,4) float64 camera-to-world (s = 0 for
-    full surface samples), "seed", "as_scanned" bool, "n_hits" (points before resampling)}.
+    `variation`: the share of chairs and tables varied beyond their template
+    (variation.vary_piece: arms, upholstery, swivel bases, rails, things on them...), still
+    labelled with the template's class and parameters. `realism`: scanner.REALISM effects of
+    the as-scanned frames (scanner.scan_frames in place of scan_mesh). Mode "fused": 3 views
+    integrated into a TSDF volume (scanner.fused_scan, Kinect-quantised), the mesh's vertices.
+    `coords` "camera": a single frame (fused: the first view's frame) in the camera's own axes
+    (x right, y down, z forward), sensor_poses[0] taking it back to template space.
+
+    Returns {"points" (P,3) float32 template space (or camera, above), "class_name", "group",
+    "params" (k,) float64 (registry order), "sensor_poses" (s,4,4) float64 camera-to-world
+    (s = 0 for full surface samples), "seed", "as_scanned" bool, "n_hits" (points before
+    resampling), "variation" (the changes vary_piece made, [] for the template itself)}.
     """
     if mode not in MODES:
         raise ScanToCADError(f"Unknown generation mode '{mode}'; choose one of {', '.join(MODES)}")
     rng = np.random.default_rng(seed)
     params = cls.sample(rng)
     V, F = evaluate(cls.name, params)
+    varied: list[str] = []
+    if variation > 0 and cls.group in ("chairs", "tables"):
+        vrng = np.random.default_rng([int(seed), 1])  # a stream of its own: rng's draws stay as without it
+        if vrng.random() < variation:
+            V, F, varied = variation_mod.vary_piece(V, F, cls.group, vrng)
     if mode == "mixed":
         mode = "as-scanned" if rng.random() < MIXED_AS_SCANNED else "full"
     poses = np.empty((0, 4, 4))
@@ -63,8 +80,16 @@ def make_object_sample(cls: TemplateClass, evaluate: Evaluate, seed: int, mode: 
         lo, hi = scanner.mesh_bounds(V)
         center = 0.5 * (lo + hi)
         for _attempt in range(8):
-            poses = scanner.random_sensor_poses(rng, center)
-            if mode == "as-scanned":
+            n_views = MAX_SENSORS if mode == "fused" else 1 if coords == "camera" else None
+            poses = scanner.random_sensor_poses(rng, center, n=n_views)
+            if mode == "fused":
+                raw, info = scanner.fused_scan(V, F, poses, sensor, rng, voxel=FUSED_VOXEL, bounds=(lo - 0.05, hi + 0.05))
+                n_hits = info["n_points"]
+            elif mode == "as-scanned" and realism:
+                raw, info = scanner.scan_frames(V, F, poses, sensor, rng, realism=realism, max_points=n_points,
+                                                nthreads=nthreads)
+                n_hits = info["n_hits"]
+            elif mode == "as-scanned":
                 raw, info = scanner.scan_mesh(V, F, poses, sensor, rng, max_points=n_points, nthreads=nthreads)
                 n_hits = info["n_hits"]
             else:
@@ -76,9 +101,11 @@ def make_object_sample(cls: TemplateClass, evaluate: Evaluate, seed: int, mode: 
         else:
             raise ScanToCADError(f"{cls.name}: no sensor position saw the object (params {params})")
         pts, _ = scanner.resample(raw, n_points, rng)
+        if coords == "camera":
+            pts = scanner.to_camera(pts, poses[0])
     return {"points": pts.astype(np.float32), "class_name": cls.name, "group": cls.group,
             "params": params, "sensor_poses": poses, "seed": int(seed),
-            "as_scanned": mode != "full", "n_hits": int(n_hits)}
+            "as_scanned": mode != "full", "n_hits": int(n_hits), "variation": varied}
 
 
 # --------------------------------------------------------------------------- files
@@ -123,12 +150,15 @@ def _build_shard(classes: Sequence[TemplateClass], jobs, settings: dict, evaluat
            "params": np.full((m, K), np.nan, np.float32), "as_scanned": np.empty(m, bool),
            "seed": np.empty(m, np.int64), "sensor_poses": np.full((m, MAX_SENSORS, 4, 4), np.nan, np.float32),
            "n_hits": np.empty(m, np.int32)}
+    options = {k: settings[k] for k in ("variation", "realism", "coords") if k in settings}
+    if "variation" in options:
+        out["varied"] = np.zeros(m, bool)  # only in such sets: a default set's bytes stay as they were
     for j, (c, i) in enumerate(jobs):
         if cancel is not None and cancel():
             raise Cancelled()
         cls = classes[c]
         s = make_object_sample(cls, evaluate, sample_seed(settings["seed"], c, i), settings["mode"],
-                               P, settings["sensor"], nthreads=settings.get("nthreads", 0))
+                               P, settings["sensor"], nthreads=settings.get("nthreads", 0), **options)
         out["points"][j] = s["points"]
         out["class_index"][j] = c
         out["params"][j, :len(s["params"])] = s["params"]
@@ -136,6 +166,8 @@ def _build_shard(classes: Sequence[TemplateClass], jobs, settings: dict, evaluat
         out["seed"][j] = s["seed"]
         out["sensor_poses"][j, :len(s["sensor_poses"])] = s["sensor_poses"]
         out["n_hits"][j] = s["n_hits"]
+        if "varied" in out:
+            out["varied"][j] = bool(s["variation"])
     return out
 
 
@@ -220,7 +252,8 @@ def remove_dataset(out_dir: str, strict: bool = True) -> None:
 
 def check_dataset_request(out_dir: str, classes, count: int, seed: int, mode: str, n_points: int,
                           workers: int, shard_size: int, sensor: str, overwrite: bool,
-                          registry: Registry) -> tuple[list[TemplateClass], str]:
+                          registry: Registry, variation: float = 0.0, realism: Sequence[str] = (),
+                          coords: str = "template") -> tuple[list[TemplateClass], str]:
     """Every check of a data set request before anything is written (the arguments of
     operators.jobs.generate_training_data) -> (the classes, the absolute output folder).
     A folder that already holds a data set is refused unless `overwrite`."""
@@ -232,7 +265,7 @@ def check_dataset_request(out_dir: str, classes, count: int, seed: int, mode: st
         raise ScanToCADError(f"The seed must be a whole number >= 0, got {seed!r}.")
     if mode not in MODES:
         raise ScanToCADError(f"Unknown generation mode '{mode}'; choose one of {', '.join(MODES)}.")
-    scanner.get_sensor(sensor)
+    check_options(mode, sensor, variation, realism, coords)
     selected = resolve_classes(classes, registry)
     names = [c.name for c in selected]
     if not names:
@@ -253,12 +286,37 @@ def check_dataset_request(out_dir: str, classes, count: int, seed: int, mode: st
     return selected, out_dir
 
 
+def check_options(mode: str, sensor: str, variation: float = 0.0, realism: Sequence[str] = (),
+                  coords: str = "template") -> None:
+    """The realism options of a data set request (make_object_sample): a clear error for each."""
+    if isinstance(variation, bool) or not isinstance(variation, (int, float)) or not 0.0 <= variation <= 1.0:
+        raise ScanToCADError(f"The variation share must be a number from 0 to 1, got {variation!r}.")
+    unknown = sorted(set(realism) - set(scanner.REALISM))
+    if isinstance(realism, str) or unknown:
+        raise ScanToCADError(f"Unknown sensor realism {realism if isinstance(realism, str) else ', '.join(unknown)}; "
+                             f"choose from {', '.join(scanner.REALISM)}.")
+    if coords not in COORDS:
+        raise ScanToCADError(f"Unknown coordinates '{coords}'; choose one of {', '.join(COORDS)}.")
+    pinhole = scanner.get_sensor(sensor).kind == "pinhole"
+    if (realism or mode == "fused") and not pinhole:
+        raise ScanToCADError(f"Sensor realism and the fused mode need a depth camera (kinect), not '{sensor}'.")
+    if realism and mode not in ("as-scanned", "mixed"):
+        raise ScanToCADError(f"Sensor realism applies to the as-scanned clouds (mode as-scanned or mixed), "
+                             f"not to mode '{mode}'.")
+    if coords == "camera" and mode not in ("as-scanned", "fused"):
+        raise ScanToCADError(f"Camera coordinates need a scan from a camera (mode as-scanned or fused), "
+                             f"not mode '{mode}'.")
+
+
 def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: int, out_dir: str,
                      seed: int = 0, mode: str = "mixed", n_points: int = 4096, workers: int = 2,
                      shard_size: int = 256, *, evaluate_factory, sensor: str = "kinect",
                      progress: Progress | None = None, cancel: Cancel | None = None,
-                     registry: Registry | None = None) -> dict:
+                     registry: Registry | None = None, variation: float = 0.0,
+                     realism: Sequence[str] = (), coords: str = "template") -> dict:
     """Write shard_00000.npz ... + manifest.json (docs/DESIGN.md) into out_dir; returns the manifest.
+    `variation`, `realism`, `coords`: make_object_sample's; off (the defaults) they leave the
+    settings, the shards and so the bytes as they were without them.
 
     Every sample's seed derives from (seed, class index, sample index), and samples are
     ordered by (sample index, class index), so the bytes do not depend on `workers`.
@@ -279,8 +337,15 @@ def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: in
         os.makedirs(out_dir, exist_ok=True)
     except OSError as exc:
         raise ScanToCADError(f"Cannot create the output folder {out_dir}: {exc}") from exc
+    check_options(mode, sensor, variation, realism, coords)
     settings = {"seed": int(seed), "mode": mode, "n_points": int(n_points), "sensor": sensor,
                 "count_per_class": int(count_per_class), "shard_size": int(shard_size)}
+    if variation:
+        settings["variation"] = float(variation)
+    if realism:
+        settings["realism"] = [r for r in scanner.REALISM if r in realism]  # canonical order
+    if coords != "template":
+        settings["coords"] = coords
     shards = _shard_jobs(len(classes), count_per_class, shard_size)
     names = [c.name for c in classes]
     paths = [os.path.join(out_dir, f"shard_{k:05d}.npz") for k in range(len(shards))]

@@ -543,3 +543,160 @@ def fused_scan(V, F, poses, sensor: str | Sensor, rng: np.random.Generator, *, v
 
 
 __all__ = list(__all__) + ["kinect_quantise", "depth_image", "fused_scan"]
+
+
+# ---------------------------------------------------------------- sensor realism (generate --realism)
+#: What scan_frames can model beyond scan_mesh's noise, grazing dropout and outliers.
+REALISM = ("quantise", "flying", "dropout")
+_EDGE_JUMP = 0.05     # a depth step (m, or 3% of the depth if more) that makes a depth edge
+_FLYING_SHARE = 0.5   # share of the background pixels at an edge that return a mixed depth
+_DARK_SHARE, _GLOSSY_SHARE = 0.15, 0.15  # share of a mesh's parts that are dark / glossy
+
+
+def part_materials(V, F, rng: np.random.Generator) -> np.ndarray:
+    """Per face 0 (matte), 1 (dark) or 2 (glossy), drawn per connected part of the mesh (a
+    leg, a top), as a real piece has black metal legs or a varnished top."""
+    from .variation import parts_of
+
+    V, F = _check_mesh(V, F)
+    mat = np.zeros(len(F), np.int8)
+    for p in parts_of(V, F):
+        u = rng.random()
+        mat[p] = 1 if u < _DARK_SHARE else 2 if u < _DARK_SHARE + _GLOSSY_SHARE else 0
+    return mat
+
+
+def _material_drop(mat, z, ang, rng) -> np.ndarray:
+    """Which hits a dark or glossy surface loses: dark ones return too little light, more so
+    with range (20% at 1 m, 50% at 2 m, 80% at 3 m); glossy ones mirror the projector's
+    pattern away near normal incidence (under 20 deg: 90%) and at grazing angles (over 60 deg: 50%)."""
+    p = np.zeros(len(z))
+    dark, glossy = mat == 1, mat == 2
+    p[dark] = np.clip(0.3 * z[dark] - 0.1, 0.05, 0.9)
+    p[glossy] = np.where(ang[glossy] < 20.0, 0.9, np.where(ang[glossy] > 60.0, 0.5, 0.05))
+    return rng.random(len(z)) < p
+
+
+def _flying_pixels(z: np.ndarray, background: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Kinect-style flying pixels: a pixel beside a depth edge, on its far side (a farther
+    surface, or nothing), returns with probability _FLYING_SHARE a depth between the edge's
+    near surface and its own: its hit, else its `background` depth (the floor behind), else
+    0.2-1 m behind. z, background (h, w) depth, 0 = none -> (z with them, their mask)."""
+    near = np.zeros_like(z)
+    h, w = z.shape
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        nb = np.zeros_like(z)  # the neighbour's depth at each pixel
+        nb[max(dy, 0):h + min(dy, 0), max(dx, 0):w + min(dx, 0)] = \
+            z[max(-dy, 0):h + min(-dy, 0), max(-dx, 0):w + min(-dx, 0)]
+        edge = (nb > 0) & ((z == 0) | (z - nb > np.maximum(_EDGE_JUMP, 0.03 * nb)))
+        near = np.where(edge & ((near == 0) | (nb < near)), nb, near)
+    fly = (near > 0) & (rng.random(z.shape) < _FLYING_SHARE)
+    far = np.where(z > 0, z, np.where(background > near, background, near + rng.uniform(0.2, 1.0, z.shape)))
+    u = rng.uniform(0.05, 0.95, z.shape)
+    return np.where(fly, near + u * (far - near), z), fly
+
+
+def scan_frames(V, F, poses, sensor: str | Sensor, rng: np.random.Generator, *,
+                realism: Sequence[str] = REALISM, materials: np.ndarray | None = None,
+                floor_z: float | None = 0.0, max_points: int | None = None,
+                nthreads: int = 0) -> tuple[np.ndarray, dict]:
+    """Depth frames of a mesh from each pose, as a Kinect v1 makes them, back-projected to points.
+
+    Like scan_mesh (range-dependent noise along the optical axis, grazing dropout, 1%
+    scattered outliers) but frame by frame, so that the effects of neighbouring pixels exist:
+    `realism` any of REALISM: "quantise" the depth to the Kinect v1 disparity steps
+    (kinect_quantise), "flying" pixels at depth edges (_flying_pixels), "dropout" of hits on dark
+    and glossy parts (`materials` per face, part_materials by default). Each frame is the
+    pixel window the mesh projects to; with `max_points` it is cast at every k-th row and
+    column (a coarser sensor of the same view) so that about 1.3 x max_points hits remain.
+    `floor_z`: the height of the floor behind the mesh (an object sample stands on z = 0; the
+    floor itself is not returned), where flying pixels beside the mesh end; None: nothing.
+
+    Returns points (N,3) float64 world coordinates and info {"sensor_index" (N,) int16,
+    "outlier" (N,) bool (flying pixels and scattered points), "n_hits", "n_points", "stride"}.
+    """
+    import open3d as o3d
+
+    sensor = get_sensor(sensor)
+    if sensor.kind != "pinhole":
+        raise ScanToCADError(f"Sensor realism (quantise, flying pixels, dropouts) needs a depth camera; "
+                             f"'{sensor.name}' is a {sensor.kind} scanner")
+    unknown = sorted(set(realism) - set(REALISM))
+    if unknown:
+        raise ScanToCADError(f"Unknown sensor realism {', '.join(unknown)}; choose from {', '.join(REALISM)}")
+    V, F = _check_mesh(V, F)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    if "dropout" in realism and materials is None:
+        materials = part_materials(V, F, rng)
+    scene = _make_scene(V, F)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    views = []
+    for s, pose in enumerate(poses):
+        win = _pinhole_window(sensor, (V - pose[:3, 3]) @ pose[:3, :3])
+        if win is not None:
+            views.append((s, pose, (max(win[0] - 2, 0), min(win[1] + 2, sensor.width),
+                                    max(win[2] - 2, 0), min(win[3] + 2, sensor.height))))
+
+    def cast(pose, win, step):
+        d_cam = _pinhole_grid(sensor)[win[2]:win[3]:step, win[0]:win[1]:step]
+        rays = np.empty(d_cam.shape[:2] + (6,), dtype=np.float32)
+        rays[..., :3] = pose[:3, 3]
+        np.matmul(d_cam, pose[:3, :3].T.astype(np.float32), out=rays[..., 3:])
+        return d_cam, rays, scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=nthreads)
+
+    stride = 1
+    if max_points and views:
+        n_est = sum(np.isfinite(cast(p, w, 4)[2]["t_hit"].numpy()).sum() * 16 for _s, p, w in views)
+        stride = max(1, int(np.sqrt(n_est / (1.3 * max_points))))
+    pts_all, sidx_all, out_all, n_hits = [], [], [], 0
+    for s, pose, win in views:
+        d_cam, rays, hit = cast(pose, win, stride)
+        r = hit["t_hit"].numpy().astype(np.float64)
+        ok = np.isfinite(r) & (r >= sensor.min_range) & (r <= sensor.max_range)
+        n_hits += int(ok.sum())
+        z = np.where(ok, r * d_cam[..., 2], 0.0)
+        cosang = np.abs(np.einsum("...i,...i->...", hit["primitive_normals"].numpy(), rays[..., 3:]))
+        ang = np.degrees(np.arccos(np.minimum(cosang, 1.0)))
+        p_drop = np.clip((ang - sensor.grazing_deg) / (sensor.grazing_max_deg - sensor.grazing_deg), 0, 1)
+        ok &= rng.random(z.shape) >= p_drop
+        if "dropout" in realism:
+            prim = hit["primitive_ids"].numpy()
+            sel = np.flatnonzero(ok)
+            lost = _material_drop(materials[prim.ravel()[sel].astype(np.int64)], z.ravel()[sel], ang.ravel()[sel], rng)
+            ok.ravel()[sel[lost]] = False
+        z = np.where(ok, z + rng.normal(0.0, 1.0, z.shape) * sensor.sigma(z), 0.0)
+        fly = np.zeros(z.shape, bool)
+        if "flying" in realism:
+            bg = np.zeros(z.shape)
+            if floor_z is not None:  # depth of the floor plane along each downward ray
+                down = rays[..., 5] < -1e-6
+                t_floor = (floor_z - pose[2, 3]) / np.where(down, rays[..., 5], -1.0)
+                bg = np.where(down & (t_floor > 0) & (t_floor <= sensor.max_range), t_floor * d_cam[..., 2], 0.0)
+            z, fly = _flying_pixels(np.where(z > 0, z, 0.0), bg, rng)
+        if "quantise" in realism:
+            z = kinect_quantise(z)
+        keep = z > 0
+        cam = d_cam[keep].astype(np.float64) * (z[keep] / d_cam[keep][:, 2])[:, None]
+        pts = cam @ pose[:3, :3].T + pose[:3, 3]
+        n_out = int(round(0.5 * sensor.outlier_fraction * len(pts)))
+        pts = np.concatenate([pts, rng.uniform(lo - 0.15, hi + 0.15, (n_out, 3))])
+        pts_all.append(pts)
+        out_all.append(np.concatenate([fly[keep], np.ones(n_out, bool)]))
+        sidx_all.append(np.full(len(pts), s, dtype=np.int16))
+    if pts_all:
+        points = np.concatenate(pts_all)
+        info = {"sensor_index": np.concatenate(sidx_all), "outlier": np.concatenate(out_all)}
+    else:
+        points = np.empty((0, 3))
+        info = {"sensor_index": np.empty(0, np.int16), "outlier": np.empty(0, bool)}
+    info.update(n_hits=n_hits, n_points=len(points), stride=stride)
+    return points, info
+
+
+def to_camera(points, pose) -> np.ndarray:
+    """World points (N,3) in the camera's own axes (x right, y down, z forward) of pose (4,4)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return (np.asarray(points, dtype=np.float64) - pose[:3, 3]) @ pose[:3, :3]
+
+
+__all__ = list(__all__) + ["REALISM", "part_materials", "scan_frames", "to_camera"]

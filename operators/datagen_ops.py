@@ -15,7 +15,7 @@ import os
 import time
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..addon.errors import Cancelled, ScanToCADError
 from . import bridge, jobs, worker
@@ -26,6 +26,16 @@ MODE_ITEMS = [
     ("as-scanned", "As Scanned", "Ray-cast virtual depth sensors: occlusion, range noise, outliers"),
     ("hpr", "Hidden Point Removal", "The paper's as-scanned variant: hidden point removal from 1-3 cameras"),
     ("full", "Full Surface", "Uniform samples of the whole template surface"),
+    ("fused", "Fused Mesh", "Three Kinect views integrated in a TSDF volume, the fused mesh's vertices"),
+]
+REALISM_ITEMS = [
+    ("quantise", "Depth Steps", "Kinect v1 disparity steps: depth quantised, coarser with range"),
+    ("flying", "Flying Pixels", "Mixed depths beside depth edges, between the object and what is behind"),
+    ("dropout", "Dark/Glossy Dropouts", "Hits lost on dark parts (more with range) and glossy ones"),
+]
+COORDS_ITEMS = [
+    ("template", "Template", "Clouds in template space (z up, floor at z = 0)"),
+    ("camera", "Camera", "Single frames in the camera's own axes (x right, y down, z forward)"),
 ]
 SENSOR_ITEMS = [
     ("kinect", "Kinect", "640x480 depth camera, 57 degrees, noise 1.5 mm at 1 m to 10 mm at 3 m"),
@@ -84,6 +94,13 @@ class _DatagenSettings:
     shard_size: IntProperty(name="Shard Size", description="Samples per shard file", default=256, min=1)
     overwrite: BoolProperty(name="Overwrite", description="Replace a data set already in the folder",
                             default=False)
+    variation: FloatProperty(name="Variation", description="Share of chairs and tables varied beyond their "
+                             "template (arms, upholstery, swivel bases, rails, things on them), labelled "
+                             "as the template", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
+    realism: EnumProperty(name="Sensor Realism", description="Kinect v1 effects of the as-scanned frames",
+                          items=REALISM_ITEMS, options={"ENUM_FLAG"}, default=set())
+    coords: EnumProperty(name="Coordinates", description="Where the clouds are expressed", items=COORDS_ITEMS,
+                         default="template")
 
 
 SETTING_NAMES = tuple(_DatagenSettings.__annotations__)  # in their declaration order
@@ -105,7 +122,9 @@ def job_arguments(settings) -> dict:
     return {"out_dir": output_folder(settings.directory), "classes": settings.classes,
             "count": int(settings.count), "seed": int(settings.seed), "mode": settings.mode,
             "n_points": int(settings.points), "sensor": settings.sensor,
-            "shard_size": int(settings.shard_size), "overwrite": bool(settings.overwrite)}
+            "shard_size": int(settings.shard_size), "overwrite": bool(settings.overwrite),
+            "variation": float(settings.variation), "realism": tuple(sorted(settings.realism)),
+            "coords": settings.coords}
 
 
 class GenerationRunner(worker.Worker):
@@ -306,6 +325,11 @@ class SCAN2CAD_PT_datagen(SidebarChild, bpy.types.Panel):
         sub.active = settings.mode != "full"
         sub.prop(settings, "sensor")
         col.prop(settings, "points")
+        col.prop(settings, "variation")
+        sub = col.column()
+        sub.active = settings.mode in ("as-scanned", "mixed") and settings.sensor == "kinect"
+        sub.prop(settings, "realism")
+        col.prop(settings, "coords")
         col.prop(settings, "seed")
         col.prop(settings, "directory")
         col.prop(settings, "overwrite")

@@ -209,9 +209,12 @@ def generate_training_data(
     progress: Progress | None = None,
     cancel: Cancel | None = None,
     evaluate_factory=None,
+    variation: float = 0.0,
+    realism=(),
+    coords: str = "template",
 ) -> dict:
     """Write a labelled object data set (docs/DESIGN.md, "Data set files") into out_dir;
-    returns its manifest.
+    returns its manifest. `variation`, `realism`, `coords`: datagen.make_object_sample's.
 
     `classes`: "all", a model ("furniture", "robot"), a group ("chairs"), comma-separated
     class names, or a list of names; `count` samples per class. Everything is checked
@@ -228,7 +231,8 @@ def generate_training_data(
 
     reg = load_registry()
     selected, out_dir = datagen.check_dataset_request(out_dir, classes, count, seed, mode, n_points, workers,
-                                                      shard_size, sensor, overwrite, reg)
+                                                      shard_size, sensor, overwrite, reg, variation=variation,
+                                                      realism=tuple(realism), coords=coords)
     datagen.remove_dataset(out_dir)
     if workers > 1 and evaluate_factory is None and not workers_can_start():
         workers = 1
@@ -241,7 +245,8 @@ def generate_training_data(
         return datagen.generate_dataset(selected, count, out_dir, seed=seed, mode=mode, n_points=n_points,
                                         workers=workers, shard_size=shard_size,
                                         evaluate_factory=evaluate_factory, sensor=sensor,
-                                        progress=progress, cancel=cancel, registry=reg)
+                                        progress=progress, cancel=cancel, registry=reg, variation=variation,
+                                        realism=tuple(realism), coords=coords)
     except BaseException:
         datagen.remove_dataset(out_dir, strict=False)  # no half data set left behind
         raise

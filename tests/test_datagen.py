@@ -306,6 +306,14 @@ def test_cli_generate_matches_the_job(tmp_path):
     (["--workers", "0"], "--workers must be at least 1"),
     (["--sensor", "sonar"], "Unknown sensor 'sonar'"),
     (["--seed", "-1"], "--seed must be at least 0"),
+    (["--variation", "much"], "--variation must be a number from 0 to 1"),
+    (["--variation", "1.5"], "The variation share must be a number from 0 to 1"),
+    (["--realism", "fog"], "Unknown sensor realism fog"),
+    (["--realism", "all", "--sensor", "laser"], "need a depth camera"),
+    (["--mode", "fused", "--sensor", "laser"], "need a depth camera"),
+    (["--realism", "quantise", "--mode", "full"], "applies to the as-scanned clouds"),
+    (["--coords", "camera", "--mode", "mixed"], "Camera coordinates need a scan from a camera"),
+    (["--coords", "world"], "Unknown coordinates 'world'"),
 ])
 def test_cli_bad_input_is_one_message_and_exit_2(tmp_path, capsys, args, message):
     argv = ["generate", "--count", "2", "--out", str(tmp_path / "x")]
@@ -437,3 +445,114 @@ def test_a_worker_that_cannot_start_is_an_error_not_a_hang(tmp_path):
     assert isinstance(result.get("error"), ScanToCADError)
     assert "could not start" in str(result["error"]) and "no_such_module" in str(result["error"])
     assert jobs.workers_can_start()  # here (the bpy module, package on sys.path) they can
+
+
+# ------------------------------------------------------------------ variation, sensor realism, camera frames
+# Shard hashes of _GOLDEN made by the generator before the realism options existed (HEAD e8ee896):
+# with the options off, a data set's bytes are those. (A change of the templates or of the
+# registry changes them too: then regenerate them at the commit before the change.)
+_GOLDEN = dict(classes="Chair_1,Table_2,Robot", count=2, seed=7, mode="mixed", n_points=256, shard_size=4)
+_GOLDEN_SHARDS = {"shard_00000.npz": "63d3bfa8a17685535c6073f05adf05e65aa442de763dcd9439bc54d6d9e8326e",
+                  "shard_00001.npz": "7e6e94daa6765af2a5f1006759e408f46de4a94e5966e0b5edd5b5377aef7d6f"}
+REAL = dict(classes="Chair_1,Table_2", count=3, seed=5, mode="mixed", n_points=512, shard_size=4,
+            variation=0.3, realism=scanner.REALISM)
+
+
+def test_options_off_leave_the_bytes_as_they_were(tmp_path):
+    import hashlib
+
+    jobs.generate_training_data(str(tmp_path / "a"), workers=1, **_GOLDEN)
+    jobs.generate_training_data(str(tmp_path / "b"), workers=1, variation=0.0, realism=(), coords="template",
+                                **_GOLDEN)
+    a = _files(tmp_path / "a")
+    assert a == _files(tmp_path / "b")
+    assert {k: hashlib.sha256(v).hexdigest() for k, v in a.items() if k.startswith("shard_")} == _GOLDEN_SHARDS
+    settings = json.loads(a["manifest.json"])["settings"]
+    assert settings == {"count_per_class": 2, "mode": "mixed", "n_points": 256, "seed": 7, "sensor": "kinect",
+                        "shard_size": 4}
+
+
+def test_options_same_seed_same_bytes_and_labels_of_the_template(tmp_path):
+    jobs.generate_training_data(str(tmp_path / "one"), workers=1, **REAL)
+    jobs.generate_training_data(str(tmp_path / "two"), workers=2, **REAL)
+    first = _files(tmp_path / "one")
+    assert first == _files(tmp_path / "two")  # the options reach the spawned workers
+    manifest, arr = _load_all(tmp_path / "one")
+    assert manifest["settings"]["variation"] == 0.3 and manifest["settings"]["realism"] == list(scanner.REALISM)
+    assert 0 < arr["varied"].sum() < len(arr["varied"])
+    jobs.generate_training_data(str(tmp_path / "plain"), workers=1, **dict(REAL, variation=0.0, realism=()))
+    _, plain = _load_all(tmp_path / "plain")
+    # the label is the template's: same classes and parameters as the unvaried set, other clouds
+    assert np.array_equal(plain["params"], arr["params"], equal_nan=True)
+    assert np.array_equal(plain["class_index"], arr["class_index"])
+    assert not np.array_equal(plain["points"][arr["varied"]], arr["points"][arr["varied"]])
+
+
+def _box_mesh(lo, hi):
+    from scan_to_cad.addon.variation import _box
+
+    return _box(lo, hi)
+
+
+def test_kinect_quantisation_puts_every_depth_on_a_disparity_step():
+    V, F = _box_mesh([-0.3, -0.3, 0.0], [0.3, 0.3, 0.8])
+    pose = scanner.look_at([0.0, -2.5, 1.2], [0.0, 0.0, 0.4])
+    pts, info = scanner.scan_frames(V, F, pose[None], "kinect", np.random.default_rng(0), realism=("quantise",))
+    z = scanner.to_camera(pts[~info["outlier"]], pose)[:, 2]
+    disparity = scanner._KINECT_BF / z / scanner._KINECT_DISPARITY_STEP
+    assert np.abs(disparity - np.round(disparity)).max() < 1e-6
+    raw, info0 = scanner.scan_frames(V, F, pose[None], "kinect", np.random.default_rng(0), realism=())
+    z0 = scanner.to_camera(raw[~info0["outlier"]], pose)[:, 2]
+    d0 = scanner._KINECT_BF / z0 / scanner._KINECT_DISPARITY_STEP
+    assert np.abs(d0 - np.round(d0)).mean() > 0.2  # without it, depths fall anywhere
+
+
+def test_flying_pixels_lie_between_an_edge_and_the_floor_behind():
+    V, F = _box_mesh([-0.3, -0.3, 0.0], [0.3, 0.3, 0.8])
+    pose = scanner.look_at([0.0, -2.5, 1.2], [0.0, 0.0, 0.4])
+    pts, info = scanner.scan_frames(V, F, pose[None], "kinect", np.random.default_rng(1), realism=("flying",))
+    inside = (np.abs(pts[:, 0]) <= 0.32) & (np.abs(pts[:, 1]) <= 0.32) & (pts[:, 2] <= 0.82)
+    assert (~inside & ~info["outlier"]).mean() < 0.01  # the real hits are on the box
+    n_fly = int(info["outlier"].sum())
+    assert (pts[info["outlier"], 2] > -0.05).mean() > 0.95  # ending at the floor behind, not below it
+    _, plain = scanner.scan_frames(V, F, pose[None], "kinect", np.random.default_rng(1), realism=())
+    n_scattered = int(plain["outlier"].sum())  # 1% scattered outliers, with or without flying pixels
+    assert n_fly > 3 * n_scattered > 0
+
+
+def test_dark_parts_lose_hits_with_range():
+    V, F = _box_mesh([-0.3, -0.3, 0.0], [0.3, 0.3, 0.8])
+    dark = np.ones(len(F), np.int8)
+    counts = []
+    for dist in (1.2, 3.0):
+        pose = scanner.look_at([0.0, -dist, 0.4], [0.0, 0.0, 0.4])
+        n = [int((~scanner.scan_frames(V, F, pose[None], "kinect", np.random.default_rng(2), realism=r,
+                                        materials=dark)[1]["outlier"]).sum()) for r in ((), ("dropout",))]
+        counts.append(n[1] / n[0])
+    assert 0.6 < counts[0] < 0.85 and 0.1 < counts[1] < 0.35, counts  # 0.3 z - 0.1: 26% and 80% lost
+    mats = scanner.part_materials(*_box_mesh([0, 0, 0], [1, 1, 1]), np.random.default_rng(0))
+    assert mats.shape == (12,) and len(set(mats.tolist())) == 1  # one part, one material
+
+
+def test_camera_frames_are_in_the_camera_axes_and_level_back(ev, tmp_path):
+    jobs.generate_training_data(str(tmp_path / "cam"), classes="Chair_1", count=3, seed=3, mode="as-scanned",
+                                n_points=512, workers=1, realism=("quantise",), coords="camera")
+    _, arr = _load_all(tmp_path / "cam")
+    cls = REG.get("Chair_1")
+    for j in range(3):
+        pose = arr["sensor_poses"][j, 0].astype(np.float64)
+        assert np.isnan(arr["sensor_poses"][j, 1]).all()  # a single frame
+        cam = arr["points"][j].astype(np.float64)
+        assert np.median(cam[:, 2]) > 1.0  # in front of the camera, z forward
+        world = cam @ pose[:3, :3].T + pose[:3, 3]
+        V, F = ev(cls.name, arr["params"][j, :len(cls.params)])
+        d = _distance(V, F, world)
+        assert np.median(d) < 0.02 and world[:, 2].min() > -0.1
+
+
+def test_fused_mode_gives_the_smooth_vertices_of_a_fused_mesh(ev, tmp_path):
+    s = datagen.make_object_sample(REG.get("Table_2"), ev, 11, mode="fused", n_points=1024)
+    assert s["as_scanned"] and s["sensor_poses"].shape == (3, 4, 4) and s["n_hits"] > 500
+    V, F = ev("Table_2", s["params"])
+    d = _distance(V, F, s["points"])
+    assert np.median(d) < 0.01 and np.quantile(d, 0.95) < 0.03  # within a voxel or two of the surface

@@ -101,9 +101,13 @@ def load_dataset(directory: str, layout: Layout, only_scanned: bool = False,
         sorted(glob.glob(os.path.join(directory, "shard_*.npz")))
     points, cls, raws, scanned = [], [], [], []
     lows, highs = layout.lows, layout.highs
+    camera = manifest.get("settings", {}).get("coords") == "camera"
     for path in shards:
         with np.load(path) as z:
             pts = z["points"]
+            if camera:  # single frames in camera axes: levelled back by their first sensor pose
+                pose = z["sensor_poses"][:, 0].astype(np.float64)
+                pts = np.einsum("mij,mpj->mpi", pose[:, :3, :3], pts) + pose[:, None, :3, 3]
             ci = remap[z["class_index"].astype(np.int64)]
             par = z["params"].astype(np.float64)
             asc = z["as_scanned"].astype(bool)

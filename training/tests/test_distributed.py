@@ -88,3 +88,16 @@ def test_dropout_masks_of_the_ranks_make_the_global_one():
         parts.append(distributed.RankDropout(0.5, r, 2).train()(x[r::2]))
     assert torch.equal(whole[0::2], parts[0]) and torch.equal(whole[1::2], parts[1])
     assert 0 < int((whole == 0).sum()) < whole.numel()
+
+
+def test_gpu_script_trains_on_the_cpu_where_there_is_no_gpu(tiny, tmp_path):
+    data, val = tiny
+    out = str(tmp_path / "gpu")
+    args = ARGS[:ARGS.index("--epochs")] + ["--epochs", "1"]  # the device is the script's choice
+    run = subprocess.run(["bash", os.path.join(REPO, "scripts", "train_gpu.sh"), "--data", data, "--val", val,
+                          "--out", out, *args], cwd=REPO, capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ, PYTHON=sys.executable))
+    assert run.returncode == 0, run.stderr[-3000:]
+    on_gpu = torch.cuda.is_available()
+    assert ("CUDA device(s)" in run.stdout) if on_gpu else ("no CUDA device here" in run.stderr)
+    assert torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=False)["epoch"] == 1
