@@ -602,7 +602,7 @@ def test_poorly_fitting_joined_cluster_is_split_and_both_are_fitted(split):
     parts = [np.column_stack([fl, rng.normal(0, 0.002, len(fl))])]
     for k, (name, params, pose) in enumerate(truth):
         parts.append(scan_mesh(*standin_evaluate(name, params), pose, seed=20 + k))
-    settings = ReconstructSettings(refine_evaluations=30,
+    settings = ReconstructSettings(refine_evaluations=30, split_furniture_extent=math.inf,  # the DBSCAN split alone
                                    split_poor_fit_extent=1.0 if split else math.inf)
     stages = []
     res = reconstruct(np.concatenate(parts), HeightPredictor(truth), standin_evaluate, settings,

@@ -34,7 +34,7 @@ from ..errors import ScanToCADError
 from ..fitting import Evaluate, check_mesh
 from ..gate import GROUPS, cluster_features, group_probabilities, load_gate
 from ..registry import Registry, load_registry
-from .clusters import split_cluster, split_pieces
+from .clusters import furniture_pieces, split_cluster, split_pieces
 from .common import Cancel, Progress, _group_indices, _Stages
 from .footprint import Frame, base_size, footprint_matches
 from .identification import _model_items, is_frame_bound
@@ -98,6 +98,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
 
     run = Reconstruction(seg, models, evaluate, registry, st)
     objects, unidentified = run.identify_and_fit(seg.built, 0.4, 0.9)
+    objects, unidentified = run.split_furniture(objects, unidentified)
     objects, unidentified = run.split_poor_fits(objects, unidentified)
     objects, unidentified = run.retry_every_class(objects, unidentified)
     # The verdicts over all fitted objects, then the result.
@@ -183,6 +184,40 @@ class Reconstruction:
                          ) -> tuple[list[FittedObject], list[Cluster]]:
         """One Round over clusters `built`: (objects, unidentified)."""
         return Round(self, built, f0, f1, every, prior, known).run_round()
+
+    def split_furniture(self, objects: list, unidentified: list) -> tuple[list, list]:
+        """A poor fit of a cluster wider than split_furniture_extent may be touching pieces
+        (chairs pushed against a table or each other): it is cut at its table tops and chair
+        seats (clusters.furniture_pieces) and the pieces identified and fitted. The pieces
+        replace the cluster only where they fit better than it: more of its points within
+        reject_distance of their fits (close or approximate) than of its own approximate fit."""
+        s, lev = self.settings, self.seg.lev
+        retry = [c for c in unidentified if c.reason == "poor fit" and c.size[:2].max() >= s.split_furniture_extent]
+        pieces, owner = [], []
+        for c in retry:
+            vidx = self.entries[id(c)][0]
+            groups = _group_indices(furniture_pieces(lev[vidx], s))
+            if len(groups) < 2:
+                continue
+            for members in groups.values():
+                if size_verdict(lev[vidx[members]], s) is None:
+                    pieces.append(self.seg.make_cluster(vidx[members]))
+                    owner.append(id(c))
+                    self.entries[id(pieces[-1][0])] = pieces[-1][1:]
+        if not pieces:
+            return objects, unidentified
+        self.st.report(0.9, f"Cutting {len(set(owner))} cluster(s) into tops and seats")
+        objs2, unid2 = self.identify_and_fit(pieces, 0.9, 0.9)  # split_poor_fits goes on from 0.9
+        by_points = {id(o.point_indices): o for o in objs2}
+        explained: dict[int, float] = {}  # owner: points within reject_distance of its pieces' fits
+        for (pc, _, _), ow in zip(pieces, owner):
+            fit = by_points.get(id(pc.point_indices)) or pc.approximate
+            explained[ow] = explained.get(ow, 0.0) + (fit.fit_share * pc.n_points if fit is not None else 0.0)
+        solved = {id(c) for c in retry if id(c) in explained and explained[id(c)] >
+                  (c.fit_share * c.n_points if c.approximate is not None else 0.0)}
+        mine = {id(pc.point_indices) for (pc, _, _), ow in zip(pieces, owner) if ow in solved}
+        return objects + [o for o in objs2 if id(o.point_indices) in mine], \
+            [c for c in unidentified if id(c) not in solved] + [u for u in unid2 if id(u.point_indices) in mine]
 
     def split_poor_fits(self, objects: list, unidentified: list) -> tuple[list, list]:
         """A poor fit of a large cluster is often two pieces of furniture joined (a chair

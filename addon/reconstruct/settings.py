@@ -175,6 +175,7 @@ class ReconstructSettings:
     split_poor_fit_extent: float = knob(1.0, 0, None, inf_ok=True, unit=M, label="Split Poor Fit Extent",
                                         group=FIT, doc="A poorly fitting cluster this wide is split and tried "
                                                        "again (inf: never)")
+    split_furniture_extent: float = knob(0.7, 0, None, inf_ok=True, unit=M, label="Split Furniture Extent", group=FIT, doc="A poor fit this wide is cut at its tops and seats (inf: never)")
     footprint_band: float = knob(0.08, 0, 1, unit=M, label="Footprint Band", group=ID,
                                  doc="Frame-bound models (the robot): the lowest slab that shows the base")
     footprint_reach: float = knob(0.3, 0, 10, unit=M, label="Footprint Reach", group=ID,
