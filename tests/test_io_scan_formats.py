@@ -83,6 +83,22 @@ def test_laz_chunk_table_is_checked_before_lazrs(tmp_path):
         read_scan(str(tmp_path / "where.laz"))
 
 
+def test_laz_layer_sizes_are_checked_before_lazrs(tmp_path):
+    """LAS 1.4 layered compression: a layer size of 2^31 (lazrs allocated it and aborted under
+    fuzz_readers' memory cap) is refused; the file as written reads."""
+    import struct
+
+    _write_laz(tmp_path / "s.laz", n=70000, fmt=7, version="1.4")  # two chunks of 50,000 points
+    raw = bytearray((tmp_path / "s.laz").read_bytes())
+    assert read_scan(str(tmp_path / "s.laz")).n_points == 70000
+    point_offset = struct.unpack_from("<I", raw, 96)[0]
+    first_layer = point_offset + 8 + 36 + 4  # the first point (30 + 6 bytes raw), its count, then the sizes
+    struct.pack_into("<I", raw, first_layer + 4 * 3, 1 << 31)
+    (tmp_path / "layer.laz").write_bytes(bytes(raw))
+    with pytest.raises(ScanToCADError, match="LAZ chunk 1 states"):
+        read_scan(str(tmp_path / "layer.laz"))
+
+
 # ------------------------------------------------------------------ E57
 
 def _e57_scan(n=1500, seed=0):

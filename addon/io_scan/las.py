@@ -92,6 +92,7 @@ def _check_las_header(path: str, name: str) -> None:
                 f"'{name}': the LAS header promises {count} points, more than {body} compressed bytes can hold."
             )
         _check_laz_chunk_table(path, name, size, point_offset, count)
+        _check_laz_layers(path, name, header_size, n_vlrs, point_offset)
     elif count * rec_len > body:
         raise ScanToCADError(
             f"'{name}' is truncated: the LAS header promises {count} points but the file holds only "
@@ -123,6 +124,67 @@ def _check_laz_chunk_table(path: str, name: str, size: int, point_offset: int, c
             f"'{name}': the LAZ chunk table lists {n_chunks} chunks, more than the {count} points in "
             f"{table - point_offset} compressed bytes can make (version {version})."
         )
+
+
+#: Layers per LASzip item of the layered (LAS 1.4) compressors: Point14, RGB14, RGBNIR14,
+#: Wavepacket14; Byte14 has one per extra byte (its size).
+_LAZ_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
+
+
+def _laszip_vlr(path: str, header_size: int, n_vlrs: int) -> bytes | None:
+    """The payload of the LASzip VLR ('laszip encoded', 22204), or None."""
+    with open(path, "rb") as f:
+        pos = header_size
+        for _ in range(n_vlrs):
+            f.seek(pos)
+            head = f.read(54)
+            if len(head) < 54:
+                return None
+            user, record, length = head[2:18].rstrip(b"\0"), *struct.unpack_from("<HH", head, 18)
+            if user == b"laszip encoded" and record == 22204:
+                return f.read(length)
+            pos += 54 + length
+    return None
+
+
+def _check_laz_layers(path: str, name: str, header_size: int, n_vlrs: int, point_offset: int) -> None:
+    """Each chunk's layer sizes (LAS 1.4 point formats, layered compression) against the chunk's
+    bytes: lazrs allocates each layer from its stated size, and a failed allocation aborts."""
+    vlr = _laszip_vlr(path, header_size, n_vlrs)
+    if vlr is None or len(vlr) < 34:
+        return  # laspy says what is missing
+    n_items = struct.unpack_from("<H", vlr, 32)[0]
+    if len(vlr) < 34 + 6 * n_items:
+        raise ScanToCADError(f"'{name}': the LASzip record lists {n_items} items but holds fewer.")
+    items = [struct.unpack_from("<HHH", vlr, 34 + 6 * i) for i in range(n_items)]
+    if not items or any(t not in _LAZ_LAYERS and t != 14 for t, _, _ in items):
+        return  # the point-by-point compressors of formats 0-5 state no layer sizes
+    n_layers = sum(size if t == 14 else _LAZ_LAYERS[t] for t, size, _ in items)
+    first = sum(size for _, size, _ in items)  # each chunk starts with its first point, raw
+    import lazrs
+
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        f.seek(point_offset)
+        try:
+            chunks = lazrs.read_chunk_table(f, lazrs.LazVlr(vlr)) or []
+        except (lazrs.LazrsError, ValueError, OSError):
+            chunks = []  # laspy reads it again and says what is wrong
+        pos = point_offset + 8
+        for k, (_, n_bytes) in enumerate(chunks or [(0, size - pos)]):
+            f.seek(pos + first)
+            head = f.read(4 + 4 * n_layers)
+            if len(head) < 4 + 4 * n_layers:
+                break  # a short chunk: lazrs reports it as a read error
+            stated = sum(struct.unpack_from(f"<{n_layers}I", head, 4))
+            if first + len(head) + stated > min(n_bytes, size - pos):
+                raise ScanToCADError(
+                    f"'{name}': LAZ chunk {k + 1} states {stated} bytes of layers, more than its "
+                    f"{min(n_bytes, size - pos)} bytes hold."
+                )
+            pos += n_bytes
+            if pos >= size:
+                break
 
 
 def _read_las(path: str) -> tuple[dict, str]:
