@@ -47,6 +47,17 @@ RUNTIME = ("onnxruntime", "open3d-cpu", "scipy", "threadpoolctl", "laspy", "lazr
 DIST_ON_PLATFORM = {("open3d-cpu", "windows-x64"): "open3d", ("open3d-cpu", "macos-arm64"): "open3d",
                     ("open3d-cpu", "macos-x64"): "open3d"}
 SHIPPED_BY_BLENDER = ("numpy",)
+#: Paths of a distribution's wheels the add-on never loads, left out of the zips: open3d's
+#: GUI resources (26 MB; no window is opened) and its TensorFlow / PyTorch ops (open3d.ml).
+SLIM = {d: ("open3d/resources/", "open3d/open3d_tf_ops.", "open3d/open3d_torch_ops.", "open3d/ml/tf/")
+        for d in ("open3d", "open3d_cpu")}
+#: Files never loaded at run time, which may differ between the wheels that fuse_wheels fuses
+#: (the first one's is kept): type stubs and software bills of materials.
+NEVER_LOADED = (".pyi",)
+NEVER_LOADED_DIRS = (".dist-info/sboms/",)
+# The wheels fuse_wheels makes, in a folder named by the rules that made them.
+FUSED_DIR = os.path.join(WHEEL_DIR, "fused-" + __import__("hashlib").sha256(
+    repr((SLIM, NEVER_LOADED, NEVER_LOADED_DIRS)).encode()).hexdigest()[:8])
 #: The Python of each Blender release the manifest allows (blender_version_min to
 #: blender_version_max, exclusive).
 PYTHON_OF_BLENDER = {(5, 0): "3.11", (5, 1): "3.13", (5, 2): "3.13", (5, 3): "3.13"}
@@ -327,9 +338,98 @@ def download_wheels(wheels: list[str]) -> None:
         raise SystemExit(f"pip did not fetch {sorted(still)}; run --update-manifest")
 
 
+def _entries(path: str) -> dict[str, zipfile.ZipInfo]:
+    with zipfile.ZipFile(path) as z:
+        return {i.filename: i for i in z.infolist() if not i.is_dir()}
+
+
+def _dist_info_file(names, leaf: str) -> str:
+    return next(n for n in names if n.count("/") == 1 and n.split("/")[0].endswith(".dist-info")
+                and n.endswith("/" + leaf))
+
+
+def write_wheel(out: str, sources: list[str], tags: list[str]) -> None:
+    """Write the wheel `out` holding the files of `sources` (the first one's where a path is in
+    several), less SLIM's, with WHEEL's Tag lines set to `tags` and RECORD rewritten."""
+    import base64
+    import hashlib
+
+    dist = parse_wheel(os.path.basename(sources[0]))[0].lower()
+    drop = SLIM.get(dist, ())
+    files: dict[str, tuple[str, zipfile.ZipInfo]] = {}
+    for src in sources:
+        for name, info in _entries(src).items():
+            if name not in files and not name.startswith(drop):
+                files[name] = (src, info)
+    wheel_meta, record = _dist_info_file(files, "WHEEL"), _dist_info_file(files, "RECORD")
+    rows = []
+    tmp = out + ".part"
+    opened = {src: zipfile.ZipFile(src) for src in sources}
+    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=6) as z:
+        for name, (src, info) in files.items():
+            if name == record:
+                continue
+            data = opened[src].read(name)
+            if name == wheel_meta:
+                lines = [ln for ln in data.decode("utf-8").splitlines() if not ln.startswith("Tag:")]
+                data = ("\n".join(lines + [f"Tag: {tag}" for tag in tags]) + "\n").encode("utf-8")
+            zi = zipfile.ZipInfo(name, date_time=info.date_time)
+            zi.external_attr, zi.compress_type = info.external_attr, zipfile.ZIP_DEFLATED
+            z.writestr(zi, data, compresslevel=6)
+            digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode("ascii")
+            rows.append(f"{name},sha256={digest},{len(data)}")
+        z.writestr(record, "\n".join(rows + [f"{record},,"]) + "\n")
+    for zs in opened.values():
+        zs.close()
+    os.replace(tmp, out)
+
+
+def _may_differ(name: str, dist: str) -> bool:
+    """Whether a path two fused wheels share may hold other bytes in each (never loaded, or rewritten)."""
+    return (name.endswith(("/RECORD", "/WHEEL") + NEVER_LOADED) or name.startswith(SLIM.get(dist, ()))
+            or any(d in name for d in NEVER_LOADED_DIRS))
+
+
+def fuse_wheels(wheels: list[str], folder: str = FUSED_DIR) -> list[str]:
+    """The wheels to ship (file names in `folder` or WHEEL_DIR): one wheel for every Python
+    where the wheels of one distribution, version and platform tag hold the same bytes under
+    every path they share that is loaded (their compiled modules carry the Python in their names, so
+    open3d's 70 MB library and the GUI-free rest are shipped once, not once per Python),
+    tagged cp311.cp313 (PEP 425 compressed tags, read by Blender as both); SLIM's files left
+    out of open3d. Made once into `folder`."""
+    groups: dict[tuple, list[str]] = {}
+    for w in wheels:
+        dist, version, py, abi, plat = parse_wheel(os.path.basename(w))
+        groups.setdefault((dist.lower(), version, plat), []).append(os.path.basename(w))
+    os.makedirs(folder, exist_ok=True)
+    out = []
+    for (dist, version, plat), names in sorted(groups.items()):
+        names = sorted(names)
+        paths = [os.path.join(WHEEL_DIR, n) for n in names]
+        fusable = len(names) > 1 and all(parse_wheel(n)[3] != "none" for n in names)
+        if fusable:
+            entries = [_entries(p) for p in paths]
+            for a in entries[1:]:
+                shared = set(a) & set(entries[0])
+                if any((a[n].CRC, a[n].file_size) != (entries[0][n].CRC, entries[0][n].file_size)
+                       for n in shared if not _may_differ(n, dist)):
+                    fusable = False
+        if fusable or (dist in SLIM and len(names) == 1):
+            pys = [parse_wheel(n)[2] for n in names]
+            abis = [parse_wheel(n)[3] for n in names]
+            fused = f"{parse_wheel(names[0])[0]}-{version}-{'.'.join(pys)}-{'.'.join(abis)}-{plat}.whl"
+            if not os.path.isfile(os.path.join(folder, fused)):
+                write_wheel(os.path.join(folder, fused), paths,
+                            [f"{p}-{a}-{pt}" for p, a in zip(pys, abis) for pt in plat.split(".")])
+            out.append(os.path.join(folder, fused))
+        else:
+            out += paths
+    return out
+
+
 def stage(dest: str, wheels: list[str], platforms: list[str]) -> None:
-    """Copy the extension sources into dest, with `wheels` (hard links into the cache) and a
-    manifest listing them and `platforms`."""
+    """Copy the extension sources into dest, with `wheels` (paths; hard links where possible)
+    and a manifest listing them and `platforms`."""
     def ignore(folder, names):
         top = os.path.abspath(folder) == ROOT
         return [n for n in names if (top and n in STAGING_IGNORE) or n == "__pycache__" or n.endswith(".pyc")]
@@ -339,8 +439,8 @@ def stage(dest: str, wheels: list[str], platforms: list[str]) -> None:
         text = f.read()
     if wheels:
         os.makedirs(os.path.join(dest, "wheels"))
-        for w in wheels:
-            src, dst = os.path.join(WHEEL_DIR, os.path.basename(w)), os.path.join(dest, "wheels", os.path.basename(w))
+        for src in wheels:
+            dst = os.path.join(dest, "wheels", os.path.basename(src))
             try:
                 os.link(src, dst)
             except OSError:
@@ -372,7 +472,7 @@ def build(out_dir: str = DIST_DIR, platforms: list[str] | None = None) -> list[s
     os.makedirs(out_dir, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         src = os.path.join(tmp, "scan_to_cad")
-        stage(src, wheels, platforms)
+        stage(src, fuse_wheels(wheels), platforms)
         run_blender_ext("build", "--source-dir", src, "--output-dir", out_dir, "--split-platforms")
     version = re.search(r'^version = "([^"]+)"', text, re.M).group(1)
     paths = [os.path.join(out_dir, zip_name(version, p)) for p in platforms]

@@ -172,3 +172,51 @@ def test_the_wheels_cover_every_import_of_the_add_on():
     for module in sorted(wanted):
         names = {d.lower() for d in dists.get(module, [])}
         assert names & runtime, f"{module} is imported by the add-on but no RUNTIME wheel provides it"
+
+
+def _wheel(folder, name, files: dict) -> str:
+    dist, version = name.split("-")[:2]
+    info = f"{dist}-{version}.dist-info"
+    files = {**files, f"{info}/METADATA": f"Name: {dist}\nVersion: {version}\n",
+             f"{info}/WHEEL": f"Wheel-Version: 1.0\nTag: {'-'.join(name[:-4].split('-')[2:])}\n", f"{info}/RECORD": ""}
+    path = os.path.join(folder, name)
+    with zipfile.ZipFile(path, "w") as z:
+        for k, v in files.items():
+            z.writestr(k, v)
+    return path
+
+
+def test_fuse_wheels_ships_shared_bytes_once_for_both_pythons(tmp_path, monkeypatch):
+    import base64
+    import hashlib
+
+    src, out = tmp_path / "wheels", tmp_path / "fused"
+    src.mkdir()
+    monkeypatch.setattr(build_extension, "WHEEL_DIR", str(src))
+    lib = "a big shared library" * 100
+    for py in ("cp311", "cp313"):
+        _wheel(src, f"open3d-1.0-{py}-{py}-win_amd64.whl",
+               {"open3d/lib.dll": lib, f"open3d/pybind.{py}-win_amd64.pyd": py, "open3d/__init__.pyi": py,
+                "open3d/resources/gui.ktx": "gui", "open3d/__init__.py": "x = 1\n"})
+        _wheel(src, f"other-1.0-{py}-{py}-win_amd64.whl", {"other/__init__.py": f"v = '{py}'\n"})
+    _wheel(src, "pure-1.0-py3-none-any.whl", {"pure/__init__.py": ""})
+    names = sorted(os.listdir(src))
+    got = sorted(os.path.basename(p) for p in build_extension.fuse_wheels(names, str(out)))
+    # open3d fused (stubs may differ, GUI resources dropped); `other` differs in loaded code: kept apart
+    assert got == ["open3d-1.0-cp311.cp313-cp311.cp313-win_amd64.whl", "other-1.0-cp311-cp311-win_amd64.whl",
+                   "other-1.0-cp313-cp313-win_amd64.whl", "pure-1.0-py3-none-any.whl"]
+    with zipfile.ZipFile(out / got[0]) as z:
+        files = set(z.namelist())
+        assert {"open3d/lib.dll", "open3d/pybind.cp311-win_amd64.pyd", "open3d/pybind.cp313-win_amd64.pyd"} <= files
+        assert not any(n.startswith("open3d/resources/") for n in files)
+        assert z.read("open3d/lib.dll").decode() == lib
+        wheel = z.read("open3d-1.0.dist-info/WHEEL").decode()
+        assert "Tag: cp311-cp311-win_amd64" in wheel and "Tag: cp313-cp313-win_amd64" in wheel
+        rows = dict(r.split(",", 1) for r in z.read("open3d-1.0.dist-info/RECORD").decode().splitlines())
+        assert set(rows) == files
+        for name in files - {"open3d-1.0.dist-info/RECORD"}:
+            data = z.read(name)
+            digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+            assert rows[name] == f"sha256={digest},{len(data)}"
+    for py in ("3.11", "3.13"):
+        assert build_extension.wheel_runs_on_python("cp311.cp313", "cp311.cp313", py)
