@@ -4,8 +4,11 @@ file to Blender object) and a 10,000,000-point import with peak memory; and a
 LZF decoder (python-neo-lzf) and with the pure-Python loop it replaced, paired in one run,
 beside pypcd4 and open3d (target <= 0.2 s, at least as fast as pypcd4).
 
+And --georef: the sample room shifted by (+500000.25, +5000000.75, +120.5) through `reconstruct`
+with default settings against the unshifted one (objects, .glb positions in float64).
+
 Run: .venv/bin/python tools/bench_import.py [--sizes 1000000 10000000] [--pcd 1100000]
-     [--pypcd4 DIR] [--no-ply] [--no-write]
+     [--pypcd4 DIR] [--no-ply] [--georef] [--no-write]
 (--pypcd4: a folder holding pypcd4, e.g. from `pip install --no-deps --target DIR pypcd4==1.5.1`;
 without it that column is left out.) Prints the figures, the machine, a speed probe and
 the load average (each PLY size in a fresh process so peak RSS is per import).
@@ -119,6 +122,68 @@ def pcd_section(r: dict, probe: str, load: str) -> str:
         f"{r['points']:,} points: {r['new_s']} s -> {verdict} the target."])
 
 
+GEO_SHIFT = (500000.25, 5000000.75, 120.5)
+
+
+def georef_bench(folder: str) -> dict:
+    """The sample room, the same shifted by GEO_SHIFT (written in doubles), and the shifted one's
+    local points without a georeference, each reconstructed by the CLI with default settings:
+    objects, and how far each .glb position (float64 nodes, back to z-up) lies from the truth."""
+    from scan_to_cad.addon.io_scan import glb, read_scan, write_ply
+
+    sample = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "samples", "room.ply")
+    room = read_scan(sample)
+    shift = np.array(GEO_SHIFT)
+    write_ply(os.path.join(folder, "geo.ply"), room.points + shift, room.colors, coord_type="double")
+    offset = read_scan(os.path.join(folder, "geo.ply")).offset
+    write_ply(os.path.join(folder, "local.ply"), room.points + shift - offset, room.colors, coord_type="double")
+    runs = {}
+    for name, path in (("room", sample), ("geo", os.path.join(folder, "geo.ply")),
+                       ("local", os.path.join(folder, "local.ply"))):
+        out = os.path.join(folder, name)
+        t = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "scan_to_cad", "reconstruct", path, "-o", out + ".blend",
+                            "--glb", out + ".glb", "--report", out + ".json"], capture_output=True, text=True)
+        if r.returncode:
+            raise SystemExit(f"{name}: the CLI failed\n{r.stderr[-2000:]}")
+        with open(out + ".json") as f:
+            rep = json.load(f)
+        doc, _ = glb.read_glb(out + ".glb")
+        w = glb.node_world_translations(doc)
+        yup = np.array([w[o["blender_object"]] for o in rep["objects"]]).reshape(-1, 3)
+        runs[name] = {"rep": rep, "glb": np.column_stack([yup[:, 0], -yup[:, 2], yup[:, 1]]),
+                      "pos": np.array([o["position_file"] for o in rep["objects"]]).reshape(-1, 3),
+                      "s": time.perf_counter() - t}
+    u, g, l_ = runs["room"], runs["geo"], runs["local"]
+    same = [o["class"] for o in u["rep"]["objects"]] == [o["class"] for o in g["rep"]["objects"]]
+    mm = lambda a: round(float(np.abs(a).max()) * 1000, 3) if len(a) else None  # noqa: E731
+    return {"offset": offset.tolist(), "objects": {k: len(v["rep"]["objects"]) for k, v in runs.items()},
+            "unidentified": {k: len(v["rep"]["unidentified"]) for k, v in runs.items()}, "same_classes": same,
+            "glb_vs_report_mm": mm(g["glb"] - g["pos"]),
+            "geo_vs_local_mm": mm(g["glb"] - l_["glb"] - offset) if len(g["glb"]) == len(l_["glb"]) else None,
+            "geo_vs_room_mm": mm(g["pos"] - shift - u["pos"]) if same else None,
+            "seconds": {k: round(v["s"], 1) for k, v in runs.items()}}
+
+
+def georef_section(r: dict, probe: str, load: str) -> str:
+    o, un = r["objects"], r["unidentified"]
+    return "\n".join([
+        "## Georeferenced round trip (issue 30)", "",
+        f"`.venv/bin/python tools/bench_import.py --no-ply --pcd 0 --georef` on {machine_info()}; {probe}; load "
+        f"average {load}. samples/room.ply, the same shifted by {GEO_SHIFT} (offset taken off: {r['offset']}), and "
+        "the shifted one's local points without a georeference, each through `reconstruct` with default settings "
+        "and `--glb`; .glb positions composed in float64 from its nodes. Before (as issue 30 measured it) the shifted room gave 0 "
+        "objects (the up prior took the 120 m height for a camera's depth) and, with `--up-axis +z`, .glb objects "
+        "8-21 cm off.", "",
+        "| | room | shifted | shifted, local points |", "|---|---:|---:|---:|",
+        f"| objects | {o['room']} | {o['geo']} | {o['local']} |",
+        f"| unidentified clusters | {un['room']} | {un['geo']} | {un['local']} |", "",
+        f"Same classes in the same order: {r['same_classes']}. Shifted .glb against its report's float64 file "
+        f"positions: {r['glb_vs_report_mm']} mm at most; against the local run plus the offset: "
+        f"{r['geo_vs_local_mm']} mm; shifted positions minus the shift against the unshifted room's: "
+        f"{r['geo_vs_room_mm']} mm (the pipeline on points moved by a fraction of a metre, not the georeference)."])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
@@ -127,6 +192,7 @@ def main() -> None:
     ap.add_argument("--pcd", type=int, default=1_100_000, help="points of the compressed PCD (0: skip it)")
     ap.add_argument("--pypcd4", help="a folder holding pypcd4, to time it beside read_scan")
     ap.add_argument("--no-ply", dest="ply", action="store_false", help="only the compressed PCD")
+    ap.add_argument("--georef", action="store_true", help="also the georeferenced round trip of the sample room")
     args = ap.parse_args()
     if args.one:
         with tempfile.TemporaryDirectory() as d:
@@ -144,6 +210,14 @@ def main() -> None:
               f"open3d {r['open3d_s']} s")
         if args.write:
             print("wrote", update_section("bench_import_pcd", pcd_section(r, probe, load)))
+    if args.georef:
+        load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+        probe = speed_note()
+        with tempfile.TemporaryDirectory() as d:
+            r = georef_bench(d)
+        print(f"georeferenced sample: {json.dumps(r)}")
+        if args.write:
+            print("wrote", update_section("bench_georef", georef_section(r, probe, load)))
     rows = []
     for n in args.sizes if args.ply else []:
         out = subprocess.run([sys.executable, __file__, "--one", str(n)], capture_output=True, text=True)
