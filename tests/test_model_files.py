@@ -405,3 +405,27 @@ def test_any_field_any_value_is_loaded_or_refused(tiny, data):
         assert str(exc) and "\n" not in str(exc)
     finally:
         write_meta(path, meta)
+
+
+# ------------------------------------------------------------------ the fuzz script
+
+def test_fuzz_models_mutations_are_seeded_and_bounded():
+    """tools/fuzz_models.py: the same seed gives the same mutated files; a short run has no bad outcome."""
+    import argparse
+    import random
+
+    from scan_to_cad.tools import fuzz_models
+
+    doc = {"classes": ["Chair_1"], "trees": [stump(), stump(1)], "n": 3}
+    fields = fuzz_models._paths(doc)
+    first = [fuzz_models.dump_json(fuzz_models.mutate_json_doc(random.Random(s), doc, fields)[0]) for s in range(30)]
+    again = [fuzz_models.dump_json(fuzz_models.mutate_json_doc(random.Random(s), doc, fields)[0]) for s in range(30)]
+    assert first == again and len(set(first)) > 10
+    assert doc["trees"][0] == stump()  # the document itself is left alone
+    raw = json.dumps(doc).encode()
+    assert {fuzz_models.mutate_bytes(random.Random(s), raw, [raw])[0] for s in range(20)} - {raw}
+    if not os.path.exists(os.path.join(ONNX_DIR, "furniture.params.npz")):
+        pytest.skip("no shipped stages")
+    args = argparse.Namespace(cases=3, seed=5, timeout=120.0, mem_mb=1024, root=fuzz_models.REPO, progress=0)
+    rep = fuzz_models.run(args)
+    assert sum(rep["counts"].values()) == 3 and set(rep["counts"]) <= {"ok", "refused"}, rep["signatures"]

@@ -18,6 +18,7 @@ exception, or a ScanToCADError with an empty or multi-line message), memory (Mem
 the cap), hang (no answer in --timeout), died (the worker killed by a signal).
 
     nice -n 10 .venv/bin/python tools/fuzz_models.py --cases 1000 --seed 1
+    .venv/bin/python tools/fuzz_models.py --cases 300 --root /tmp/models_base  # older code (git archive)
     ... --write   puts the figures in docs/results.md (the fuzz_models section)
 
 One worker, one core; the whole run is a pure function of --seed and --cases.
@@ -50,11 +51,21 @@ ROBOT = ("robot.onnx", "robot.json")
 
 # ------------------------------------------------------------------ worker
 
-def worker(mem_mb: int) -> None:
+def _import_root(root: str) -> None:
+    """`import scan_to_cad` loads the tree at `root` (fuzz_readers._import_root, loaded by path)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("_fuzz_readers", os.path.join(HERE, "fuzz_readers.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod._import_root(root)
+
+
+def worker(mem_mb: int, root: str = REPO) -> None:
     """Load the models named on stdin (one .onnx path a line) and run them; one JSON line each."""
     import resource
     import traceback
 
+    _import_root(root)
     import numpy as np
     import onnxruntime  # noqa: F401  (imported before the cap and the clock)
     from scan_to_cad.addon import gate as gate_mod
@@ -124,9 +135,10 @@ def worker(mem_mb: int) -> None:
 
 
 class Worker:
-    def __init__(self, mem_mb: int):
+    def __init__(self, mem_mb: int, root: str = REPO):
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker", "--mem-mb", str(mem_mb)],
+        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker", "--mem-mb", str(mem_mb),
+                                      "--root", root],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                      text=True, bufsize=1, env=env)
         self.warm = False
@@ -353,7 +365,7 @@ def run(args) -> dict:
     by_target = collections.defaultdict(collections.Counter)
     by_sig: dict[tuple[str, str], dict] = {}
     slowest, max_rss = (0.0, ""), 0.0
-    w = Worker(args.mem_mb)
+    w = Worker(args.mem_mb, args.root)
     t0 = time.perf_counter()
     try:
         for case in range(args.cases):
@@ -373,7 +385,7 @@ def run(args) -> dict:
                         content[meta_fn] = dump_json(doc)
                         what += " (no sha256)"
                 elif fn.endswith(".npz"):
-                    if rng.random() < 0.75:
+                    if content[fn] is originals[fn] and rng.random() < 0.75:  # by member (of the original)
                         content[fn], what = mutate_npz(rng, content[fn], meta_fields)
                     else:
                         content[fn], what = mutate_bytes(rng, content[fn], others)
@@ -390,7 +402,7 @@ def run(args) -> dict:
                     f.write(body)
             res = w.ask(os.path.join(case_dir, f"{model}.onnx"), args.timeout)
             if res["kind"] in ("hang", "died"):
-                w = Worker(args.mem_mb)
+                w = Worker(args.mem_mb, args.root)
             counts[res["kind"]] += 1
             target = descs[0].split(" ", 1)[0] if len(descs) == 1 else "two files"
             by_target[target][res["kind"]] += 1
@@ -408,7 +420,7 @@ def run(args) -> dict:
     finally:
         w.close()
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"cases": args.cases, "seed": args.seed, "timeout_s": args.timeout, "mem_cap_mb": args.mem_mb,
+    return {"cases": args.cases, "seed": args.seed, "root": os.path.abspath(args.root), "timeout_s": args.timeout, "mem_cap_mb": args.mem_mb,
             "seconds": round(time.perf_counter() - t0, 1), "counts": dict(counts),
             "by_target": {k: dict(v) for k, v in sorted(by_target.items())}, "max_rss_mb": max_rss,
             "slowest": slowest, "load": os.getloadavg(), "refusals": refusals.most_common(),
@@ -423,7 +435,7 @@ def table(rep: dict, show_refused: int = 0) -> str:
     c = rep["counts"]
     bad = sum(c.get(k, 0) for k in KINDS[2:])
     lines = [f"{rep['cases']} cases, seed {rep['seed']}, {rep['seconds']} s, timeout {rep['timeout_s']} s, memory cap "
-             f"{rep['mem_cap_mb']} MB above the worker, load average {rep['load'][0]:.1f}", "",
+             f"{rep['mem_cap_mb']} MB above the worker, load average {rep['load'][0]:.1f}; code: {rep.get('root', REPO)}", "",
              "| file mutated | cases | " + " | ".join(KINDS) + " |", "|---|---:|" + "---:|" * len(KINDS)]
     for target, n in list(rep["by_target"].items()) + [("all", c)]:
         lines.append(f"| {target} | {sum(n.values())} | " + " | ".join(str(n.get(k, 0)) for k in KINDS) + " |")
@@ -463,19 +475,30 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--timeout", type=float, default=30.0, help="seconds a case may take (a hang beyond)")
     ap.add_argument("--mem-mb", type=int, default=1024, help="memory cap above the worker's size (RLIMIT_AS)")
+    ap.add_argument("--root", default=REPO, help="the scan_to_cad tree to fuzz (default: this one); the files "
+                                                 "mutated are always this tree's onnx/")
     ap.add_argument("--json", help="write the full report here")
     ap.add_argument("--progress", type=int, default=0, help="print a line every N cases")
     ap.add_argument("--write", action="store_true", help="put the table in docs/results.md (fuzz_models)")
     ap.add_argument("--note", default="", help="text to put above the table with --write")
     ap.add_argument("--show-refused", type=int, default=0, help="print the N most frequent refusal messages")
+    ap.add_argument("--report", help="show (and --write) a saved --json report instead of running")
+    ap.add_argument("--before", help="a saved --json report of older code, shown first with --write")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        worker(args.mem_mb)
+        worker(args.mem_mb, args.root)
         return 0
-    rep = run(args)
+    if args.report:
+        with open(args.report) as f:
+            rep = json.load(f)
+    else:
+        rep = run(args)
     print(table(rep, args.show_refused))
     text = table(rep)
+    if args.before:
+        with open(args.before) as f:
+            text = "Older code:\n\n" + table(json.load(f)) + "\n\nThis code:\n\n" + text
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rep, f, indent=1)
