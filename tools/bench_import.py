@@ -70,7 +70,7 @@ def _best(fn, repeats: int) -> tuple[float, object]:
     return best, out
 
 
-def pcd_bench(n: int, folder: str, pypcd4_dir: str | None = None, repeats: int = 3) -> dict:
+def pcd_bench(n: int, folder: str, pypcd4_dir: str | None = None, repeats: int = 7) -> dict:
     """Seconds to read an n-point binary_compressed PCD (x y z rgb, open3d's writer) by each reader."""
     import open3d as o3d
 
@@ -101,25 +101,30 @@ def pcd_bench(n: int, folder: str, pypcd4_dir: str | None = None, repeats: int =
 
         out["pypcd4_s"], arr = _best(lambda: PointCloud.from_path(path).numpy(("x", "y", "z")), repeats)
         assert np.abs(arr - scan.points).max() < 1e-6
+        out["pypcd4_all_s"], _ = _best(lambda: PointCloud.from_path(path).numpy(), repeats)  # x, y, z, rgb
     os.remove(path)
     return {k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}
 
 
 def pcd_section(r: dict, probe: str, load: str) -> str:
     pypcd4 = f"{r['pypcd4_s']}" if "pypcd4_s" in r else "not run"
-    verdict = "meets" if r["new_s"] <= 0.2 and r["new_s"] <= r.get("pypcd4_s", float("inf")) else "MISSES"
+    ratio = f"{r['new_s'] / r['pypcd4_s']:.2f}x pypcd4's x, y, z read" if "pypcd4_s" in r else "pypcd4 not run"
+    verdict = (f"{'meets' if r['new_s'] <= 0.2 else 'MISSES'} the 0.2 s target; {ratio} "
+               f"({'meets' if r['new_s'] <= r.get('pypcd4_s', 0.0) else 'misses'} 'at least as fast as pypcd4')")
     return "\n".join([
         "## Compressed PCD read (issue 30)", "",
         f"`.venv/bin/python tools/bench_import.py --no-ply --pypcd4 /tmp/pypcd4` on {machine_info()}; {probe}; "
         f"load average {load}. A {r['points']:,}-point binary_compressed PCD (x y z rgb, written by open3d, "
-        f"{r['file_mb']} MB), best of 3 reads (the loop: 1); same points and colours from both decoders. "
+        f"{r['file_mb']} MB), best of 7 reads each (the loop: 1); same points and colours from both decoders. "
+        "read_scan gives float64 points, float32 colours in [0, 1] and checks every value. "
         "Target: 0.2 s or less, at least as fast as pypcd4.", "",
         "| reader | seconds |", "|---|---:|",
         f"| read_scan, pure-Python LZF loop (before) | {r['loop_s']} |",
         f"| read_scan, python-neo-lzf C decoder (now) | **{r['new_s']}** |",
-        f"| pypcd4 1.5.1 (x, y, z only) | {pypcd4} |",
+        f"| pypcd4 1.5.1, x, y, z (float32) | {pypcd4} |",
+        f"| pypcd4 1.5.1, every field (float32 x, y, z, packed rgb) | {r.get('pypcd4_all_s', 'not run')} |",
         f"| open3d 0.20 read_point_cloud | {r['open3d_s']} |", "",
-        f"{r['points']:,} points: {r['new_s']} s -> {verdict} the target."])
+        f"{r['points']:,} points: {r['new_s']} s -> {verdict}."])
 
 
 GEO_SHIFT = (500000.25, 5000000.75, 120.5)
@@ -206,7 +211,8 @@ def main() -> None:
             r = pcd_bench(args.pcd, d, args.pypcd4)
         print(f"{speed_note()} (before: {probe}); load average {load}")
         print(f"{r['points']:,}-point binary_compressed PCD ({r['file_mb']} MB): read_scan {r['new_s']} s "
-              f"(C LZF: {r['lzf_c']}), with the pure-Python loop {r['loop_s']} s, pypcd4 {r.get('pypcd4_s', '-')} s, "
+              f"(C LZF: {r['lzf_c']}), with the pure-Python loop {r['loop_s']} s, pypcd4 {r.get('pypcd4_s', '-')} s "
+              f"(every field {r.get('pypcd4_all_s', '-')} s), "
               f"open3d {r['open3d_s']} s")
         if args.write:
             print("wrote", update_section("bench_import_pcd", pcd_section(r, probe, load)))
