@@ -7,4 +7,6 @@ interrupts.install()  # first: Ctrl-C or SIGTERM from here on gives one line and
 
 from .cli import main  # noqa: E402
 
-sys.exit(main())
+code = main()
+interrupts.ignore()  # the work is done: a late signal must not kill Python's (and Blender's) shutdown
+sys.exit(code)

@@ -65,6 +65,13 @@ def reinstall() -> None:
         _set(_raise)
 
 
+def ignore() -> None:
+    """Ignore SIGINT / SIGTERM from now on (when installed): for the shutdown after the command,
+    during which Python would otherwise restore the default action (killed by the signal)."""
+    if _mode is not None:
+        _set(signal.SIG_IGN)
+
+
 def installed() -> bool:
     return _mode is not None
 

@@ -200,7 +200,8 @@ def test_cli_signal_gives_one_line_and_keeps_the_previous_outputs(tmp_path, sig,
     o = lambda n: str(tmp_path / n)  # noqa: E731
     p = subprocess.Popen([sys.executable, "-m", "scan_to_cad", "reconstruct", ROOM, "-o", o("o.blend"), "--glb",
                           o("o.glb"), "--report", o("o.json"), "--render", o("o.png"), "--render-size", "64", "48"],
-                         cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                         cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal
     time.sleep(delay)
     assert p.poll() is None, "the run ended before the signal"
     p.send_signal(sig)

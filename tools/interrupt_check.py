@@ -34,6 +34,12 @@ def command(out: str) -> list[str]:
             "--report", o("room.json"), "--render", o("room.png"), "--render-size", "64", "48", "--no-refine"]
 
 
+def default_signals() -> None:
+    """In the child: Ctrl-C as in a terminal, also when this check runs as a background job
+    (which ignores SIGINT, and the command keeps an ignored SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def digests(folder: str) -> dict[str, str]:
     return {n: hashlib.sha256(open(os.path.join(folder, n), "rb").read()).hexdigest()
             for n in NAMES if os.path.isfile(os.path.join(folder, n))}
@@ -79,7 +85,8 @@ def run_trials(trials: int = 20, seed: int = 0, env=None) -> dict:
             delay = rng.uniform(0.0, length)
             out = os.path.join(work, f"t{k}")
             shutil.copytree(base, out)
-            p = subprocess.Popen(command(out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+            p = subprocess.Popen(command(out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env,
+                                 preexec_fn=default_signals)
             time.sleep(delay)
             finished_first = p.poll() is not None
             p.send_signal(sig)
