@@ -47,10 +47,11 @@ RUNTIME = ("onnxruntime", "open3d-cpu", "scipy", "threadpoolctl", "laspy", "lazr
 DIST_ON_PLATFORM = {("open3d-cpu", "windows-x64"): "open3d", ("open3d-cpu", "macos-arm64"): "open3d",
                     ("open3d-cpu", "macos-x64"): "open3d"}
 SHIPPED_BY_BLENDER = ("numpy",)
-#: Paths of a distribution's wheels the add-on never loads, left out of the zips: open3d's
-#: GUI resources (26 MB; no window is opened) and its TensorFlow / PyTorch ops (open3d.ml).
-SLIM = {d: ("open3d/resources/", "open3d/open3d_tf_ops.", "open3d/open3d_torch_ops.", "open3d/ml/tf/")
-        for d in ("open3d", "open3d_cpu")}
+#: Paths (regular expressions from the start) of a distribution's wheels the add-on never
+#: loads, left out of the zips: open3d's GUI resources (26 MB; no window is opened) and its
+#: TensorFlow / PyTorch ops (open3d.ml), scipy's test suites (4.6 MB per wheel).
+_OPEN3D_SLIM = (r"open3d/resources/", r"open3d/open3d_tf_ops\.", r"open3d/open3d_torch_ops\.", r"open3d/ml/tf/")
+SLIM = {"open3d": _OPEN3D_SLIM, "open3d_cpu": _OPEN3D_SLIM, "scipy": (r"scipy/(.+/)?tests/",)}
 #: Files never loaded at run time, which may differ between the wheels that fuse_wheels fuses
 #: (the first one's is kept): type stubs and software bills of materials.
 NEVER_LOADED = (".pyi",)
@@ -355,11 +356,10 @@ def write_wheel(out: str, sources: list[str], tags: list[str]) -> None:
     import hashlib
 
     dist = parse_wheel(os.path.basename(sources[0]))[0].lower()
-    drop = SLIM.get(dist, ())
     files: dict[str, tuple[str, zipfile.ZipInfo]] = {}
     for src in sources:
         for name, info in _entries(src).items():
-            if name not in files and not name.startswith(drop):
+            if name not in files and not _slimmed(name, dist):
                 files[name] = (src, info)
     wheel_meta, record = _dist_info_file(files, "WHEEL"), _dist_info_file(files, "RECORD")
     rows = []
@@ -386,8 +386,12 @@ def write_wheel(out: str, sources: list[str], tags: list[str]) -> None:
 
 def _may_differ(name: str, dist: str) -> bool:
     """Whether a path two fused wheels share may hold other bytes in each (never loaded, or rewritten)."""
-    return (name.endswith(("/RECORD", "/WHEEL") + NEVER_LOADED) or name.startswith(SLIM.get(dist, ()))
+    return (name.endswith(("/RECORD", "/WHEEL") + NEVER_LOADED) or _slimmed(name, dist)
             or any(d in name for d in NEVER_LOADED_DIRS))
+
+
+def _slimmed(name: str, dist: str) -> bool:
+    return any(re.match(p, name) for p in SLIM.get(dist, ()))
 
 
 def fuse_wheels(wheels: list[str], folder: str = FUSED_DIR) -> list[str]:
@@ -396,7 +400,7 @@ def fuse_wheels(wheels: list[str], folder: str = FUSED_DIR) -> list[str]:
     every path they share that is loaded (their compiled modules carry the Python in their names, so
     open3d's 70 MB library and the GUI-free rest are shipped once, not once per Python),
     tagged cp311.cp313 (PEP 425 compressed tags, read by Blender as both); SLIM's files left
-    out of open3d. Made once into `folder`."""
+    out (of every wheel of its distributions). Made once into `folder`."""
     groups: dict[tuple, list[str]] = {}
     for w in wheels:
         dist, version, py, abi, plat = parse_wheel(os.path.basename(w))
@@ -414,17 +418,23 @@ def fuse_wheels(wheels: list[str], folder: str = FUSED_DIR) -> list[str]:
                 if any((a[n].CRC, a[n].file_size) != (entries[0][n].CRC, entries[0][n].file_size)
                        for n in shared if not _may_differ(n, dist)):
                     fusable = False
-        if fusable or (dist in SLIM and len(names) == 1):
-            pys = [parse_wheel(n)[2] for n in names]
-            abis = [parse_wheel(n)[3] for n in names]
-            fused = f"{parse_wheel(names[0])[0]}-{version}-{'.'.join(pys)}-{'.'.join(abis)}-{plat}.whl"
-            if not os.path.isfile(os.path.join(folder, fused)):
-                write_wheel(os.path.join(folder, fused), paths,
-                            [f"{p}-{a}-{pt}" for p, a in zip(pys, abis) for pt in plat.split(".")])
-            out.append(os.path.join(folder, fused))
+        if fusable:
+            out.append(_rewrite(folder, names, paths, plat))
+        elif dist in SLIM:
+            out += [_rewrite(folder, [n], [p], plat) for n, p in zip(names, paths)]
         else:
             out += paths
     return out
+
+
+def _rewrite(folder: str, names: list[str], paths: list[str], plat: str) -> str:
+    """The wheel of `paths` (several: fused) less SLIM's files in `folder`, made once."""
+    pys, abis = [parse_wheel(n)[2] for n in names], [parse_wheel(n)[3] for n in names]
+    dist, version = parse_wheel(names[0])[:2]
+    name = os.path.join(folder, f"{dist}-{version}-{'.'.join(pys)}-{'.'.join(abis)}-{plat}.whl")
+    if not os.path.isfile(name):
+        write_wheel(name, paths, [f"{p}-{a}-{pt}" for p, a in zip(pys, abis) for pt in plat.split(".")])
+    return name
 
 
 def stage(dest: str, wheels: list[str], platforms: list[str]) -> None:

@@ -200,11 +200,15 @@ def test_fuse_wheels_ships_shared_bytes_once_for_both_pythons(tmp_path, monkeypa
                 "open3d/resources/gui.ktx": "gui", "open3d/__init__.py": "x = 1\n"})
         _wheel(src, f"other-1.0-{py}-{py}-win_amd64.whl", {"other/__init__.py": f"v = '{py}'\n"})
     _wheel(src, "pure-1.0-py3-none-any.whl", {"pure/__init__.py": ""})
+    _wheel(src, "scipy-1.0-cp311-cp311-win_amd64.whl", {"scipy/__init__.py": "", "scipy/special/tests/t.py": ""})
     names = sorted(os.listdir(src))
     got = sorted(os.path.basename(p) for p in build_extension.fuse_wheels(names, str(out)))
     # open3d fused (stubs may differ, GUI resources dropped); `other` differs in loaded code: kept apart
     assert got == ["open3d-1.0-cp311.cp313-cp311.cp313-win_amd64.whl", "other-1.0-cp311-cp311-win_amd64.whl",
-                   "other-1.0-cp313-cp313-win_amd64.whl", "pure-1.0-py3-none-any.whl"]
+                   "other-1.0-cp313-cp313-win_amd64.whl", "pure-1.0-py3-none-any.whl",
+                   "scipy-1.0-cp311-cp311-win_amd64.whl"]
+    with zipfile.ZipFile(out / "scipy-1.0-cp311-cp311-win_amd64.whl") as z:  # its test suite left out
+        assert "scipy/__init__.py" in z.namelist() and not any("/tests/" in n for n in z.namelist())
     with zipfile.ZipFile(out / got[0]) as z:
         files = set(z.namelist())
         assert {"open3d/lib.dll", "open3d/pybind.cp311-win_amd64.pyd", "open3d/pybind.cp313-win_amd64.pyd"} <= files
