@@ -410,7 +410,7 @@ def test_any_field_any_value_is_loaded_or_refused(tiny, data):
 # ------------------------------------------------------------------ the fuzz script
 
 def test_fuzz_models_mutations_are_seeded_and_bounded():
-    """tools/fuzz_models.py: the same seed gives the same mutated files; a short run has no bad outcome."""
+    """tools/fuzz_models.py: the same seed gives the same mutated files, the document is left alone."""
     import argparse
     import random
 
@@ -424,6 +424,14 @@ def test_fuzz_models_mutations_are_seeded_and_bounded():
     assert doc["trees"][0] == stump()  # the document itself is left alone
     raw = json.dumps(doc).encode()
     assert {fuzz_models.mutate_bytes(random.Random(s), raw, [raw])[0] for s in range(20)} - {raw}
+
+
+@pytest.mark.slow
+def test_fuzz_models_short_run_has_no_bad_outcome():
+    import argparse
+
+    from scan_to_cad.tools import fuzz_models
+
     if not os.path.exists(os.path.join(ONNX_DIR, "furniture.params.npz")):
         pytest.skip("no shipped stages")
     args = argparse.Namespace(cases=3, seed=5, timeout=120.0, mem_mb=1024, root=fuzz_models.REPO, progress=0)
