@@ -287,3 +287,16 @@ def test_e57_bad_input_is_one_clear_error(tmp_path):
 
 def test_e57_is_offered():
     assert ".e57" in SUPPORTED_EXTENSIONS
+
+
+def test_e57_without_pye57_is_one_clear_error(tmp_path, monkeypatch):
+    import sys
+
+    import pye57
+
+    pts, rgb, inten = _e57_scan(n=50)
+    with pye57.E57(str(tmp_path / "a.e57"), mode="w") as f:
+        f.write_scan_raw(_raw(pts, rgb, inten))
+    monkeypatch.setitem(sys.modules, "pye57", None)  # a broken install: the import fails
+    with pytest.raises(ScanToCADError, match="pye57 cannot be loaded"):
+        read_scan(str(tmp_path / "a.e57"))

@@ -186,7 +186,10 @@ def _read_e57(path: str) -> tuple[dict, str]:
     scan has them."""
     name = os.path.basename(path)
     _check_header(path, name)
-    from pye57 import libe57  # heavy; only when an E57 file is read
+    try:
+        from pye57 import libe57  # heavy; only when an E57 file is read
+    except ImportError as exc:  # pye57 (and its pyquaternion) are requirements: a broken install
+        raise ScanToCADError(f"'{name}' is an E57 file and pye57 cannot be loaded ({exc}).") from None
 
     imf = None
     try:
