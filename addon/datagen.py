@@ -83,7 +83,8 @@ def make_object_sample(cls: TemplateClass, evaluate: Evaluate, seed: int, mode: 
             n_views = MAX_SENSORS if mode == "fused" else 1 if coords == "camera" else None
             poses = scanner.random_sensor_poses(rng, center, n=n_views)
             if mode == "fused":
-                raw, info = scanner.fused_scan(V, F, poses, sensor, rng, voxel=FUSED_VOXEL, bounds=(lo - 0.05, hi + 0.05))
+                raw, info = scanner.fused_scan(V, F, poses, sensor, rng, voxel=FUSED_VOXEL,
+                                               bounds=(lo - 0.05, hi + 0.05))
                 n_hits = info["n_points"]
             elif mode == "as-scanned" and realism:
                 raw, info = scanner.scan_frames(V, F, poses, sensor, rng, realism=realism, max_points=n_points,

@@ -395,7 +395,8 @@ def _swivel_base(V, F, parts, plo, phi, zs: float, rng):
 def _upholstery(V, F, zs: float, slo, shi, rng):
     """A rounded seat block and a padded back: upholstered, as no template is."""
     th = rng.uniform(0.05, 0.12)
-    out = [_rounded_box([slo[0] - 0.01, slo[1] - 0.02, zs - 0.02], [shi[0] + 0.01, shi[1], zs + th], rng.random())]
+    seat = _rounded_box([slo[0] - 0.01, slo[1] - 0.02, zs - 0.02], [shi[0] + 0.01, shi[1], zs + th], rng.random())
+    out = [seat]
     hi = V.max(0)
     back = V[(V[:, 1] > hi[1] - 0.12) & (V[:, 2] > zs + 0.1)]
     if len(back) > 3:

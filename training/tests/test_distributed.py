@@ -90,6 +90,7 @@ def test_dropout_masks_of_the_ranks_make_the_global_one():
     assert 0 < int((whole == 0).sum()) < whole.numel()
 
 
+@pytest.mark.slow
 def test_gpu_script_trains_on_the_cpu_where_there_is_no_gpu(tiny, tmp_path):
     data, val = tiny
     out = str(tmp_path / "gpu")
