@@ -266,16 +266,15 @@ def test_las_georeferenced(tmp_path):
     assert scan.intensity is not None
 
 
-def test_laz_without_backend_is_clear(tmp_path):
+def test_laz_without_backend_is_clear(tmp_path, monkeypatch):
+    """lazrs is a requirement; where an install lacks it (every backend reports unavailable)
+    a real LAZ file is one clear message."""
     import laspy
 
-    _write_las(tmp_path / "g.las")
-    raw = bytearray((tmp_path / "g.las").read_bytes())
-    raw[104] |= 0x80  # the "compressed" bit of the point format id: a LAZ file
-    (tmp_path / "g.laz").write_bytes(bytes(raw))
-    if laspy.LazBackend.detect_available():
-        pytest.skip("a LAZ backend is installed")
-    with pytest.raises(ScanToCADError, match="LAZ"):
+    _write_las(tmp_path / "g.laz")  # laspy compresses with lazrs
+    monkeypatch.setattr(laspy.LazBackend, "detect_available", classmethod(lambda cls: ()))
+    monkeypatch.setattr(laspy.LazBackend, "is_available", lambda self: False)
+    with pytest.raises(ScanToCADError, match="no LAZ decoder is installed"):
         read_scan(str(tmp_path / "g.laz"))
 
 
