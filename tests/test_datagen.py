@@ -556,3 +556,19 @@ def test_fused_mode_gives_the_smooth_vertices_of_a_fused_mesh(ev, tmp_path):
     V, F = ev("Table_2", s["params"])
     d = _distance(V, F, s["points"])
     assert np.median(d) < 0.01 and np.quantile(d, 0.95) < 0.03  # within a voxel or two of the surface
+
+
+def test_operator_forwards_the_realism_options(tmp_path, registered_addon):
+    kw = dict(classes="Chair_2", count=2, seed=4, mode="as-scanned", shard_size=4)
+    r = bpy.ops.scan_to_cad.generate_training_data(directory=str(tmp_path / "op"), points=256, variation=1.0,
+                                                   realism={"quantise", "dropout"}, coords="camera", **kw)
+    assert r == {"FINISHED"}
+    jobs.generate_training_data(str(tmp_path / "job"), n_points=256, variation=1.0, realism=("dropout", "quantise"),
+                                coords="camera", **kw)
+    assert _files(tmp_path / "op") == _files(tmp_path / "job")
+    settings = json.loads(_files(tmp_path / "op")["manifest.json"])["settings"]
+    assert settings["realism"] == ["quantise", "dropout"] and settings["coords"] == "camera"
+    with pytest.raises(RuntimeError, match="need a depth camera"):
+        bpy.ops.scan_to_cad.generate_training_data(directory=str(tmp_path / "laser"), points=256, sensor="laser",
+                                                   realism={"flying"}, **kw)
+    assert not (tmp_path / "laser").exists() or not os.listdir(tmp_path / "laser")
