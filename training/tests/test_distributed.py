@@ -35,7 +35,7 @@ def _torchrun(nproc: int, data: str, val: str, out: str) -> subprocess.Completed
 
 
 def _weights(out: str) -> dict[str, torch.Tensor]:
-    return torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=False)["model"]
+    return torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=True)["model"]
 
 
 @pytest.mark.slow
@@ -47,7 +47,7 @@ def test_two_processes_give_the_weights_of_one(tiny, tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     w1, w2 = _weights(one), _weights(two)
     assert w1.keys() == w2.keys()
-    config = torch.load(os.path.join(one, "last.pt"), map_location="cpu", weights_only=False)["config"]
+    config = torch.load(os.path.join(one, "last.pt"), map_location="cpu", weights_only=True)["config"]
     start = train.build_model(config).state_dict()
     # Summed in another order, a gradient the loss barely depends on (a bias before a batch
     # norm, a kernel tap that sees only padding) is float noise, and Adam turns its sign into a
@@ -101,4 +101,4 @@ def test_gpu_script_trains_on_the_cpu_where_there_is_no_gpu(tiny, tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     on_gpu = torch.cuda.is_available()
     assert ("CUDA device(s)" in run.stdout) if on_gpu else ("no CUDA device here" in run.stderr)
-    assert torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=False)["epoch"] == 1
+    assert torch.load(os.path.join(out, "last.pt"), map_location="cpu", weights_only=True)["epoch"] == 1
