@@ -2,7 +2,8 @@
 
 Mutates small valid files of every format (PLY ascii / little / big endian with faces,
 PCD ascii / binary / binary_compressed, XYZ / PTS / TXT, LAS 1.2 / 1.4, LAZ 1.2 / 1.4
-written by laspy with lazrs, E57 with one scan and with two posed scans written by pye57) and,
+written by laspy with lazrs, E57 with one scan and with two posed scans written by pye57, their
+page checksums mostly recomputed after the mutation) and,
 when ../shared/realdata is there, real PCL files: bit flips, byte edits, truncations,
 insertions, deletions, header lines duplicated or dropped, header tokens replaced by
 hostile values (negative, 2^31, 2^63, 1.7e308, empty, non-UTF-8), binary integers
@@ -404,6 +405,26 @@ def seeds(tmp: str) -> list[tuple[str, str, bytes, float]]:
 
 # --------------------------------------------------------------- mutations
 
+_CRC32C = []
+for _i in range(256):
+    _c = _i
+    for _ in range(8):
+        _c = (_c >> 1) ^ 0x82F63B78 if _c & 1 else _c >> 1
+    _CRC32C.append(_c)
+
+
+def e57_recrc(data: bytes) -> bytes:
+    """An E57 file with the CRC-32C (big endian) of every whole 1024-byte page recomputed, so
+    libE57 parses a mutation instead of refusing its page's checksum."""
+    d = bytearray(data)
+    for start in range(0, len(d) - 1023, 1024):
+        c = 0xFFFFFFFF
+        for x in d[start:start + 1020]:
+            c = _CRC32C[(c ^ x) & 0xFF] ^ (c >> 8)
+        d[start + 1020:start + 1024] = struct.pack(">I", c ^ 0xFFFFFFFF)
+    return bytes(d)
+
+
 HOSTILE = [b"-1", b"0", b"-2", b"1", b"2147483648", b"4294967295", b"4294967296", b"9223372036854775808",
            b"18446744073709551616", b"1000000000", b"1.7e308", b"-1.7e308", b"1e39", b"nan", b"inf", b"",
            b"\xff\xfe", b"3 3", b"x", b"binary", b"ascii", b"binary_compressed", b"F", b"U", b"8", b"2"]
@@ -485,6 +506,9 @@ def run(args) -> dict:
         for case in range(args.cases):
             label, ext, data, _ = rng.choices(pool, weights)[0]
             mutated, ops = mutate(rng, data, others)
+            if ext == ".e57" and rng.random() < 0.7:  # most mutations then reach libE57's parsers
+                mutated = e57_recrc(mutated)
+                ops.append("recrc")
             path = os.path.join(tmp, f"case{ext}")
             with open(path, "wb") as f:
                 f.write(mutated)
