@@ -21,13 +21,14 @@ def _model_key(model: Model) -> str:
     return "robot" if groups == {"robot"} else "furniture"
 
 
-def find_models(selected: str = "auto", paths=None, registry: Registry | None = None) -> dict[str, Model]:
+def find_models(selected: str = "auto", paths=None, registry: Registry | None = None,
+                threads: int = 2) -> dict[str, Model]:
     """The identification models to use, {name: Model}.
 
     paths: explicit .onnx files (each needs its .json beside it); their name is
     "robot" when they cover only the robot group, else "furniture". Without
     paths the add-on's onnx/furniture.onnx and onnx/robot.onnx are loaded, those
-    that exist. selected: "auto" (all) or a model name."""
+    that exist. selected: "auto" (all) or a model name. threads: onnxruntime's per model."""
     from .inference import ONNX_DIR, load_model
 
     registry = registry or load_registry()
@@ -36,7 +37,7 @@ def find_models(selected: str = "auto", paths=None, registry: Registry | None = 
     models: dict[str, Model] = {}
     if paths:
         for p in paths:
-            m = load_model(os.path.abspath(p), registry)
+            m = load_model(os.path.abspath(p), registry, threads=threads)
             key = _model_key(m)
             if key in models:
                 key = os.path.splitext(os.path.basename(p))[0]
@@ -47,7 +48,7 @@ def find_models(selected: str = "auto", paths=None, registry: Registry | None = 
         for name in MODEL_NAMES:
             p = os.path.join(ONNX_DIR, f"{name}.onnx")
             if selected in ("auto", name) and os.path.isfile(p):
-                models[name] = load_model(p, registry)
+                models[name] = load_model(p, registry, threads=threads)
     if selected != "auto":
         models = {k: v for k, v in models.items() if k == selected}
     if not models:

@@ -12,10 +12,10 @@ from multiprocessing.connection import wait as wait_ready
 from ..addon.errors import ScanToCADError
 
 STOP_GRACE_S = 10.0    # a stopped worker gets this long to remove its temporary files
-# Declared per Ray worker: the peak resident memory of one worker measured on the bundled room
-# (samples/room.ply, 220k points; tools/bench_batch.py --memory), rounded up. Larger scans need
-# more: --worker-memory.
-WORKER_MEMORY_BYTES = 2 * 1024 ** 3
+# Declared per Ray worker: one worker's peak resident memory, 0.59 GB over 20 scans of 30k points
+# and 0.57 GB on the bundled 220k-point room (tools/bench_batch.py), with headroom. Larger scans
+# need more: --worker-memory.
+WORKER_MEMORY_BYTES = 1024 ** 3
 
 
 def _death(exitcode) -> str:
@@ -146,12 +146,13 @@ class RayEngine:
         try:
             if self.started:
                 n = min(n, cap)
-                ray.init(num_cpus=n * cpus, include_dashboard=False, log_to_driver=False,
-                         configure_logging=False)
+                ray.init(address="local", num_cpus=n * cpus, include_dashboard=False, log_to_driver=False,
+                         configure_logging=False)  # "local": a new instance even where a cluster runs
             else:
                 ray.init(address=address, log_to_driver=False, configure_logging=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise ScanToCADError(f"Cannot reach the Ray cluster at '{address}': {worker.one_line(exc)}") from exc
+            where = f"reach the Ray cluster at '{address}'" if address else "start a local Ray"
+            raise ScanToCADError(f"Cannot {where}: {worker.one_line(exc)}") from exc
         self.actor = ray.remote(num_cpus=cpus, memory=memory, max_restarts=0,
                                 runtime_env={"env_vars": worker.thread_env(cpus)})(RayWorker)
         if n is None:

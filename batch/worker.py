@@ -41,7 +41,7 @@ class Worker:
         self.settings.validate()
         if config.get("render"):
             files_job.check_render_size(config["render_size"])  # a bad size stops the batch (exit 2)
-        self.models = jobs.find_models(self.settings.model, config.get("model_files"))
+        self.models = jobs.find_models(self.settings.model, config.get("model_files"), threads=config.get("cpus", 1))
         self.startup_s = time.perf_counter() - t0
         self.served = 0
 
