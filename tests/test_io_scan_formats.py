@@ -297,6 +297,22 @@ def test_e57_without_pye57_is_one_clear_error(tmp_path, monkeypatch):
     pts, rgb, inten = _e57_scan(n=50)
     with pye57.E57(str(tmp_path / "a.e57"), mode="w") as f:
         f.write_scan_raw(_raw(pts, rgb, inten))
-    monkeypatch.setitem(sys.modules, "pye57", None)  # a broken install: the import fails
+    monkeypatch.setitem(sys.modules, "pye57", None)  # no pye57 at all: the import fails
+    monkeypatch.setitem(sys.modules, "pye57.libe57", None)
     with pytest.raises(ScanToCADError, match="pye57 cannot be loaded"):
         read_scan(str(tmp_path / "a.e57"))
+
+
+def test_e57_needs_only_the_compiled_libe57():
+    """pye57's Python side imports pyquaternion, which the extension need not ship: with it
+    blocked, the reader loads libE57's module from the pye57 folder and reads the file."""
+    import subprocess
+    import sys
+
+    probe = ("import sys; sys.modules['pyquaternion'] = None\n"
+             "from scan_to_cad.addon.io_scan import read_scan\n"
+             f"s = read_scan({os.path.join(E57_DATA, 'translationWithoutRotation.e57')!r})\n"
+             "print((s.points + s.offset).tolist(), 'pye57' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "[[4.0, 5.0, 6.0], [5.0, 5.0, 6.0], [4.0, 6.0, 6.0], [5.0, 6.0, 6.0]] False"

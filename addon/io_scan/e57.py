@@ -12,8 +12,11 @@ Nothing here imports bpy.
 """
 from __future__ import annotations
 
+import importlib.machinery
+import importlib.util
 import os
 import struct
+import sys
 
 import numpy as np
 
@@ -31,6 +34,34 @@ _SIGNATURE = b"ASTM-E57"
 _CARTESIAN = ("cartesianX", "cartesianY", "cartesianZ")
 _SPHERICAL = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
 _COLORS = ("colorRed", "colorGreen", "colorBlue")
+
+
+def _libe57():
+    """pye57's libE57 binding. Only the compiled module is used: where the package's Python
+    side cannot load (it imports pyquaternion, which this reader does not need), the module
+    is loaded from its file in the installed pye57 folder."""
+    try:
+        from pye57 import libe57
+        return libe57
+    except ImportError:
+        loaded = sys.modules.get("pye57.libe57")
+        if loaded is not None:
+            return loaded
+        try:
+            spec = importlib.util.find_spec("pye57")  # finds the folder without running its __init__
+        except (ImportError, ValueError):
+            spec = None
+        folders = list(spec.submodule_search_locations or []) if spec is not None else []
+        for folder in folders:
+            for fn in sorted(os.listdir(folder)):
+                if fn.startswith("libe57.") and fn.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)):
+                    loader = importlib.machinery.ExtensionFileLoader("pye57.libe57", os.path.join(folder, fn))
+                    module = importlib.util.module_from_spec(
+                        importlib.util.spec_from_file_location("pye57.libe57", loader.path, loader=loader))
+                    loader.exec_module(module)
+                    sys.modules["pye57.libe57"] = module
+                    return module
+        raise
 
 
 def _check_header(path: str, name: str) -> None:
@@ -54,8 +85,8 @@ def _check_header(path: str, name: str) -> None:
 
 def _limits(node) -> tuple[float, float] | None:
     """(minimum, maximum) of a prototype's numeric field, in the values libE57 hands back (scaled)."""
-    from pye57 import libe57
-    from pye57.libe57 import NodeType
+    libe57 = _libe57()
+    NodeType = libe57.NodeType
 
     kind = node.type()
     if kind == NodeType.E57_INTEGER:
@@ -72,8 +103,8 @@ def _limits(node) -> tuple[float, float] | None:
 
 def _number(struct_node, path: str, default: float | None = None) -> float | None:
     """A numeric child (e.g. 'colorLimits/colorRedMaximum') of a structure, or `default`."""
-    from pye57 import libe57
-    from pye57.libe57 import NodeType
+    libe57 = _libe57()
+    NodeType = libe57.NodeType
 
     if not struct_node.isDefined(path):
         return default
@@ -105,7 +136,7 @@ def _pose(scan) -> tuple[np.ndarray, np.ndarray]:
 
 def _read_fields(imf, points, fields: list[str], count: int) -> dict[str, np.ndarray]:
     """`fields` of a compressed vector of `count` records, as float64 arrays, BLOCK_POINTS at a time."""
-    from pye57 import libe57
+    libe57 = _libe57()
 
     cap = max(1, min(count, BLOCK_POINTS))
     bufs = {f: np.empty(cap, dtype=np.float64) for f in fields}
@@ -134,7 +165,7 @@ def _read_fields(imf, points, fields: list[str], count: int) -> dict[str, np.nda
 def _read_one(imf, scan, size: int, budget: list[int]) -> dict:
     """One scan of data3D -> {"xyz", "colors"?, "intensity"?} in the file's frame; points flagged
     invalid (or with invalid colour) keep NaN coordinates so the caller counts them."""
-    from pye57 import libe57
+    libe57 = _libe57()
 
     if not scan.isDefined("points"):
         raise ScanToCADError("a scan has no points")
@@ -187,8 +218,8 @@ def _read_e57(path: str) -> tuple[dict, str]:
     name = os.path.basename(path)
     _check_header(path, name)
     try:
-        from pye57 import libe57  # heavy; only when an E57 file is read
-    except ImportError as exc:  # pye57 (and its pyquaternion) are requirements: a broken install
+        libe57 = _libe57()  # heavy; only when an E57 file is read
+    except ImportError as exc:  # pye57 is a requirement: a broken install
         raise ScanToCADError(f"'{name}' is an E57 file and pye57 cannot be loaded ({exc}).") from None
 
     imf = None
