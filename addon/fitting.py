@@ -324,6 +324,64 @@ def _coverage_distances(V, F, area, pose, recipe: dict, tree, n_mesh_samples: in
     return np.minimum(d_mesh, coverage_cap) * np.sqrt(w / w.mean())
 
 
+_JAC_STEP = 0.005  # Jacobian step in the unknowns' units (normalised parameters; pose: 10 deg / 0.1 m)
+
+
+def _same_vertices(V: np.ndarray, F: np.ndarray, V0: np.ndarray, F0: np.ndarray) -> bool:
+    """Are V (triangulated as F) the vertices V0 of the mesh triangulated as F0, moved? The same
+    count, and F0's triangles on V cover the same area as F's (a quad split along its other
+    diagonal does; vertices renumbered, as some templates' corner fillets are, do not)."""
+    if V.shape != V0.shape:
+        return False
+    a, a0 = triangle_areas(V, F).sum(), triangle_areas(V, F0).sum()
+    return bool(abs(a0 - a) <= 1e-3 * a)
+
+
+def _closest_links(mesh: dict, pose, pts: np.ndarray, recipe: dict, tree, coverage_cap: float) -> dict:
+    """Where the objective's distances are measured at one point of the search: each scan
+    point's closest triangle, barycentric weights and the unit direction from that closest
+    point to it (the triangle's normal where it lies on the surface), and each coverage
+    sample's nearest cluster point and direction (none within coverage_cap: `near` false)."""
+    q_t = to_template(pts, pose)
+    hit = mesh["dist"].scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(q_t, dtype=np.float32)))
+    ids = hit["primitive_ids"].numpy().astype(np.int64)
+    uv = hit["primitive_uvs"].numpy().astype(np.float64)
+    bary = np.column_stack((1.0 - uv.sum(axis=1), uv))
+    V, F = mesh["V"], mesh["F"]
+    off = q_t - np.einsum("nk,nkd->nd", bary, V[F[ids]])
+    d = np.linalg.norm(off, axis=1)
+    normal = hit["primitive_normals"].numpy().astype(np.float64)
+    direction = np.where(d[:, None] > 1e-9, off / np.maximum(d, 1e-300)[:, None], normal)
+    lev = pose_matrix(*pose)
+    samples = np.einsum("nk,nkd->nd", recipe["bary"], V[F[recipe["tri"]]]) @ lev[:3, :3].T + lev[:3, 3]
+    dm, j = tree.query(samples, k=1, distance_upper_bound=coverage_cap)
+    near = np.isfinite(dm)
+    nn = np.zeros_like(samples)
+    nn[near] = tree.data[j[near]]
+    off_m = samples - nn
+    len_m = np.linalg.norm(off_m, axis=1)
+    direction_m = np.where((near & (len_m > 1e-9))[:, None], off_m / np.maximum(len_m, 1e-300)[:, None], 0.0)
+    return {"ids": ids, "bary": bary, "dir": direction, "near": near, "nn": nn, "dir_m": direction_m}
+
+
+def _held_distances(V, F, area, pose, pts: np.ndarray, link: dict, recipe: dict, coverage_cap: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The refinement's two distance terms linearised about `link` (point to plane): each
+    scan point's offset from its held point on the triangles of V along the held direction,
+    and the coverage term (weighted as _coverage_distances) from each mesh sample to its held
+    cluster point along its held direction; exact where the links were taken, and their
+    first derivatives are the objective's (the closest points are minimisers), free of the
+    tangential slide of a held point that a point-to-point distance would add."""
+    c = np.einsum("nk,nkd->nd", link["bary"], V[F[link["ids"]]])
+    d_scan = np.einsum("nd,nd->n", to_template(pts, pose) - c, link["dir"])
+    tri = recipe["tri"]
+    lev = pose_matrix(*pose)
+    samples = np.einsum("nk,nkd->nd", recipe["bary"], V[F[tri]]) @ lev[:3, :3].T + lev[:3, 3]
+    d_mesh = np.where(link["near"], np.einsum("nd,nd->n", samples - link["nn"], link["dir_m"]), coverage_cap)
+    w = area[tri] / recipe["area0"]
+    return d_scan, np.minimum(d_mesh, coverage_cap) * np.sqrt(w / w.mean())
+
+
 def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np.ndarray,
                evaluate: Evaluate, params0: np.ndarray, pose0: tuple[float, float, float],
                max_evaluations: int = 150, n_points: int = 1500, n_mesh_samples: int = 800,
@@ -333,7 +391,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                yaw_tolerance: float | None = None,
                fixed: Sequence[int] = (), mean_before: float | None = None,
                give_up: Sequence[tuple[int, float]] = (), give_up_distance: float = 0.05,
-               plateau: tuple[float, float] | None = None) -> RefineResult:
+               plateau: tuple[float, float] | None = None, held_jacobian: bool = False,
+               vertex_jacobian_age: int = 1, jacobian_step: float | None = None) -> RefineResult:
     """Adjust template parameters and pose to minimise the point-to-mesh distance.
 
     Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
@@ -353,6 +412,9 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     plateau: (j, tol): the search also stops once the best objective has improved by less
     than the share tol over the last j Jacobians' worth of evaluations (j x (unknowns + 1);
     not before 20 evaluations): the rest of the budget would change the fit by little.
+    held_jacobian: the Jacobian's columns with the closest points held (jacobian below: no
+    distance query per column, steps of _JAC_STEP) instead of scipy's finite differences of
+    the full objective; either way each column counts as one evaluation of the budget.
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
@@ -385,6 +447,29 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         pose = tuple(float(v) for v in x[k:] * pose_scale)
         return params, pose
 
+    def assemble(x, d_scan, d_mesh):
+        return np.concatenate([d_scan / math.sqrt(len(pts)),
+                               d_mesh * math.sqrt(coverage_weight / len(d_mesh)),
+                               (x[:k] - u0[free]) * math.sqrt(prior_weight) * robust_scale])
+
+    def spend(share):
+        # one evaluation of the budget (a Jacobian column): give-up checks and the plateau
+        if cancel is not None and cancel():
+            raise Cancelled()
+        if state["n"] >= max_evaluations:
+            raise _BudgetSpent()
+        state["n"] += 1
+        state["share"] = max(state["share"], share)
+        if state["n"] in checks and state["share"] < checks[state["n"]]:
+            raise _GaveUp()
+        best_costs.append(state["best_cost"])
+        if plateaued():
+            raise _BudgetSpent()
+
+    def plateaued():
+        n = len(best_costs)
+        return bool(window) and n >= max(20, window + 1) and best_costs[-1] > (1.0 - tol) * best_costs[-1 - window]
+
     def residuals(x):
         if cancel is not None and cancel():
             raise Cancelled()
@@ -407,19 +492,63 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         if checks:
             state["share"] = max(state["share"], float(np.mean(d_scan < give_up_distance)))
         d_mesh = _coverage_distances(V, F, area, pose, recipe, tree, n_mesh_samples, seed, coverage_cap)
-        r = np.concatenate([d_scan / math.sqrt(len(pts)),
-                            d_mesh * math.sqrt(coverage_weight / len(d_mesh)),
-                            (x[:k] - u0[free]) * math.sqrt(prior_weight) * robust_scale])
+        r = assemble(x, d_scan, d_mesh)
         cost = float(np.sum(robust_scale ** 2 * 2 * (np.sqrt(1 + (r * math.sqrt(len(pts)) / robust_scale) ** 2) - 1)))
         if cost < state["best_cost"]:
             state["best_cost"], state["best"] = cost, x.copy()
         if state["n"] in checks and state["share"] < checks[state["n"]]:
             raise _GaveUp()
         best_costs.append(state["best_cost"])
-        n = len(best_costs)
-        if window and n >= max(20, window + 1) and best_costs[-1] > (1.0 - tol) * best_costs[-1 - window]:
+        if plateaued():
             raise _BudgetSpent()  # a plateau: the best so far is the result
         return r
+
+    def jacobian(x):
+        # Columns by forward differences of the distances linearised about this point's closest
+        # points (_held_distances): one template evaluation per parameter column and no
+        # distance query per column.
+        params, pose = unpack(x)
+        mesh = mesh_cache.get(params.tobytes())
+        if mesh is None:
+            V, F = check_mesh(*evaluate(class_name, params), class_name)
+            mesh = {"V": V, "F": F, "dist": MeshDistance(V, F), "area": triangle_areas(V, F)}
+        link = _closest_links(mesh, pose, pts, recipe, tree, coverage_cap)
+        r_x = assemble(x, *_held_distances(mesh["V"], mesh["F"], mesh["area"], pose, pts, link, recipe,
+                                           coverage_cap))
+        J = np.empty((len(r_x), len(x)))
+        step = _JAC_STEP if jacobian_step is None else jacobian_step
+        # The template's vertex Jacobian dV/du, re-derived from k evaluations every
+        # `vertex_jacobian_age`-th Jacobian (and where the topology changed), held between.
+        held = state.get("dV")
+        fresh = held is None or state["dV_age"] + 1 >= vertex_jacobian_age or held[0] != mesh["V"].shape
+        if fresh:
+            dV = np.zeros((k,) + mesh["V"].shape)
+            state["dV"], state["dV_age"] = (mesh["V"].shape, dV), 0
+        else:
+            dV = held[1]
+            state["dV_age"] += 1
+        for j in range(len(x)):
+            h = step if x[j] + step <= hi[j] else -step
+            xj = x.copy()
+            xj[j] += h
+            params_j, pose_j = unpack(xj)
+            m, same = mesh, True
+            if j < k and (fresh or not np.isfinite(dV[j, 0, 0])):
+                V, F = check_mesh(*evaluate(class_name, params_j), class_name)
+                m, same = {"V": V, "F": F}, _same_vertices(V, F, mesh["V"], mesh["F"])
+                dV[j] = (V - mesh["V"]) / h if same else np.nan
+            elif j < k:  # the vertices moved along the held vertex Jacobian
+                m = {"V": mesh["V"] + h * dV[j], "F": mesh["F"]}
+            if same:  # the held points lie on this point's triangles, with the step's vertices
+                d_scan, d_mesh = _held_distances(m["V"], mesh["F"], triangle_areas(m["V"], mesh["F"]), pose_j, pts,
+                                                 link, recipe, coverage_cap)
+            else:  # another topology: exact distances on a copy of the coverage recipe
+                d_scan = MeshDistance(m["V"], m["F"])(to_template(pts, pose_j))
+                d_mesh = _coverage_distances(m["V"], m["F"], triangle_areas(m["V"], m["F"]), pose_j, dict(recipe),
+                                             tree, n_mesh_samples, seed, coverage_cap)
+            J[:, j] = (assemble(xj, d_scan, d_mesh) - r_x) / h
+            spend(float(np.mean(d_scan < give_up_distance)) if checks else 0.0)
+        return J
 
     def mean_dev(params, pose):
         V, F = check_mesh(*evaluate(class_name, params), class_name)
@@ -428,7 +557,8 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     before = mean_dev(lows + u0 * span, tuple(pose0))[0] if mean_before is None else float(mean_before)
     gave_up = False
     try:
-        least_squares(residuals, x0, bounds=(lo, hi), method="trf", loss="soft_l1",
+        least_squares(residuals, x0, jac=(lambda x: jacobian(x)) if held_jacobian else "2-point",
+                      bounds=(lo, hi), method="trf", loss="soft_l1",
                       f_scale=robust_scale / math.sqrt(len(pts)), diff_step=0.02,
                       x_scale=1.0, max_nfev=max_evaluations)
     except _GaveUp:

@@ -374,3 +374,22 @@ def test_refine_stops_where_its_objective_levels_off():
     none = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=150,
                       plateau=(2, 0.0))
     assert flat.n_evaluations <= none.n_evaluations <= full.n_evaluations
+
+
+def test_refine_with_the_linearised_jacobian_fits_as_closely():
+    """held_jacobian=True (ReconstructSettings.refine_linearised): the Jacobian's columns from the
+    distances linearised about the closest points, no distance query per column; the same
+    budget, a fit as close and the observable parameters moved towards the truth."""
+    tc, true, cloud, start, pose0 = _offset_table(3000, 2)
+    fd = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=150)
+    held = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, pose0, max_evaluations=150,
+                      held_jacobian=True)
+    assert held.improved and held.mean_after <= 1.1 * fd.mean_after
+    assert held.n_evaluations <= 152
+    assert np.all(held.params >= tc.lows) and np.all(held.params <= tc.highs)
+    assert np.abs(held.params - true)[[0, 2]].max() < np.abs(start - true)[[0, 2]].max()
+    # the budget and its checks count each column as an evaluation, as the differences do
+    far = (pose0[0], pose0[1] + 0.6, pose0[2])
+    lost = refine_fit(cloud, "Table_3", tc.lows, tc.highs, standin_evaluate, start, far, max_evaluations=60,
+                      give_up=[(8, 0.5), (12, 0.9)], held_jacobian=True)
+    assert lost.gave_up and lost.n_evaluations <= 8 + 2

@@ -302,3 +302,56 @@ def test_random_parameter_sets_are_valid(ev, name):
         assert (area > 1e-10).all(), f"{name}: degenerate faces for {cls.as_dict(params)}"
         if i < 25:
             assert _connected_parts(V, F), f"{name}: parts do not touch for {cls.as_dict(params)}"
+
+
+# ------------------------------------------------------------------ the refinement's held Jacobian
+
+@pytest.mark.parametrize("name", CLASSES)
+def test_held_distances_follow_the_node_group(ev, name):
+    """The refinement's Jacobian columns (fitting._held_distances: the distances linearised
+    about each point's closest point on the mesh and each mesh sample's nearest scan point)
+    against the node group's own meshes, over random parameter sets of the class: exact where
+    the links were taken, and as the true distances one step away to second order (far closer
+    to them than the first-order change itself)."""
+    from scipy.spatial import cKDTree
+
+    from scan_to_cad.addon.fitting import (MeshDistance, _closest_links, _coverage_distances, _held_distances,
+                                           _same_vertices, pose_matrix, sample_surface, surface_recipe, to_template, triangle_areas)
+
+    cls = REG.get(name)
+    rng = np.random.default_rng(28)
+    span = cls.highs - cls.lows
+    pose, cap = (0.4, 0.3, -0.2), 0.05
+    gaps, moves = [], []
+    for _ in range(4):
+        params = cls.sample(rng)
+        V, F = ev(name, params)
+        # A scan of a nearby parameter set, posed: points off the mesh by millimetres to centimetres.
+        near = np.clip(params + rng.normal(0, 0.03, len(span)) * span, cls.lows, cls.highs)
+        Vs, Fs = ev(name, near)
+        pts_t, _ = sample_surface(Vs, Fs, 1500, seed=int(rng.integers(1 << 30)))
+        lev = pose_matrix(*pose)
+        pts = pts_t @ lev[:3, :3].T + lev[:3, 3]
+        tree = cKDTree(pts)
+        area = triangle_areas(V, F)
+        tri, bary = surface_recipe(V, F, 800, seed=3)
+        recipe = {"n_faces": len(F), "tri": tri, "bary": bary, "area0": np.maximum(area[tri], 1e-12)}
+        mesh = {"V": V, "F": F, "dist": MeshDistance(V, F), "area": area}
+        link = _closest_links(mesh, pose, pts, recipe, tree, cap)
+        d_scan, d_mesh = _held_distances(V, F, area, pose, pts, link, recipe, cap)
+        exact = MeshDistance(V, F)(to_template(pts, pose))
+        assert np.allclose(d_scan, exact, atol=2e-5)
+        assert np.allclose(d_mesh, _coverage_distances(V, F, area, pose, dict(recipe), tree, 800, 3, cap), atol=2e-5)
+        for j in range(len(span)):
+            step = params.copy()
+            step[j] = params[j] + (0.002 if params[j] + 0.002 * span[j] <= cls.highs[j] else -0.002) * span[j]
+            Vj, Fj = ev(name, step)
+            if not _same_vertices(Vj, Fj, V, F):
+                continue  # another topology: the refinement measures that column exactly
+            # (the same vertices; Blender may split a quad along its other diagonal: F's triangles)
+            held, _ = _held_distances(Vj, F, triangle_areas(Vj, F), pose, pts, link, recipe, cap)
+            true = MeshDistance(Vj, Fj)(to_template(pts, pose))
+            gaps.append(float(np.mean(np.abs(held - true))))
+            moves.append(float(np.mean(np.abs(true - exact))))
+    # the held distances' error is second order in the step: far below the first-order change
+    assert gaps and float(np.mean(gaps)) <= 0.1 * float(np.mean(moves)) + 2e-5, (np.mean(gaps), np.mean(moves))

@@ -15,6 +15,20 @@ report is written without the timing fields (in the report's own key order), the
 rounds: every fitted object's parameters, matrix and deviations at full precision, and
 the scan's per-point attributes (deviation, cluster row) as SHA-256 digests. Two runs
 agree when every file is byte-identical (--compare, or ``diff -r``).
+
+A change that is meant to change the fits (a faster search) is measured instead with
+--paired: both versions in one process (the base checkout imported as a package of its
+own, tools/ab_inference.import_tree), each room reconstructed by one then the other (the
+order alternating room by room), the same Evaluator for both; prints per version the
+objects' quality as tools/bench_reconstruct.py scores it (recall, precision, class
+accuracy, Erm before / after refinement), the stage times summed over the rooms (wall)
+and the process CPU time of the reconstruct() calls, with the load average and speed
+probe before and after:
+
+    .venv/bin/python tools/ab_reconstruct.py --paired /tmp/s2c_base --seed 240000 --count 5 [--speed]
+
+(--speed adds the 1M-point speed room of bench (c), --speed-repeats times each; rooms are
+generated once into --rooms-dir.)
 """
 from __future__ import annotations
 
@@ -129,6 +143,92 @@ def compare(a: str, b: str) -> int:
     return 1 if bad or not both else 0
 
 
+def _cached_room(rooms_dir: str, seed: int, ev, registry, **kw):
+    """A synthetic room (addon.rooms.make_room), generated once into rooms_dir."""
+    from scan_to_cad.addon import rooms
+
+    base = os.path.join(rooms_dir, f"paired_{seed}" + "".join(f"_{k}{v}" for k, v in sorted(kw.items())))
+    if not os.path.isfile(base + ".json"):
+        rooms.save_room(rooms.make_room(seed, ev, registry=registry, **kw), base, registry)
+    return rooms.load_room(base + ".json", registry)
+
+
+def paired(base_tree: str, seeds: list[int], rooms_dir: str, speed: bool, repeats: int) -> int:
+    """Both versions on the same rooms, alternating; quality and time of each (see the module doc)."""
+    import numpy as np
+
+    from scan_to_cad.addon.inference import load_model
+    from scan_to_cad.addon.reconstruct import ReconstructSettings, reconstruct
+    from scan_to_cad.addon.registry import load_registry
+    from scan_to_cad.operators.templates import Evaluator
+    from scan_to_cad.tools import bench_reconstruct as bench
+    from scan_to_cad.tools.ab_inference import forget_tree, import_tree
+
+    os.makedirs(rooms_dir, exist_ok=True)
+    import_tree("s2c_base", base_tree)
+    try:
+        import importlib
+
+        base_rec = importlib.import_module("s2c_base.addon.reconstruct")
+        base_inf = importlib.import_module("s2c_base.addon.inference")
+        base_reg = importlib.import_module("s2c_base.addon.registry").load_registry()
+        registry = load_registry()
+        onnx = {n: os.path.join(HERE, "onnx", f"{n}.onnx") for n in ("furniture", "robot")}
+        versions = {
+            "base": (base_rec.reconstruct, base_rec.ReconstructSettings(), base_reg,
+                     {n: base_inf.load_model(p, base_reg) for n, p in onnx.items() if os.path.isfile(p)}),
+            "new": (reconstruct, ReconstructSettings(), registry,
+                    {n: load_model(p, registry) for n, p in onnx.items() if os.path.isfile(p)})}
+        print(f"paired: base {base_tree} against this checkout; {bench.cpu_load()}", flush=True)
+        evals = {v: [] for v in versions}
+        wall = {v: {} for v in versions}
+        cpu = {v: 0.0 for v in versions}
+        with Evaluator(registry) as ev:
+            jobs = []
+            for s in seeds:
+                room = _cached_room(rooms_dir, s, ev, registry)
+                jobs.append((s, "room", room, room.points))
+            if speed:
+                room = _cached_room(rooms_dir, bench.SPEED_SEED, ev, registry, n_instances=8, n_sensors=5)
+                pts = bench.resize_cloud(room.points, 1_000_000, np.random.default_rng(0))
+                jobs += [(bench.SPEED_SEED, "speed", room, pts)] * repeats
+            for j, (seed, kind, room, pts) in enumerate(jobs):
+                line = []
+                for v in (("base", "new") if j % 2 == 0 else ("new", "base")):
+                    fn, settings, reg, models = versions[v]
+                    c0 = time.process_time()
+                    res = fn(np.asarray(pts, dtype=np.float64), models, ev, settings, registry=reg)
+                    c = time.process_time() - c0
+                    key = "speed" if kind == "speed" else "rooms"
+                    cpu[v] += c if key == "rooms" else 0.0
+                    for k, t in res.timings.items():
+                        wall[v].setdefault(key, {}).setdefault(k, []).append(t)
+                    wall[v].setdefault(key + "_cpu", {}).setdefault("total", []).append(c)
+                    if kind == "room":
+                        evals[v].append(bench.evaluate_room(res, room, registry))
+                    line.append(f"{v} {len(res.objects)} objects {res.timings['total']:.2f} s (cpu {c:.2f} s)")
+                print(f"  {kind} {seed}: " + "; ".join(line), flush=True)
+        for v in versions:
+            out = [f"{v}:"]
+            if evals[v]:
+                sm = bench.summarise(evals[v], registry)
+                out.append(f"recall {sm['recall']:.3f} precision {sm['precision']:.3f} class accuracy "
+                           f"{sm['class_accuracy']:.3f} Erm {sm['Erm_before']:.4f} -> {sm['Erm_after']:.4f} "
+                           f"mean dev {sm['mean_dev_before'] * 1e3:.2f} -> {sm['mean_dev'] * 1e3:.2f} mm "
+                           f"({sm['matched']}/{sm['truth']} matched, {sm['objects']} fitted); rooms cpu {cpu[v]:.1f} s")
+                out.append("Erm per class (before -> after): " + ", ".join(
+                    f"{c} {b:.3f} -> {a:.3f}" for c, (b, a) in sm["Erm_per_class"].items()))
+            for key, stages in wall[v].items():
+                agg = np.median if key.startswith("speed") else np.sum
+                out.append(f"{key} ({'median' if agg is np.median else 'sum'}): " + " ".join(
+                    f"{k} {agg(t):.2f}" for k, t in stages.items()))
+            print("\n  ".join(out), flush=True)
+        print(f"end: {bench.cpu_load()}", flush=True)
+    finally:
+        forget_tree("s2c_base")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", help="folder for the stripped reports")
@@ -137,7 +237,15 @@ def main(argv=None) -> int:
                     help="where the benchmark rooms are (generated once where missing)")
     ap.add_argument("--no-sample", action="store_true", help="leave out samples/room.ply")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"), help="compare two --out folders and exit")
+    ap.add_argument("--paired", metavar="TREE", help="a checkout of the base to compare with (see above)")
+    ap.add_argument("--seed", type=int, default=240000, help="--paired: first room seed (default 240000, tuning)")
+    ap.add_argument("--count", type=int, default=5, help="--paired: rooms (default 5)")
+    ap.add_argument("--speed", action="store_true", help="--paired: also the 1M-point speed room")
+    ap.add_argument("--speed-repeats", type=int, default=2, help="--paired --speed: runs of it per version")
     args = ap.parse_args(argv)
+    if args.paired:
+        return paired(os.path.abspath(args.paired), list(range(args.seed, args.seed + args.count)),
+                      args.rooms_dir, args.speed, args.speed_repeats)
     if args.compare:
         return compare(*args.compare)
     if not args.out:

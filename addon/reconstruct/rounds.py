@@ -305,7 +305,8 @@ class Round:
                              fixed=fixed_indices(tc, s),
                              yaw_tolerance=None if hint is None else math.radians(s.frame_yaw_tolerance_deg),
                              mean_before=d_before, give_up=s.refine_give_up,
-                             plateau=tuple(s.refine_plateau) or None, give_up_distance=s.reject_distance)
+                             plateau=tuple(s.refine_plateau) or None, give_up_distance=s.reject_distance,
+                             held_jacobian=s.refine_linearised)
             if ref.improved:  # its mean deviation over `sub` is below d_before
                 params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True
             self.st.done("refine")

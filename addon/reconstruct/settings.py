@@ -217,6 +217,8 @@ class ReconstructSettings:
     refine_plateau: list = knob([2, 0.003], check=plateau_pair, label="Refine Plateau", group=REF,
                                 doc="[j, tol]: stop below tol improvement over the last j Jacobians' worth "
                                     "([]: never)")
+    refine_linearised: bool = knob(False, label="Linearised Jacobian", group=REF,
+                                   doc="Jacobian columns from the distances linearised about the closest points")
     compare_points: int = knob(20000, 1, 10 ** 7, label="Compare Points", group=REF,
                                doc="Points for the before/after mean deviation")
     seed: int = knob(0, 0, 2 ** 63 - 2, label="Seed", group=SEG, doc="Every random draw of the pipeline")
