@@ -19,11 +19,14 @@ Scoring is bench_reconstruct's (fitted origin within 20 cm, one-to-one): recall,
 precision, class accuracy, Erm after refinement, and recall over the truth pieces that
 touch another (a point within 3 cm of another piece's point). Prints the machine, the
 load average before and after, and each side's reconstruct() time (a speed probe).
---markdown writes the summary into docs/results.md between <!-- bench_touching:start/end -->.
+--markdown writes the summary into docs/results.md between <!-- bench_touching:start/end -->
+(--json saves a run's results, with its machine, load and arguments; --from-json A.json B.json
+--markdown writes the tables of several runs made side by side).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -131,15 +134,24 @@ def main(argv=None) -> int:
     ap.add_argument("--rooms", type=int, default=12, help="rooms per set")
     ap.add_argument("--model", default=os.path.join(ROOT, "onnx", "furniture.onnx"))
     ap.add_argument("--markdown", action="store_true", help="write the tables into docs/results.md")
+    ap.add_argument("--json", help="also write the results here")
+    ap.add_argument("--from-json", nargs="+", metavar="JSON", help="no rooms: the tables of earlier --json runs")
     args = ap.parse_args(argv)
     if args.rooms < 1:
         ap.error("--rooms must be at least 1")
     started = time.strftime("%Y-%m-%d %H:%M", time.gmtime())
     log(f"bench_touching: {started} UTC, {machine_info()}, {cpu_load()}")
     results = []
-    for name in args.set or ["tuning"]:
+    for path in args.from_json or []:
+        with open(path, encoding="utf-8") as fh:
+            results += json.load(fh)["results"]
+    for name in [] if args.from_json else args.set or ["tuning"]:
         log(f"set {name}")
         results.append(run(name, args.rooms, args.model))
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as fh:
+                json.dump({"started": started, "machine": machine_info(), "argv": sys.argv[1:],
+                           "load_end": cpu_load(), "results": results}, fh, indent=1, default=str)
         for line in table(results[-1]):
             log(line)
         log("missed old", results[-1]["old"]["missed"], "new", results[-1]["new"]["missed"])
@@ -148,8 +160,15 @@ def main(argv=None) -> int:
     if args.markdown:
         cmd = "python tools/bench_touching.py " + " ".join(argv if argv is not None else sys.argv[1:])
         md = ["## Touching furniture (tools/bench_touching.py, issue 27 item 3)", "",
-              f"`{cmd}` ({started} UTC, {machine_info()}; old = the same code with "
-              "split_furniture_extent=inf, i.e. without the cut, run on each room just before new):", ""]
+              "Old = the same code with split_furniture_extent=inf (without the cut), run on each room just "
+              "before new, in the same process.", ""]
+        runs = []
+        for path in args.from_json or []:
+            with open(path, encoding="utf-8") as fh:
+                meta = json.load(fh)
+            runs.append(f"`python tools/bench_touching.py {' '.join(meta['argv'])}` ({meta['started']} UTC, "
+                        f"{meta['machine']}; at the end {meta['load_end']})")
+        md += [f"`{cmd}` ({started} UTC, {machine_info()})" if not runs else "Runs: " + "; ".join(runs) + ".", ""]
         for r in results:
             md += table(r) + [""]
         update_section("bench_touching", "\n".join(md))

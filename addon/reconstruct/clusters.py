@@ -6,7 +6,7 @@ import numpy as np
 
 from .common import _group_indices, _pcd
 from .settings import ReconstructSettings
-from .verdicts import within_max_size
+from .verdicts import size_verdict, within_max_size
 
 
 def cluster_points(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
@@ -365,3 +365,15 @@ def _place_rest(points: np.ndarray, labels: np.ndarray, n_tops: int, settings: R
     if len(lost) and len(found):
         out[lost] = out[found[cKDTree(points[found]).query(points[lost])[1]]]
     return out
+
+
+def oversized_pieces(points: np.ndarray, settings: ReconstructSettings) -> list[np.ndarray]:
+    """A cluster too wide for furniture (a table and the chair pushed against it, 2.6 m) cut
+    by furniture_pieces: the pieces (indices into points) that are furniture-sized, or []
+    where it is not cut (split_furniture_extent inf, twice max_extent or more, too tall)."""
+    size = np.ptp(points, axis=0)
+    if not np.isfinite(settings.split_furniture_extent) or size[:2].max() >= 2 * settings.max_extent \
+            or size[2] > settings.max_height:
+        return []
+    groups = _group_indices(furniture_pieces(points, settings))
+    return [m for m in groups.values() if size_verdict(points[m], settings) is None] if len(groups) > 1 else []

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..errors import ScanToCADError
 from ..preprocess import bounds
-from .clusters import cluster_points, merge_fragments, split_oversized
+from .clusters import cluster_points, merge_fragments, oversized_pieces, split_oversized
 from .common import Cancel, Progress, _group_indices, _pcd, _Stages
 from .floor import floor_noise, level_scan
 from .planes import Plane, find_walls, structural_mask
@@ -200,11 +200,13 @@ def _segment(points, settings: ReconstructSettings, st: _Stages, messages: list)
     for lab, members in _group_indices(labels).items():
         vidx = cand_idx[members]
         verdict = size_verdict(lev[vidx], settings)
-        if verdict:
+        pieces = oversized_pieces(lev[vidx], settings) if verdict == "too_large" else []
+        if verdict and not pieces:
             dropped[verdict] += 1
             continue
-        voxel_label[vidx] = len(accepted)
-        accepted.append(vidx)
+        for piece in pieces or [np.arange(len(vidx))]:  # too large for one: its tops and seats apart
+            voxel_label[vidx[piece]] = len(accepted)
+            accepted.append(vidx[piece])
     point_cluster = voxel_label[inverse]  # (n_valid,)
     groups = _group_indices(point_cluster)
 
