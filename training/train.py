@@ -159,20 +159,14 @@ def main(argv=None) -> int:
         distributed.teardown(d)
 
 
-def _train(args: argparse.Namespace, d: distributed.Dist) -> int:
-    os.makedirs(args.out, exist_ok=True)
-    log = Logger(os.path.join(args.out, "train.log"), enabled=d.main)
-    if args.batch % d.world:
-        log(f"--batch {args.batch} does not split over {d.world} processes")
-        return 2
-    last_path = os.path.join(args.out, "last.pt")
-    best_path = os.path.join(args.out, "best.pt")
-
+def _config(args: argparse.Namespace, last_path: str, log: Logger) -> tuple[dict | None, dict | None]:
+    """(the run's config, the checkpoint it resumes from or None); (None, None) where
+    --resume finds no checkpoint."""
     ckpt = None
     if args.resume:
         if not os.path.exists(last_path):
             log(f"--resume given but {last_path} does not exist")
-            return 2
+            return None, None
         ckpt = load_checkpoint(last_path)
         config = ckpt["config"]
         # Settings added since the checkpoint was written are recorded with their values.
@@ -202,6 +196,21 @@ def _train(args: argparse.Namespace, d: distributed.Dist) -> int:
                   "reg_weight": args.reg_weight, "time_budget_min": args.time_budget_min,
                   "data": data_record(args.data), "val": os.path.abspath(args.val),
                   "augment": augment_for(args.which).__dict__}
+    return config, ckpt
+
+
+def _train(args: argparse.Namespace, d: distributed.Dist) -> int:
+    os.makedirs(args.out, exist_ok=True)
+    log = Logger(os.path.join(args.out, "train.log"), enabled=d.main)
+    if args.batch % d.world:
+        log(f"--batch {args.batch} does not split over {d.world} processes")
+        return 2
+    last_path = os.path.join(args.out, "last.pt")
+    best_path = os.path.join(args.out, "best.pt")
+
+    config, ckpt = _config(args, last_path, log)
+    if config is None:
+        return 2
     layout = layout_for(config["which"])
     settings = config["preprocess"]
     kind = config["kind"]
