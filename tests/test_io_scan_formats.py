@@ -316,3 +316,11 @@ def test_e57_needs_only_the_compiled_libe57():
     r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip() == "[[4.0, 5.0, 6.0], [5.0, 5.0, 6.0], [4.0, 6.0, 6.0], [5.0, 6.0, 6.0]] False"
+
+
+def test_a_lazrs_panic_is_one_clear_error():
+    """tests/data/laz/lazrs_panic.laz: fuzz_readers' LAZ 1.4 seed with one bit flipped (seed 1, case
+    10511); lazrs panics ('capacity overflow'), which reaches Python as pyo3's PanicException, a
+    BaseException that `except Exception` lets through."""
+    with pytest.raises(ScanToCADError, match="could not be decoded; the file is damaged"):
+        read_scan(os.path.join(REPO_ROOT, "tests", "data", "laz", "lazrs_panic.laz"))

@@ -168,7 +168,9 @@ def _check_laz_layers(path: str, name: str, header_size: int, n_vlrs: int, point
         f.seek(point_offset)
         try:
             chunks = lazrs.read_chunk_table(f, lazrs.LazVlr(vlr)) or []
-        except (lazrs.LazrsError, ValueError, OSError):
+        except BaseException as exc:  # noqa: BLE001 - LazrsError, OSError, or a Rust panic (pyo3's PanicException)
+            if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+                raise
             chunks = []  # laspy reads it again and says what is wrong
         pos = point_offset + 8
         for k, (_, n_bytes) in enumerate(chunks or [(0, size - pos)]):
@@ -209,6 +211,12 @@ def _read_las(path: str) -> tuple[dict, str]:
             out["intensity"] = np.asarray(las.intensity).astype(np.float32)
     except (ScanToCADError, MemoryError, PermissionError):
         raise
+    except BaseException as exc:  # a Rust panic in lazrs reaches Python as pyo3's PanicException (a BaseException)
+        if type(exc).__name__ != "PanicException":
+            raise
+        raise ScanToCADError(
+            f"'{name}': its LAZ-compressed points could not be decoded; the file is damaged (lazrs: {str(exc)[:200]})."
+        ) from None
     except LaspyException as exc:
         msg = str(exc)
         if "backend" in msg.lower() or "laz" in msg.lower():
