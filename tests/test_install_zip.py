@@ -34,6 +34,9 @@ result["install_s"] = time.perf_counter() - t
 name = "bl_ext.user_default.scan_to_cad"
 result["enabled"] = name in bpy.context.preferences.addons
 result["module_file"] = getattr(sys.modules.get(name), "__file__", None)
+result["preferences"] = type(bpy.context.preferences.addons[name].preferences).__name__
+result["asset_libraries"] = [lib.path for lib in bpy.context.preferences.filepaths.asset_libraries
+                             if lib.name == "Scan to CAD Templates"]
 jobs = sys.modules[name + ".operators.jobs"]
 t = time.perf_counter()
 result["import"] = sorted(bpy.ops.scan_to_cad.import_scan(filepath=scan))
@@ -84,6 +87,8 @@ def test_linux_zip_installs_enables_and_reconstructs_the_sample(tmp_path):
     installed = str(user / "extensions")
     assert result["install"] == ["FINISHED"] and result["enabled"]
     assert result["module_file"].startswith(os.path.join(installed, "user_default", "scan_to_cad"))
+    assert result["preferences"] == "SCAN2CAD_AP_preferences"
+    assert result["asset_libraries"] == [os.path.join(installed, "user_default", "scan_to_cad", "templates_blend")]
     assert result["import"] == ["FINISHED"] and result["reconstruct"] == ["FINISHED"]
     truth = json.load(open(os.path.join(REPO_ROOT, "samples", "room.json")))
     assert len(result["classes"]) >= len(truth["instances"]) // 2, result["classes"]

@@ -349,38 +349,79 @@ def _dist_info_file(names, leaf: str) -> str:
                 and n.endswith("/" + leaf))
 
 
+def _record_rows(z: zipfile.ZipFile) -> dict[str, str]:
+    """{path: "sha256=...,size"} from a wheel's RECORD."""
+    import csv
+    import io
+
+    record = _dist_info_file(z.namelist(), "RECORD")
+    rows = csv.reader(io.StringIO(z.read(record).decode("utf-8")))
+    return {r[0]: f"{r[1]},{r[2]}" for r in rows if len(r) == 3 and r[1]}
+
+
+def _copy_raw(src: zipfile.ZipFile, info: zipfile.ZipInfo, dst: zipfile.ZipFile) -> None:
+    """Append `info`'s member of `src` to `dst` as it is compressed (no inflate / deflate)."""
+    import copy
+    import struct
+
+    src.fp.seek(info.header_offset)
+    head = src.fp.read(30)
+    name_len, extra_len = struct.unpack("<HH", head[26:30])
+    src.fp.seek(info.header_offset + 30 + name_len + extra_len)
+    raw = src.fp.read(info.compress_size)
+    zi = copy.copy(info)
+    zi.flag_bits &= ~0x08  # sizes and CRC go into the local header, no data descriptor
+    zi.extra = b""
+    dst.fp.seek(dst.start_dir)
+    zi.header_offset = dst.fp.tell()
+    dst.fp.write(zi.FileHeader())
+    dst.fp.write(raw)
+    dst.start_dir = dst.fp.tell()
+    dst.filelist.append(zi)
+    dst.NameToInfo[zi.filename] = zi
+    dst._didModify = True
+
+
 def write_wheel(out: str, sources: list[str], tags: list[str]) -> None:
     """Write the wheel `out` holding the files of `sources` (the first one's where a path is in
-    several), less SLIM's, with WHEEL's Tag lines set to `tags` and RECORD rewritten."""
+    several; copied compressed as they are), less SLIM's, with WHEEL's Tag lines set to
+    `tags` and RECORD rewritten from the sources' RECORDs."""
     import base64
     import hashlib
 
     dist = parse_wheel(os.path.basename(sources[0]))[0].lower()
-    files: dict[str, tuple[str, zipfile.ZipInfo]] = {}
-    for src in sources:
-        for name, info in _entries(src).items():
-            if name not in files and not _slimmed(name, dist):
-                files[name] = (src, info)
-    wheel_meta, record = _dist_info_file(files, "WHEEL"), _dist_info_file(files, "RECORD")
-    rows = []
-    tmp = out + ".part"
     opened = {src: zipfile.ZipFile(src) for src in sources}
-    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=6) as z:
-        for name, (src, info) in files.items():
-            if name == record:
-                continue
-            data = opened[src].read(name)
-            if name == wheel_meta:
-                lines = [ln for ln in data.decode("utf-8").splitlines() if not ln.startswith("Tag:")]
-                data = ("\n".join(lines + [f"Tag: {tag}" for tag in tags]) + "\n").encode("utf-8")
-            zi = zipfile.ZipInfo(name, date_time=info.date_time)
-            zi.external_attr, zi.compress_type = info.external_attr, zipfile.ZIP_DEFLATED
-            z.writestr(zi, data, compresslevel=6)
-            digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode("ascii")
-            rows.append(f"{name},sha256={digest},{len(data)}")
-        z.writestr(record, "\n".join(rows + [f"{record},,"]) + "\n")
-    for zs in opened.values():
-        zs.close()
+    files: dict[str, tuple[str, zipfile.ZipInfo]] = {}
+    hashes: dict[str, str] = {}
+    for src, z in opened.items():
+        rows = _record_rows(z)
+        for info in z.infolist():
+            if not info.is_dir() and info.filename not in files and not _slimmed(info.filename, dist):
+                files[info.filename] = (src, info)
+                if info.filename in rows:
+                    hashes[info.filename] = rows[info.filename]
+    wheel_meta, record = _dist_info_file(files, "WHEEL"), _dist_info_file(files, "RECORD")
+    lines = [ln for ln in opened[files[wheel_meta][0]].read(wheel_meta).decode("utf-8").splitlines()
+             if ln.strip() and not ln.startswith("Tag:")]  # a blank line would end the header block
+    tmp = out + ".part"
+    try:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
+            for name, (src, info) in files.items():
+                if name not in (wheel_meta, record):
+                    if name not in hashes:  # a file its RECORD does not hash
+                        data = opened[src].read(name)
+                        digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+                        hashes[name] = f"sha256={digest},{len(data)}"
+                    _copy_raw(opened[src], info, z)
+            data = ("\n".join(lines + [f"Tag: {tag}" for tag in tags]) + "\n").encode("utf-8")
+            z.writestr(wheel_meta, data)
+            digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+            hashes[wheel_meta] = f"sha256={digest},{len(data)}"
+            rows = [f"{n},{hashes[n]}" for n in files if n != record]
+            z.writestr(record, "\n".join(rows + [f"{record},,"]) + "\n")
+    finally:
+        for zs in opened.values():
+            zs.close()
     os.replace(tmp, out)
 
 

@@ -180,7 +180,7 @@ def _wheel(folder, name, files: dict) -> str:
     files = {**files, f"{info}/METADATA": f"Name: {dist}\nVersion: {version}\n",
              f"{info}/WHEEL": f"Wheel-Version: 1.0\nTag: {'-'.join(name[:-4].split('-')[2:])}\n", f"{info}/RECORD": ""}
     path = os.path.join(folder, name)
-    with zipfile.ZipFile(path, "w") as z:
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
         for k, v in files.items():
             z.writestr(k, v)
     return path
