@@ -188,9 +188,12 @@ class Reconstruction:
     def split_furniture(self, objects: list, unidentified: list) -> tuple[list, list]:
         """A poor fit of a cluster wider than split_furniture_extent may be touching pieces
         (chairs pushed against a table or each other): it is cut at its table tops and chair
-        seats (clusters.furniture_pieces) and the pieces identified and fitted. The pieces
-        replace the cluster only where they fit better than it: more of its points within
-        reject_distance of their fits (close or approximate) than of its own approximate fit."""
+        seats (clusters.furniture_pieces) and the pieces identified and fitted. A piece's fit
+        counts where the furniture gate (if any) takes the piece for furniture of the fit's
+        group (a box on a box, cut out of clutter, fits a pedestal table); the pieces replace
+        the cluster only where their fits (close or approximate) hold more of its points within
+        reject_distance than its own approximate fit. Pieces the gate refuses stay unidentified
+        ("not furniture")."""
         s, lev = self.settings, self.seg.lev
         retry = [c for c in unidentified if c.reason == "poor fit" and c.size[:2].max() >= s.split_furniture_extent]
         pieces, owner = [], []
@@ -209,15 +212,27 @@ class Reconstruction:
         self.st.report(0.9, f"Cutting {len(set(owner))} cluster(s) into tops and seats")
         objs2, unid2 = self.identify_and_fit(pieces, 0.9, 0.9)  # split_poor_fits goes on from 0.9
         by_points = {id(o.point_indices): o for o in objs2}
+        gate = self.furniture_gate([])
         explained: dict[int, float] = {}  # owner: points within reject_distance of its pieces' fits
+        refused: set[int] = set()  # pieces whose fit the gate does not take for furniture
         for (pc, _, _), ow in zip(pieces, owner):
             fit = by_points.get(id(pc.point_indices)) or pc.approximate
+            if fit is not None and gate is not None:
+                p, group = self.judge(pc)
+                pc.furniture_probability = fit.furniture_probability = p
+                if p < s.furniture_threshold or group != fit.group:
+                    refused.add(id(pc))
+                    fit = None
             explained[ow] = explained.get(ow, 0.0) + (fit.fit_share * pc.n_points if fit is not None else 0.0)
-        solved = {id(c) for c in retry if id(c) in explained and explained[id(c)] >
+        solved = {id(c) for c in retry if explained.get(id(c), 0.0) >
                   (c.fit_share * c.n_points if c.approximate is not None else 0.0)}
-        mine = {id(pc.point_indices) for (pc, _, _), ow in zip(pieces, owner) if ow in solved}
-        return objects + [o for o in objs2 if id(o.point_indices) in mine], \
-            [c for c in unidentified if id(c) not in solved] + [u for u in unid2 if id(u.point_indices) in mine]
+        mine = [pc for (pc, _, _), ow in zip(pieces, owner) if ow in solved]
+        for pc in mine:
+            if id(pc) in refused:
+                pc.reason, pc.approximate = "not furniture", None
+        kept = {id(pc.point_indices) for pc in mine if id(pc) not in refused and id(pc.point_indices) in by_points}
+        return objects + [o for o in objs2 if id(o.point_indices) in kept], \
+            [c for c in unidentified if id(c) not in solved] + [pc for pc in mine if id(pc.point_indices) not in kept]
 
     def split_poor_fits(self, objects: list, unidentified: list) -> tuple[list, list]:
         """A poor fit of a large cluster is often two pieces of furniture joined (a chair
