@@ -549,7 +549,7 @@ __all__ = list(__all__) + ["kinect_quantise", "depth_image", "fused_scan"]
 #: What scan_frames can model beyond scan_mesh's noise, grazing dropout and outliers.
 REALISM = ("quantise", "flying", "dropout")
 _EDGE_JUMP = 0.05     # a depth step (m, or 3% of the depth if more) that makes a depth edge
-_FLYING_SHARE = 0.5   # share of the background pixels at an edge that return a mixed depth
+_FLYING_SHARE = 0.3   # share of the background pixels at an edge that return a mixed depth (~4% of a frame's points)
 _DARK_SHARE, _GLOSSY_SHARE = 0.15, 0.15  # share of a mesh's parts that are dark / glossy
 
 
@@ -577,9 +577,10 @@ def _material_drop(mat, z, ang, rng) -> np.ndarray:
     return rng.random(len(z)) < p
 
 
-def _flying_pixels(z: np.ndarray, background: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _flying_pixels(z: np.ndarray, background: np.ndarray, rng: np.random.Generator,
+                   share: float = _FLYING_SHARE) -> tuple[np.ndarray, np.ndarray]:
     """Kinect-style flying pixels: a pixel beside a depth edge, on its far side (a farther
-    surface, or nothing), returns with probability _FLYING_SHARE a depth between the edge's
+    surface, or nothing), returns with probability `share` a depth between the edge's
     near surface and its own: its hit, else its `background` depth (the floor behind), else
     0.2-1 m behind. z, background (h, w) depth, 0 = none -> (z with them, their mask)."""
     near = np.zeros_like(z)
@@ -590,7 +591,7 @@ def _flying_pixels(z: np.ndarray, background: np.ndarray, rng: np.random.Generat
             z[max(-dy, 0):h + min(-dy, 0), max(-dx, 0):w + min(-dx, 0)]
         edge = (nb > 0) & ((z == 0) | (z - nb > np.maximum(_EDGE_JUMP, 0.03 * nb)))
         near = np.where(edge & ((near == 0) | (nb < near)), nb, near)
-    fly = (near > 0) & (rng.random(z.shape) < _FLYING_SHARE)
+    fly = (near > 0) & (rng.random(z.shape) < share)
     far = np.where(z > 0, z, np.where(background > near, background, near + rng.uniform(0.2, 1.0, z.shape)))
     u = rng.uniform(0.05, 0.95, z.shape)
     return np.where(fly, near + u * (far - near), z), fly
@@ -672,7 +673,8 @@ def scan_frames(V, F, poses, sensor: str | Sensor, rng: np.random.Generator, *,
                 down = rays[..., 5] < -1e-6
                 t_floor = (floor_z - pose[2, 3]) / np.where(down, rays[..., 5], -1.0)
                 bg = np.where(down & (t_floor > 0) & (t_floor <= sensor.max_range), t_floor * d_cam[..., 2], 0.0)
-            z, fly = _flying_pixels(np.where(z > 0, z, 0.0), bg, rng)
+            # a coarser grid's edge pixel stands for `stride` pixels across the edge, one of them flying
+            z, fly = _flying_pixels(np.where(z > 0, z, 0.0), bg, rng, _FLYING_SHARE / stride)
         if "quantise" in realism:
             z = kinect_quantise(z)
         keep = z > 0

@@ -513,11 +513,11 @@ def test_flying_pixels_lie_between_an_edge_and_the_floor_behind():
     pts, info = scanner.scan_frames(V, F, pose[None], "kinect", np.random.default_rng(1), realism=("flying",))
     inside = (np.abs(pts[:, 0]) <= 0.32) & (np.abs(pts[:, 1]) <= 0.32) & (pts[:, 2] <= 0.82)
     assert (~inside & ~info["outlier"]).mean() < 0.01  # the real hits are on the box
-    n_fly = int(info["outlier"].sum())
-    assert (pts[info["outlier"], 2] > -0.05).mean() > 0.95  # ending at the floor behind, not below it
     _, plain = scanner.scan_frames(V, F, pose[None], "kinect", np.random.default_rng(1), realism=())
-    n_scattered = int(plain["outlier"].sum())  # 1% scattered outliers, with or without flying pixels
-    assert n_fly > 3 * n_scattered > 0
+    n_scattered = int(plain["outlier"].sum())  # 0.5% scattered outliers, with or without flying pixels
+    assert int(info["outlier"].sum()) > 3 * n_scattered > 0
+    # they end at the floor behind: below it only scattered ones (10% of those fall under -5 cm)
+    assert (pts[:, 2] < -0.05).sum() < 0.25 * n_scattered
 
 
 def test_dark_parts_lose_hits_with_range():
