@@ -495,7 +495,7 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         r = assemble(x, d_scan, d_mesh)
         cost = float(np.sum(robust_scale ** 2 * 2 * (np.sqrt(1 + (r * math.sqrt(len(pts)) / robust_scale) ** 2) - 1)))
         if cost < state["best_cost"]:
-            state["best_cost"], state["best"] = cost, x.copy()
+            state["best_cost"], state["best"], state["best_mesh"] = cost, x.copy(), mesh
         if state["n"] in checks and state["share"] < checks[state["n"]]:
             raise _GaveUp()
         best_costs.append(state["best_cost"])
@@ -567,7 +567,11 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         pass
     x_best = state["best"] if state["best"] is not None else x0
     params, pose = unpack(x_best)
-    after, V, F = mean_dev(params, pose)
+    if state["best"] is not None:  # its mesh was kept: the same deviations without evaluating it again
+        best = state["best_mesh"]
+        after, V, F = float(best["dist"](to_template(cluster, pose)).mean()), best["V"], best["F"]
+    else:
+        after, V, F = mean_dev(params, pose)
     n = state["n"] + (1 if mean_before is not None else 2)
     if after < before:
         return RefineResult(params, (pose[0] % (2 * math.pi), pose[1], pose[2]), before, after, n, True, V, F,

@@ -153,7 +153,18 @@ def _cached_room(rooms_dir: str, seed: int, ev, registry, **kw):
     return rooms.load_room(base + ".json", registry)
 
 
-def paired(base_tree: str, seeds: list[int], rooms_dir: str, speed: bool, repeats: int) -> int:
+def _overridden(settings, items: list[str]):
+    """settings with the NAME=VALUE items applied (the CLI's --setting parsing and checks)."""
+    if items:
+        from scan_to_cad.operators import jobs
+
+        jobs.override_settings(settings, jobs.setting_items(items))
+        settings.validate()
+    return settings
+
+
+def paired(base_tree: str, seeds: list[int], rooms_dir: str, speed: bool, repeats: int,
+           new_settings: list[str] = ()) -> int:
     """Both versions on the same rooms, alternating; quality and time of each (see the module doc)."""
     import numpy as np
 
@@ -177,9 +188,10 @@ def paired(base_tree: str, seeds: list[int], rooms_dir: str, speed: bool, repeat
         versions = {
             "base": (base_rec.reconstruct, base_rec.ReconstructSettings(), base_reg,
                      {n: base_inf.load_model(p, base_reg) for n, p in onnx.items() if os.path.isfile(p)}),
-            "new": (reconstruct, ReconstructSettings(), registry,
+            "new": (reconstruct, _overridden(ReconstructSettings(), new_settings), registry,
                     {n: load_model(p, registry) for n, p in onnx.items() if os.path.isfile(p)})}
-        print(f"paired: base {base_tree} against this checkout; {bench.cpu_load()}", flush=True)
+        print(f"paired: base {base_tree} against this checkout (settings {list(new_settings) or 'default'}); "
+              f"{bench.cpu_load()}", flush=True)
         evals = {v: [] for v in versions}
         wall = {v: {} for v in versions}
         cpu = {v: 0.0 for v in versions}
@@ -242,10 +254,12 @@ def main(argv=None) -> int:
     ap.add_argument("--count", type=int, default=5, help="--paired: rooms (default 5)")
     ap.add_argument("--speed", action="store_true", help="--paired: also the 1M-point speed room")
     ap.add_argument("--speed-repeats", type=int, default=2, help="--paired --speed: runs of it per version")
+    ap.add_argument("--setting", action="append", default=[], metavar="NAME=VALUE",
+                    help="--paired: a ReconstructSettings field of this checkout's runs (JSON value)")
     args = ap.parse_args(argv)
     if args.paired:
         return paired(os.path.abspath(args.paired), list(range(args.seed, args.seed + args.count)),
-                      args.rooms_dir, args.speed, args.speed_repeats)
+                      args.rooms_dir, args.speed, args.speed_repeats, args.setting)
     if args.compare:
         return compare(*args.compare)
     if not args.out:
