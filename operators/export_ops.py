@@ -23,6 +23,7 @@ from ..addon import io_scan
 from ..addon.errors import ScanToCADError
 from . import bridge, export, preferences
 from .panels import SidebarChild
+from .reconstruct_ops import panel_scan  # the scan the sidebar shows
 from .scene import CLUSTER_ATTRIBUTE, DEVIATION_ATTRIBUTE, cad_collection, is_scan
 
 #: extension -> (label, column separator; None = binary PLY)
@@ -140,13 +141,6 @@ def export_reconstruction_glb(path: str, scan, context=None) -> str:
     return os.path.abspath(path)
 
 
-def panel_scan(context):
-    """The active scan, or the scan of the active fitted object (as the sidebar shows it)."""
-    from .reconstruct_ops import panel_scan as scan_of
-
-    return scan_of(context)
-
-
 # ---------------------------------------------------------------- operators
 class _ExportScan(ExportHelper):
     scan: StringProperty(name="Scan", default="", options={"HIDDEN", "SKIP_SAVE"},
@@ -164,9 +158,12 @@ class _ExportScan(ExportHelper):
         scan = self._scan(context)
         if scan is not None and not self.filepath:
             folder = os.path.dirname(bpy.path.abspath(scan.get("s2c_source", ""))) or os.getcwd()
-            self.filepath = os.path.join(folder, scan.name + self.filename_ext)
+            self.filepath = os.path.join(folder, scan.name + self.extension())
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
+
+    def extension(self) -> str:
+        return self.filename_ext
 
     def execute(self, context):
         try:
@@ -223,15 +220,21 @@ class SCAN2CAD_OT_export_deviations(bpy.types.Operator, _ExportScan):
             return False
         return True
 
+    def extension(self) -> str:
+        return self.file_format
+
     def invoke(self, context, event):
         if not self.properties.is_property_set("file_format"):
             self.file_format = preferences.get(context).deviations_format
-        self.filename_ext = self.file_format
         return super().invoke(context, event)
 
     def check(self, context):
-        self.filename_ext = self.file_format  # the extension follows the chosen format
-        return ExportHelper.check(self, context)
+        """The file name's extension follows the chosen format (the file browser redraws on True)."""
+        base, ext = os.path.splitext(self.filepath)
+        if not os.path.basename(base) or ext.lower() == self.file_format:
+            return False
+        self.filepath = (base if ext.lower() in DEVIATION_FORMATS else self.filepath) + self.file_format
+        return True
 
     def write(self, context, scan) -> str:
         path = self.filepath

@@ -224,3 +224,16 @@ def test_reconstruct_reports_the_runs_messages(files, registered_addon, capfd):
     reconstruct_ops.report_run(lambda kind, text: reports.append((kind, text)), job)
     assert job.result.messages and reports == [({"INFO"}, jobs.summary(job))] + [
         ({"WARNING"}, m) for m in job.result.messages]
+
+
+def test_the_deviations_file_name_follows_the_chosen_format():
+    from types import SimpleNamespace
+
+    check = export_ops.SCAN2CAD_OT_export_deviations.check
+    op = SimpleNamespace(filepath="/tmp/room.ply", file_format=".csv")
+    assert check(op, None) and op.filepath == "/tmp/room.csv"
+    assert not check(op, None)  # already right
+    op = SimpleNamespace(filepath="/tmp/room.v2", file_format=".txt")
+    assert check(op, None) and op.filepath == "/tmp/room.v2.txt"
+    op = SimpleNamespace(filepath="/tmp/", file_format=".ply")
+    assert not check(op, None) and op.filepath == "/tmp/"
