@@ -158,17 +158,17 @@ def read_npz(path: str, kind: str) -> dict[str, np.ndarray]:
 
 
 def file_sha256(path: str) -> str | None:
-    """SHA-256 of a file (hex), or None when it cannot be read. Remembered per (path,
-    modification time, size), so a model and the stages beside it hash it once."""
+    """SHA-256 of a file (hex), or None when it cannot be read. Remembered per (path, inode,
+    modification and change times, size), so a model and the stages beside it hash it once."""
     try:
         st = os.stat(path)
     except OSError:
         return None
-    return _file_sha256(os.path.abspath(path), st.st_mtime_ns, st.st_size)
+    return _file_sha256(os.path.abspath(path), (st.st_ino, st.st_mtime_ns, st.st_ctime_ns), st.st_size)
 
 
 @functools.lru_cache(maxsize=8)
-def _file_sha256(path: str, _mtime_ns: int, _size: int) -> str | None:
+def _file_sha256(path: str, _version: tuple, _size: int) -> str | None:
     try:
         return sha256_of(path)
     except OSError:
