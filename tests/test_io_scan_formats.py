@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from scan_to_cad.addon.errors import ScanToCADError
-from scan_to_cad.addon.io_scan import SUPPORTED_EXTENSIONS, display_colors, read_scan
+from scan_to_cad.addon.io_scan import SUPPORTED_EXTENSIONS, UnexpectedReaderError, display_colors, read_scan
 
 from helpers import REPO_ROOT
 
@@ -58,6 +58,7 @@ def test_damaged_laz_is_one_clear_error(tmp_path):
             scan = read_scan(str(tmp_path / f"{label}.laz"))
         except ScanToCADError as exc:
             assert f"{label}.laz" in str(exc) and "\n" not in str(exc)
+            assert not isinstance(exc, UnexpectedReaderError), exc  # foreseen, not a reader's bug
         else:  # noise that lazrs decodes is still a scan within the promises
             assert label == "noise" and np.isfinite(scan.points).all() and scan.n_points >= 2
 
@@ -81,6 +82,12 @@ def test_laz_chunk_table_is_checked_before_lazrs(tmp_path):
     (tmp_path / "where.laz").write_bytes(bytes(bad))
     with pytest.raises(ScanToCADError, match="chunk table is at byte"):
         read_scan(str(tmp_path / "where.laz"))
+    bad = bytearray(raw)  # the LASzip record's points per chunk (lazrs' parallel decoder reserves a chunk)
+    vlr = bytes(raw).index(b"laszip encoded") - 2 + 54
+    struct.pack_into("<I", bad, vlr + 12, 268485456)
+    (tmp_path / "chunk.laz").write_bytes(bytes(bad))
+    with pytest.raises(ScanToCADError, match="chunk size is 268485456 points, more than the file's 500"):
+        read_scan(str(tmp_path / "chunk.laz"))
 
 
 def test_laz_layer_sizes_are_checked_before_lazrs(tmp_path):
@@ -318,9 +325,25 @@ def test_e57_needs_only_the_compiled_libe57():
     assert r.stdout.strip() == "[[4.0, 5.0, 6.0], [5.0, 5.0, 6.0], [4.0, 6.0, 6.0], [5.0, 6.0, 6.0]] False"
 
 
-def test_a_lazrs_panic_is_one_clear_error():
+def test_a_lazrs_panic_is_one_clear_error(tmp_path, monkeypatch):
     """tests/data/laz/lazrs_panic.laz: fuzz_readers' LAZ 1.4 seed with one bit flipped (seed 1, case
-    10511); lazrs panics ('capacity overflow'), which reaches Python as pyo3's PanicException, a
-    BaseException that `except Exception` lets through."""
-    with pytest.raises(ScanToCADError, match="could not be decoded; the file is damaged"):
+    10511): its chunk table claims 2^64 - 594 bytes, on which lazrs panicked ('capacity overflow');
+    the chunk table check refuses it first. A panic that still happens reaches Python as pyo3's
+    PanicException, a BaseException that `except Exception` lets through: it is one message too."""
+    import laspy
+
+    with pytest.raises(ScanToCADError, match="chunk table's 1 chunks claim") as info:
         read_scan(os.path.join(REPO_ROOT, "tests", "data", "laz", "lazrs_panic.laz"))
+    assert not isinstance(info.value, UnexpectedReaderError)
+
+    class PanicException(BaseException):  # what pyo3 raises for a Rust panic (pyo3_runtime.PanicException)
+        pass
+
+    def panic(*_args, **_kwargs):
+        raise PanicException("capacity overflow")
+
+    _write_laz(tmp_path / "ok.laz", n=100)
+    monkeypatch.setattr(laspy, "read", panic)
+    with pytest.raises(ScanToCADError, match="could not be decoded; the file is damaged") as info:
+        read_scan(str(tmp_path / "ok.laz"))
+    assert not isinstance(info.value, UnexpectedReaderError)

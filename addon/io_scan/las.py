@@ -91,8 +91,8 @@ def _check_las_header(path: str, name: str) -> None:
             raise ScanToCADError(
                 f"'{name}': the LAS header promises {count} points, more than {body} compressed bytes can hold."
             )
-        _check_laz_chunk_table(path, name, size, point_offset, count)
-        _check_laz_layers(path, name, header_size, n_vlrs, point_offset)
+        table = _check_laz_chunk_table(path, name, size, point_offset, count)
+        _check_laz_chunks(path, name, header_size, n_vlrs, point_offset, table, count)
     elif count * rec_len > body:
         raise ScanToCADError(
             f"'{name}' is truncated: the LAS header promises {count} points but the file holds only "
@@ -100,7 +100,7 @@ def _check_las_header(path: str, name: str) -> None:
         )
 
 
-def _check_laz_chunk_table(path: str, name: str, size: int, point_offset: int, count: int) -> None:
+def _check_laz_chunk_table(path: str, name: str, size: int, point_offset: int, count: int) -> int:
     """The LAZ chunk table's place and chunk count against the file: lazrs allocates the table
     from its stated count before reading it, and a failed allocation aborts the process."""
     with open(path, "rb") as f:
@@ -124,6 +124,7 @@ def _check_laz_chunk_table(path: str, name: str, size: int, point_offset: int, c
             f"'{name}': the LAZ chunk table lists {n_chunks} chunks, more than the {count} points in "
             f"{table - point_offset} compressed bytes can make (version {version})."
         )
+    return table
 
 
 #: Layers per LASzip item of the layered (LAS 1.4) compressors: Point14, RGB14, RGBNIR14,
@@ -147,9 +148,12 @@ def _laszip_vlr(path: str, header_size: int, n_vlrs: int) -> bytes | None:
     return None
 
 
-def _check_laz_layers(path: str, name: str, header_size: int, n_vlrs: int, point_offset: int) -> None:
-    """Each chunk's layer sizes (LAS 1.4 point formats, layered compression) against the chunk's
-    bytes: lazrs allocates each layer from its stated size, and a failed allocation aborts."""
+def _check_laz_chunks(path: str, name: str, header_size: int, n_vlrs: int, point_offset: int, table: int,
+                      count: int) -> None:
+    """The chunk table's entries against the compressed bytes (lazrs' parallel decoder reserves each
+    chunk's stated bytes), and for LAS 1.4 point formats (layered compression) each chunk's layer
+    sizes against its bytes (lazrs allocates each layer from its stated size): a failed allocation
+    aborts the process."""
     vlr = _laszip_vlr(path, header_size, n_vlrs)
     if vlr is None or len(vlr) < 34:
         return  # laspy says what is missing
@@ -157,10 +161,11 @@ def _check_laz_layers(path: str, name: str, header_size: int, n_vlrs: int, point
     if len(vlr) < 34 + 6 * n_items:
         raise ScanToCADError(f"'{name}': the LASzip record lists {n_items} items but holds fewer.")
     items = [struct.unpack_from("<HHH", vlr, 34 + 6 * i) for i in range(n_items)]
-    if not items or any(t not in _LAZ_LAYERS and t != 14 for t, _, _ in items):
-        return  # the point-by-point compressors of formats 0-5 state no layer sizes
-    n_layers = sum(size if t == 14 else _LAZ_LAYERS[t] for t, size, _ in items)
-    first = sum(size for _, size, _ in items)  # each chunk starts with its first point, raw
+    chunk_size = struct.unpack_from("<I", vlr, 12)[0]  # points per chunk; 2^32 - 1: variable
+    if chunk_size != 0xFFFFFFFF and chunk_size > max(count, 1 << 20):
+        raise ScanToCADError(  # lazrs' parallel decoder makes room for a whole chunk of points at once
+            f"'{name}': the LASzip record's chunk size is {chunk_size} points, more than the file's {count}."
+        )
     import lazrs
 
     size = os.path.getsize(path)
@@ -172,6 +177,16 @@ def _check_laz_layers(path: str, name: str, header_size: int, n_vlrs: int, point
             if isinstance(exc, (KeyboardInterrupt, SystemExit)):
                 raise
             chunks = []  # laspy reads it again and says what is wrong
+        body = table - point_offset - 8
+        if sum(n for _, n in chunks) > body:
+            raise ScanToCADError(
+                f"'{name}': the LAZ chunk table's {len(chunks)} chunks claim {sum(n for _, n in chunks)} bytes; "
+                f"the file has {body} compressed bytes."
+            )
+        if not items or any(t not in _LAZ_LAYERS and t != 14 for t, _, _ in items):
+            return  # the point-by-point compressors of formats 0-5 state no layer sizes
+        n_layers = sum(sz if t == 14 else _LAZ_LAYERS[t] for t, sz, _ in items)
+        first = sum(sz for _, sz, _ in items)  # each chunk starts with its first point, raw
         pos = point_offset + 8
         for k, (_, n_bytes) in enumerate(chunks or [(0, size - pos)]):
             f.seek(pos + first)
@@ -211,12 +226,6 @@ def _read_las(path: str) -> tuple[dict, str]:
             out["intensity"] = np.asarray(las.intensity).astype(np.float32)
     except (ScanToCADError, MemoryError, PermissionError):
         raise
-    except BaseException as exc:  # a Rust panic in lazrs reaches Python as pyo3's PanicException (a BaseException)
-        if type(exc).__name__ != "PanicException":
-            raise
-        raise ScanToCADError(
-            f"'{name}': its LAZ-compressed points could not be decoded; the file is damaged (lazrs: {str(exc)[:200]})."
-        ) from None
     except LaspyException as exc:
         msg = str(exc)
         if "backend" in msg.lower() or "laz" in msg.lower():
@@ -233,5 +242,11 @@ def _read_las(path: str) -> tuple[dict, str]:
             ) from None
         raise ScanToCADError(
             f"'{name}' is not a valid or complete LAS file ({type(exc).__name__}: {str(exc)[:200]})."
+        ) from None
+    except BaseException as exc:  # a Rust panic in lazrs reaches Python as pyo3's PanicException (a BaseException)
+        if type(exc).__name__ != "PanicException":
+            raise
+        raise ScanToCADError(
+            f"'{name}': its LAZ-compressed points could not be decoded; the file is damaged (lazrs: {str(exc)[:200]})."
         ) from None
     return out, "laz" if path.lower().endswith(".laz") else "las"
