@@ -1,7 +1,8 @@
 """The real Linux zip, as a user gets it: tools/build_extension.py builds linux-x64 with its
 wheels (downloaded once into ./wheels/), Blender's own extension installer puts it into a
 temporary user repository, and the installed copy (bl_ext.user_default.scan_to_cad)
-imports the sample scan, reconstructs it and exports the .glb.
+imports the sample scan, reconstructs it and exports the .glb, and imports a LAZ and an E57
+file (lazrs and pye57 from the wheels).
 
 The Blender that installs it is a Python that sees nothing but the standard library, bpy
 and numpy (``-S``, PYTHONPATH at links to those two): every other module the add-on loads
@@ -25,7 +26,7 @@ pytestmark = pytest.mark.slow
 
 INSTALL_SCRIPT = r"""
 import json, os, sys, time
-zip_path, scan, out = sys.argv[1:4]
+zip_path, scan, out, laz, e57 = sys.argv[1:6]
 import bpy
 t = time.perf_counter()
 result = {"install": sorted(bpy.ops.extensions.package_install_files(
@@ -46,8 +47,12 @@ result["reconstruct_s"] = time.perf_counter() - t
 coll = jobs.cad_collection(scan_obj)
 result["classes"] = sorted(o["s2c_class"] for o in coll.objects) if coll else []
 result["export"] = sorted(bpy.ops.scan_to_cad.export_glb(filepath=out, scan=scan_obj.name))
+for key, path in (("laz", laz), ("e57", e57)):  # lazrs and pye57 from the wheels
+    ok = sorted(bpy.ops.scan_to_cad.import_scan(filepath=path))
+    obj = bpy.context.view_layer.objects.active
+    result[key] = [ok, obj["s2c_format"], len(obj.data.vertices), obj.data.color_attributes[0].data[0].color[:3]]
 result["modules"] = {m: getattr(sys.modules[m], "__file__", None) or "" for m in
-                     ("open3d", "scipy", "onnxruntime", "threadpoolctl", "numpy")}
+                     ("open3d", "scipy", "onnxruntime", "threadpoolctl", "numpy", "lazrs", "pye57")}
 print("RESULT " + json.dumps(result))
 """
 
@@ -61,6 +66,32 @@ def _only_bpy_and_numpy(folder) -> str:
             if os.path.isdir(path):
                 os.symlink(path, os.path.join(folder, os.path.basename(path)))
     return str(folder)
+
+
+def _laz_and_e57(folder) -> tuple[str, str, dict]:
+    """A LAZ (laspy + lazrs, 16-bit colours) and an E57 (pye57, 8-bit colours) file of 2000
+    points, and each one's first colour in [0, 1]."""
+    import laspy
+    import numpy as np
+    import pye57
+
+    rng = np.random.default_rng(5)
+    xyz = np.round(rng.uniform(0, 5, (2000, 3)), 3)
+    rgb16 = rng.integers(0, 65536, (2000, 3))
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales = [0.001] * 3
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz.T
+    las.red, las.green, las.blue = rgb16.T
+    laz = os.path.join(folder, "s.laz")
+    las.write(laz)
+    rgb8 = (rgb16 >> 8).astype(np.uint8)
+    e57 = os.path.join(folder, "s.e57")
+    with pye57.E57(e57, mode="w") as f:
+        f.write_scan_raw({"cartesianX": xyz[:, 0], "cartesianY": xyz[:, 1], "cartesianZ": xyz[:, 2],
+                          "colorRed": rgb8[:, 0], "colorGreen": rgb8[:, 1], "colorBlue": rgb8[:, 2]},
+                         rotation=np.array([1.0, 0, 0, 0]), translation=np.array([0.0, 0.0, 0.0]))
+    return laz, e57, {"laz": list(rgb16[0] / 65535), "e57": list(rgb8[0] / 255)}
 
 
 def test_linux_zip_installs_enables_and_reconstructs_the_sample(tmp_path):
@@ -78,8 +109,9 @@ def test_linux_zip_installs_enables_and_reconstructs_the_sample(tmp_path):
     env.update(BLENDER_USER_RESOURCES=str(user), PYTHONPATH=_only_bpy_and_numpy(tmp_path / "path"),
                PYTHONNOUSERSITE="1")
     glb = tmp_path / "room.glb"
+    laz, e57, rgb = _laz_and_e57(tmp_path)
     r = subprocess.run([sys.executable, "-S", "-c", INSTALL_SCRIPT, str(zip_path),
-                        os.path.join(REPO_ROOT, "samples", "room.ply"), str(glb)],
+                        os.path.join(REPO_ROOT, "samples", "room.ply"), str(glb), laz, e57],
                        capture_output=True, text=True, env=env, timeout=900, cwd=str(tmp_path))
     lines = [line for line in r.stdout.splitlines() if line.startswith("RESULT ")]
     assert r.returncode == 0 and lines, r.stdout[-4000:] + r.stderr[-4000:]
@@ -93,7 +125,10 @@ def test_linux_zip_installs_enables_and_reconstructs_the_sample(tmp_path):
     truth = json.load(open(os.path.join(REPO_ROOT, "samples", "room.json")))
     assert len(result["classes"]) >= len(truth["instances"]) // 2, result["classes"]
     assert result["export"] == ["FINISHED"] and glb.stat().st_size > 1000
-    for mod in ("open3d", "scipy", "onnxruntime", "threadpoolctl"):  # from the zip's wheels
+    for key in ("laz", "e57"):
+        assert result[key][:3] == [["FINISHED"], key, 2000], result[key]
+        assert result[key][3] == pytest.approx(rgb[key], abs=1e-5)
+    for mod in ("open3d", "scipy", "onnxruntime", "threadpoolctl", "lazrs", "pye57"):  # from the zip's wheels
         assert result["modules"][mod].startswith(os.path.join(installed, ".local")), result["modules"]
     assert not result["modules"]["numpy"].startswith(installed)  # Blender's own
     print(f"build {t_build:.0f} s, install {result['install_s']:.0f} s, import + reconstruct "

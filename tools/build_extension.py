@@ -38,8 +38,8 @@ DIST_DIR = os.path.join(ROOT, "dist")
 #: plotly, werkzeug and narwhals (and dash's pydantic, janus, typing helpers), never flask,
 #: nbformat, ipywidgets or configargparse; threadpoolctl keeps the fitting's BLAS single-
 #: threaded (it came with scikit-learn, which only training uses); laspy + lazrs read
-#: LAS/LAZ, pye57 E57.
-RUNTIME = ("onnxruntime", "open3d-cpu", "scipy", "threadpoolctl", "laspy", "lazrs", "pye57",
+#: LAS/LAZ, pye57 E57 (`import pye57` loads pyquaternion).
+RUNTIME = ("onnxruntime", "open3d-cpu", "scipy", "threadpoolctl", "laspy", "lazrs", "pye57", "pyquaternion",
            "dash", "plotly", "werkzeug", "markupsafe", "narwhals", "janus", "pydantic", "pydantic-core",
            "annotated-types", "typing-inspection", "typing-extensions")
 #: The same module under another distribution name: open3d-cpu is built for Linux only,
