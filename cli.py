@@ -148,7 +148,38 @@ def add_rooms(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--objects", type=int, default=None, help="template instances per room, 1-10 (default random)")
     p.add_argument("--sensor", default="kinect", help="kinect | laser (default kinect)")
     p.add_argument("--max-points", type=int, default=None, help="cap on points per room (default 2000000)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the rooms of --out that stand whole with these arguments (made again otherwise)")
+    add_engine(p, "1", "workers (default 1: in this process; more: worker processes, or Ray actors)")
     return p
+
+
+def add_engine(p: argparse.ArgumentParser, workers: str | None, help_workers: str | None) -> None:
+    """--engine / --address (and --workers) of the data generators (batch/shards.py, docs/batch.md)."""
+    if workers is not None:
+        p.add_argument("--workers", default=workers, metavar="W", help=help_workers)
+    p.add_argument("--engine", default="local", metavar="local|ray",
+                   help="local: this machine (default); ray: Ray actors, on a local Ray of --workers CPUs "
+                        "started for this run or on the cluster at --address")
+    p.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster: auto or HEAD:PORT (--engine ray)")
+    p.set_defaults(blender=False)  # loaded by the command where it runs here (not with Ray or worker processes)
+
+
+def engine_options(args: argparse.Namespace, workers: int, own_local: bool):
+    """The checked --engine / --address / --workers -> batch.shards.EngineOptions, or None where the
+    generator runs here on its own (own_local: generate's process pool; else one worker: this process)."""
+    if args.engine not in ("local", "ray"):
+        raise ScanToCADError(f"--engine must be local or ray, got '{args.engine}'.")
+    if args.address and args.engine != "ray":
+        raise ScanToCADError("--address needs --engine ray.")
+    if args.engine == "local" and (own_local or workers == 1):
+        return None
+    try:
+        from .batch.shards import EngineOptions
+    except ImportError:  # the Blender extension leaves batch/ out
+        raise ScanToCADError(f"--engine {args.engine} with --workers {workers} needs the repository's batch "
+                             "package: run python -m scan_to_cad from the repository (docs/batch.md).") from None
+    return EngineOptions(engine=args.engine, workers=workers, address=args.address)
 
 
 def cmd_rooms(args: argparse.Namespace) -> int:
@@ -157,16 +188,25 @@ def cmd_rooms(args: argparse.Namespace) -> int:
     kwargs = dict(classes=args.classes, n_sensors=args.sensors, n_instances=args.objects,
                   sensor=args.sensor, max_points=args.max_points)
     rooms.check_room_args(**kwargs)  # bad arguments fail before Blender loads
-
-    def factory():
-        from .operators.templates import Evaluator  # imports bpy
-        return Evaluator()
-
+    opt = engine_options(args, _whole("workers", args.workers, 1), own_local=False)
     from .addon import interrupts
 
-    interrupts.raise_interrupts()  # generate_rooms removes its partial room files itself
-    paths = rooms.generate_rooms(args.count, args.out, args.seed, evaluate_factory=factory,
-                                 progress=log_progress, **kwargs)
+    if opt is not None:
+        from .batch import shards  # the workers load Blender, this process does not
+
+        interrupts.raise_interrupts()  # the workers are stopped and their partial room files removed
+        paths = shards.generate_rooms(opt, args.count, args.out, args.seed, progress=log_progress,
+                                      resume=args.resume, **kwargs)
+    else:
+        _import_blender()
+
+        def factory():
+            from .operators.templates import Evaluator  # imports bpy
+            return Evaluator()
+
+        interrupts.raise_interrupts()  # a room is written under temporary names, removed at a signal
+        paths = rooms.generate_rooms(args.count, args.out, args.seed, evaluate_factory=factory,
+                                     progress=log_progress, resume=args.resume, **kwargs)
     for p in paths:
         print(p)
     return 0
@@ -193,7 +233,8 @@ def add_generate(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="sampling mode (default mixed)")
     p.add_argument("--points", default="4096", metavar="P", help="points per sample (default 4096)")
     p.add_argument("--workers", default="2", metavar="W",
-                   help="worker processes; 1 runs in this process (default 2)")
+                   help="worker processes (or Ray actors with --engine ray); 1 runs in this process (default 2)")
+    add_engine(p, None, None)
     p.add_argument("--sensor", default="kinect", metavar="kinect|laser", help="virtual sensor (default kinect)")
     p.add_argument("--shard-size", default="256", metavar="M", help="samples per shard file (default 256)")
     p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
@@ -224,6 +265,7 @@ def _whole(name: str, text: str, low: int) -> int:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
+    import functools
     import time
 
     count = _whole("count", args.count, 1)
@@ -240,27 +282,37 @@ def cmd_generate(args: argparse.Namespace) -> int:
     realism = [r.strip() for r in args.realism.split(",") if r.strip()]
     if realism == ["all"]:
         from .addon.scanner import REALISM as realism
+    opt = engine_options(args, workers, own_local=True)
     from .addon import interrupts
-    from .operators import jobs  # imports bpy
 
+    kwargs = dict(classes=args.classes, count=count, seed=seed, mode=args.mode, n_points=points, sensor=args.sensor,
+                  shard_size=shard_size, overwrite=args.overwrite, progress=log_progress, variation=variation,
+                  realism=realism, coords=args.coords)
+    if opt is not None:
+        from .batch import shards  # the actors load Blender, this process does not
+
+        run = functools.partial(shards.generate_dataset, opt, args.out, **kwargs)
+    else:
+        _import_blender()
+        from .operators import jobs  # imports bpy
+
+        run = functools.partial(jobs.generate_training_data, args.out, workers=workers, **kwargs)
     interrupts.raise_interrupts()  # the job deletes its shards and stops its workers itself
     t0 = time.perf_counter()
     try:
-        manifest = jobs.generate_training_data(
-            args.out, classes=args.classes, count=count, seed=seed, mode=args.mode, n_points=points,
-            sensor=args.sensor, workers=workers, shard_size=shard_size, overwrite=args.overwrite,
-            progress=log_progress, variation=variation, realism=realism, coords=args.coords)
+        manifest = run()
     except KeyboardInterrupt as exc:
         line, code = interrupts.message(exc)
         print(f"{line}; the shards written so far were deleted", file=sys.stderr)
         return code
     dt = time.perf_counter() - t0
     n = manifest["count"]
-    if not jobs.workers_can_start():
+    if opt is None and not jobs.workers_can_start():
         workers = 1
     print(f"Wrote {n} samples ({len(manifest['classes'])} classes x {count}, {args.mode}, {points} points,"
           f" {len(manifest['shards'])} shards) to {os.path.abspath(args.out)} in {dt:.1f} s"
-          f" ({n / dt:.1f} samples/s with {workers} worker{'s' if workers > 1 else ''})")
+          f" ({n / dt:.1f} samples/s with {workers} {'Ray ' if opt is not None else ''}"
+          f"worker{'s' if workers > 1 else ''})")
     return 0
 
 

@@ -16,7 +16,7 @@ import multiprocessing as mp
 import os
 import sys
 import zipfile
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Callable, Sequence
 
 import numpy as np
@@ -314,7 +314,7 @@ def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: in
                      shard_size: int = 256, *, evaluate_factory, sensor: str = "kinect",
                      progress: Progress | None = None, cancel: Cancel | None = None,
                      registry: Registry | None = None, variation: float = 0.0,
-                     realism: Sequence[str] = (), coords: str = "template") -> dict:
+                     realism: Sequence[str] = (), coords: str = "template", run_shards=None) -> dict:
     """Write shard_00000.npz ... + manifest.json (docs/DESIGN.md) into out_dir; returns the manifest.
     `variation`, `realism`, `coords`: make_object_sample's; off (the defaults) they leave the
     settings, the shards and so the bytes as they were without them.
@@ -322,7 +322,9 @@ def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: in
     Every sample's seed derives from (seed, class index, sample index), and samples are
     ordered by (sample index, class index), so the bytes do not depend on `workers`.
     workers <= 1 runs in this process; more use "spawn" processes, each building its own
-    evaluate from `evaluate_factory` once."""
+    evaluate from `evaluate_factory` once. `run_shards(tasks)`, when given, runs the pool's tasks
+    elsewhere (batch.shards: Ray actors calling _worker_init and _worker_shard) and yields each
+    task's (k, samples) as its shard stands."""
     reg = registry or load_registry()
     if isinstance(classes, str):
         classes = resolve_classes(classes, reg)
@@ -353,7 +355,7 @@ def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: in
     total, done = sum(len(s) for s in shards), 0
     if progress:
         progress(0.0, f"Generating {total} samples ({mode})")
-    if workers <= 1:
+    if workers <= 1 and run_shards is None:
         evaluate = _resolve_factory(evaluate_factory)()
         try:
             for k, jobs in enumerate(shards):
@@ -368,16 +370,19 @@ def generate_dataset(classes: Sequence[TemplateClass] | str, count_per_class: in
     else:
         wsettings = dict(settings, nthreads=1)  # one ray-casting thread per process: no oversubscription
         tasks = [(k, names, jobs, wsettings, paths[k]) for k, jobs in enumerate(shards)]
-        ctx = mp.get_context("spawn")
-        with _spawnable_sys_path():  # the workers start here
-            pool = ctx.Pool(workers, initializer=_worker_init, initargs=(evaluate_factory, reg.path))
-        with pool:
-            for _k, m in pool.imap_unordered(_worker_shard, tasks):
+        pool = None
+        if run_shards is None:
+            ctx = mp.get_context("spawn")
+            with _spawnable_sys_path():  # the workers start here
+                pool = ctx.Pool(workers, initializer=_worker_init, initargs=(evaluate_factory, reg.path))
+        with pool or nullcontext():
+            for _k, m in run_shards(tasks) if pool is None else pool.imap_unordered(_worker_shard, tasks):
                 done += m
                 if progress:
                     progress(done / total, f"{done}/{total} samples")
                 if cancel is not None and cancel():
-                    pool.terminate()
+                    if pool is not None:
+                        pool.terminate()
                     raise Cancelled()
     return write_manifest(out_dir, classes, reg, settings,
                           [{"file": os.path.basename(p), "count": len(s)} for p, s in zip(paths, shards)])

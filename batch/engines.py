@@ -31,11 +31,11 @@ class LocalEngine:
     """`n` spawned worker processes (worker.serve), each with its own pipe, so the scan a dead
     worker was running is known; logs in log_dir/worker-<slot>.log."""
 
-    def __init__(self, n: int, config: dict, log_dir: str):
+    def __init__(self, n: int, config: dict, log_dir: str, serve=None):
         from . import worker
 
         self.ctx = mp.get_context("spawn")
-        self.config, self.log_dir, self.serve = config, log_dir, worker.serve
+        self.config, self.log_dir, self.serve = config, log_dir, serve or worker.serve  # serve: shards.serve too
         os.makedirs(log_dir, exist_ok=True)
         self.procs: dict[int, tuple] = {}
         self.startups: list[float] = []
@@ -136,7 +136,8 @@ class RayEngine:
     `address` ("auto" or host:port), or on a local Ray started here with n x cpus CPUs when address
     is None (and shut down at close)."""
 
-    def __init__(self, n: int | None, config: dict, address: str | None, cpus: int, memory: int, cap: int):
+    def __init__(self, n: int | None, config: dict, address: str | None, cpus: int, memory: int, cap: int,
+                 worker_class=None):
         import ray
 
         from . import worker
@@ -154,7 +155,7 @@ class RayEngine:
             where = f"reach the Ray cluster at '{address}'" if address else "start a local Ray"
             raise ScanToCADError(f"Cannot {where}: {worker.one_line(exc)}") from exc
         self.actor = ray.remote(num_cpus=cpus, memory=memory, max_restarts=0,
-                                runtime_env={"env_vars": worker.thread_env(cpus)})(RayWorker)
+                                runtime_env={"env_vars": worker.thread_env(cpus)})(worker_class or RayWorker)
         if n is None:
             n = max(1, int(ray.cluster_resources().get("CPU", cpus)) // cpus)
         n = min(n, cap)

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import Cancel, Cancelled, Progress, ScanToCADError
 from ..registry import Registry, load_registry
-from .common import FORMAT, MANIFEST_FORMAT, ROOM_SEED_MIN, Instance, Room
+from .common import FORMAT, MANIFEST_FORMAT, MARGIN, MAX_POINTS, ROOM_SEED_MIN, Instance, Room
 from .placement import check_room_args
 
 
@@ -45,26 +45,26 @@ def room_to_json(room: Room, labels_file: str, registry: Registry | None = None)
 
 def save_room(room: Room, path_without_ext: str, registry: Registry | None = None) -> tuple[str, str]:
     """Write <path>.ply (binary LE, x y z float + red green blue uchar), <path>.labels.npy
-    (int32 per point, PLY order) and <path>.json (ground truth) -> (ply_path, json_path)."""
+    (int32 per point, PLY order) and <path>.json (ground truth) -> (ply_path, json_path).
+    Each is written under a temporary name and the three renamed together (addon.outputs), the
+    JSON last: no half file stands at a final name."""
     from ..io_scan import write_ply
+    from ..outputs import OutputSet
     base = os.fspath(path_without_ext)
     if base.lower().endswith((".ply", ".json")):
         base = os.path.splitext(base)[0]
-    folder = os.path.dirname(os.path.abspath(base))
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError as exc:
-        raise ScanToCADError(f"Cannot create the output folder {folder}: {exc}") from exc
     ply, js, lab = base + ".ply", base + ".json", base + ".labels.npy"
-    try:
-        write_ply(ply, np.asarray(room.points, np.float32), np.asarray(room.colors, np.float64) / 255.0)
-        with open(lab, "wb") as fh:
-            np.save(fh, np.ascontiguousarray(room.labels, dtype="<i4"), allow_pickle=False)
-        with open(js, "w", encoding="utf-8") as fh:
-            json.dump(room_to_json(room, os.path.basename(lab), registry), fh, indent=1)
-            fh.write("\n")
-    except OSError as exc:
-        raise ScanToCADError(f"Cannot write the room files {base}.*: {exc}") from exc
+    with OutputSet() as out:
+        f_ply, f_lab, f_js = out.add(ply, ".ply", "room scan"), out.add(lab, ".npy", "room labels"), \
+            out.add(js, ".json", "room file")
+        try:
+            write_ply(out.temp(f_ply), np.asarray(room.points, np.float32), np.asarray(room.colors, np.float64) / 255.0)
+            with open(out.temp(f_lab), "wb") as fh:
+                np.save(fh, np.ascontiguousarray(room.labels, dtype="<i4"), allow_pickle=False)
+            out.write_text(f_js, json.dumps(room_to_json(room, os.path.basename(lab), registry), indent=1) + "\n")
+        except OSError as exc:
+            raise ScanToCADError(f"Cannot write the room files {base}.*: {exc}") from exc
+        out.commit()
     return ply, js
 
 
@@ -129,14 +129,63 @@ def _resolve_factory(factory):
     return rf(factory)
 
 
+def room_base(out_dir: str, seed: int) -> str:
+    """out_dir/room_<seed>: the room's files without their extensions."""
+    return os.path.join(out_dir, f"room_{int(seed)}")
+
+
+def write_room(seed: int, out_dir: str, evaluate, **make_room_kwargs) -> str:
+    """The unit of work of generate_rooms (in this process, a worker or a Ray actor): room `seed`
+    made and saved as out_dir/room_<seed>.* -> its JSON path."""
+    from . import make_room  # the package's: it imports this module
+    room = make_room(int(seed), evaluate, **make_room_kwargs)
+    return save_room(room, room_base(out_dir, seed), make_room_kwargs.get("registry"))[1]
+
+
+def _ply_complete(path: str, n_points: int) -> bool:
+    """A binary PLY of x y z float + 3 uchar (save_room's) whose size is its header's promise."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+        end = head.index(b"end_header\n") + len(b"end_header\n")
+        return os.path.getsize(path) == end + 15 * n_points and f"element vertex {n_points}\n".encode() in head[:end]
+    except (OSError, ValueError):
+        return False
+
+
+def room_done(out_dir: str, seed: int, **make_room_kwargs) -> bool:
+    """--resume's test: room `seed`'s three files stand whole in out_dir, made with these
+    make_room arguments (its JSON's info.settings) and the labels and PLY of its point count."""
+    from ..scanner import get_sensor
+    base = room_base(out_dir, seed)
+    try:
+        with open(base + ".json", encoding="utf-8") as fh:
+            meta = json.load(fh)
+        got = meta["info"]["settings"]
+        n = int(meta["n_points"])
+        labels = np.load(base + ".labels.npy", mmap_mode="r", allow_pickle=False)
+        classes = make_room_kwargs.get("classes", "furniture")
+        want = {"classes": classes if isinstance(classes, str) else ",".join(classes),
+                "n_instances": make_room_kwargs.get("n_instances"), "n_sensors": make_room_kwargs.get("n_sensors"),
+                "sensor": get_sensor(make_room_kwargs.get("sensor", "kinect")).name,
+                "max_points": int(make_room_kwargs.get("max_points") or MAX_POINTS),
+                "margin": float(make_room_kwargs.get("margin", MARGIN))}
+    except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError, UnicodeDecodeError):
+        return False
+    return (meta.get("format") == FORMAT and meta.get("seed") == int(seed) and labels.shape == (n,)
+            and all(got.get(k) == v for k, v in want.items()) and _ply_complete(base + ".ply", n))
+
+
 def generate_rooms(count: int, out_dir: str, seed: int = ROOM_SEED_MIN, *, evaluate_factory,
-                   progress: Progress | None = None, cancel: Cancel | None = None,
-                   **make_room_kwargs) -> list[str]:
+                   progress: Progress | None = None, cancel: Cancel | None = None, resume: bool = False,
+                   run_seeds=None, **make_room_kwargs) -> list[str]:
     """`count` rooms with seeds seed, seed+1, ... as out_dir/room_<seed>.{ply,json,labels.npy},
     plus out_dir/rooms.json listing them -> the JSON paths. `evaluate_factory()` (or its
     "module:attr" name) gives the evaluate the rooms are built with (the caller's: the CLI
-    passes operators.templates.Evaluator)."""
-    from . import make_room  # the package's: it imports this module
+    passes operators.templates.Evaluator). `resume`: a room that stands whole with the same
+    arguments (room_done) is kept, not made again. `run_seeds(seeds)`, when given, makes the rooms
+    elsewhere (batch.shards: Ray actors calling write_room) and yields each seed as its files
+    stand; the bytes are those of this process's rooms."""
     count = int(count)
     if count < 1:
         raise ScanToCADError(f"count must be at least 1, not {count}")
@@ -149,26 +198,41 @@ def generate_rooms(count: int, out_dir: str, seed: int = ROOM_SEED_MIN, *, evalu
         os.makedirs(out_dir, exist_ok=True)
     except OSError as exc:
         raise ScanToCADError(f"Cannot create the output folder {out_dir}: {exc}") from exc
-    evaluate = _resolve_factory(evaluate_factory)()
-    paths = []
-    try:
-        for k in range(count):
+    seeds = [int(seed) + k for k in range(count)]
+    todo = [s for s in seeds if not (resume and room_done(out_dir, s, **make_room_kwargs))]
+    if progress and len(todo) < count:
+        progress(0.0, f"Resuming: {count - len(todo)} room(s) kept, {len(todo)} to make")
+    done = count - len(todo)
+    if run_seeds is not None and todo:
+        for s in run_seeds(todo):
+            done += 1
+            if progress:
+                progress(done / count, f"Room {done}/{count} (seed {s}) written")
             if cancel is not None and cancel():
                 raise Cancelled()
-            s = int(seed) + k
-            if progress:
-                progress(k / count, f"Room {k + 1}/{count} (seed {s})")
-            room = make_room(s, evaluate, **make_room_kwargs)
-            _ply, js = save_room(room, os.path.join(out_dir, f"room_{s}"), make_room_kwargs.get("registry"))
-            paths.append(js)
-    finally:
-        close = getattr(evaluate, "close", None)
-        if callable(close):
-            close()
+    elif todo:
+        evaluate = _resolve_factory(evaluate_factory)()
+        try:
+            for s in todo:
+                if cancel is not None and cancel():
+                    raise Cancelled()
+                if progress:
+                    progress(done / count, f"Room {done + 1}/{count} (seed {s})")
+                write_room(s, out_dir, evaluate, **make_room_kwargs)
+                done += 1
+        finally:
+            close = getattr(evaluate, "close", None)
+            if callable(close):
+                close()
+    paths = [room_base(out_dir, s) + ".json" for s in seeds]
     settings = {k: v for k, v in make_room_kwargs.items() if k != "registry"}
-    with open(os.path.join(out_dir, "rooms.json"), "w", encoding="utf-8") as fh:
-        json.dump({"format": MANIFEST_FORMAT, "seed": int(seed), "count": count, "settings": _jsonable(settings),
-                   "rooms": [os.path.basename(p) for p in paths]}, fh, indent=1)
+    from ..outputs import OutputSet
+    with OutputSet() as out:
+        manifest = out.add(os.path.join(out_dir, "rooms.json"), ".json", "rooms manifest")
+        out.write_text(manifest, json.dumps({"format": MANIFEST_FORMAT, "seed": int(seed), "count": count,
+                                             "settings": _jsonable(settings),
+                                             "rooms": [os.path.basename(p) for p in paths]}, indent=1))
+        out.commit()
     if progress:
         progress(1.0, f"{count} room(s) written to {out_dir}")
     return paths
