@@ -438,7 +438,7 @@ def table(rep: dict, show_refused: int = 0) -> str:
              f"{rep['mem_cap_mb']} MB above the worker, load average {rep['load'][0]:.1f}; code: {rep.get('root', REPO)}", "",
              "| file mutated | cases | " + " | ".join(KINDS) + " |", "|---|---:|" + "---:|" * len(KINDS)]
     for target, n in list(rep["by_target"].items()) + [("all", c)]:
-        lines.append(f"| {target} | {sum(n.values())} | " + " | ".join(str(n.get(k, 0)) for k in KINDS) + " |")
+        lines.append(f"| {TARGETS.get(target, target)} | {sum(n.values())} | " + " | ".join(str(n.get(k, 0)) for k in KINDS) + " |")
     lines += ["", f"{bad} bad outcomes in {len(rep['signatures'])} distinct signatures; worker peak RSS "
               f"{rep['max_rss_mb']} MB; slowest case {rep['slowest'][0]:.2f} s ({rep['slowest'][1]})."]
     if show_refused:
@@ -449,6 +449,38 @@ def table(rep: dict, show_refused: int = 0) -> str:
         for s in rep["signatures"]:
             lines.append(f"| {s['kind']} | {s['n']} | {s['sig'].replace('|', '/')[:150]} | {s['example']} |")
     return "\n".join(lines)
+
+
+def _row(label: str, rep: dict) -> str:
+    c = rep["counts"]
+    return (f"| {label} | {rep['cases']} | " + " | ".join(str(c.get(k, 0)) for k in KINDS)
+            + f" | {len(rep['signatures'])} | {rep['seconds']:.0f} s | {rep['max_rss_mb']:.0f} MB |")
+
+
+def compare(before: dict, after: dict) -> str:
+    """The docs section's tables: older code against this code, this code's cases by file, and the
+    older code's bad signatures."""
+    lines = ["| code | cases | " + " | ".join(KINDS) + " | bad signatures | time | worker peak RSS |",
+             "|---|---:|" + "---:|" * (len(KINDS) + 3), _row("before", before), _row("after", after), "",
+             "After, by the file mutated:", "", "| file | cases | " + " | ".join(KINDS) + " |",
+             "|---|---:|" + "---:|" * len(KINDS)]
+    for target, n in after["by_target"].items():
+        lines.append(f"| {TARGETS.get(target, target)} | {sum(n.values())} | "
+                     + " | ".join(str(n.get(k, 0)) for k in KINDS) + " |")
+    if before["signatures"]:
+        lines += ["", "Before, the bad signatures:", "", "| outcome | cases | signature | first example |",
+                  "|---|---:|---|---|"]
+        for sg in before["signatures"]:
+            lines.append(f"| {sg['kind']} | {sg['n']} | {sg['sig'].replace('|', '/')[:150]} | {sg['example']} |")
+    if after["signatures"]:
+        lines += ["", "After, the bad signatures:", "", "| outcome | cases | signature | first example |",
+                  "|---|---:|---|---|"]
+        for sg in after["signatures"]:
+            lines.append(f"| {sg['kind']} | {sg['n']} | {sg['sig'].replace('|', '/')[:150]} | {sg['example']} |")
+    return "\n".join(lines)
+
+
+TARGETS = {"json": "metadata (.json)", "two files": "two files at once"}
 
 
 def write_results(text: str, path: str) -> None:
@@ -498,7 +530,7 @@ def main(argv=None) -> int:
     text = table(rep)
     if args.before:
         with open(args.before) as f:
-            text = "Older code:\n\n" + table(json.load(f)) + "\n\nThis code:\n\n" + text
+            text = compare(json.load(f), rep)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rep, f, indent=1)
