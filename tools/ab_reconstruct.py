@@ -164,8 +164,9 @@ def _overridden(settings, items: list[str]):
 
 
 def paired(base_tree: str, seeds: list[int], rooms_dir: str, speed: bool, repeats: int,
-           new_settings: list[str] = ()) -> int:
-    """Both versions on the same rooms, alternating; quality and time of each (see the module doc)."""
+           new_settings: list[str] = (), room_kw: dict | None = None) -> dict:
+    """Both versions on the same rooms, alternating; prints the quality and time of each (see the
+    module doc) and returns {version: bench_reconstruct.summarise of its rooms}."""
     import numpy as np
 
     from scan_to_cad.addon.inference import load_model
@@ -198,7 +199,7 @@ def paired(base_tree: str, seeds: list[int], rooms_dir: str, speed: bool, repeat
         with Evaluator(registry) as ev:
             jobs = []
             for s in seeds:
-                room = _cached_room(rooms_dir, s, ev, registry)
+                room = _cached_room(rooms_dir, s, ev, registry, **(room_kw or {}))
                 jobs.append((s, "room", room, room.points))
             if speed:
                 room = _cached_room(rooms_dir, bench.SPEED_SEED, ev, registry, n_instances=8, n_sensors=5)
@@ -220,10 +221,11 @@ def paired(base_tree: str, seeds: list[int], rooms_dir: str, speed: bool, repeat
                         evals[v].append(bench.evaluate_room(res, room, registry))
                     line.append(f"{v} {len(res.objects)} objects {res.timings['total']:.2f} s (cpu {c:.2f} s)")
                 print(f"  {kind} {seed}: " + "; ".join(line), flush=True)
+        summaries = {}
         for v in versions:
             out = [f"{v}:"]
             if evals[v]:
-                sm = bench.summarise(evals[v], registry)
+                sm = summaries[v] = bench.summarise(evals[v], registry)
                 out.append(f"recall {sm['recall']:.3f} precision {sm['precision']:.3f} class accuracy "
                            f"{sm['class_accuracy']:.3f} Erm {sm['Erm_before']:.4f} -> {sm['Erm_after']:.4f} "
                            f"mean dev {sm['mean_dev_before'] * 1e3:.2f} -> {sm['mean_dev'] * 1e3:.2f} mm "
@@ -238,7 +240,7 @@ def paired(base_tree: str, seeds: list[int], rooms_dir: str, speed: bool, repeat
         print(f"end: {bench.cpu_load()}", flush=True)
     finally:
         forget_tree("s2c_base")
-    return 0
+    return summaries
 
 
 def main(argv=None) -> int:
@@ -258,8 +260,9 @@ def main(argv=None) -> int:
                     help="--paired: a ReconstructSettings field of this checkout's runs (JSON value)")
     args = ap.parse_args(argv)
     if args.paired:
-        return paired(os.path.abspath(args.paired), list(range(args.seed, args.seed + args.count)),
-                      args.rooms_dir, args.speed, args.speed_repeats, args.setting)
+        paired(os.path.abspath(args.paired), list(range(args.seed, args.seed + args.count)),
+               args.rooms_dir, args.speed, args.speed_repeats, args.setting)
+        return 0
     if args.compare:
         return compare(*args.compare)
     if not args.out:
