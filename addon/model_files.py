@@ -94,7 +94,8 @@ def parse_json(raw: bytes, source: str, kind: str) -> dict:
     return meta
 
 
-def _npy_header(fh) -> tuple[tuple, np.dtype, bool]:
+def _npy_header(fh) -> tuple[tuple, bool, np.dtype]:
+    """(shape, fortran order, dtype) from an .npy header, its data not read."""
     version = np.lib.format.read_magic(fh)
     if version == (1, 0):
         return np.lib.format.read_array_header_1_0(fh)
@@ -204,11 +205,6 @@ def _kind_of(v) -> str:
     if isinstance(v, list):
         return f"a list of {len(v)}"
     return "an object" if isinstance(v, dict) else type(v).__name__
-
-
-class Any_(_Spec):
-    def check(self, v, field, where):
-        pass
 
 
 class Str(_Spec):
