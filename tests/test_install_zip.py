@@ -51,8 +51,9 @@ for key, path in (("laz", laz), ("e57", e57)):  # lazrs and pye57 from the wheel
     ok = sorted(bpy.ops.scan_to_cad.import_scan(filepath=path))
     obj = bpy.context.view_layer.objects.active
     result[key] = [ok, obj["s2c_format"], len(obj.data.vertices), obj.data.color_attributes[0].data[0].color[:3]]
+import lzf  # noqa: E402  python-neo-lzf, the compressed-PCD decoder
 result["modules"] = {m: getattr(sys.modules[m], "__file__", None) or "" for m in
-                     ("open3d", "scipy", "onnxruntime", "threadpoolctl", "numpy", "lazrs", "pye57")}
+                     ("open3d", "scipy", "onnxruntime", "threadpoolctl", "numpy", "lazrs", "pye57", "lzf")}
 print("RESULT " + json.dumps(result))
 """
 
@@ -128,7 +129,7 @@ def test_linux_zip_installs_enables_and_reconstructs_the_sample(tmp_path):
     for key in ("laz", "e57"):
         assert result[key][:3] == [["FINISHED"], key, 2000], result[key]
         assert result[key][3] == pytest.approx(rgb[key], abs=1e-5)
-    for mod in ("open3d", "scipy", "onnxruntime", "threadpoolctl", "lazrs", "pye57"):  # from the zip's wheels
+    for mod in ("open3d", "scipy", "onnxruntime", "threadpoolctl", "lazrs", "pye57", "lzf"):  # from the zip's wheels
         assert result["modules"][mod].startswith(os.path.join(installed, ".local")), result["modules"]
     assert not result["modules"]["numpy"].startswith(installed)  # Blender's own
     print(f"build {t_build:.0f} s, install {result['install_s']:.0f} s, import + reconstruct "

@@ -40,7 +40,7 @@ DIST_DIR = os.path.join(ROOT, "dist")
 #: threaded (it came with scikit-learn, which only training uses); laspy + lazrs read
 #: LAS/LAZ, pye57 E57 (`import pye57` loads pyquaternion).
 RUNTIME = ("onnxruntime", "open3d-cpu", "scipy", "threadpoolctl", "laspy", "lazrs", "pye57", "pyquaternion",
-           "dash", "plotly", "werkzeug", "markupsafe", "narwhals", "janus", "pydantic", "pydantic-core",
+           "python-neo-lzf", "dash", "plotly", "werkzeug", "markupsafe", "narwhals", "janus", "pydantic", "pydantic-core",
            "annotated-types", "typing-inspection", "typing-extensions")
 #: The same module under another distribution name: open3d-cpu is built for Linux only,
 #: the Windows and macOS builds of open3d have no CUDA anyway.
