@@ -1,5 +1,5 @@
-"""The JSON report of a reconstruction (schema: docs/report.md): the core's report, the
-scan it came from and the Blender objects it made; strict JSON (no inf/NaN)."""
+"""The JSON report of a reconstruction (docs/report.md; JSON Schema docs/report.schema.json):
+the core's report, the scan it came from and the Blender objects it made; strict JSON (no inf/NaN)."""
 from __future__ import annotations
 
 import math
@@ -9,6 +9,9 @@ import numpy as np
 
 if TYPE_CHECKING:
     from .jobs import ReconstructJob
+
+REPORT_FORMAT = "scan_to_cad.report/1"
+SCHEMA_VERSION = 1  # docs/report.schema.json; raised by a change that breaks readers
 
 
 def report_dict(job: ReconstructJob, obj=None) -> dict:
@@ -32,7 +35,7 @@ def report_dict(job: ReconstructJob, obj=None) -> dict:
         if i < len(rep["objects"]):
             rep["objects"][i]["blender_object"] = o.name
     rep["timings_s"].update({f"blender_{k}": round(v, 4) for k, v in job.timings.items()})
-    return _json_safe({"format": "scan_to_cad.report/1", "scan": scan,
+    return _json_safe({"format": REPORT_FORMAT, "schema_version": SCHEMA_VERSION, "scan": scan,
                        "collection": job.collection.name if job.collection is not None else f"{job.scan_name} CAD",
                        **rep})
 

@@ -141,3 +141,32 @@ def write_tiny_model(path: str) -> None:
     outputs, logits (B, 10) and params (B, 56) (regenerate with
     `.venv-train/bin/python -m training.tests.tiny_onnx`)."""
     shutil.copyfile(FIXTURE, path)
+
+
+# ---------------------------------------------------------------- the report's schema
+REPORT_SCHEMA = os.path.join(REPO_ROOT, "docs", "report.schema.json")
+
+
+def check_report(report: dict) -> dict:
+    """Validate a reconstruction report against docs/report.schema.json (jsonschema, draft
+    2020-12, formats checked); raises jsonschema.ValidationError. Returns the report."""
+    import json
+
+    import jsonschema
+
+    with open(REPORT_SCHEMA, encoding="utf-8") as f:
+        schema = json.load(f)
+    validator = jsonschema.Draft202012Validator(schema, format_checker=jsonschema.FormatChecker())
+    validator.validate(report)
+    return report
+
+
+def read_report(path) -> dict:
+    """A report file read as strict JSON (no NaN/Infinity) and checked against the schema."""
+    import json
+
+    def no_constant(name):
+        raise ValueError(f"{path}: {name} is not strict JSON")
+
+    with open(path, encoding="utf-8") as f:
+        return check_report(json.load(f, parse_constant=no_constant))

@@ -28,7 +28,7 @@ from scan_to_cad.addon.reconstruct import ReconstructSettings
 from scan_to_cad.addon.registry import load_registry
 from scan_to_cad.operators import bridge, jobs, templates
 
-from helpers import FIXTURE, REPO_ROOT, metadata, scene_snapshot
+from helpers import FIXTURE, REPO_ROOT, check_report, metadata, read_report, scene_snapshot
 
 LAYOUT = [("Table_1", (0.3, 0.9, 0.5)), ("Chair_1", (2.0, -0.8, -0.5))]
 
@@ -158,7 +158,7 @@ def test_job_creates_collection_with_live_templates(files):
     assert nodes[0].attribute_name == jobs.DEVIATION_COLOR_ATTRIBUTE
     jobs.show_deviation_colors(scan, False)
     assert nodes[0].attribute_name == bridge.COLOR_ATTRIBUTE
-    rep = json.loads(scan["s2c_report"])
+    rep = check_report(json.loads(scan["s2c_report"]))
     assert rep["format"] == "scan_to_cad.report/1" and len(rep["objects"]) == len(res.objects)
     assert [o["blender_object"] for o in rep["objects"]] == [o.name for o in job.objects]
 
@@ -287,7 +287,7 @@ def _made(scan) -> dict:
     and deviations, the scan's per-point attributes, and the report without its timings."""
     coll = jobs.cad_collection(scan)
     objects = sorted(coll.objects, key=lambda o: o["s2c_index"])
-    report = json.loads(scan["s2c_report"])
+    report = check_report(json.loads(scan["s2c_report"]))
     report.pop("timings_s")
     return {"objects": [(o.name, o["s2c_class"], o["s2c_params"], [list(r) for r in o.matrix_world],
                          o["s2c_mean_dev"], o["s2c_max_dev"], o["s2c_fitness"]) for o in objects],
@@ -387,7 +387,7 @@ def test_cli_writes_blend_glb_report_png(files, tmp_path):
              *[f"--setting={k}={v}" for k, v in LENIENT.items()])
     assert r.returncode == 0, r.stderr[-3000:]
     assert "stages (s):" in r.stdout
-    rep = json.loads((out / "room.json").read_text())
+    rep = read_report(out / "room.json")
     assert rep["format"] == "scan_to_cad.report/1"
     assert rep["scan"]["offset"] == [10000.0, 20000.0, 0.0] and rep["scan"]["name"] == "geo"
     assert rep["n_points"] == files["n"] and rep["objects"]
