@@ -67,6 +67,8 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--glb", help="also write the fitted objects as binary glTF (scan's original coordinates)")
     p.add_argument("--report", help="also write the JSON report (schema in README.md)")
     p.add_argument("--render", help="also render a preview .png (Cycles, headless)")
+    p.add_argument("--deviations-ply", metavar="PATH", help="also write the scan's points with their deviations "
+                   "as a .ply with the scalar fields scalar_deviation and scalar_cluster (CloudCompare)")
     p.add_argument("--model-file", action="append", default=None, metavar="ONNX",
                    help="use this .onnx model (with its .json beside it) instead of onnx/*.onnx; repeatable")
     # The settings with a flag of their own (ReconstructSettings metadata); None = the default.
@@ -108,7 +110,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     from .operators import files_job, jobs  # imports bpy
 
     files = files_job.ReconstructFiles(blend=args.output, glb=args.glb, report=args.report, render=args.render,
-                                       render_size=tuple(args.render_size))
+                                       deviations=args.deviations_ply, render_size=tuple(args.render_size))
     res = files_job.reconstruct_to_files(args.scan, files, settings, model_paths=args.model_file, unit=args.unit,
                                          radius=args.radius, deviation_range=args.deviation_range,
                                          keep_scene=args.keep_scene, progress=log_progress)

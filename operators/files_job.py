@@ -28,6 +28,7 @@ class ReconstructFiles:
     glb: str | None = None
     report: str | None = None
     render: str | None = None
+    deviations: str | None = None  # the scan's points with scalar_deviation / scalar_cluster (.ply)
     render_size: tuple[int, int] = (960, 720)
 
 
@@ -125,13 +126,14 @@ def reconstruct_to_files(scan_path: str, files: ReconstructFiles, settings=None,
         raise ScanToCADError(f"The deviation colour range must be a positive distance, got {deviation_range!r}.")
     if files.render:
         render_size = check_render_size(files.render_size)
-    if not any((files.blend, files.glb, files.report, files.render)):
-        raise ScanToCADError("No output asked for: give a .blend, .glb, report or preview path.")
+    if not any((files.blend, files.glb, files.report, files.render, files.deviations)):
+        raise ScanToCADError("No output asked for: give a .blend, .glb, report, deviations or preview path.")
     with OutputSet(inputs=[scan_path]) as out:
         blend = out.add(files.blend, ".blend", "output") if files.blend else None
         glb = out.add(files.glb, ".glb", "glTF output") if files.glb else None
         report = out.add(files.report, ".json", "report") if files.report else None
         render = out.add(files.render, ".png", "preview image") if files.render else None
+        deviations = out.add(files.deviations, ".ply", "deviations PLY") if files.deviations else None
         models = models if models is not None else jobs.find_models(settings.model, model_paths)
         if not keep_scene:
             reset_blender()
@@ -156,6 +158,10 @@ def reconstruct_to_files(scan_path: str, files: ReconstructFiles, settings=None,
                                     + (f" (the older '{glb}' is removed)" if older else ""))
         if report:
             out.write_text(report, json.dumps(jobs.report_dict(job, scan), indent=1, allow_nan=False))
+        if deviations:
+            from . import export_ops
+
+            export_ops.write_deviations(out.temp(deviations), *export_ops.deviation_table(scan))
         res.timings["write"] = time.perf_counter() - t0
         if render:
             t0 = time.perf_counter()

@@ -237,3 +237,47 @@ def test_the_deviations_file_name_follows_the_chosen_format():
     assert check(op, None) and op.filepath == "/tmp/room.v2.txt"
     op = SimpleNamespace(filepath="/tmp/", file_format=".ply")
     assert not check(op, None) and op.filepath == "/tmp/"
+
+
+def test_cli_deviations_ply_with_the_other_outputs(files, tmp_path):
+    """reconstruct --deviations-ply: the scan's points in the file's coordinates with
+    scalar_deviation / scalar_cluster agreeing with the report; a wrong extension is refused
+    before the work, and a failed run keeps the older files."""
+    import subprocess
+    import sys
+
+    import open3d as o3d
+
+    from helpers import REPO_ROOT, read_report
+
+    out = tmp_path / "o"
+    lenient = ["confidence_threshold=0", "refine=false", "icp_yaw_starts=4", "min_fitness=0",
+               "min_inlier_fitness=0", "doubtful_fitness=0"]
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "scan_to_cad", "reconstruct", *args, "--model-file",
+                               files["model"], *[f"--setting={s}" for s in lenient]],
+                              capture_output=True, text=True, cwd=REPO_ROOT, timeout=600)
+
+    r = cli(files["scan"], "-o", str(out / "r.blend"), "--report", str(out / "r.json"),
+            "--deviations-ply", str(out / "r.ply"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert str(out / "r.ply") in r.stdout and not _leftovers(out)
+    rep = read_report(out / "r.json")
+    assert rep["objects"]
+    pc = o3d.t.io.read_point_cloud(str(out / "r.ply"))
+    dev = pc.point["scalar_deviation"].numpy().ravel()
+    cluster = pc.point["scalar_cluster"].numpy().ravel()
+    back = io_scan.read_scan(str(out / "r.ply"))
+    np.testing.assert_allclose(back.points + back.offset, files["points"], atol=1e-4)
+    for i, o in enumerate(rep["objects"]):
+        mine = cluster == i
+        assert int(mine.sum()) == o["n_points"]
+        assert abs(float(np.nanmean(dev[mine])) - o["mean_deviation"]) < 1e-4
+    assert np.isnan(dev[cluster >= len(rep["objects"])]).all() and np.isnan(dev[cluster < 0]).all()
+    # A wrong extension: one clear line, exit 2, nothing written or replaced.
+    before = (out / "r.ply").read_bytes()
+    r = cli(files["scan"], "-o", str(out / "r.blend"), "--deviations-ply", str(out / "r.csv"))
+    assert r.returncode == 2 and "deviations PLY must be a .ply file" in r.stderr and "Traceback" not in r.stderr
+    r = cli(files["floor"][:-4] + "_missing.ply", "-o", str(out / "r.blend"), "--deviations-ply", str(out / "r.ply"))
+    assert r.returncode == 2 and (out / "r.ply").read_bytes() == before and not _leftovers(out)
