@@ -18,6 +18,8 @@ import pytest
 
 from scan_to_cad.addon import io_scan
 
+from helpers import read_report
+
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROOM = os.path.join(REPO_ROOT, "samples", "room.ply")
 SAMPLE = os.path.join(REPO_ROOT, "samples", "sample_scan.ply")
@@ -87,7 +89,7 @@ def test_local_batch_rows_outputs_and_exit_status(scans, local_run):
         size = os.path.getsize(scans / f"{name}.ply")
         assert row["size_bytes"] == size and len(row["sha256"]) == 64 and row["attempts"] == 1
     assert c["outputs"] == {"blend": "chairs/chairs.blend", "report": "chairs/chairs.json"}
-    report = json.load(open(out / "chairs" / "chairs.json"))
+    report = read_report(out / "chairs" / "chairs.json")
     assert sorted(o["class"] for o in report["objects"]) == ["Chair_2", "Table_2"]
     assert len(report["unidentified"]) == c["unidentified"]
     assert os.path.getsize(out / "chairs" / "chairs.blend") > 0
@@ -222,8 +224,8 @@ def test_ray_engine_gives_the_reports_of_the_local_engine(scans, local_run):
     local, ray_rows = _rows(local_out), _rows(out)
     assert {k: _comparable(v) for k, v in ray_rows.items()} == {k: _comparable(v) for k, v in local.items()}
     for name in ("chairs", "plain"):
-        a = json.load(open(local_out / name / f"{name}.json"))
-        b = json.load(open(out / name / f"{name}.json"))
+        a = read_report(local_out / name / f"{name}.json")
+        b = read_report(out / name / f"{name}.json")
         assert [o["class"] for o in a["objects"]] == [o["class"] for o in b["objects"]]
         for oa, ob in zip(a["objects"], b["objects"]):
             assert oa["parameters"].keys() == ob["parameters"].keys()

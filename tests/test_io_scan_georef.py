@@ -17,7 +17,7 @@ from scan_to_cad.addon.errors import ScanToCADError
 from scan_to_cad.addon.io_scan import glb, read_scan, write_ply
 from scan_to_cad.addon.reconstruct.floor import up_prior
 
-from helpers import REPO_ROOT
+from helpers import REPO_ROOT, read_report
 
 SHIFT = np.array([500000.25, 5000000.75, 120.5])
 SAMPLE = os.path.join(REPO_ROOT, "samples", "room.ply")
@@ -99,7 +99,7 @@ def _reconstruct(scan_path, out):
                         str(out / "r.blend"), "--glb", str(out / "r.glb"), "--report", str(out / "r.json")],
                        capture_output=True, text=True, cwd=REPO_ROOT, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    rep = json.loads((out / "r.json").read_text())
+    rep = read_report(out / "r.json")
     doc, _ = glb.read_glb(str(out / "r.glb"))
     w = glb.node_world_translations(doc)
     yup = np.array([w[o["blender_object"]] for o in rep["objects"]])
