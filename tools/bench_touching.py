@@ -161,7 +161,10 @@ def main(argv=None) -> int:
         cmd = "python tools/bench_touching.py " + " ".join(argv if argv is not None else sys.argv[1:])
         md = ["## Touching furniture (tools/bench_touching.py, issue 27 item 3)", "",
               "Old = the same code with split_furniture_extent=inf (without the cut), run on each room just "
-              "before new, in the same process.", ""]
+              "before new, in the same process. Rooms with 1 cm placement margin: tuning set 265000.. (every "
+              "decision), reporting set 275000.. (shown here, run once the decisions were taken); e and f: "
+              "tools/bench_reconstruct.py's hold-out rooms (margin 0.3 m), where nothing touches. A piece "
+              f"touches another when a point of it lies within {TOUCH * 100:.0f} cm of the other's.", ""]
         runs = []
         for path in args.from_json or []:
             with open(path, encoding="utf-8") as fh:
