@@ -117,3 +117,15 @@ def test_touching_pieces_are_all_fitted_where_the_cut_is_on(cut):
         d = min(np.hypot(o.position[0] - pose[1], o.position[1] - pose[2]) for o in res.objects
                 if o.class_name == name)
         assert d < 0.05
+
+
+def test_bench_touching_counts_the_pieces_that_touch():
+    """tools/bench_touching's measure: a piece touches another where a point of it lies
+    within 3 cm of the other's (two chairs 1 cm apart do, a table 0.5 m off does not)."""
+    from types import SimpleNamespace
+
+    from scan_to_cad.tools.bench_touching import touching
+
+    points, labels = scene(PAIR + [("Table_3", TABLE[1], (0.0, 0.0, 1.2))], seed=6)
+    room = SimpleNamespace(points=points.astype(np.float32), labels=labels, instances=[None] * 3)
+    assert touching(room).tolist() == [True, True, False]
