@@ -1,6 +1,7 @@
 """Batch outputs of a reconstruction: the .glb of the fitted objects and a preview render."""
 from __future__ import annotations
 
+import json
 import math
 import os
 from typing import Sequence
@@ -13,6 +14,36 @@ from ..addon import io_scan
 from ..addon.io_scan import glb
 from ..addon.errors import ScanToCADError
 from . import bridge
+
+
+#: Custom properties held as JSON text on the objects (scene.apply_reconstruction) that the .glb's
+#: extras carry as JSON objects: Blender's exporter writes a dict-valued ID property as one.
+JSON_EXTRAS = ("s2c_params", "s2c_network_params")
+
+
+def _json_properties_as_dicts(objects, saved: dict) -> None:
+    """Turn the JSON_EXTRAS text properties of `objects` into dicts, each text kept in
+    `saved` {(name, key): text} first, to put back (_restore_json_properties)."""
+    for o in objects:
+        for key in JSON_EXTRAS:
+            text = o.get(key)
+            if not isinstance(text, str):
+                continue
+            try:
+                value = json.loads(text)
+            except ValueError:
+                raise ScanToCADError(f"'{o.name}': its property {key} is not valid JSON; "
+                                     "run Reconstruct Scene again.") from None
+            if isinstance(value, dict):
+                saved[(o.name, key)] = text
+                o[key] = value
+
+
+def _restore_json_properties(saved: dict) -> None:
+    for (name, key), text in saved.items():
+        o = bpy.data.objects.get(name)
+        if o is not None:
+            o[key] = text
 
 
 def _offset_matrix(scan) -> tuple[Matrix, np.ndarray]:
@@ -31,6 +62,7 @@ def export_glb(path: str, objects: Sequence[bpy.types.Object], scan: bpy.types.O
     and their materials, placed in the scan file's original coordinates: meshes and nodes
     in the scan's local coordinates, under a root node that carries the scan's s2c_offset
     in float64 (translation and extras; io_scan.glb). glTF is y-up, the exporter converts.
+    Each node's extras are the object's s2c_ properties, the parameters as JSON objects.
     Selection, active object and transforms are restored afterwards."""
     path = io_scan.check_output_path(path, ".glb", "glTF output")
     objects = [o for o in objects if o is not None and o.name in bpy.data.objects]
@@ -40,6 +72,7 @@ def export_glb(path: str, objects: Sequence[bpy.types.Object], scan: bpy.types.O
     view_layer = context.view_layer
     to_file, offset = _offset_matrix(scan)
     saved = {o.name: o.matrix_world.copy() for o in objects}
+    texts: dict = {}
     selected = [o for o in view_layer.objects if o.select_get(view_layer=view_layer)]
     active = view_layer.objects.active
     try:
@@ -52,6 +85,7 @@ def export_glb(path: str, objects: Sequence[bpy.types.Object], scan: bpy.types.O
             o.select_set(True, view_layer=view_layer)
         view_layer.objects.active = objects[0]
         view_layer.update()
+        _json_properties_as_dicts(objects, texts)
         with context.temp_override(view_layer=view_layer, selected_objects=objects, active_object=objects[0]):
             result = bpy.ops.export_scene.gltf(filepath=path, export_format="GLB", use_selection=True,
                                                export_apply=True, export_materials="EXPORT",
@@ -62,6 +96,7 @@ def export_glb(path: str, objects: Sequence[bpy.types.Object], scan: bpy.types.O
     except RuntimeError as exc:
         raise ScanToCADError(f"glTF export failed: {exc}") from exc
     finally:
+        _restore_json_properties(texts)
         for o in objects:
             if o.name in bpy.data.objects:
                 o.matrix_world = saved[o.name]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from typing import TYPE_CHECKING
 
@@ -129,6 +130,37 @@ def show_deviation_colors(obj, show: bool) -> None:
     obj["s2c_show_deviations"] = bool(show)
 
 
+_COPY_SUFFIX = re.compile(r"^(S2C_.+)\.\d{3,}$")  # Blender's ".001" of a name appended twice
+
+
+def _look(mat: bpy.types.Material) -> tuple:
+    """What a template material shows: its viewport colour and Principled inputs, rounded."""
+    out = [round(float(v), 5) for v in mat.diffuse_color] + [round(float(mat.metallic), 5),
+                                                            round(float(mat.roughness), 5)]
+    bsdf = next((n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None) if mat.node_tree else None
+    for name in ("Base Color", "Metallic", "Roughness", "Alpha"):
+        if bsdf is not None and name in bsdf.inputs:
+            v = bsdf.inputs[name].default_value
+            out += [round(float(x), 5) for x in (v if hasattr(v, "__len__") else [v])]
+    return tuple(out) + ((len(mat.node_tree.nodes), len(mat.node_tree.links)) if mat.node_tree else ())
+
+
+def merge_template_materials() -> int:
+    """One material per kind: every template .blend carries its own S2C_Wood, S2C_Metal...,
+    appended as S2C_Wood.001, .002; each copy that looks the same as the first is remapped to
+    it and removed (so the .blend and the .glb hold one of each). Returns how many were merged."""
+    merged = 0
+    for mat in [m for m in bpy.data.materials if m.library is None]:
+        m = _COPY_SUFFIX.match(mat.name)
+        base = bpy.data.materials.get(m.group(1)) if m else None
+        if base is None or base.library is not None or _look(base) != _look(mat):
+            continue
+        mat.user_remap(base)
+        bpy.data.materials.remove(mat)
+        merged += 1
+    return merged
+
+
 def _object_name(scan_name: str, class_name: str, i: int) -> str:
     return f"{class_name} {i + 1:02d} ({scan_name})"
 
@@ -151,6 +183,7 @@ def apply_reconstruction(job: ReconstructJob, context=None) -> object:
 
     for fo in result.objects:  # may raise (missing template file) before anything changes
         templates.load_node_group(fo.class_name, job.registry)
+    merge_template_materials()
     scene = context.scene
     parent = _parent_collection(obj, scene)
     old = cad_collection(obj)

@@ -281,3 +281,44 @@ def test_cli_deviations_ply_with_the_other_outputs(files, tmp_path):
     assert r.returncode == 2 and "deviations PLY must be a .ply file" in r.stderr and "Traceback" not in r.stderr
     r = cli(files["floor"][:-4] + "_missing.ply", "-o", str(out / "r.blend"), "--deviations-ply", str(out / "r.ply"))
     assert r.returncode == 2 and (out / "r.ply").read_bytes() == before and not _leftovers(out)
+
+
+def test_glb_extras_are_objects_and_each_material_kind_is_written_once(files, registered_addon, tmp_path):
+    """The .glb's JSON chunk: every node's s2c_params / s2c_network_params are JSON objects
+    (the .blend keeps its JSON text); template files that each bring S2C_Wood, S2C_Metal... give
+    one material per kind in the scene and in the file, not one per template or object."""
+    from scan_to_cad.addon.io_scan import glb
+    from scan_to_cad.operators import export, scene
+
+    reg = load_registry()
+    for name in ("Table_2", "Table_3", "Chair_2"):  # earlier runs appended these groups and their materials
+        templates.load_node_group(name, reg)
+    assert any(scene._COPY_SUFFIX.match(m.name) for m in bpy.data.materials)
+    scan, job = _reconstructed(files)  # the real apply path merges the copies
+    assert not [m.name for m in bpy.data.materials if scene._COPY_SUFFIX.match(m.name)]
+    for g in bpy.data.node_groups:
+        for n in g.nodes:
+            if n.bl_idname == "GeometryNodeSetMaterial" and n.inputs["Material"].default_value is not None:
+                assert n.inputs["Material"].default_value.name in bpy.data.materials
+    coll = job.collection
+    extra = [templates.instantiate(name, reg.get(name).defaults, coll, f"{name} extra", registry=reg)
+             for name in ("Table_2", "Table_3", "Chair_2")]
+    for o in extra:
+        o["s2c_params"] = json.dumps(reg.get(o["s2c_class"]).as_dict(reg.get(o["s2c_class"]).defaults))
+    objects = job.objects + extra
+    kinds = {m.name for o in objects for g in [o.modifiers[0].node_group] for n in g.nodes
+             if n.bl_idname == "GeometryNodeSetMaterial" and (m := n.inputs["Material"].default_value)}
+    texts = {o.name: o["s2c_params"] for o in objects}
+    path = export.export_glb(str(tmp_path / "all.glb"), objects, scan)
+    doc, _ = glb.read_glb(path)
+    names = [m["name"] for m in doc["materials"]]
+    assert sorted(names) == sorted(kinds) and len(set(names)) == len(names)  # one per kind
+    assert {"S2C_Wood", "S2C_Metal"} <= set(names)
+    nodes = {n["name"]: n for n in doc["nodes"] if "extras" in n and "s2c_class" in n["extras"]}
+    assert set(nodes) == {o.name for o in objects}
+    for o in objects:
+        ex = nodes[o.name]["extras"]
+        assert isinstance(ex["s2c_params"], dict) and ex["s2c_params"] == pytest.approx(json.loads(texts[o.name]))
+        assert o["s2c_params"] == texts[o.name]  # the object keeps its JSON text
+    assert isinstance(nodes[job.objects[0].name]["extras"]["s2c_network_params"], dict)
+    assert nodes[job.objects[0].name]["extras"]["s2c_class"] == job.objects[0]["s2c_class"]
