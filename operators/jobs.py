@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import bpy
 import numpy as np
+from mathutils import Matrix
 
 from ..addon import io_scan
 from ..addon.errors import Cancel, Progress, ScanToCADError
@@ -38,14 +39,25 @@ def import_scan(
     progress: Progress | None = None,
     radius: float = 0.005,
     unit: str = "m",
+    up_axis: str = "auto",
+    voxel_size: float = 0.0,
 ) -> bpy.types.Object:
     """Read a scan file whose coordinates are in `unit` (m, cm, mm) and add it to the scene,
     in metres, as one coloured point object.
 
     The file is read and checked completely before anything is created, so a
-    bad file raises ScanToCADError and leaves the scene as it was.
+    bad file raises ScanToCADError and leaves the scene as it was. `up_axis` (import_options.UP_AXES)
+    other than auto turns the object so it points to +Z (the points stay in the file's axes) and
+    is the reconstruction's; `voxel_size` > 0 keeps one point per voxel (import_options.decimate).
     """
+    from ..addon import import_options
+
+    import_options.check_up_axis(up_axis)
+    if voxel_size:
+        import_options.voxel_indices(np.zeros((0, 3)), voxel_size)  # its checks, before the read
     scan = io_scan.read_scan(path, progress=progress, unit=unit)
+    n_read = scan.n_points
+    scan = import_options.decimate(scan, voxel_size)
     context = context or bpy.context
     if collection is None:
         collection = context.scene.collection
@@ -66,6 +78,13 @@ def import_scan(
     obj["s2c_format"] = scan.source_format
     if scan.up_axis:  # the format defines its up axis (E57: +z); reconstruct's "auto" takes it
         obj["s2c_up_axis"] = scan.up_axis
+    if up_axis != "auto":  # the user's: stood upright, and reconstruct's "auto" takes it
+        obj["s2c_up_axis"] = up_axis
+        R = np.eye(4)
+        R[:3, :3] = import_options.up_to_z(up_axis)
+        obj.matrix_world = Matrix(R.tolist()) @ obj.matrix_world
+    if scan.n_points != n_read:
+        obj["s2c_decimation"] = [float(voxel_size), int(n_read)]  # voxel (m), points in the file
     if scan.normals is not None:
         bridge.set_point_attribute(obj, "s2c_normal", scan.normals)
     if scan.intensity is not None:
