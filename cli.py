@@ -197,8 +197,12 @@ def cmd_rooms(args: argparse.Namespace) -> int:
         from .batch import shards  # the workers load Blender, this process does not
 
         interrupts.raise_interrupts()  # the workers are stopped and their partial room files removed
+        stats: dict = {}
         paths = shards.generate_rooms(opt, args.count, args.out, args.seed, progress=log_progress,
-                                      resume=args.resume, **kwargs)
+                                      resume=args.resume, stats=stats, **kwargs)
+        if stats:
+            print(f"Made on {stats['workers']} {opt.engine} worker(s); peak memory of one worker "
+                  f"{stats.get('peak_memory_mb', 0)} MB")
     else:
         _import_blender()
 
@@ -293,7 +297,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
     if opt is not None:
         from .batch import shards  # the actors load Blender, this process does not
 
-        run = functools.partial(shards.generate_dataset, opt, args.out, **kwargs)
+        stats: dict = {}
+        run = functools.partial(shards.generate_dataset, opt, args.out, stats=stats, **kwargs)
     else:
         _import_blender()
         from .operators import jobs  # imports bpy
@@ -311,6 +316,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
     n = manifest["count"]
     if opt is None and not jobs.workers_can_start():
         workers = 1
+    elif opt is not None:
+        workers = stats.get("workers", workers)  # never more actors than shards
     print(f"Wrote {n} samples ({len(manifest['classes'])} classes x {count}, {args.mode}, {points} points,"
           f" {len(manifest['shards'])} shards) to {os.path.abspath(args.out)} in {dt:.1f} s"
           f" ({n / dt:.1f} samples/s with {workers} {'Ray ' if opt is not None else ''}"

@@ -10,4 +10,5 @@ operators.files_job.reconstruct_to_files per scan.
   worker.py   the worker: one scan -> one index row (failures become failed rows)
   engines.py  the local engine (worker processes) and the Ray engine (actors), one interface
   run.py      the batch: plan, schedule (a dead worker's scan retried once), index after each scan, signals
+  shards.py   generate and rooms on the same engines: their shards / rooms on workers or Ray actors
 """
