@@ -11,7 +11,7 @@ from bpy_extras.io_utils import ImportHelper
 from ..addon.errors import ScanToCADError
 from ..addon.import_options import UP_AXES
 from ..addon.io_scan import SUPPORTED_EXTENSIONS, UNITS
-from . import bridge, jobs
+from . import bridge, jobs, preferences
 
 FILTER_GLOB = ";".join(f"*{ext}" for ext in SUPPORTED_EXTENSIONS)
 MENU_LABEL = "Point Cloud Scan (.ply/.pcd/.xyz/.pts/.txt/.las/.laz/.e57)"
@@ -47,7 +47,16 @@ class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
         name="Decimate (Voxel)", default=0.0, min=0.0, soft_max=0.05, unit="LENGTH", precision=3,
         description="Keep one point per cube of this size, for big clouds (0: every point)")
 
+    def _take_defaults(self, context) -> None:
+        """The preferences' defaults for the options the caller did not set (invoke: shown in
+        the file browser; execute: scripts and background mode, where invoke is not called)."""
+        prefs = preferences.get(context)
+        for option, pref in preferences.IMPORT_DEFAULTS.items():
+            if not self.properties.is_property_set(option):
+                setattr(self, option, getattr(prefs, pref))
+
     def invoke(self, context, event):
+        self._take_defaults(context)
         if self.filepath or (self.directory and len(self.files)):  # drag and drop: the paths are set
             return self.execute(context)
         return ImportHelper.invoke(self, context, event)
@@ -60,6 +69,7 @@ class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
         return [self.filepath] if self.filepath else []
 
     def execute(self, context):
+        self._take_defaults(context)
         paths = self.paths()
         if not paths:
             self.report({"ERROR"}, "No scan file chosen.")

@@ -157,7 +157,9 @@ def prepare_reconstruction(obj, settings: ReconstructSettings | None = None, mod
         raise ScanToCADError(f"'{obj.name}' is not a scan imported with Scan to CAD; import one with Import Scan.")
     registry = registry or load_registry()
     if models is None:
-        models = find_models(settings.model, model_paths, registry)
+        from .preferences import get as preferences  # the add-on's Model Threads (2 unless set)
+
+        models = find_models(settings.model, model_paths, registry, threads=int(preferences().threads))
     points = bridge.object_points(obj)
     if len(points) < 100:
         raise ScanToCADError(f"The scan '{obj.name}' has {len(points)} points; at least 100 are needed.")

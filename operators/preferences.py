@@ -7,9 +7,11 @@ from __future__ import annotations
 import os
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..addon.errors import ScanToCADError
+from ..addon.import_options import UP_AXES
+from ..addon.io_scan import UNITS
 from ..addon.models import MODEL_NAMES
 
 #: The add-on's module: "scan_to_cad" from the repository, "bl_ext.<repo>.scan_to_cad" installed.
@@ -40,13 +42,36 @@ class SCAN2CAD_AP_preferences(bpy.types.AddonPreferences):
     asset_library: BoolProperty(
         name="Templates in the Asset Browser", default=True, update=_asset_library_changed,
         description=f"Register the asset library '{ASSET_LIBRARY}' pointing at the add-on's template files")
+    threads: IntProperty(
+        name="Model Threads", default=2, min=1, max=64,
+        description="Threads each identification model (onnxruntime) uses; the fit loop keeps one")
+    # Defaults of Import Scan (each can be changed in the import's own options).
+    import_unit: EnumProperty(name="Unit", items=[(u, u, f"Coordinates in {u}") for u in UNITS], default="m",
+                              description="Length unit Import Scan offers first")
+    import_up_axis: EnumProperty(name="Up Axis", items=[(a, a, "") for a in UP_AXES], default="auto",
+                                 description="Up axis Import Scan offers first")
+    import_voxel_size: FloatProperty(name="Decimate (Voxel)", default=0.0, min=0.0, soft_max=0.05,
+                                     unit="LENGTH", precision=3,
+                                     description="Decimation voxel Import Scan offers first (0: every point)")
+    point_radius: FloatProperty(name="Point Radius", default=0.005, min=0.0001, soft_max=0.1, unit="LENGTH",
+                                description="Point radius Import Scan offers first")
 
     def draw(self, context):
         col = self.layout.column()
         col.use_property_split = True
         col.prop(self, "model_folder")
+        col.prop(self, "threads")
         col.prop(self, "deviations_format")
         col.prop(self, "asset_library")
+        col = self.layout.column(heading="Import Scan")
+        col.use_property_split = True
+        for name in IMPORT_DEFAULTS.values():
+            col.prop(self, name)
+
+
+#: Import Scan's option -> the preference that gives its default.
+IMPORT_DEFAULTS = {"unit": "import_unit", "up_axis": "import_up_axis", "voxel_size": "import_voxel_size",
+                   "point_radius": "point_radius"}
 
 
 class _Defaults:
@@ -54,6 +79,11 @@ class _Defaults:
     model_folder = ""
     deviations_format = ".ply"
     asset_library = True
+    threads = 2
+    import_unit = "m"
+    import_up_axis = "auto"
+    import_voxel_size = 0.0
+    point_radius = 0.005
 
 
 def get(context=None):

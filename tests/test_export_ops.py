@@ -322,3 +322,36 @@ def test_glb_extras_are_objects_and_each_material_kind_is_written_once(files, re
         assert o["s2c_params"] == texts[o.name]  # the object keeps its JSON text
     assert isinstance(nodes[job.objects[0].name]["extras"]["s2c_network_params"], dict)
     assert nodes[job.objects[0].name]["extras"]["s2c_class"] == job.objects[0]["s2c_class"]
+
+
+def test_preferences_give_model_threads_and_the_import_defaults(files, registered_addon, tmp_path):
+    """Model Threads reaches onnxruntime; Import Scan takes its unit, up axis, decimation and
+    radius from the preferences unless the caller sets them; the registered properties' defaults
+    are the ones used where the add-on is not enabled."""
+    rna = preferences.SCAN2CAD_AP_preferences.bl_rna.properties
+    for name in ("threads", *preferences.IMPORT_DEFAULTS.values()):
+        assert rna[name].default == pytest.approx(getattr(preferences._Defaults, name)), name
+    scan = jobs.import_scan(files["floor"])
+
+    class Prefs(preferences._Defaults):
+        threads = 3
+        import_up_axis = "+y"
+        import_voxel_size = 0.1
+        point_radius = 0.01
+
+    real = preferences.get
+    preferences.get = lambda context=None: Prefs()
+    try:
+        job = jobs.prepare_reconstruction(scan, _settings(), model_paths=[files["model"]])
+        assert [m.session.get_session_options().intra_op_num_threads for m in job.models.values()] == [3]
+        assert bpy.ops.scan_to_cad.import_scan(filepath=files["floor"]) == {"FINISHED"}
+        obj = bpy.context.active_object
+        assert obj["s2c_up_axis"] == "+y" and obj["s2c_decimation"][0] == pytest.approx(0.1)
+        assert len(obj.data.vertices) < len(scan.data.vertices)
+        assert bpy.ops.scan_to_cad.import_scan(filepath=files["floor"], up_axis="+z",
+                                               voxel_size=0.0) == {"FINISHED"}
+        obj = bpy.context.active_object
+        assert obj["s2c_up_axis"] == "+z" and "s2c_decimation" not in obj  # the caller's values win
+        assert len(obj.data.vertices) == len(scan.data.vertices)
+    finally:
+        preferences.get = real
