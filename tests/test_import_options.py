@@ -95,3 +95,26 @@ def test_operator_imports_several_files_with_up_axis_and_decimation(registered_a
     with pytest.raises(ScanToCADError, match="Unknown up axis"):
         jobs.import_scan(str(tmp_path / "a.ply"), up_axis="z")
     assert set(o.name for o in bpy.data.objects) == {"a", "b"}
+
+
+def test_a_y_up_room_imported_with_up_axis_y_reconstructs_upright(tmp_path):
+    """The sample room written y-up (file y = up) and imported with Up Axis +Y: the object is
+    turned upright and the reconstruction (up axis auto) takes +y, so it fits what --up-axis +y
+    fits on the plain import, the objects turned with the scan, standing on Blender's floor."""
+    import os
+
+    from scan_to_cad.addon.reconstruct import ReconstructSettings
+
+    from helpers import REPO_ROOT
+
+    room = io_scan.read_scan(os.path.join(REPO_ROOT, "samples", "room.ply"))
+    R = import_options.up_to_z("+y")
+    io_scan.write_ply(tmp_path / "room_yup.ply", room.points @ R, room.colors)  # p @ R = R.T @ p: z-up -> y-up
+    plain = jobs.reconstruct_scene(jobs.import_scan(str(tmp_path / "room_yup.ply")), ReconstructSettings(up_axis="+y"))
+    turned = jobs.reconstruct_scene(jobs.import_scan(str(tmp_path / "room_yup.ply"), up_axis="+y"),
+                                    ReconstructSettings(up_axis="auto"))
+    assert plain.objects and [o["s2c_class"] for o in turned.objects] == [o["s2c_class"] for o in plain.objects]
+    for a, b in zip(plain.objects, turned.objects):
+        np.testing.assert_allclose(np.array(b.matrix_world)[:3, 3], R @ np.array(a.matrix_world)[:3, 3], atol=1e-4)
+        np.testing.assert_allclose(np.array(b.matrix_world)[:3, 2], [0, 0, 1], atol=0.02)  # upright
+        assert abs(np.array(b.matrix_world)[2, 3]) < 0.05  # on the floor
