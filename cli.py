@@ -65,7 +65,7 @@ def add_reconstruct(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="output .blend file")
     add_unit(p)
     p.add_argument("--glb", help="also write the fitted objects as binary glTF (scan's original coordinates)")
-    p.add_argument("--report", help="also write the JSON report (schema in README.md)")
+    p.add_argument("--report", help="also write the JSON report (docs/report.md, docs/report.schema.json)")
     p.add_argument("--render", help="also render a preview .png (Cycles, headless)")
     p.add_argument("--deviations-ply", metavar="PATH", help="also write the scan's points with their deviations "
                    "as a .ply with the scalar fields scalar_deviation and scalar_cluster (CloudCompare)")
