@@ -147,8 +147,10 @@ class RayEngine:
         try:
             if self.started:
                 n = min(n, cap)
+                # "local": a new instance even where a cluster runs; its workers at nice 0 as the local engine's
+                # (Ray's default 15 starved them on a shared machine: rooms at 0.71x of one worker)
                 ray.init(address="local", num_cpus=n * cpus, include_dashboard=False, log_to_driver=False,
-                         configure_logging=False)  # "local": a new instance even where a cluster runs
+                         configure_logging=False, _system_config={"worker_niceness": 0})
             else:
                 ray.init(address=address, log_to_driver=False, configure_logging=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
