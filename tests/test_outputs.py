@@ -192,17 +192,22 @@ def test_cli_imports_a_file_whose_name_is_not_utf8(tmp_path):
     assert "Imported 30000 points" in r.stdout and (tmp_path / "o.blend").is_file()
 
 
-@pytest.mark.parametrize("sig,code,delay", [(signal.SIGINT, 130, 0.3), (signal.SIGTERM, 143, 6.0)])
-def test_cli_signal_gives_one_line_and_keeps_the_previous_outputs(tmp_path, sig, code, delay):
-    """At 0.3 s Blender is still starting; at 6 s the reconstruction is running (the sample room
-    takes 15-35 s on this machine)."""
+@pytest.mark.parametrize("sig,code,moment", [(signal.SIGINT, 130, "start-up"), (signal.SIGTERM, 143, "Clustering")])
+def test_cli_signal_gives_one_line_and_keeps_the_previous_outputs(tmp_path, sig, code, moment):
+    """During Blender's start-up (0.3 s in) or once the reconstruction has begun (its
+    "Clustering" progress line)."""
     files = _previous(tmp_path)
     o = lambda n: str(tmp_path / n)  # noqa: E731
     p = subprocess.Popen([sys.executable, "-m", "scan_to_cad", "reconstruct", ROOM, "-o", o("o.blend"), "--glb",
                           o("o.glb"), "--report", o("o.json"), "--render", o("o.png"), "--render-size", "64", "48"],
-                         cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal
-    time.sleep(delay)
+    if moment == "start-up":
+        time.sleep(0.3)
+    else:
+        for line in p.stdout:
+            if moment in line:
+                break
     assert p.poll() is None, "the run ended before the signal"
     p.send_signal(sig)
     _, err = p.communicate(timeout=120)
