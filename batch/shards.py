@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import resource
-import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -61,31 +60,10 @@ class SeedWorker:
 
 
 def serve(conn, config: dict, log_path: str) -> None:
-    """A local worker process (engines.LocalEngine(serve=serve)), as worker.serve for scans."""
+    """A local worker process (engines.LocalEngine(serve=serve)): worker.serve with a SeedWorker."""
     from . import worker
 
-    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-    os.dup2(fd, 1)
-    os.dup2(fd, 2)
-    os.close(fd)
-    os.environ.update(worker.thread_env(config.get("cpus", 1)))
-    worker._quiet_signals()
-    try:
-        w = SeedWorker(config)
-    except Exception as exc:  # noqa: BLE001 - a worker that cannot start stops the run with its reason
-        conn.send(("fatal", f"A data generation worker could not start: {worker.one_line(exc)}"))
-        return
-    worker._quiet_signals()  # Blender may have replaced the handlers
-    conn.send(("ready", os.getpid(), w.startup_s))
-    while True:
-        try:
-            task = conn.recv()
-        except (EOFError, OSError):
-            return
-        if task is None:
-            return
-        conn.send(("row", w.run(task)))
-        sys.stdout.flush()
+    worker.serve(conn, config, log_path, make=SeedWorker, what="A data generation worker")
 
 
 def seed_engine(opt: EngineOptions, n_tasks: int, log_dir: str):

@@ -93,9 +93,10 @@ def _quiet_signals() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def serve(conn, config: dict, log_path: str) -> None:
+def serve(conn, config: dict, log_path: str, make=None, what: str = "A batch worker") -> None:
     """A local worker process: messages to the parent ("ready", pid, startup s), ("row", row),
-    ("fatal", message); tasks from it until None or the pipe closes."""
+    ("fatal", message); tasks from it until None or the pipe closes. `make(config)` builds the
+    worker (default Worker: scans; batch.shards passes its SeedWorker), `what` names it in errors."""
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)  # Blender's messages and a crash's trace go to the worker's log
     os.dup2(fd, 2)
@@ -103,9 +104,9 @@ def serve(conn, config: dict, log_path: str) -> None:
     os.environ.update(thread_env(config.get("cpus", 1)))
     _quiet_signals()
     try:
-        worker = Worker(config)
-    except Exception as exc:  # noqa: BLE001 - a worker that cannot start stops the batch with its reason
-        conn.send(("fatal", f"A batch worker could not start: {one_line(exc)}"))
+        worker = (make or Worker)(config)
+    except Exception as exc:  # noqa: BLE001 - a worker that cannot start stops the run with its reason
+        conn.send(("fatal", f"{what} could not start: {one_line(exc)}"))
         return
     _quiet_signals()  # Blender may have replaced the handlers
     conn.send(("ready", os.getpid(), worker.startup_s))
