@@ -136,6 +136,17 @@ def _remove_temporaries(finals: Sequence[str]) -> None:
                     pass
 
 
+def _on_engine(opt, items: list[dict], label, out_dir: str, started: list, stats: dict) -> Iterator[tuple]:
+    """(task, reply) of each of `items` run on a fresh engine, kept in `started` while it runs so
+    that a failure can stop it; the workers used and their peak memory go into `stats`."""
+    started.append(seed_engine(opt, len(items), os.path.join(out_dir, "logs")))
+    stats["workers"] = len(started[0].slots)
+    for task, reply in run_tasks(started[0], items, label):
+        stats["peak_memory_mb"] = max(stats.get("peak_memory_mb", 0), reply["peak_memory_mb"])
+        yield task, reply
+    started.pop().close()
+
+
 def generate_rooms(opt: EngineOptions, count: int, out_dir: str, seed: int, *, progress=None, resume: bool = False,
                    stats: dict | None = None, **make_room_kwargs) -> list[str]:
     """addon.rooms.generate_rooms with its rooms made on the engine's workers (write_room each);
@@ -151,12 +162,8 @@ def generate_rooms(opt: EngineOptions, count: int, out_dir: str, seed: int, *, p
     def run_seeds(seeds: list[int]) -> Iterator[int]:
         tasks = [{"kind": "room", "seed": s, "out_dir": out_dir, "kwargs": make_room_kwargs} for s in seeds]
         sent.extend(seeds)
-        started.append(seed_engine(opt, len(tasks), os.path.join(out_dir, "logs")))
-        stats["workers"] = len(started[0].slots)
-        for task, reply in run_tasks(started[0], tasks, lambda t: f"room {t['seed']}"):
-            stats["peak_memory_mb"] = max(stats.get("peak_memory_mb", 0), reply["peak_memory_mb"])
+        for task, _reply in _on_engine(opt, tasks, lambda t: f"room {t['seed']}", out_dir, started, stats):
             yield task["seed"]
-        started.pop().close()
 
     try:
         return rooms.generate_rooms(count, out_dir, seed, evaluate_factory=FACTORY, progress=progress,
@@ -188,12 +195,8 @@ def generate_dataset(opt: EngineOptions, out_dir: str, *, classes="all", count: 
 
     def run_shards(tasks: list[tuple]) -> Iterator[tuple[int, int]]:
         items = [{"kind": "shard", "args": t} for t in tasks]
-        started.append(seed_engine(opt, len(items), os.path.join(out_dir, "logs")))
-        stats["workers"] = len(started[0].slots)
-        for _task, reply in run_tasks(started[0], items, lambda t: f"shard {t['args'][0]}"):
-            stats["peak_memory_mb"] = max(stats.get("peak_memory_mb", 0), reply["peak_memory_mb"])
+        for _task, reply in _on_engine(opt, items, lambda t: f"shard {t['args'][0]}", out_dir, started, stats):
             yield reply["result"]
-        started.pop().close()
 
     try:
         return datagen.generate_dataset(selected, count, out_dir, seed=seed, mode=mode, n_points=n_points,

@@ -10,7 +10,6 @@ target at the end, so a failed or cancelled export never leaves a half-written f
 from __future__ import annotations
 
 import os
-import tempfile
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -19,11 +18,11 @@ import numpy as np
 from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from ..addon import io_scan
 from ..addon.errors import ScanToCADError
+from ..addon.outputs import OutputSet
 from . import bridge, export, preferences
 from .panels import SidebarChild
-from .reconstruct_ops import panel_scan  # the scan the sidebar shows
+from .reconstruct_ops import operator_scan, panel_scan  # the scan the sidebar shows
 from .scene import CLUSTER_ATTRIBUTE, DEVIATION_ATTRIBUTE, cad_collection, is_scan
 
 #: extension -> (label, column separator; None = binary PLY)
@@ -35,18 +34,15 @@ DEVIATION_COLUMNS = ("x", "y", "z", "r", "g", "b", "deviation", "cluster")
 @contextmanager
 def atomic_output(path: str, ext: str, what: str) -> Iterator[str]:
     """Yield a temporary path beside `path` (same extension); renamed to `path` when the block
-    ends without an error, removed otherwise. The final path is checked first (io_scan)."""
-    path = io_scan.check_output_path(path, ext, what)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=ext, dir=os.path.dirname(path))
-    os.close(fd)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise ScanToCADError(f"Cannot write the {what} '{path}': {exc.strerror or exc}.") from exc
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    ends without an error, removed otherwise: a one-file addon.outputs.OutputSet, which checks
+    the final path first."""
+    with OutputSet() as out:
+        final = out.add(path, ext, what)
+        try:
+            yield out.temp(final)
+        except OSError as exc:
+            raise ScanToCADError(f"Cannot write the {what} '{final}': {exc.strerror or exc}.") from exc
+        out.commit()
 
 
 def write_deviations(path: str, xyz: np.ndarray, rgb: np.ndarray, deviation: np.ndarray,
@@ -147,12 +143,7 @@ class _ExportScan(ExportHelper):
                          description="Scan object name (default: the active scan)")
 
     def _scan(self, context):
-        if self.scan:
-            obj = bpy.data.objects.get(self.scan)
-            if obj is None:
-                raise ScanToCADError(f"There is no object '{self.scan}'.")
-            return obj
-        return panel_scan(context)
+        return operator_scan(self.scan, context)
 
     def invoke(self, context, event):
         scan = self._scan(context)

@@ -31,6 +31,16 @@ def panel_scan(context):
     return None
 
 
+def operator_scan(name: str, context):
+    """The object named `name` (an operator's hidden scan argument), or the sidebar's scan when empty."""
+    if name:
+        obj = bpy.data.objects.get(name)
+        if obj is None:
+            raise ScanToCADError(f"There is no object '{name}'.")
+        return obj
+    return panel_scan(context)
+
+
 def report_run(report, job) -> None:
     """The run's summary and each of its messages (what the CLI prints as notes) as reports."""
     report({"INFO"}, jobs.summary(job))
@@ -65,12 +75,7 @@ class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
         return True
 
     def _scan(self, context):
-        if self.scan:
-            obj = bpy.data.objects.get(self.scan)
-            if obj is None:
-                raise ScanToCADError(f"There is no object '{self.scan}'.")
-            return obj
-        return panel_scan(context) or context.active_object
+        return operator_scan(self.scan, context) or context.active_object
 
     def _prepare(self, context):
         return jobs.prepare_reconstruction(self._scan(context), build_settings(self),
