@@ -16,7 +16,7 @@ gen() {  # gen DIR ARGS...: one data set, skipped when complete, remade when a r
 gen data/furn_real_val --count 60 --mode as-scanned --variation 0.5 --realism all --seed 7300
 for i in $(seq 0 $((CHUNKS - 1))); do
   gen "data/furn_real_train_$(printf %02d "$i")" --count 100 --mode mixed --variation 0.5 --realism all --seed $((7100 + i))
-  if [ "$i" -lt 2 ]; then
-    gen "data/furn_real_fused_$(printf %02d "$i")" --count 100 --mode fused --variation 0.5 --seed $((7200 + i))
-  fi
+done
+for i in 0 1; do  # fused meshes last: 50x slower to make
+  gen "data/furn_real_fused_$(printf %02d "$i")" --count 100 --mode fused --variation 0.5 --seed $((7200 + i))
 done

@@ -136,6 +136,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init-onnx", default=None, metavar="MODEL.onnx",
+                    help="start from a shipped model's weights (training.from_onnx; fine-tuning), not at random")
     ap.add_argument("--resume-lr", type=float, default=None,
                     help="with --resume: restart from this learning rate (the step decay then continues from it)")
     ap.add_argument("--checkpoint-min", type=float, default=10.0)
@@ -196,6 +198,15 @@ def _config(args: argparse.Namespace, last_path: str, log: Logger) -> tuple[dict
                   "reg_weight": args.reg_weight, "time_budget_min": args.time_budget_min,
                   "data": data_record(args.data), "val": os.path.abspath(args.val),
                   "augment": augment_for(args.which).__dict__}
+        if args.init_onnx:  # the shipped model's preprocessing and sizes, so that its weights fit
+            from scan_to_cad.addon.model_files import read_json, sha256_of
+            shipped = read_json(os.path.splitext(args.init_onnx)[0] + ".json", "Model metadata")["training"]
+            if shipped.get("kind") != args.model or shipped.get("which") != args.which:
+                raise SystemExit(f"{args.init_onnx} is a {shipped.get('kind')}/{shipped.get('which')} model, "
+                                 f"not {args.model}/{args.which}")
+            config["preprocess"] = resolve_settings(shipped["preprocess"])
+            config["hparams"] = dict(shipped["hparams"])
+            config["init_onnx"] = {"path": os.path.abspath(args.init_onnx), "sha256": sha256_of(args.init_onnx)}
     return config, ckpt
 
 
@@ -244,6 +255,12 @@ def _train(args: argparse.Namespace, d: distributed.Dist) -> int:
     log(f"{kind}/{config['which']}: {len(train.points)} training samples "
         f"({train.as_scanned.mean() * 100:.0f}% as-scanned), {len(val.points)} as-scanned validation; "
         f"{sum(p.numel() for p in model.parameters())} weights; loaded in {time.perf_counter() - t_load:.1f} s")
+
+    if ckpt is None and config.get("init_onnx"):
+        from .from_onnx import load_onnx_weights
+        calibration = make_inputs(list(train.points[:256]), kind, settings, n_points)
+        diff = load_onnx_weights(getattr(model, "module", model), config["init_onnx"]["path"], calibration)
+        log(f"weights from {config['init_onnx']['path']} (torch - onnxruntime {diff:.1e} on 256 clouds)")
 
     aug = augment_for(config["which"])
     group_of_class = torch.tensor(layout.group_of_class)
