@@ -296,6 +296,7 @@ class RefineResult:
     V: np.ndarray | None = None  # the result's mesh where improved (saves evaluating it again)
     F: np.ndarray | None = None
     gave_up: bool = False     # stopped early by `give_up`: the fit was not going to be kept
+    n_searched: int = 0       # of n_evaluations, those of the global stage (refine_fit's search)
 
 
 class _BudgetSpent(Exception):
@@ -392,7 +393,9 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                fixed: Sequence[int] = (), mean_before: float | None = None,
                give_up: Sequence[tuple[int, float]] = (), give_up_distance: float = 0.05,
                plateau: tuple[float, float] | None = None, held_jacobian: bool = False,
-               vertex_jacobian_age: int = 1, jacobian_step: float | None = None) -> RefineResult:
+               vertex_jacobian_age: int = 1, jacobian_step: float | None = None,
+               search: Sequence[int] = (), search_values: int = 5, search_evaluations: int = 0,
+               search_starts: int = 1) -> RefineResult:
     """Adjust template parameters and pose to minimise the point-to-mesh distance.
 
     Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
@@ -415,6 +418,13 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     held_jacobian: the Jacobian's columns with the closest points held (jacobian below: no
     distance query per column, steps of _JAC_STEP) instead of scipy's finite differences of
     the full objective; either way each column counts as one evaluation of the budget.
+    search: indices of parameters the network estimates poorly, searched globally first
+    (ReconstructSettings.refine_search): coordinate by coordinate over `search_values` values
+    across each one's range, the others and the pose at the start, each point scored by this
+    objective (prior included), until `search_evaluations` are spent or a pass changes nothing;
+    the `search_starts` best points found (the start among them) are each refined locally with
+    the full budget and the lowest objective wins. Off (the start only) where search is empty
+    or search_evaluations is 0.
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
@@ -476,6 +486,20 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         if state["n"] >= max_evaluations:
             raise _BudgetSpent()
         state["n"] += 1
+        r, cost, mesh, share = measure(x)
+        if checks:
+            state["share"] = max(state["share"], share)
+        if cost < state["best_cost"]:
+            state["best_cost"], state["best"], state["best_mesh"] = cost, x.copy(), mesh
+        if state["n"] in checks and state["share"] < checks[state["n"]]:
+            raise _GaveUp()
+        best_costs.append(state["best_cost"])
+        if plateaued():
+            raise _BudgetSpent()  # a plateau: the best so far is the result
+        return r
+
+    def measure(x):
+        # the objective at x: (residuals, cost, mesh, share of the points within give_up_distance)
         params, pose = unpack(x)
         key = params.tobytes()
         # The pose columns of a Jacobian reuse the mesh of the point it is taken at,
@@ -489,19 +513,41 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
             mesh_cache.pop(next(iter(mesh_cache)))
         V, F, area = mesh["V"], mesh["F"], mesh["area"]
         d_scan = mesh["dist"](to_template(pts, pose))
-        if checks:
-            state["share"] = max(state["share"], float(np.mean(d_scan < give_up_distance)))
+        share = float(np.mean(d_scan < give_up_distance)) if checks else 0.0
         d_mesh = _coverage_distances(V, F, area, pose, recipe, tree, n_mesh_samples, seed, coverage_cap)
         r = assemble(x, d_scan, d_mesh)
         cost = float(np.sum(robust_scale ** 2 * 2 * (np.sqrt(1 + (r * math.sqrt(len(pts)) / robust_scale) ** 2) - 1)))
-        if cost < state["best_cost"]:
-            state["best_cost"], state["best"], state["best_mesh"] = cost, x.copy(), mesh
-        if state["n"] in checks and state["share"] < checks[state["n"]]:
-            raise _GaveUp()
-        best_costs.append(state["best_cost"])
-        if plateaued():
-            raise _BudgetSpent()  # a plateau: the best so far is the result
-        return r
+        return r, cost, mesh, share
+
+    def coarse_starts() -> list[np.ndarray]:
+        # The global stage (docstring, search): the search_starts best points of a coordinate grid.
+        axes = sorted({int(np.searchsorted(free, j)) for j in search if int(j) in set(free.tolist())})
+        if not axes or search_evaluations <= 0 or search_values < 2 or search_starts < 1:
+            return [x0]
+        grid = np.linspace(0.0, 1.0, int(search_values))
+        scored = {}  # x's bytes -> (cost, order, x)
+
+        def score(x):
+            if cancel is not None and cancel():
+                raise Cancelled()
+            scored[x.tobytes()] = (measure(x)[1], len(scored), x)
+            state["searched"] += 1
+
+        score(x0.copy())
+        cur = x0.copy()
+        moved = True
+        while moved and state["searched"] < search_evaluations:
+            moved = False
+            for a in axes:
+                for v in grid:
+                    y = cur.copy()
+                    y[a] = v
+                    if y.tobytes() not in scored and state["searched"] < search_evaluations:
+                        score(y)
+                best = min(scored.values(), key=lambda t: t[:2])[2]
+                if not np.array_equal(best, cur):
+                    cur, moved = best.copy(), True
+        return [t[2] for t in sorted(scored.values(), key=lambda t: t[:2])[:int(search_starts)]]
 
     def jacobian(x):
         # Columns by forward differences of the distances linearised about this point's closest
@@ -555,25 +601,38 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
         return float(MeshDistance(V, F)(to_template(cluster, pose)).mean()), V, F
 
     before = mean_dev(lows + u0 * span, tuple(pose0))[0] if mean_before is None else float(mean_before)
-    gave_up = False
-    try:
-        least_squares(residuals, x0, jac=(lambda x: jacobian(x)) if held_jacobian else "2-point",
-                      bounds=(lo, hi), method="trf", loss="soft_l1",
-                      f_scale=robust_scale / math.sqrt(len(pts)), diff_step=0.02,
-                      x_scale=1.0, max_nfev=max_evaluations)
-    except _GaveUp:
-        gave_up = True
-    except _BudgetSpent:
-        pass
-    x_best = state["best"] if state["best"] is not None else x0
+    state["searched"] = 0
+    starts = coarse_starts()
+    ends, spent, gave_up = [], 0, True  # each start's (best cost, order, best x, its mesh)
+    for order, start in enumerate(starts):
+        state.update(n=0, best=None, best_cost=np.inf, share=0.0)
+        state.pop("dV", None)
+        best_costs.clear()
+        quit_early = False
+        try:
+            least_squares(residuals, start, jac=(lambda x: jacobian(x)) if held_jacobian else "2-point",
+                          bounds=(lo, hi), method="trf", loss="soft_l1",
+                          f_scale=robust_scale / math.sqrt(len(pts)), diff_step=0.02,
+                          x_scale=1.0, max_nfev=max_evaluations)
+        except _GaveUp:
+            quit_early = True
+        except _BudgetSpent:
+            pass
+        gave_up = gave_up and quit_early
+        spent += state["n"]
+        if state["best"] is not None:
+            ends.append((state["best_cost"], order, state["best"], state["best_mesh"]))
+    end = min(ends, key=lambda t: t[:2]) if ends else None
+    x_best = end[2] if end is not None else x0
     params, pose = unpack(x_best)
-    if state["best"] is not None:  # its mesh was kept: the same deviations without evaluating it again
-        best = state["best_mesh"]
+    if end is not None:  # its mesh was kept: the same deviations without evaluating it again
+        best = end[3]
         after, V, F = float(best["dist"](to_template(cluster, pose)).mean()), best["V"], best["F"]
     else:
         after, V, F = mean_dev(params, pose)
-    n = state["n"] + (1 if mean_before is not None else 2)
+    n = spent + state["searched"] + (1 if mean_before is not None else 2)
     if after < before:
         return RefineResult(params, (pose[0] % (2 * math.pi), pose[1], pose[2]), before, after, n, True, V, F,
-                            gave_up)
-    return RefineResult(lows + u0 * span, tuple(pose0), before, before, n, False, gave_up=gave_up)
+                            gave_up, state["searched"])
+    return RefineResult(lows + u0 * span, tuple(pose0), before, before, n, False, gave_up=gave_up,
+                        n_searched=state["searched"])

@@ -81,9 +81,10 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     settings = settings or ReconstructSettings()
     settings.validate()
     registry = registry or load_registry()
-    for name in settings.refine_fixed:  # an unknown parameter name fails before any work
-        if name in registry.names:
-            fixed_indices(registry.get(name), settings)
+    for knob_name in ("refine_fixed", "refine_search"):  # an unknown parameter name fails before any work
+        for name in getattr(settings, knob_name):
+            if name in registry.names:
+                fixed_indices(registry.get(name), settings, knob_name)
     st = _Stages(progress, cancel)
     messages: list[str] = []
     seg = _segment(points, settings, st, messages)

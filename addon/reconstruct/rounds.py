@@ -306,7 +306,9 @@ class Round:
                              yaw_tolerance=None if hint is None else math.radians(s.frame_yaw_tolerance_deg),
                              mean_before=d_before, give_up=s.refine_give_up,
                              plateau=tuple(s.refine_plateau) or None, give_up_distance=s.reject_distance,
-                             held_jacobian=s.refine_linearised)
+                             held_jacobian=s.refine_linearised,
+                             search=fixed_indices(tc, s, "refine_search"), search_values=s.refine_search_values,
+                             search_evaluations=s.refine_search_evaluations, search_starts=s.refine_search_starts)
             if ref.improved:  # its mean deviation over `sub` is below d_before
                 params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True
             self.st.done("refine")

@@ -27,6 +27,16 @@ REFINE_FIXED = {
     "Table_1": ("rail_high",),
 }
 
+# Parameters the network estimates worst, searched over their range before the refinement
+# where refine_search_evaluations > 0 (docs/tuning.md, refine_search).
+REFINE_SEARCH = {
+    "Chair_4": ("fillet_seat",),
+    "Chair_1": ("u_loc", "leg_loc"),
+    "Chair_3": ("back_leg_angle",),
+    "Table_5": ("radius",),
+    "Table_1": ("back_railgap", "side_railgap"),
+}
+
 _MODELS = (("auto", "Auto", "Every installed model: furniture first, the robot where no furniture fits; "
                             "the best fit wins"),
            ("furniture", "Furniture", "Chairs and tables"),
@@ -219,6 +229,15 @@ class ReconstructSettings:
                                     "([]: never)")
     refine_linearised: bool = knob(False, label="Linearised Jacobian", group=REF,
                                    doc="Jacobian columns from the distances linearised about the closest points")
+    refine_search: dict = knob({k: list(v) for k, v in REFINE_SEARCH.items()}, check=parameter_lists,
+                               label="Searched Parameters", group=REF,
+                               doc="Parameters searched over their range before the refinement, by class")
+    refine_search_evaluations: int = knob(0, 0, 10000, label="Search Evaluations", group=REF,
+                                          doc="Objective evaluations of that global search per object (0: off)")
+    refine_search_values: int = knob(5, 2, 101, label="Search Values", group=REF,
+                                     doc="Values tried across each searched parameter's range")
+    refine_search_starts: int = knob(1, 1, 10, label="Search Starts", group=REF,
+                                     doc="The best points of the search each refined; the lowest objective wins")
     compare_points: int = knob(20000, 1, 10 ** 7, label="Compare Points", group=REF,
                                doc="Points for the before/after mean deviation")
     seed: int = knob(0, 0, 2 ** 63 - 2, label="Seed", group=SEG, doc="Every random draw of the pipeline")
@@ -239,12 +258,13 @@ def user_knobs() -> list:
     return sorted((f for f in knobs() if f.metadata["user"]), key=lambda f: f.metadata["user"])
 
 
-def fixed_indices(tc, settings: ReconstructSettings) -> list[int]:
-    """Indices of tc's parameters that settings.refine_fixed keeps at the estimate."""
-    names = settings.refine_fixed.get(tc.name, ())
+def fixed_indices(tc, settings: ReconstructSettings, knob_name: str = "refine_fixed") -> list[int]:
+    """Indices of tc's parameters that settings.refine_fixed keeps at the estimate (or that
+    another such per-class list, knob_name, names: refine_search)."""
+    names = getattr(settings, knob_name).get(tc.name, ())
     unknown = [n for n in names if n not in tc.param_names]
     if unknown:
-        raise ScanToCADError(f"Setting refine_fixed names {unknown} for {tc.name}, which has the "
+        raise ScanToCADError(f"Setting {knob_name} names {unknown} for {tc.name}, which has the "
                              f"parameters {tc.param_names}")
     return [tc.param_names.index(n) for n in names]
 
