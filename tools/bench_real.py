@@ -515,6 +515,9 @@ def miss_reason(res, t: dict, registry, pos, objs) -> dict:
                    fit_share=None if not math.isfinite(share) else round(float(share), 2),
                    n_points=int(u.n_points), size=[round(float(v), 2) for v in np.asarray(u.size)],
                    dist_cm=round(100 * d, 1), n_clusters_near=len(clusters))
+        p_furniture = float(getattr(u, "furniture_probability", float("nan")))
+        if math.isfinite(p_furniture):  # the gate's answer where it was asked
+            out["p_furniture"] = round(p_furniture, 3)
     elif near_fit is not None and near_fit[0] < 1.0:
         out.update(kind="fitted off-centre", fitted=near_fit[1], dist_cm=round(100 * near_fit[0], 1))
     else:
