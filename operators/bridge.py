@@ -49,7 +49,7 @@ def points_to_object(
     name = blender_text(name)
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(n)
-    mesh.vertices.foreach_set("co", pts.ravel())
+    mesh.attributes["position"].data.foreach_set("vector", pts.ravel())  # 100x faster than vertices' "co"
     rgba = np.empty((n, 4), dtype=np.float32)
     if colors is None:
         rgba[:, :3] = NEUTRAL_GREY

@@ -50,6 +50,14 @@ def import_scan(
     other than auto turns the object so it points to +Z (the points stay in the file's axes) and
     is the reconstruction's; `voxel_size` > 0 keeps one point per voxel (import_options.decimate).
     """
+    scan, n_read = read_scan_file(path, progress, unit, up_axis, voxel_size)
+    return add_scan_object(scan, n_read, path, collection, context, progress, radius, up_axis, voxel_size)
+
+
+def read_scan_file(path: str, progress: Progress | None = None, unit: str = "m", up_axis: str = "auto",
+                   voxel_size: float = 0.0) -> tuple[io_scan.ScanData, int]:
+    """import_scan's first half, bpy-free (safe in a worker thread): the options checked, the
+    file read and decimated; returns the scan and the points the file held."""
     from ..addon import import_options
 
     import_options.check_up_axis(up_axis)
@@ -57,7 +65,17 @@ def import_scan(
         import_options.voxel_indices(np.zeros((0, 3)), voxel_size)  # its checks, before the read
     scan = io_scan.read_scan(path, progress=progress, unit=unit)
     n_read = scan.n_points
-    scan = import_options.decimate(scan, voxel_size)
+    if voxel_size and progress is not None:  # seconds for millions of points (and a worker's cancel check)
+        progress(1.0, f"Keeping one point per {voxel_size * 1000:g} mm voxel of {n_read:,}")
+    return import_options.decimate(scan, voxel_size), n_read
+
+
+def add_scan_object(scan: io_scan.ScanData, n_read: int, path: str, collection=None, context=None,
+                    progress: Progress | None = None, radius: float = 0.005, up_axis: str = "auto",
+                    voxel_size: float = 0.0) -> bpy.types.Object:
+    """import_scan's second half (main thread): the scan read by read_scan_file as a point object."""
+    from ..addon import import_options
+
     context = context or bpy.context
     if collection is None:
         collection = context.scene.collection

@@ -119,6 +119,8 @@ def read_scan(path: str, progress: Progress | None = None, unit: str = "m") -> S
     if os.path.getsize(path) == 0:
         raise ScanToCADError(f"'{name}' is empty (0 bytes).")
     _report(progress, 0.0, f"Reading {name}")
+    hook = None if progress is None else common.BLOCK_PROGRESS.set(
+        lambda share: progress(0.8 * share, f"Reading {name}"))  # text bodies: after each block
     try:
         with np.errstate(all="ignore"):
             if ext == ".ply":
@@ -145,6 +147,9 @@ def read_scan(path: str, progress: Progress | None = None, unit: str = "m") -> S
         raise UnexpectedReaderError(
             f"'{name}' could not be read ({type(exc).__name__}: {str(exc)[:200]})."
         ) from exc
+    finally:
+        if hook is not None:
+            common.BLOCK_PROGRESS.reset(hook)
     _report(progress, 1.0, f"Read {scan.n_points} points")
     return scan
 

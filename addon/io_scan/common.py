@@ -5,6 +5,7 @@ Nothing here imports bpy.
 """
 from __future__ import annotations
 
+import contextvars
 import os
 
 import numpy as np
@@ -17,6 +18,11 @@ TEXT_BLOCK_BYTES = 2 << 20
 MAX_LINE_BYTES = 1 << 20
 #: No header (PLY, PCD) may be longer than this.
 MAX_HEADER_BYTES = 65536
+
+
+#: read_scan's hook for the text bodies: called with the share of the file read after each block
+#: (a progress bar; it may raise Cancelled). Per thread: a worker's import sets its own.
+BLOCK_PROGRESS: contextvars.ContextVar = contextvars.ContextVar("BLOCK_PROGRESS", default=None)
 
 
 class UnexpectedReaderError(ScanToCADError):
@@ -60,6 +66,13 @@ def _text_blocks(f, name: str):
             )
         if cut >= 0:
             yield block[:cut]
+            hook = BLOCK_PROGRESS.get()
+            if hook is not None:
+                hook(f.tell() / max(_size(f), 1))
+
+
+def _size(f) -> int:
+    return os.fstat(f.fileno()).st_size
 
 
 class _Rows:
