@@ -1,13 +1,22 @@
 """Start-up of the command line: seconds from process start to the first stage line of
 ``python -m scan_to_cad reconstruct samples/room.ply`` (issue 28's target: 2 s).
 
-    .venv/bin/python -m scan_to_cad.tools.bench_startup --runs 5
+    .venv/bin/python -m scan_to_cad.tools.bench_startup --runs 5 [--baseline REV] [--profile] [--markdown]
+
+--baseline REV: the same command from the code of git revision REV (git archive into a
+temporary folder, found first on the path), run alternately with this tree's (ABBA order,
+one untimed run of each first: its .pyc files and the disk cache), so both see the same load;
+the medians and the median paired difference are printed. --profile: where the time before
+the first stage goes: one run under ``-X importtime`` (the imports before the first stage
+line, the largest named), and one run of the steps reconstruct_to_files takes before it,
+timed in order (import bpy, the argument parser, the models, the factory reset, the scene
+properties). --markdown writes the docs/results.md section bench_startup.
 """
 from __future__ import annotations
 
 import argparse
 import os
-import platform
+import shlex
 import statistics
 import subprocess
 import sys
@@ -15,35 +24,165 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SAMPLE = os.path.join(ROOT, "samples", "room.ply")
+TARGET_S = 2.0
+SECTION = "bench_startup"
+
+#: The steps reconstruct_to_files takes before its first stage line, in its order (--profile).
+PHASES = r"""
+import sys, time
+t = [time.perf_counter()]
+import bpy  # noqa: F401
+t.append(time.perf_counter())
+from scan_to_cad import cli
+cli.build_parser()
+from scan_to_cad.operators import files_job, jobs, properties
+from scan_to_cad.addon.reconstruct.settings import ReconstructSettings
+t.append(time.perf_counter())
+jobs.find_models(ReconstructSettings().model, None)
+t.append(time.perf_counter())
+files_job.reset_blender()
+t.append(time.perf_counter())
+properties.ensure_properties()
+t.append(time.perf_counter())
+print("PHASES " + " ".join(f"{b - a:.4f}" for a, b in zip(t, t[1:])), flush=True)
+"""
+PHASE_NAMES = ("import bpy", "our modules and the parser", "the models (find_models)",
+               "factory reset (reset_blender)", "scene properties")
 
 
-def first_stage_seconds(out: str) -> float:
-    """Run the command and return the time to its first progress line (the run is stopped there)."""
+def command(out: str) -> list[str]:
+    return [sys.executable, "-m", "scan_to_cad", "reconstruct", SAMPLE, "-o", out]
+
+
+def first_stage_seconds(out: str, env: dict | None = None, cwd: str | None = None,
+                        flags: tuple[str, ...] = ()) -> tuple[float, list[str]]:
+    """Run the command and return (seconds to its first progress line, the lines before it);
+    the run is stopped there. flags: interpreter options (stderr joins stdout with them)."""
+    cmd = command(out)
+    cmd[1:1] = list(flags)
     t0 = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "scan_to_cad", "reconstruct", os.path.join(ROOT, "samples", "room.ply"),
-                          "-o", out], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, bufsize=1)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT if flags else subprocess.DEVNULL,
+                         text=True, bufsize=1, env=env, cwd=cwd)
+    before: list[str] = []
     try:
         for line in p.stdout:
             if line.startswith("["):
-                return time.perf_counter() - t0
-        raise SystemExit(f"no stage line; exit {p.wait()}")
+                return time.perf_counter() - t0, before
+            before.append(line)
+        raise SystemExit(f"no stage line; exit {p.wait()}: {''.join(before[-5:])}")
     finally:
         p.terminate()
         p.wait()
 
 
+def baseline_tree(rev: str, tmp: str) -> str:
+    """A folder holding scan_to_cad/ as of git revision rev (to put first on the path)."""
+    top = os.path.join(tmp, "baseline")
+    dest = os.path.join(top, "scan_to_cad")
+    os.makedirs(dest)
+    archive = subprocess.run(["git", "-C", ROOT, "archive", rev], capture_output=True, check=False)
+    if archive.returncode:
+        raise SystemExit(f"git archive {rev}: {archive.stderr.decode(errors='replace').strip()}")
+    subprocess.run(["tar", "-x", "-C", dest], input=archive.stdout, check=True)
+    return top
+
+
+def paired(runs: int, tmp: str, rev: str) -> dict:
+    """This tree's and rev's start-up, alternately (ABBA), after one untimed run of each."""
+    top = baseline_tree(rev, tmp)
+    env_old = dict(os.environ, PYTHONPATH=top + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = os.path.join(tmp, "x.blend")
+    new = lambda: first_stage_seconds(out)[0]  # noqa: E731
+    old = lambda: first_stage_seconds(out, env_old, cwd=top)[0]  # noqa: E731
+    new(), old()
+    times: dict[str, list[float]] = {"new": [], "old": []}
+    for i in range(runs):
+        order = ("new", "old") if i % 2 == 0 else ("old", "new")
+        for k in order:
+            times[k].append(new() if k == "new" else old())
+    return times
+
+
+def import_profile(tmp: str) -> tuple[float, list[tuple[float, str]]]:
+    """(seconds of the top-level imports before the first stage line, the largest (s, module))."""
+    _, lines = first_stage_seconds(os.path.join(tmp, "x.blend"), flags=("-X", "importtime"))
+    top = []
+    for ln in lines:
+        if ln.startswith("import time:") and ln.count("|") == 2:
+            _, cumulative, name = ln.split("|")
+            if name.strip() and not name.startswith("  ") and cumulative.strip().isdigit():
+                top.append((int(cumulative) / 1e6, name.strip()))
+    return sum(s for s, _ in top), sorted(top, reverse=True)[:8]
+
+
+def phase_times() -> list[float]:
+    p = subprocess.run([sys.executable, "-c", PHASES], capture_output=True, text=True, check=False)
+    line = next((ln for ln in p.stdout.splitlines() if ln.startswith("PHASES ")), None)
+    if line is None:
+        raise SystemExit(f"the phases did not run: {p.stderr[-500:]}")
+    return [float(v) for v in line.split()[1:]]
+
+
+def _commit() -> str:
+    head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                          check=False).stdout.strip()
+    dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True, check=False).stdout.strip()
+    return head + (" + uncommitted changes" if dirty else "")
+
+
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--baseline", metavar="REV", help="also time git revision REV, alternately with this tree")
+    ap.add_argument("--profile", action="store_true", help="also where the time goes (module docstring)")
+    ap.add_argument("--markdown", action="store_true", help="write the docs/results.md section")
     a = ap.parse_args(argv)
-    t = time.perf_counter()
-    sum(i * i for i in range(2_000_000))
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f},"
-          f" speed probe {time.perf_counter() - t:.3f} s", flush=True)
+    from scan_to_cad.tools.results_doc import machine_info, speed_note
+
+    load0, speed0 = os.getloadavg()[0], speed_note()
+    print(f"# {machine_info()}, load {load0:.1f}, {speed0}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        times = [first_stage_seconds(os.path.join(tmp, "x.blend")) for _ in range(a.runs)]
-    print("runs: " + ", ".join(f"{x:.2f}" for x in times) + f" s; median {statistics.median(times):.2f} s;"
-          f" load after {os.getloadavg()[0]:.1f}")
+        if a.baseline:
+            times = paired(a.runs, tmp, a.baseline)
+        else:
+            times = {"new": [first_stage_seconds(os.path.join(tmp, "x.blend"))[0] for _ in range(a.runs)]}
+        imports = import_profile(tmp) if a.profile else None
+        phases = phase_times() if a.profile else None
+    load1, speed1 = os.getloadavg()[0], speed_note()
+    med = {k: statistics.median(v) for k, v in times.items()}
+    lines = [f"this tree ({_commit()}): " + ", ".join(f"{x:.2f}" for x in times["new"])
+             + f" s; median {med['new']:.2f} s"]
+    if "old" in times:
+        diff = statistics.median(o - n for o, n in zip(times["old"], times["new"]))
+        lines.append(f"{a.baseline}: " + ", ".join(f"{x:.2f}" for x in times["old"]) + f" s; median {med['old']:.2f} s;"
+                     f" median paired difference (baseline - this tree) {diff:+.3f} s")
+    lines.append(f"load {load0:.1f} before, {load1:.1f} after; {speed1} after")
+    where = []
+    if imports:
+        total, top = imports
+        where.append(f"imports before the first stage (-X importtime, top level): {total:.2f} s; largest: "
+                     + ", ".join(f"{n} {s:.3f}" for s, n in top))
+    if phases:
+        where.append("steps before the first stage, in order (s): "
+                     + ", ".join(f"{n} {s:.3f}" for n, s in zip(PHASE_NAMES, phases)) + f"; sum {sum(phases):.2f}")
+    print("\n".join(lines + where))
+    if a.markdown:
+        from scan_to_cad.tools.results_doc import update_section
+
+        met = "**met**" if med["new"] <= TARGET_S else "**missed**"
+        cmd = ".venv/bin/python -m scan_to_cad.tools.bench_startup " + " ".join(
+            shlex.quote(x) for x in argv if x != "--markdown")
+        body = ["## Start-up (issue 28)", "",
+                f"Process start to the first stage line of `python -m scan_to_cad reconstruct samples/room.ply` "
+                f"(`{cmd}`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {machine_info()}; load "
+                f"{load0:.1f} before; {speed0} before). Target {TARGET_S:g} s: {met} "
+                f"(median {med['new']:.2f} s).", ""] + [f"- {ln}" for ln in lines]
+        if where:
+            body += ["", "Where it goes (one run of each, right after):", ""] + [f"- {ln}" for ln in where]
+        print(f"wrote {update_section(SECTION, chr(10).join(body))}")
     return 0
 
 
