@@ -13,6 +13,7 @@ from ..addon.errors import ScanToCADError
 from ..addon.import_options import UP_AXES
 from ..addon.io_scan import UNITS
 from ..addon.models import MODEL_NAMES
+from . import properties
 
 #: The add-on's module: "scan_to_cad" from the repository, "bl_ext.<repo>.scan_to_cad" installed.
 ADDON = __package__.rpartition(".")[0]
@@ -28,6 +29,17 @@ def _asset_library_changed(self, context):
         add_asset_library()
     else:
         remove_asset_library()
+
+
+#: Reconstruct Scene's setting -> the preference that gives its default: every sidebar setting
+#: (properties.settings_properties, from ReconstructSettings' declaration) but the model file.
+RECONSTRUCT_DEFAULTS = {name: f"reconstruct_{name}" for name in properties.SETTING_NAMES if name != "model_file"}
+
+
+def _reconstruct_properties() -> dict:
+    """The preferences' Reconstruct defaults: the sidebar's own properties, renamed."""
+    props = properties.settings_properties()
+    return {pref: props[name] for name, pref in RECONSTRUCT_DEFAULTS.items()}
 
 
 class SCAN2CAD_AP_preferences(bpy.types.AddonPreferences):
@@ -55,6 +67,8 @@ class SCAN2CAD_AP_preferences(bpy.types.AddonPreferences):
                                      description="Decimation voxel Import Scan offers first (0: every point)")
     point_radius: FloatProperty(name="Point Radius", default=0.005, min=0.0001, soft_max=0.1, unit="LENGTH",
                                 description="Point radius Import Scan offers first")
+    # Defaults of Reconstruct Scene's settings (new scenes and the operator's unset options take them).
+    __annotations__.update(_reconstruct_properties())
 
     def draw(self, context):
         col = self.layout.column()
@@ -67,6 +81,13 @@ class SCAN2CAD_AP_preferences(bpy.types.AddonPreferences):
         col.use_property_split = True
         for name in IMPORT_DEFAULTS.values():
             col.prop(self, name)
+        box = self.layout.box()
+        box.label(text="Reconstruct Scene: defaults of new scenes and of scripts' runs")
+        col = box.column()
+        col.use_property_split = True
+        for name in RECONSTRUCT_DEFAULTS.values():
+            col.prop(self, name)
+        box.operator(SCAN2CAD_OT_reset_default_settings.bl_idname, icon="LOOP_BACK")
 
 
 #: Import Scan's option -> the preference that gives its default.
@@ -84,6 +105,10 @@ class _Defaults:
     import_up_axis = "auto"
     import_voxel_size = 0.0
     point_radius = 0.005
+
+
+for _pref, _prop in _reconstruct_properties().items():  # the declared defaults (ReconstructSettings')
+    setattr(_Defaults, _pref, _prop.keywords["default"])
 
 
 def get(context=None):
@@ -107,6 +132,110 @@ def model_paths(model_file: str = "", context=None) -> list[str] | None:
         raise ScanToCADError(f"The model folder of the preferences, '{folder}', holds no "
                              f"{' or '.join(n + '.onnx' for n in MODEL_NAMES)}.")
     return paths
+
+
+# ---------------------------------------------------------------- Reconstruct defaults
+def reconstruct_defaults(context=None) -> dict:
+    """{setting: the preferences' default} for Reconstruct Scene (RECONSTRUCT_DEFAULTS)."""
+    prefs = get(context)
+    return {name: getattr(prefs, pref) for name, pref in RECONSTRUCT_DEFAULTS.items()}
+
+
+def take_reconstruct_defaults(op, context=None) -> None:
+    """The preferences' defaults for the settings an operator's caller did not set (the sidebar
+    sets all of them from the scene; a script may set none)."""
+    for name, value in reconstruct_defaults(context).items():
+        if not op.properties.is_property_set(name):
+            setattr(op, name, value)
+
+
+def fill_scene_settings(scene, context=None, reset: bool = False) -> int:
+    """Give a scene's Reconstruct settings that were never set (a new scene; every one with
+    `reset`) the preferences' defaults; returns how many were set."""
+    settings = getattr(scene, "s2c_reconstruct", None)
+    if settings is None:
+        return 0
+    n = 0
+    for name, value in reconstruct_defaults(context).items():
+        if reset or not settings.is_property_set(name):
+            setattr(settings, name, value)
+            n += 1
+    return n
+
+
+def _fill_all() -> None:
+    """Every scene's unset settings (a file loaded, the add-on registered)."""
+    try:
+        scenes = list(bpy.data.scenes)
+    except AttributeError:  # bpy.data is restricted while add-ons register at start-up
+        return
+    for scene in scenes:
+        fill_scene_settings(scene)
+
+
+@bpy.app.handlers.persistent
+def _on_load(*_args) -> None:
+    _fill_all()
+
+
+@bpy.app.handlers.persistent
+def _on_update(scene, _depsgraph=None) -> None:
+    """A new scene (Scene > New) is evaluated once it is shown: its settings are filled then."""
+    settings = getattr(scene, "s2c_reconstruct", None)
+    if settings is not None and not all(settings.is_property_set(n) for n in RECONSTRUCT_DEFAULTS):
+        fill_scene_settings(scene)
+
+
+class SCAN2CAD_OT_reset_settings(bpy.types.Operator):
+    """Set this scene's Reconstruct settings to the defaults of the add-on's preferences"""
+
+    bl_idname = "scan_to_cad.reset_settings"
+    bl_label = "Reset to Defaults"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        fill_scene_settings(context.scene, context, reset=True)
+        return {"FINISHED"}
+
+
+class SCAN2CAD_OT_save_default_settings(bpy.types.Operator):
+    """Make this scene's Reconstruct settings the defaults of new scenes (the add-on's preferences)"""
+
+    bl_idname = "scan_to_cad.save_default_settings"
+    bl_label = "Save as Defaults"
+
+    def execute(self, context):
+        prefs = get(context)
+        if isinstance(prefs, _Defaults):
+            self.report({"ERROR"}, "Enable the Scan to CAD add-on to keep default settings.")
+            return {"CANCELLED"}
+        settings = context.scene.s2c_reconstruct
+        for name, pref in RECONSTRUCT_DEFAULTS.items():
+            setattr(prefs, pref, getattr(settings, name))
+        context.preferences.is_dirty = True  # kept by auto-save or Save Preferences
+        return {"FINISHED"}
+
+
+class SCAN2CAD_OT_reset_default_settings(bpy.types.Operator):
+    """Set the default Reconstruct settings back to the add-on's own (ReconstructSettings')"""
+
+    bl_idname = "scan_to_cad.reset_default_settings"
+    bl_label = "Reset to the Add-on's Defaults"
+
+    def execute(self, context):
+        prefs = get(context)
+        if not isinstance(prefs, _Defaults):
+            for pref in RECONSTRUCT_DEFAULTS.values():
+                prefs.property_unset(pref)
+            context.preferences.is_dirty = True
+        return {"FINISHED"}
+
+
+def draw_settings_buttons(layout) -> None:
+    """The sidebar's row under the Reconstruct settings."""
+    row = layout.row(align=True)
+    row.operator(SCAN2CAD_OT_reset_settings.bl_idname, icon="LOOP_BACK")
+    row.operator(SCAN2CAD_OT_save_default_settings.bl_idname, icon="PREFERENCES")
 
 
 # ---------------------------------------------------------------- asset library
@@ -138,13 +267,25 @@ def remove_asset_library() -> None:
             _libraries().remove(lib)
 
 
+_HANDLERS = ((bpy.app.handlers.load_post, _on_load), (bpy.app.handlers.depsgraph_update_post, _on_update))
+
+
 def register_extra() -> None:
     if get().asset_library:
         add_asset_library()
+    for handlers, fn in _HANDLERS:
+        if fn not in handlers:
+            handlers.append(fn)
+    if not bpy.app.background:  # the open file's scenes, once the add-on's scene settings exist
+        bpy.app.timers.register(_fill_all, first_interval=0.0)
 
 
 def unregister_extra() -> None:
+    for handlers, fn in _HANDLERS:
+        if fn in handlers:
+            handlers.remove(fn)
     remove_asset_library()
 
 
-CLASSES = [SCAN2CAD_AP_preferences]
+CLASSES = [SCAN2CAD_AP_preferences, SCAN2CAD_OT_reset_settings, SCAN2CAD_OT_save_default_settings,
+           SCAN2CAD_OT_reset_default_settings]

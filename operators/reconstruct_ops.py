@@ -84,6 +84,7 @@ class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
 
     # Synchronous path: scripts, background mode, redo panel.
     def execute(self, context):
+        preferences.take_reconstruct_defaults(self, context)  # for the options a script did not set
         try:
             scan = self._scan(context)
             job = jobs.reconstruct_scene(scan, build_settings(self), context=context,
@@ -99,6 +100,7 @@ class SCAN2CAD_OT_reconstruct(bpy.types.Operator):
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
+        preferences.take_reconstruct_defaults(self, context)
         try:
             job = self._prepare(context)
         except ScanToCADError as exc:
@@ -273,6 +275,7 @@ class SCAN2CAD_PT_reconstruct(SidebarChild, bpy.types.Panel):
         col.use_property_decorate = False
         for name in SETTING_NAMES:
             col.prop(s, name)
+        preferences.draw_settings_buttons(layout)  # Reset to Defaults, Save as Defaults
         op = layout.operator(SCAN2CAD_OT_reconstruct.bl_idname, icon="MOD_BUILD")
         for name in SETTING_NAMES:
             setattr(op, name, getattr(s, name))
