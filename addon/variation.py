@@ -506,3 +506,181 @@ def vary_piece(V, F, group: str, rng: np.random.Generator) -> tuple[np.ndarray, 
     Vv = Vv.copy()
     Vv[:, 2] -= Vv[:, 2].min()  # castors lift it, a thinner part may not reach the floor: it stands on z = 0
     return Vv, Fv.astype(np.int32), applied
+
+
+# ------------------------------------------------- furniture the templates miss (the gate's training)
+#: Furniture beyond the templates' kinds and sizes (gate_piece), each with its group: a stool is a chair.
+GATE_PIECES = {"stool": "chairs", "bar_stool": "chairs", "step_stool": "chairs", "boxy_armchair": "chairs",
+               "coffee_table": "tables", "side_table": "tables"}
+#: Children's furniture: a template scaled uniformly by a factor in this range (child_scale).
+CHILD_SCALE = (0.5, 0.8)
+
+
+def _strut(p0, p1, radius: float, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """A capped cylinder of the given radius from point p0 to point p1 (any direction)."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    axis = p1 - p0
+    length = float(np.linalg.norm(axis))
+    V, F = _cylinder(radius, 0.0, length, n=n)
+    a = axis / max(length, 1e-12)
+    v, c = np.cross([0.0, 0.0, 1.0], a), float(a[2])
+    if np.linalg.norm(v) < 1e-9:  # along z already (or against it)
+        R = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:  # Rodrigues: the rotation taking z onto the axis
+        K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+        R = np.eye(3) + K + K @ K / (1.0 + c)
+    return V @ R.T + p0, F
+
+
+def stool(rng: np.random.Generator, kind: str = "stool") -> tuple[np.ndarray, np.ndarray]:
+    """A stool without a back: a round or square seat 0.2-0.45 m across on 3-4 straight or
+    splayed legs. kind 'stool' 0.42-0.55 m high (rungs or none), 'bar_stool' 0.6-0.8 m with a
+    foot ring (or rungs) at 0.22-0.35 m, 'step_stool' 0.3-0.45 m: legs or, half the time, two
+    side panels with a lower step in front. Standing on z = 0, centred on the origin."""
+    h = {"stool": (0.42, 0.55), "bar_stool": (0.6, 0.8), "step_stool": (0.3, 0.45)}[kind]
+    h = rng.uniform(*h)
+    round_seat = rng.random() < 0.5
+    size = rng.uniform(0.25, 0.45) if round_seat else rng.uniform(0.2, 0.42)
+    th = rng.uniform(0.02, 0.05)
+    if round_seat:
+        parts = [_cylinder(size / 2, h - th, h, n=20)]
+    else:
+        parts = [_box([-size / 2, -size / 2, h - th], [size / 2, size / 2, h])]
+    if kind == "step_stool" and rng.random() < 0.5:  # side panels and a lower step, as a kitchen step stool
+        d = max(size, rng.uniform(0.3, 0.42))
+        w, pt = size / 2, rng.uniform(0.015, 0.03)
+        parts = [_box([-w, -d / 2 + 0.12, h - th], [w, d / 2, h])]  # the top step, set back
+        parts += [_box([sx * w - (pt if sx > 0 else 0.0), -d / 2, 0.0], [sx * w + (0.0 if sx > 0 else pt), d / 2, h - th])
+                  for sx in (-1, 1)]
+        zs = rng.uniform(0.4, 0.55) * h
+        parts.append(_box([-w + pt, -d / 2, zs - th], [w - pt, -d / 2 + 0.15, zs]))  # the lower step
+        return _merge(parts)
+    n_legs = 3 if rng.random() < 0.35 else 4
+    r_top = rng.uniform(0.55, 0.85) * size / 2
+    splay = 0.0 if rng.random() < 0.4 else np.tan(np.radians(rng.uniform(4.0, 14.0))) * h
+    r_bot = r_top + splay
+    lr = rng.uniform(0.012, 0.025)
+    a0 = rng.uniform(0, 2 * np.pi) if round_seat else np.pi / 4  # a square seat's legs under its corners
+    angles = a0 + 2 * np.pi * np.arange(n_legs) / n_legs
+    feet = np.c_[r_bot * np.cos(angles), r_bot * np.sin(angles), np.zeros(n_legs)]
+    tops = np.c_[r_top * np.cos(angles), r_top * np.sin(angles), np.full(n_legs, h - th)]
+    parts += [_strut(f, t, lr) for f, t in zip(feet, tops)]
+
+    def at(z):  # the legs' centres at height z
+        return feet + (tops - feet) * (z / (h - th))
+
+    ring = kind == "bar_stool" and rng.random() < 0.7
+    if ring:  # a foot ring: a polygon of thin struts round the legs
+        zr = rng.uniform(0.22, 0.35)
+        rr = np.linalg.norm(at(zr)[0, :2]) + lr
+        b = np.linspace(0, 2 * np.pi, 17)
+        pts = np.c_[rr * np.cos(b), rr * np.sin(b), np.full(17, zr)]
+        parts += [_strut(pts[i], pts[i + 1], rng.uniform(0.007, 0.012), n=6) for i in range(16)]
+    elif kind != "step_stool" and rng.random() < 0.5:  # rungs between neighbouring legs
+        zr = rng.uniform(0.15, 0.3) if kind == "stool" else rng.uniform(0.22, 0.35)
+        c = at(zr)
+        parts += [_strut(c[i], c[(i + 1) % n_legs], rng.uniform(0.008, 0.014), n=6) for i in range(n_legs)]
+    V, F = _merge(parts)
+    V = V.copy()
+    V[:, 2] -= V[:, 2].min()  # the struts' caps reach a little below the floor
+    return V, F
+
+
+def low_table(rng: np.random.Generator, side: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """A coffee table (a top 0.8-1.4 x 0.45-0.8 m or round 0.6-1.0 m, 0.3-0.45 m high) or, side:
+    a side table (a top 0.35-0.6 m, 0.45-0.7 m high), on four legs (a shelf under them
+    sometimes), two trestle ends, or a pedestal; an apron under the top sometimes."""
+    h = rng.uniform(0.45, 0.7) if side else rng.uniform(0.3, 0.45)
+    round_top = rng.random() < (0.4 if side else 0.25)
+    if side:
+        L = W = rng.uniform(0.35, 0.6)
+        if not round_top and rng.random() < 0.5:
+            W = L * rng.uniform(0.7, 1.0)
+    else:
+        L, W = (rng.uniform(0.6, 1.0),) * 2 if round_top else (rng.uniform(0.8, 1.4), rng.uniform(0.45, 0.8))
+    th = rng.uniform(0.02, 0.06)
+    parts = [_cylinder(L / 2, h - th, h, n=24) if round_top else _box([-L / 2, -W / 2, h - th], [L / 2, W / 2, h])]
+    legs = str(rng.choice(["four", "pedestal"] if round_top else ["four", "four", "trestle", "pedestal"]))
+    zl = h - th
+    if legs == "four":
+        t = rng.uniform(0.03, 0.06)
+        inset = rng.uniform(0.02, 0.08)
+        if round_top:
+            r = L / 2 - inset - t
+            xy = [(r * np.cos(a), r * np.sin(a)) for a in np.pi / 4 + np.pi / 2 * np.arange(4)]
+        else:
+            xy = [(sx * (L / 2 - inset - t / 2), sy * (W / 2 - inset - t / 2)) for sx in (-1, 1) for sy in (-1, 1)]
+        parts += [_box([x - t / 2, y - t / 2, 0.0], [x + t / 2, y + t / 2, zl]) for x, y in xy]
+        if rng.random() < 0.4:  # an apron under the top
+            a = rng.uniform(0.04, 0.1)
+            e = np.abs(np.asarray(xy)).max(0)
+            parts.append(_box([-e[0], -e[1], zl - a], [e[0], e[1], zl]))
+        if not round_top and rng.random() < 0.3:  # a shelf between the legs
+            zs = rng.uniform(0.06, 0.15)
+            e = np.abs(np.asarray(xy)).max(0)
+            parts.append(_box([-e[0], -e[1], zs], [e[0], e[1], zs + 0.02]))
+    elif legs == "trestle":  # a plank (or an A-frame of two) across the width near each end
+        t = rng.uniform(0.03, 0.07)
+        for sx in (-1, 1):
+            x = sx * (L / 2 - rng.uniform(0.05, 0.15))
+            if rng.random() < 0.5:
+                parts.append(_box([x - t / 2, -W / 2 + 0.03, 0.0], [x + t / 2, W / 2 - 0.03, zl]))
+            else:
+                foot = W / 2 - 0.03
+                for sy in (-1, 1):
+                    parts.append(_strut([x, sy * foot, 0.0], [x, sy * 0.1 * W, zl], t / 2))
+                parts.append(_box([x - t / 2, -foot, 0.0], [x + t / 2, foot, 0.03]))
+        if rng.random() < 0.6:  # a stretcher between the ends
+            parts.append(_box([-L / 2 + 0.1, -0.02, rng.uniform(0.05, 0.15)], [L / 2 - 0.1, 0.02, 0.2]))
+    else:  # a column on a disc or a cross of feet
+        cr = rng.uniform(0.03, 0.08)
+        parts.append(_cylinder(cr, 0.0, zl, n=12))
+        base = rng.uniform(0.35, 0.45) * min(L, W)
+        if rng.random() < 0.5:
+            parts.append(_cylinder(base, 0.0, rng.uniform(0.015, 0.04), n=20))
+        else:
+            parts += [_bar([0.0, 0.0], [base * np.cos(a), base * np.sin(a)], 0.04, 0.0)
+                      for a in rng.uniform(0, np.pi / 2) + np.pi / 2 * np.arange(4)]
+    V, F = _merge(parts)
+    V = V.copy()
+    V[:, 2] -= V[:, 2].min()
+    return V, F
+
+
+def boxy_armchair(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A square-edged armchair: a low seat (0.33-0.45 m) in a box of arms as high as the back
+    or lower, on a plinth or short feet; front towards -y, on z = 0, centred on the origin."""
+    w, d = rng.uniform(0.6, 0.95), rng.uniform(0.65, 0.95)
+    zs, back_top = rng.uniform(0.33, 0.45), rng.uniform(0.62, 0.9)
+    arm_w, back_d = rng.uniform(0.1, 0.25), rng.uniform(0.1, 0.25)
+    arm_top = back_top - rng.uniform(0.0, 0.1) if rng.random() < 0.5 else rng.uniform(zs + 0.15, back_top)
+    foot = rng.uniform(0.03, 0.12) if rng.random() < 0.5 else 0.0
+    x0, x1, y0, y1 = -w / 2, w / 2, -d / 2, d / 2
+    parts = [_box([x0 + arm_w, y0, foot], [x1 - arm_w, y1 - back_d, zs]),  # seat block with its cushion
+             _box([x0, y1 - back_d, foot], [x1, y1, back_top])]  # back
+    parts += [_box([xa, y0, foot], [xb, y1, arm_top]) for xa, xb in ((x0, x0 + arm_w), (x1 - arm_w, x1))]
+    if foot:
+        s = rng.uniform(0.02, 0.04)
+        parts += [_box([x - s, y - s, 0.0], [x + s, y + s, foot]) for x in (x0 + 0.05, x1 - 0.05) for y in (y0 + 0.05, y1 - 0.05)]
+    return _merge(parts)
+
+
+def gate_piece(name: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One of GATE_PIECES, drawn from rng (template frame)."""
+    if name in ("stool", "bar_stool", "step_stool"):
+        return stool(rng, name)
+    if name in ("coffee_table", "side_table"):
+        return low_table(rng, side=name == "side_table")
+    if name == "boxy_armchair":
+        return boxy_armchair(rng)
+    raise ValueError(f"unknown furniture piece {name!r}")
+
+
+def child_scale(V, F, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """A template scaled uniformly by CHILD_SCALE (children's furniture), still on z = 0 and
+    centred: (V, F, the factor)."""
+    V = np.asarray(V, float)
+    s = float(rng.uniform(*CHILD_SCALE))
+    c = 0.5 * (V.min(0) + V.max(0))
+    c[2] = V[:, 2].min()
+    return (V - c) * s, np.asarray(F, np.int32), s

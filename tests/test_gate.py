@@ -119,3 +119,37 @@ def test_armchair_gets_its_nearest_chair_template(ev, model):
         hidden = reconstruct(pts, {"furniture": model}, ev, ReconstructSettings(approximate_fits=False))
         assert not hidden.objects
         assert [c.reason for c in hidden.unidentified].count("approximate fit (hidden)") == 1
+
+
+def test_piece_scenes_are_seeded_and_labelled(ev):
+    """train_gate.piece_scene (stools, low tables, boxy armchairs, child-scale templates, and
+    boxes and bins of their sizes): a pure function of the seed, its object labelled, its group
+    the piece's (a stool is a chair); object_scene's draws are apart from it."""
+    from scan_to_cad.training import train_gate as tg
+
+    reg = load_registry()
+    kinds = {}
+    for seed in range(tg.PIECE_SEED, tg.PIECE_SEED + 12):
+        pts, on_object, furniture, group, kind = tg.piece_scene(seed, ev, reg)
+        again = tg.piece_scene(seed, ev, reg)
+        assert np.array_equal(pts, again[0]) and np.array_equal(on_object, again[1]) and again[2:] == (furniture, group, kind)
+        assert pts.shape == (len(on_object), 3) and 200 < int(on_object.sum()) < len(on_object)
+        assert (kind == "object") == (not furniture) and (group == "") == (not furniture)
+        if kind in variation.GATE_PIECES:
+            assert group == variation.GATE_PIECES[kind]
+        obj = pts[on_object == 1]
+        assert obj[:, 2].min() > -0.05 and obj[:, 2].max() < (0.81 if kind == "child" else 1.0)  # child-scale: at most 0.8 x 1 m
+        kinds[kind] = group
+    assert len(kinds) >= 4, kinds
+    assert set(kinds) <= set(tg.PIECE_KINDS) | {"object"} and set(tg.PIECE_KINDS[:-1]) == set(variation.GATE_PIECES)
+
+
+def test_gate_cache_is_refused_for_another_model(tmp_path):
+    from scan_to_cad.training import train_gate as tg
+
+    other = tmp_path / "other.onnx"
+    other.write_bytes(b"not the shipped model")
+    tg._check_cache(str(tmp_path / "rows"), MODEL)  # stamps an empty folder
+    tg._check_cache(str(tmp_path / "rows"), MODEL)  # and takes it again for the same model
+    with pytest.raises(SystemExit, match="another model"):
+        tg._check_cache(str(tmp_path / "rows"), str(other))

@@ -138,3 +138,66 @@ def test_swivel_base_replaces_the_legs_with_five_castors():
     assert r.max() == pytest.approx(0.3, abs=0.08)  # the castors' ring
     legs_left = V2[(V2[:, 2] > 0.1) & (V2[:, 2] < 0.38) & (np.hypot(V2[:, 0], V2[:, 1]) > 0.1)]
     assert len(legs_left) == 0  # only the column stands between the base and the seat
+
+
+@pytest.mark.parametrize("name", sorted(va.GATE_PIECES))
+def test_gate_pieces_are_seeded_and_of_their_size(name):
+    """Stools, low tables and boxy armchairs (the gate's training, beyond the templates): a pure
+    function of the seed, on z = 0, centred, and of the sizes the shape promises."""
+    heights = {"stool": (0.42, 0.55), "bar_stool": (0.6, 0.8), "step_stool": (0.3, 0.45),
+               "boxy_armchair": (0.62, 0.9), "coffee_table": (0.3, 0.45), "side_table": (0.45, 0.7)}[name]
+    widths = {"stool": (0.2, 0.6), "bar_stool": (0.2, 0.7), "step_stool": (0.2, 0.5), "boxy_armchair": (0.6, 0.95),
+              "coffee_table": (0.6, 1.4), "side_table": (0.35, 0.6)}[name]
+    shapes = set()
+    for seed in range(25):
+        V, F = va.gate_piece(name, np.random.default_rng(seed))
+        V2, F2 = va.gate_piece(name, np.random.default_rng(seed))
+        assert np.array_equal(V, V2) and np.array_equal(F, F2)
+        assert np.isfinite(V).all() and F.min() >= 0 and F.max() < len(V)
+        assert V[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+        lo, hi = V.min(0), V.max(0)
+        assert heights[0] - 1e-6 <= hi[2] <= heights[1] + 1e-6, (seed, hi[2])
+        assert widths[0] - 1e-6 <= (hi - lo)[:2].max() <= widths[1] + 1e-6, (seed, hi - lo)
+        assert np.abs(0.5 * (lo + hi)[:2]).max() < 0.05  # centred on the origin
+        shapes.add(len(F))
+        tri = V[F]
+        top = tri[:, :, 2].min(axis=1) > hi[2] - 0.07  # something flat to sit on or put things on
+        assert top.any()
+    assert len(shapes) >= 2  # the draws differ in their parts, not only in their sizes
+    with pytest.raises(ValueError, match="unknown"):
+        va.gate_piece("sofa_bed", np.random.default_rng(0))
+
+
+def test_bar_stools_have_a_foot_ring_or_rungs_and_step_stools_a_lower_step():
+    def struts_between(V, z0, z1):  # vertices of horizontal parts off the floor, under the seat
+        return int(((V[:, 2] > z0) & (V[:, 2] < z1)).sum())
+
+    rings = steps = 0
+    for seed in range(30):
+        V, _ = va.stool(np.random.default_rng(seed), "bar_stool")
+        rings += struts_between(V, 0.2, 0.37) > 40  # more than the legs' own vertices there: a ring or rungs
+        V, _ = va.stool(np.random.default_rng(seed), "step_stool")
+        h = V[:, 2].max()
+        lower = (V[:, 2] > 0.3 * h) & (V[:, 2] < 0.6 * h) & (V[:, 1] < V[:, 1].min() + 0.16)
+        steps += int(lower.sum() >= 8 and np.ptp(V[lower, 0]) > 0.1)
+    assert 10 <= rings <= 28 and 5 <= steps <= 25, (rings, steps)
+
+
+def test_child_scale_shrinks_a_template_about_its_footprint():
+    V, F = _chair()
+    for seed in range(10):
+        Vc, Fc, s = va.child_scale(V, F, np.random.default_rng(seed))
+        assert va.CHILD_SCALE[0] <= s <= va.CHILD_SCALE[1] and np.array_equal(Fc, F)
+        assert np.allclose(np.ptp(Vc, axis=0), s * np.ptp(V, axis=0))
+        assert Vc[:, 2].min() == pytest.approx(0.0) and np.abs(Vc.min(0)[:2] + Vc.max(0)[:2]).max() < 1e-9
+        assert va.seat_height(Vc, F, 0.1, 0.5) == pytest.approx(s * 0.45, abs=0.011)
+
+
+def test_strut_joins_its_two_points():
+    for p0, p1 in [((0, 0, 0), (0, 0, 1)), ((0, 0, 1), (0, 0, 0)), ((0.1, -0.2, 0.0), (0.3, 0.1, 0.7))]:
+        V, F = va._strut(p0, p1, 0.02)
+        axis = np.subtract(p1, p0) / np.linalg.norm(np.subtract(p1, p0))
+        t = (V - p0) @ axis
+        assert t.min() == pytest.approx(0.0, abs=1e-9) and t.max() == pytest.approx(np.linalg.norm(np.subtract(p1, p0)))
+        radial = np.linalg.norm((V - p0) - np.outer(t, axis), axis=1)
+        assert radial.max() == pytest.approx(0.02)

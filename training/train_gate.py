@@ -1,6 +1,7 @@
 """Train the furniture gate (addon/gate.py): P(furniture) of a cluster, apart from its fit.
 
-    .venv/bin/python -m training.train_gate --rooms 240 --val-rooms 60 [--cache data/gate]
+    .venv/bin/python -m training.train_gate --rooms 240 --val-rooms 40 --objects 200 --pieces N
+        [--cache data/gate_rooms] [--model onnx/furniture.onnx] [--out PATH]
 
 Data: rooms from addon.rooms.make_room (seeds 350000.. for training, 360000.. for
 validation; the benchmarks use 200000..299999), whose meshes come through
@@ -13,7 +14,11 @@ stand against tables. Each room is cut by the pipeline's own segmentation
 (identify_all, its test-time variants); a cluster is labelled furniture where at least
 LABEL_SHARE of its points lie on one template or varied instance, not furniture where at
 least LABEL_SHARE lie on clutter, walls or an "other" instance, and left out otherwise.
-Per-room rows are cached (--cache), so an interrupted run resumes.
+Isolated scanned objects add what rooms lack: object_scene (upholstered armchairs and sofas
+against other shapes and boxes) and piece_scene (stools, bar and step stools, coffee and side
+tables, boxy armchairs, templates at children's scale, against boxes and bins of their sizes).
+Per-scene rows are cached (--cache, a folder per model: it is stamped with the model's
+sha256), so an interrupted run resumes.
 """
 from __future__ import annotations
 
@@ -31,6 +36,7 @@ from scan_to_cad.addon.registry import load_registry
 from scan_to_cad.addon.variation import VariedEvaluate
 
 LABEL_SHARE = 0.6
+MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "onnx", "furniture.onnx")
 TRAIN_SEED, VAL_SEED = 350000, 360000
 HPARAMS = {"max_iter": 250, "learning_rate": 0.05, "max_leaf_nodes": 15, "l2_regularization": 1.0,
            "early_stopping": False, "random_state": 0}
@@ -95,7 +101,7 @@ def object_scene(seed: int):
     object / 0 elsewhere, is furniture, group). Upholstered armchairs and sofas (furniture
     no template resembles, addon.variation.upholstered_chair) against non-furniture shapes
     and plain boxes and cabinets (blocks without a seat)."""
-    from scan_to_cad.addon import scanner, variation
+    from scan_to_cad.addon import variation
 
     rng = np.random.default_rng(seed)
     u = rng.random()
@@ -108,6 +114,14 @@ def object_scene(seed: int):
     else:
         s = rng.uniform([0.3, 0.3, 0.3], [1.3, 0.7, 1.4])
         (V, F), furniture = variation._box([-s[0] / 2, -s[1] / 2, 0.0], [s[0] / 2, s[1] / 2, s[2]]), False
+    return (*_scanned(V, F, rng), furniture)
+
+
+def _scanned(V, F, rng: np.random.Generator):
+    """The object (template frame) turned about z, on a floor between two walls, scanned by
+    1-3 Kinect views or a laser: (points, labels 1 on the object / 0 elsewhere)."""
+    from scan_to_cad.addon import scanner, variation
+
     a = rng.uniform(0, 2 * np.pi)
     Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     V = V @ Rz.T
@@ -119,13 +133,60 @@ def object_scene(seed: int):
                                         distance=(1.2, 2.6), height=(0.8, 1.9))
     pts, info = scanner.scan_mesh(Vs, Fs, poses, "laser" if rng.random() < 0.15 else "kinect", rng)
     prim = info["primitive_ids"]
-    return pts, ((prim >= 0) & (prim < len(F))).astype(np.int32), furniture
+    return pts, ((prim >= 0) & (prim < len(F))).astype(np.int32)
+
+
+PIECE_SEED = 395000
+#: What a piece scene holds (piece_scene): a GATE_PIECES shape, a child-scale template, or not furniture.
+PIECE_KINDS = ("stool", "bar_stool", "step_stool", "boxy_armchair", "coffee_table", "side_table", "child")
+PIECE_OTHER_SHARE = 0.3
+
+
+def piece_scene(seed: int, evaluate, registry):
+    """One isolated object on a floor between two walls, scanned as object_scene scans: furniture
+    that the templates and object_scene miss (addon.variation.GATE_PIECES: stools, bar and step
+    stools, boxy armchairs, coffee and side tables; and chair and table templates at children's
+    scale, variation.child_scale) or, PIECE_OTHER_SHARE of the time, what is not furniture at
+    their sizes (low boxes and blocks, bins, bags, plants). (points, labels, is furniture,
+    group, kind). Seeds PIECE_SEED.. (their own cache rows, apart from object_scene's)."""
+    from scan_to_cad.addon import variation
+
+    rng = np.random.default_rng(seed)
+    if rng.random() < PIECE_OTHER_SHARE:
+        if rng.random() < 0.5:  # a box or an ottoman-like block of a stool's or a low table's size
+            s = rng.uniform([0.25, 0.25, 0.2], [1.3, 0.8, 0.8])
+            V, F = variation._box([-s[0] / 2, -s[1] / 2, 0.0], [s[0] / 2, s[1] / 2, s[2]])
+        else:
+            V, F = variation.other_shape(str(rng.choice(["bin", "bag", "plant"])), rng)
+        return (*_scanned(V, F, rng), False, "", "object")
+    kind = str(rng.choice(PIECE_KINDS))
+    if kind == "child":
+        cls = registry.get(str(rng.choice([c.name for c in registry.classes if c.group in ("chairs", "tables")])))
+        V, F, _ = variation.child_scale(*evaluate(cls.name, cls.sample(rng)), rng)
+        group = cls.group
+    else:
+        V, F = variation.gate_piece(kind, rng)
+        group = variation.GATE_PIECES[kind]
+    return (*_scanned(V, F, rng), True, group, kind)
 
 
 def object_rows(seed: int, model, settings: ReconstructSettings) -> dict:
     """The clusters of one object_scene, labelled as room_rows labels them (kind 'upholstered'
     for furniture, 'object' for the rest)."""
     pts, on_object, furniture = object_scene(seed)
+    return scene_rows(seed, pts, on_object, furniture, "chairs", "upholstered", model, settings)
+
+
+def piece_rows(seed: int, evaluate, registry, model, settings: ReconstructSettings) -> dict:
+    """The clusters of one piece_scene (kind: the piece's PIECE_KINDS name, 'object' for the rest)."""
+    return scene_rows(seed, *piece_scene(seed, evaluate, registry), model, settings)
+
+
+def scene_rows(seed: int, pts, on_object, furniture: bool, group: str, kind_name: str, model,
+               settings: ReconstructSettings) -> dict:
+    """The clusters of one scanned isolated object: furniture (of `group`, kind `kind_name`)
+    where at least LABEL_SHARE of a cluster's points lie on the object and it is furniture,
+    not furniture where the object is not or LABEL_SHARE lie off it, left out between."""
     seg = segment(pts, settings)
     X, y, kind = [], [], []
     if seg.built:
@@ -135,39 +196,60 @@ def object_rows(seed: int, model, settings: ReconstructSettings) -> dict:
                 continue
             X.append(features())
             y.append(int(furniture and share >= LABEL_SHARE))
-            kind.append("upholstered" if y[-1] else "object")
+            kind.append(kind_name if y[-1] else "object")
     return {"X": np.asarray(X, np.float64).reshape(-1, len(gate_mod.FEATURE_NAMES)), "y": np.asarray(y, np.int8),
-            "kind": np.asarray(kind, dtype="U11"), "group": np.asarray(["chairs" if v else "" for v in y], dtype="U8"),
+            "kind": np.asarray(kind, dtype="U13"), "group": np.asarray([group if v else "" for v in y], dtype="U8"),
             "seed": np.full(len(y), seed, np.int64)}
 
 
-def rows_for(seeds, cache: str | None, log=print, objects: bool = False) -> dict:
-    """Rows of every room in seeds, each read from the cache or made (and cached)."""
+def _check_cache(cache: str, model_path: str) -> None:
+    """Cached rows hold one network's probabilities: a cache folder is stamped with its model's
+    sha256 on first use, and refused for another model (give that one its own --cache)."""
+    os.makedirs(cache, exist_ok=True)
+    stamp, sha = os.path.join(cache, "model.sha256"), model_sha256(model_path)
+    if os.path.isfile(stamp):
+        with open(stamp, encoding="utf-8") as fh:
+            if fh.read().strip() != sha:
+                raise SystemExit(f"{cache} holds rows of another model than {model_path}: pass another --cache")
+    else:
+        with open(stamp, "w", encoding="utf-8") as fh:
+            fh.write(sha + "\n")
+
+
+def rows_for(seeds, cache: str | None, log=print, objects: bool | str = False, model_path: str = MODEL) -> dict:
+    """Rows of every scene in seeds (rooms; objects=True: object_scene; objects='pieces':
+    piece_scene), each read from the cache or made (and cached)."""
     from scan_to_cad.addon.inference import load_model
     from scan_to_cad.operators.templates import Evaluator
 
     registry = load_registry()
     model = evaluate = None
     settings = ReconstructSettings()
+    prefix = {False: "room", True: "object", "pieces": "piece"}[objects]
+    if cache:
+        _check_cache(cache, model_path)
     parts = []
     t0 = time.perf_counter()
     for k, seed in enumerate(seeds):
-        path = os.path.join(cache, f"{'object' if objects else 'room'}_{seed}.npz") if cache else None
+        path = os.path.join(cache, f"{prefix}_{seed}.npz") if cache else None
         if path and os.path.isfile(path):
             with np.load(path, allow_pickle=False) as z:
                 parts.append({key: z[key] for key in z.files})
             continue
         if model is None:
-            model = load_model(os.path.join(os.path.dirname(os.path.dirname(__file__)), "onnx", "furniture.onnx"),
-                               registry)
+            model = load_model(model_path, registry)
             evaluate = Evaluator(registry)
-        part = object_rows(seed, model, settings) if objects else room_rows(seed, evaluate, model, registry, settings)
+        if objects == "pieces":
+            part = piece_rows(seed, evaluate, registry, model, settings)
+        elif objects:
+            part = object_rows(seed, model, settings)
+        else:
+            part = room_rows(seed, evaluate, model, registry, settings)
         parts.append(part)
         if path:
-            os.makedirs(cache, exist_ok=True)
             np.savez(path + ".tmp.npz", **part)
             os.replace(path + ".tmp.npz", path)
-        log(f"room {seed} ({k + 1}/{len(seeds)}): {len(part['y'])} clusters, "
+        log(f"{prefix} {seed} ({k + 1}/{len(seeds)}): {len(part['y'])} clusters, "
             f"{int(part['y'].sum())} furniture; {time.perf_counter() - t0:.0f} s")
     return {key: np.concatenate([p[key].astype(str) if p[key].dtype.kind == "U" else p[key] for p in parts])
             for key in parts[0]}
@@ -194,20 +276,25 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default="data/gate_rooms")
     ap.add_argument("--threshold", type=float, default=0.5)
     ap.add_argument("--objects", type=int, default=240, help="isolated object scenes (OBJECT_SEED..)")
-    ap.add_argument("--out", default=None, help="gate file (default: beside onnx/furniture.onnx)")
+    ap.add_argument("--pieces", type=int, default=0,
+                    help="isolated stools, low tables, boxy armchairs, child-scale templates (PIECE_SEED..)")
+    ap.add_argument("--model", default=MODEL, help="the furniture network whose probabilities the gate reads")
+    ap.add_argument("--out", default=None, help="gate file (default: beside --model)")
     args = ap.parse_args(argv)
     from sklearn.ensemble import HistGradientBoostingClassifier
 
     from scan_to_cad.training.train_detail import export_trees
 
-    train = rows_for(range(args.seed, args.seed + args.rooms), args.cache)
-    val = rows_for(range(args.val_seed, args.val_seed + args.val_rooms), args.cache)
-    if args.objects:  # isolated upholstered furniture and blocks, three quarters for training
-        n_train = args.objects * 3 // 4
-        obj_train = rows_for(range(OBJECT_SEED, OBJECT_SEED + n_train), args.cache, objects=True)
-        obj_val = rows_for(range(OBJECT_SEED + n_train, OBJECT_SEED + args.objects), args.cache, objects=True)
-        train = {k: np.concatenate([train[k], obj_train[k]]) for k in train}
-        val = {k: np.concatenate([val[k], obj_val[k]]) for k in val}
+    model_path = os.path.abspath(args.model)
+    train = rows_for(range(args.seed, args.seed + args.rooms), args.cache, model_path=model_path)
+    val = rows_for(range(args.val_seed, args.val_seed + args.val_rooms), args.cache, model_path=model_path)
+    for n, first, objects in ((args.objects, OBJECT_SEED, True), (args.pieces, PIECE_SEED, "pieces")):
+        if n:  # isolated objects, three quarters for training
+            n_train = n * 3 // 4
+            o_train = rows_for(range(first, first + n_train), args.cache, objects=objects, model_path=model_path)
+            o_val = rows_for(range(first + n_train, first + n), args.cache, objects=objects, model_path=model_path)
+            train = {k: np.concatenate([train[k], o_train[k]]) for k in train}
+            val = {k: np.concatenate([val[k], o_val[k]]) for k in val}
     t = time.perf_counter()
     clf = HistGradientBoostingClassifier(**HPARAMS).fit(train["X"], train["y"])
     fit_s = time.perf_counter() - t
@@ -237,7 +324,6 @@ def main(argv=None) -> int:
         m = val["kind"][fva] == kind
         group_val[f"{kind}_right"] = float(np.mean((pg[m] >= 0.5) == want[m]))
     print("val group", json.dumps(group_val))
-    model_path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "onnx", "furniture.onnx")
     out = args.out or gate_mod.gate_path(model_path)
     meta = {"format": gate_mod.FORMAT, "model": os.path.basename(model_path),
             "model_sha256": model_sha256(model_path), "features": list(gate_mod.FEATURE_NAMES),
@@ -246,6 +332,7 @@ def main(argv=None) -> int:
             "training": {"classifier": "sklearn HistGradientBoostingClassifier", "hparams": HPARAMS,
                          "train_seeds": [args.seed, args.seed + args.rooms],
                          "object_seeds": [OBJECT_SEED, OBJECT_SEED + args.objects],
+                         "piece_seeds": [PIECE_SEED, PIECE_SEED + args.pieces],
                          "val_seeds": [args.val_seed, args.val_seed + args.val_rooms],
                          "label_share": LABEL_SHARE, "fit_s": round(fit_s, 2), "train": tr, "val": va,
                          "max_abs_diff_numpy_vs_sklearn": diff, "group_val": group_val,
