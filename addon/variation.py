@@ -550,8 +550,7 @@ def stool(rng: np.random.Generator, kind: str = "stool") -> tuple[np.ndarray, np
         d = max(size, rng.uniform(0.3, 0.42))
         w, pt = size / 2, rng.uniform(0.015, 0.03)
         parts = [_box([-w, -d / 2 + 0.12, h - th], [w, d / 2, h])]  # the top step, set back
-        parts += [_box([sx * w - (pt if sx > 0 else 0.0), -d / 2, 0.0], [sx * w + (0.0 if sx > 0 else pt), d / 2, h - th])
-                  for sx in (-1, 1)]
+        parts += [_box([-w, -d / 2, 0.0], [-w + pt, d / 2, h - th]), _box([w - pt, -d / 2, 0.0], [w, d / 2, h - th])]
         zs = rng.uniform(0.4, 0.55) * h
         parts.append(_box([-w + pt, -d / 2, zs - th], [w - pt, -d / 2 + 0.15, zs]))  # the lower step
         return _merge(parts)
@@ -661,7 +660,8 @@ def boxy_armchair(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     parts += [_box([xa, y0, foot], [xb, y1, arm_top]) for xa, xb in ((x0, x0 + arm_w), (x1 - arm_w, x1))]
     if foot:
         s = rng.uniform(0.02, 0.04)
-        parts += [_box([x - s, y - s, 0.0], [x + s, y + s, foot]) for x in (x0 + 0.05, x1 - 0.05) for y in (y0 + 0.05, y1 - 0.05)]
+        parts += [_box([x - s, y - s, 0.0], [x + s, y + s, foot])
+                  for x in (x0 + 0.05, x1 - 0.05) for y in (y0 + 0.05, y1 - 0.05)]
     return _merge(parts)
 
 

@@ -132,13 +132,15 @@ def test_piece_scenes_are_seeded_and_labelled(ev):
     for seed in range(tg.PIECE_SEED, tg.PIECE_SEED + 12):
         pts, on_object, furniture, group, kind = tg.piece_scene(seed, ev, reg)
         again = tg.piece_scene(seed, ev, reg)
-        assert np.array_equal(pts, again[0]) and np.array_equal(on_object, again[1]) and again[2:] == (furniture, group, kind)
+        assert np.array_equal(pts, again[0]) and np.array_equal(on_object, again[1])
+        assert again[2:] == (furniture, group, kind)
         assert pts.shape == (len(on_object), 3) and 200 < int(on_object.sum()) < len(on_object)
         assert (kind == "object") == (not furniture) and (group == "") == (not furniture)
         if kind in variation.GATE_PIECES:
             assert group == variation.GATE_PIECES[kind]
         obj = pts[on_object == 1]
-        assert obj[:, 2].min() > -0.05 and obj[:, 2].max() < (0.81 if kind == "child" else 1.0)  # child-scale: at most 0.8 x 1 m
+        assert obj[:, 2].min() > -0.05
+        assert obj[:, 2].max() < (0.81 if kind == "child" else 1.0)  # child-scale: at most 0.8 x 1 m
         kinds[kind] = group
     assert len(kinds) >= 4, kinds
     assert set(kinds) <= set(tg.PIECE_KINDS) | {"object"} and set(tg.PIECE_KINDS[:-1]) == set(variation.GATE_PIECES)
