@@ -114,7 +114,6 @@ class SCAN2CAD_OT_import_scan(bpy.types.Operator, ImportHelper):
             self.report({"WARNING"} if done else {"ERROR"}, e)
         return {"FINISHED"} if done else {"CANCELLED"}
 
-
     def modal(self, context, event):
         if event.type == "Z" and (event.ctrl or event.oskey):
             return {"RUNNING_MODAL"}  # no undo while running: it would free the objects made so far
