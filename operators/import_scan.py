@@ -258,9 +258,11 @@ class ImportRun:
     def _stop(self, context, message: str | None) -> str:
         """Cancelled: what this run made is removed; the worker, told to stop, ends by itself."""
         self._end(context)
-        doomed = [i for k in _IMPORT_KINDS for i in getattr(bpy.data, k) if i.as_pointer() in self.made]
-        if doomed:  # looked up again: the user may have deleted some while it ran
-            bpy.data.batch_remove(doomed)
+        for kinds in (_IMPORT_KINDS[:-1], _IMPORT_KINDS[-1:]):  # the node group last, where nothing else uses it
+            doomed = [i for k in kinds for i in getattr(bpy.data, k)  # looked up: the user may have deleted some
+                      if i.as_pointer() in self.made and (k != "node_groups" or i.users == 0)]
+            if doomed:
+                bpy.data.batch_remove(doomed)
         self.made, self.objects = set(), []
         if message:
             self.report({"INFO"}, message)

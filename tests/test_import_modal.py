@@ -114,6 +114,27 @@ def test_esc_removes_what_the_run_made(tmp_path):
     assert scene_snapshot() == before
 
 
+def test_esc_keeps_what_the_user_imported_meanwhile(tmp_path):
+    """The points node group the run made stays where an object the user imported while the run
+    went on uses it."""
+    paths = [_ply(tmp_path / "a.ply", 3000, 1), _ply(tmp_path / "b.ply", 3000, 2)]
+    run = import_scan.ImportRun(paths, OPTIONS).start(bpy.context)
+    while run.index == 0:
+        run.step(bpy.context)
+    mine = jobs.import_scan(_ply(tmp_path / "mine.ply", 500, 3))  # the UI stays usable
+    run.cancel(bpy.context)
+    assert run.step(bpy.context) == "CANCELLED"
+    assert sorted(o.name for o in bpy.data.objects) == ["mine"]
+    group = mine.modifiers[0].node_group
+    assert group is not None and group.name in bpy.data.node_groups
+    assert _evaluated_points(mine) == 500
+
+
+def _evaluated_points(obj) -> int:
+    geom = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).evaluated_geometry()
+    return len(geom.pointcloud.points) if geom.pointcloud else 0
+
+
 def test_the_reader_stops_at_the_next_block_once_cancelled(tmp_path, monkeypatch):
     """Esc reaches a text body's reader between blocks: its worker ends with Cancelled, the rest
     of the file unread."""
