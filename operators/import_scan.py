@@ -193,7 +193,7 @@ class ImportRun:
         context.window_manager.progress_update(int(100 * self.fraction))
         if context.workspace is not None:
             many = f" (file {self.index + 1} of {len(self.paths)})" if len(self.paths) > 1 else ""
-            text = text or self.worker.text
+            text = text or f"{self.worker.text}, {self.worker.seconds:.0f} s"  # moves where the bar cannot (LAS, E57)
             context.workspace.status_text_set(f"Scan to CAD: {text}{many}  (Esc to cancel)")
 
     def cancel(self, context) -> None:
