@@ -51,9 +51,18 @@ for key, path in (("laz", laz), ("e57", e57)):  # lazrs and pye57 from the wheel
     ok = sorted(bpy.ops.scan_to_cad.import_scan(filepath=path))
     obj = bpy.context.view_layer.objects.active
     result[key] = [ok, obj["s2c_format"], len(obj.data.vertices), obj.data.color_attributes[0].data[0].color[:3]]
+import importlib  # noqa: E402
+result["missing"] = []  # every module and name the add-on's sources import, from the slimmed wheels
+for entry in json.loads(sys.argv[6]):
+    module, _, attr = entry.partition(":")
+    try:
+        getattr(importlib.import_module(module), attr) if attr else importlib.import_module(module)
+    except (ImportError, AttributeError) as exc:
+        result["missing"].append(f"{entry}: {exc}")
 import lzf  # noqa: E402  python-neo-lzf, the compressed-PCD decoder
 result["modules"] = {m: getattr(sys.modules[m], "__file__", None) or "" for m in
-                     ("open3d", "scipy", "onnxruntime", "threadpoolctl", "numpy", "lazrs", "pye57", "lzf")}
+                     ("open3d", "scipy", "onnxruntime", "threadpoolctl", "numpy", "lazrs", "pye57", "lzf",
+                      "dash", "plotly")}
 print("RESULT " + json.dumps(result))
 """
 
@@ -111,8 +120,11 @@ def test_linux_zip_installs_enables_and_reconstructs_the_sample(tmp_path):
                PYTHONNOUSERSITE="1")
     glb = tmp_path / "room.glb"
     laz, e57, rgb = _laz_and_e57(tmp_path)
+    imports = sorted(build_extension.addon_imports())
+    assert {"open3d", "onnxruntime", "scipy:ndimage", "scipy.spatial:cKDTree", "scipy.optimize:least_squares"} \
+        <= set(imports)
     r = subprocess.run([sys.executable, "-S", "-c", INSTALL_SCRIPT, str(zip_path),
-                        os.path.join(REPO_ROOT, "samples", "room.ply"), str(glb), laz, e57],
+                        os.path.join(REPO_ROOT, "samples", "room.ply"), str(glb), laz, e57, json.dumps(imports)],
                        capture_output=True, text=True, env=env, timeout=900, cwd=str(tmp_path))
     lines = [line for line in r.stdout.splitlines() if line.startswith("RESULT ")]
     assert r.returncode == 0 and lines, r.stdout[-4000:] + r.stderr[-4000:]
@@ -129,8 +141,9 @@ def test_linux_zip_installs_enables_and_reconstructs_the_sample(tmp_path):
     for key in ("laz", "e57"):
         assert result[key][:3] == [["FINISHED"], key, 2000], result[key]
         assert result[key][3] == pytest.approx(rgb[key], abs=1e-5)
-    for mod in ("open3d", "scipy", "onnxruntime", "threadpoolctl", "lazrs", "pye57", "lzf"):  # from the zip's wheels
-        assert result["modules"][mod].startswith(os.path.join(installed, ".local")), result["modules"]
+    assert result["missing"] == []
+    for mod in ("open3d", "scipy", "onnxruntime", "threadpoolctl", "lazrs", "pye57", "lzf", "dash", "plotly"):
+        assert result["modules"][mod].startswith(os.path.join(installed, ".local")), result["modules"]  # the wheels'
     assert not result["modules"]["numpy"].startswith(installed)  # Blender's own
     print(f"build {t_build:.0f} s, install {result['install_s']:.0f} s, import + reconstruct "
           f"{result['reconstruct_s']:.0f} s, total {time.perf_counter() - t0:.0f} s")

@@ -5,6 +5,7 @@
     .venv/bin/python tools/build_extension.py --no-wheels           # one zip without wheels (tests, quick checks)
     .venv/bin/python tools/build_extension.py --update-manifest     # re-resolve the wheel list into the manifest
     .venv/bin/python tools/build_extension.py --check dist/*.zip    # check built zips (tags, Pythons, versions)
+    .venv/bin/python tools/build_extension.py --time-install a.zip b.zip  # Blender's install time of each, in turns
 
 Only the distributions the add-on imports at run time are bundled (RUNTIME, measured by
 running it: scikit-learn, joblib, IPython, jupyter and the rest of open3d's declared
@@ -48,17 +49,44 @@ DIST_ON_PLATFORM = {("open3d-cpu", "windows-x64"): "open3d", ("open3d-cpu", "mac
                     ("open3d-cpu", "macos-x64"): "open3d"}
 SHIPPED_BY_BLENDER = ("numpy",)
 #: Paths (regular expressions from the start) of a distribution's wheels the add-on never
-#: loads, left out of the zips: open3d's GUI resources (26 MB; no window is opened) and its
-#: TensorFlow / PyTorch ops (open3d.ml), scipy's test suites (4.6 MB per wheel).
-_OPEN3D_SLIM = (r"open3d/resources/", r"open3d/open3d_tf_ops\.", r"open3d/open3d_torch_ops\.", r"open3d/ml/tf/")
-SLIM = {"open3d": _OPEN3D_SLIM, "open3d_cpu": _OPEN3D_SLIM, "scipy": (r"scipy/(.+/)?tests/",)}
+#: loads, left out of the zips: open3d's GUI resources (26 MB; no window is opened), its
+#: TensorFlow / PyTorch ops (open3d.ml) and notebook extensions; onnxruntime's C-API library
+#: (13 MB deflated on Linux: the Python module links its own copy, neither the .so, the .pyd
+#: nor the macOS .so names it) and its model tools; scipy's test suites (4.6 MB per wheel)
+#: and the subpackages no module of the ones we use imports, even lazily (checked by
+#: tests/tools/test_build_extension.py); dash's and plotly's JavaScript bundles (14 MB,
+#: served to a browser only; `import open3d` loads their Python).
+_OPEN3D_SLIM = (r"open3d/resources/", r"open3d/open3d_tf_ops\.", r"open3d/open3d_torch_ops\.", r"open3d/ml/tf/",
+                r"open3d/examples/", r"open3d/(lab|nb)extension/", r"open3d(_cpu)?-[\d.]+\.data/")
+SCIPY_UNUSED = ("cluster", "datasets", "differentiate", "fftpack", "io", "misc", "odr")
+SLIM = {"open3d": _OPEN3D_SLIM, "open3d_cpu": _OPEN3D_SLIM,
+        "onnxruntime": (r"onnxruntime/capi/(libonnxruntime\.so\.[\d.]+|libonnxruntime\.[\d.]+dylib|onnxruntime\.dll)$",
+                        r"onnxruntime/(transformers|quantization|tools)/"),
+        "scipy": (r"scipy/(.+/)?tests/", r"scipy/(" + "|".join(SCIPY_UNUSED) + r")/"),
+        "dash": (r"dash/.+\.js(\.map)?$",),
+        "plotly": (r"plotly/.+\.js$", r"plotly/labextension/", r"plotly-[\d.]+\.data/")}
 #: Files never loaded at run time, which may differ between the wheels that fuse_wheels fuses
-#: (the first one's is kept): type stubs and software bills of materials.
-NEVER_LOADED = (".pyi",)
+#: (the first one's is kept): type stubs, software bills of materials, delvewheel's log.
+NEVER_LOADED = (".pyi", ".dist-info/DELVEWHEEL")
 NEVER_LOADED_DIRS = (".dist-info/sboms/",)
+#: Loaded files that may differ between fused wheels, the first one's kept: scipy's build
+#: information (the build machine's paths and Python, shown by scipy.show_config() only).
+MAY_DIFFER = {"scipy": (r"scipy/__config__\.py$",)}
+#: Members of at least this many bytes are stored LZMA-compressed in the wheels we write
+#: (Blender extracts wheels with Python's zipfile, which reads ZIP_LZMA; RECORD's hashes are
+#: of the uncompressed files, so they stay valid): 30-45 % smaller than deflate on the
+#: shared libraries (docs/tuning.md, "Zip size").
+LZMA_MIN_BYTES = 64 * 1024
+#: xz's preset of those members: 1 compresses about 5x faster than the default 6 for some 10 %
+#: more bytes (onnxruntime's library, 12 MB: deflate 4.39 MB, preset 1 3.52 MB in 2.5 s,
+#: preset 6 3.20 MB in 11.8 s of CPU); the first build compresses about 1 GB.
+LZMA_PRESET = 1
+#: ELF libraries that carry DWARF debug sections are shipped without them (objcopy
+#: --strip-debug; pye57's Linux libraries: 34 MB -> 2.2 MB and 27 MB -> 5.6 MB).
+STRIP_DEBUG = True
 # The wheels fuse_wheels makes, in a folder named by the rules that made them.
 FUSED_DIR = os.path.join(WHEEL_DIR, "fused-" + __import__("hashlib").sha256(
-    repr((SLIM, NEVER_LOADED, NEVER_LOADED_DIRS)).encode()).hexdigest()[:8])
+    repr((SLIM, NEVER_LOADED, NEVER_LOADED_DIRS, MAY_DIFFER, LZMA_MIN_BYTES, LZMA_PRESET, STRIP_DEBUG)).encode()).hexdigest()[:8])
 #: The Python of each Blender release the manifest allows (blender_version_min to
 #: blender_version_max, exclusive).
 PYTHON_OF_BLENDER = {(5, 0): "3.11", (5, 1): "3.13", (5, 2): "3.13", (5, 3): "3.13"}
@@ -152,6 +180,29 @@ def resolve_wheels(versions: dict[str, str] | None = None) -> tuple[dict[str, li
         else:
             found[platform] = sorted(names, key=str.lower)
     return found, missing
+
+
+def addon_imports() -> set[str]:
+    """What the packaged sources import from outside the standard library (anywhere, functions
+    too), as "module" (import module) and "module:name" (from module import name): what the
+    zip's wheels (or Blender) must provide."""
+    import ast
+
+    found = set()
+    for top in ("addon", "operators", "cli.py", "__init__.py", "__main__.py"):
+        path = os.path.join(ROOT, top)
+        files = [path] if path.endswith(".py") else [os.path.join(d, f) for d, _, fs in os.walk(path)
+                                                     for f in fs if f.endswith(".py")]
+        for f in files:
+            with open(f, encoding="utf-8") as fh:
+                tree = ast.parse(fh.read())
+            for node in ast.walk(tree):
+                if isinstance(node, ast.Import):
+                    found |= {a.name for a in node.names}
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    found |= {f"{node.module}:{a.name}" for a in node.names}
+    return {m for m in found if m.split(".")[0].split(":")[0] not in sys.stdlib_module_names
+            and not m.startswith("__future__")}
 
 
 # ---------------------------------------------------------------- wheel tags
@@ -382,13 +433,81 @@ def _copy_raw(src: zipfile.ZipFile, info: zipfile.ZipInfo, dst: zipfile.ZipFile)
     dst._didModify = True
 
 
-def write_wheel(out: str, sources: list[str], tags: list[str]) -> None:
-    """Write the wheel `out` holding the files of `sources` (the first one's where a path is in
-    several; copied compressed as they are), less SLIM's, with WHEEL's Tag lines set to
-    `tags` and RECORD rewritten from the sources' RECORDs."""
+def _write_lzma(dst: zipfile.ZipFile, info: zipfile.ZipInfo, data: bytes, preset: int) -> None:
+    """Append `data` to `dst` as a ZIP_LZMA member like `info` (name, date, attributes),
+    compressed with xz's `preset` (zipfile itself always uses 6); zipfile reads it back."""
+    import lzma
+    import struct
+    import zlib
+
+    props = lzma._encode_filter_properties({"id": lzma.FILTER_LZMA1, "preset": preset})
+    comp = lzma.LZMACompressor(lzma.FORMAT_RAW, filters=[{"id": lzma.FILTER_LZMA1, "preset": preset}])
+    payload = struct.pack("<BBH", 9, 4, len(props)) + props + comp.compress(data) + comp.flush()
+    zi = zipfile.ZipInfo(info.filename, date_time=info.date_time)
+    zi.external_attr, zi.create_system = info.external_attr, info.create_system
+    zi.compress_type = zipfile.ZIP_LZMA
+    zi.flag_bits |= 0x02  # the stream ends with an end-of-payload marker (as zipfile writes it)
+    zi.CRC, zi.file_size, zi.compress_size = zlib.crc32(data), len(data), len(payload)
+    dst.fp.seek(dst.start_dir)
+    zi.header_offset = dst.fp.tell()
+    dst.fp.write(zi.FileHeader())
+    dst.fp.write(payload)
+    dst.start_dir = dst.fp.tell()
+    dst.filelist.append(zi)
+    dst.NameToInfo[zi.filename] = zi
+    dst._didModify = True
+
+
+def _hash_row(data: bytes) -> str:
+    """RECORD's "sha256=...,size" of `data`."""
     import base64
     import hashlib
 
+    digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+    return f"sha256={digest},{len(data)}"
+
+
+def elf_debug_bytes(data: bytes) -> int:
+    """Bytes of DWARF sections (.debug_*) in a 64-bit little-endian ELF file; 0 for anything else."""
+    import struct
+
+    if data[:6] != b"\x7fELF\x02\x01" or len(data) < 64:
+        return 0
+    shoff, = struct.unpack_from("<Q", data, 0x28)
+    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", data, 0x3A)
+    if not shoff or shstrndx >= shnum or shoff + shnum * shentsize > len(data):
+        return 0
+    sections = [struct.unpack_from("<IIQQQQ", data, shoff + i * shentsize) for i in range(shnum)]
+    names = sections[shstrndx][4]
+    total = 0
+    for name, kind, _, _, _, size in sections:
+        if kind != 8 and data[names + name:names + name + 7] == b".debug_":  # 8: SHT_NOBITS, no bytes in the file
+            total += size
+    return total
+
+
+def strip_debug(data: bytes) -> bytes:
+    """`data` (an ELF library) without its debug sections (objcopy --strip-debug: code,
+    symbols for linking and RPATH unchanged)."""
+    objcopy = shutil.which("objcopy")
+    if objcopy is None:
+        raise SystemExit("objcopy (GNU binutils) is needed to strip the debug sections of the Linux wheels' "
+                         "libraries; install binutils")
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = os.path.join(tmp, "in"), os.path.join(tmp, "out")
+        with open(src, "wb") as f:
+            f.write(data)
+        subprocess.run([objcopy, "--strip-debug", src, dst], check=True)
+        with open(dst, "rb") as f:
+            return f.read()
+
+
+def write_wheel(out: str, sources: list[str], tags: list[str] | None) -> None:
+    """Write the wheel `out` holding the files of `sources` (the first one's where a path is in
+    several), less SLIM's, with WHEEL's Tag lines set to `tags` (None: kept) and RECORD
+    rewritten from the sources' RECORDs. Members of LZMA_MIN_BYTES or more are stored
+    LZMA-compressed (ELF debug sections stripped first), the others copied compressed as
+    they are."""
     dist = parse_wheel(os.path.basename(sources[0]))[0].lower()
     opened = {src: zipfile.ZipFile(src) for src in sources}
     files: dict[str, tuple[str, zipfile.ZipInfo]] = {}
@@ -402,21 +521,26 @@ def write_wheel(out: str, sources: list[str], tags: list[str]) -> None:
                     hashes[info.filename] = rows[info.filename]
     wheel_meta, record = _dist_info_file(files, "WHEEL"), _dist_info_file(files, "RECORD")
     lines = [ln for ln in opened[files[wheel_meta][0]].read(wheel_meta).decode("utf-8").splitlines()
-             if ln.strip() and not ln.startswith("Tag:")]  # a blank line would end the header block
+             if ln.strip() and (tags is None or not ln.startswith("Tag:"))]  # a blank line would end the header block
     tmp = out + ".part"
     try:
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
             for name, (src, info) in files.items():
-                if name not in (wheel_meta, record):
-                    if name not in hashes:  # a file its RECORD does not hash
-                        data = opened[src].read(name)
-                        digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
-                        hashes[name] = f"sha256={digest},{len(data)}"
+                if name in (wheel_meta, record):
+                    continue
+                if info.file_size >= LZMA_MIN_BYTES:
+                    data = opened[src].read(name)
+                    if STRIP_DEBUG and elf_debug_bytes(data):
+                        data = strip_debug(data)
+                        hashes[name] = _hash_row(data)
+                    _write_lzma(z, info, data, LZMA_PRESET)
+                else:
                     _copy_raw(opened[src], info, z)
-            data = ("\n".join(lines + [f"Tag: {tag}" for tag in tags]) + "\n").encode("utf-8")
+                if name not in hashes:  # a file its RECORD does not hash
+                    hashes[name] = _hash_row(opened[src].read(name))
+            data = ("\n".join(lines + [f"Tag: {tag}" for tag in tags or ()]) + "\n").encode("utf-8")
             z.writestr(wheel_meta, data)
-            digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
-            hashes[wheel_meta] = f"sha256={digest},{len(data)}"
+            hashes[wheel_meta] = _hash_row(data)
             rows = [f"{n},{hashes[n]}" for n in files if n != record]
             z.writestr(record, "\n".join(rows + [f"{record},,"]) + "\n")
     finally:
@@ -426,9 +550,10 @@ def write_wheel(out: str, sources: list[str], tags: list[str]) -> None:
 
 
 def _may_differ(name: str, dist: str) -> bool:
-    """Whether a path two fused wheels share may hold other bytes in each (never loaded, or rewritten)."""
+    """Whether a path two fused wheels share may hold other bytes in each (never loaded,
+    rewritten, or MAY_DIFFER's)."""
     return (name.endswith(("/RECORD", "/WHEEL") + NEVER_LOADED) or _slimmed(name, dist)
-            or any(d in name for d in NEVER_LOADED_DIRS))
+            or any(d in name for d in NEVER_LOADED_DIRS) or any(re.match(p, name) for p in MAY_DIFFER.get(dist, ())))
 
 
 def _slimmed(name: str, dist: str) -> bool:
@@ -436,12 +561,13 @@ def _slimmed(name: str, dist: str) -> bool:
 
 
 def fuse_wheels(wheels: list[str], folder: str = FUSED_DIR) -> list[str]:
-    """The wheels to ship (file names in `folder` or WHEEL_DIR): one wheel for every Python
-    where the wheels of one distribution, version and platform tag hold the same bytes under
-    every path they share that is loaded (their compiled modules carry the Python in their names, so
-    open3d's 70 MB library and the GUI-free rest are shipped once, not once per Python),
-    tagged cp311.cp313 (PEP 425 compressed tags, read by Blender as both); SLIM's files left
-    out (of every wheel of its distributions). Made once into `folder`."""
+    """The wheels to ship (paths in `folder`): one wheel for every Python where the wheels of
+    one distribution, version and platform tag hold the same bytes under every path they
+    share that is loaded, MAY_DIFFER's aside (their compiled modules carry the Python in their
+    names, so open3d's 70 MB library, scipy's OpenBLAS and the GUI-free rest are shipped
+    once, not once per Python), tagged cp311.cp313 (PEP 425 compressed tags, read by Blender
+    as both); every wheel rewritten by write_wheel (SLIM's files left out, large members
+    LZMA-compressed, debug sections stripped). Made once into `folder`."""
     groups: dict[tuple, list[str]] = {}
     for w in wheels:
         dist, version, py, abi, plat = parse_wheel(os.path.basename(w))
@@ -461,15 +587,18 @@ def fuse_wheels(wheels: list[str], folder: str = FUSED_DIR) -> list[str]:
                     fusable = False
         if fusable:
             out.append(_rewrite(folder, names, paths, plat))
-        elif dist in SLIM:
+        else:  # every wheel is rewritten: SLIM, LZMA and the debug strip apply to it too
             out += [_rewrite(folder, [n], [p], plat) for n, p in zip(names, paths)]
-        else:
-            out += paths
     return out
 
 
 def _rewrite(folder: str, names: list[str], paths: list[str], plat: str) -> str:
     """The wheel of `paths` (several: fused) less SLIM's files in `folder`, made once."""
+    if len(names) == 1:  # one wheel: its name and Tag lines kept
+        name = os.path.join(folder, names[0])
+        if not os.path.isfile(name):
+            write_wheel(name, paths, None)
+        return name
     pys, abis = [parse_wheel(n)[2] for n in names], [parse_wheel(n)[3] for n in names]
     dist, version = parse_wheel(names[0])[:2]
     name = os.path.join(folder, f"{dist}-{version}-{'.'.join(pys)}-{'.'.join(abis)}-{plat}.whl")
@@ -553,6 +682,28 @@ def build_without_wheels(output: str) -> str:
     return output
 
 
+_INSTALL_TIMER = r"""
+import sys, time
+import bpy
+t = time.perf_counter()
+ok = bpy.ops.extensions.package_install_files(repo="user_default", filepath=sys.argv[1], enable_on_install=False)
+print("SECONDS", time.perf_counter() - t, sorted(ok))
+"""
+
+
+def time_install(path: str) -> float:
+    """Seconds Blender's own installer (package_install_files, the zip and the wheels for this
+    Python unpacked) takes on `path`, into a fresh temporary user repository."""
+    with tempfile.TemporaryDirectory() as user:
+        env = dict(os.environ, BLENDER_USER_RESOURCES=user)
+        r = subprocess.run([sys.executable, "-c", _INSTALL_TIMER, os.path.abspath(path)], capture_output=True,
+                           text=True, env=env, cwd=user)
+    line = next((ln for ln in r.stdout.splitlines() if ln.startswith("SECONDS ")), None)
+    if r.returncode != 0 or line is None or not line.endswith("['FINISHED']"):
+        raise SystemExit(f"installing {path} failed:\n{r.stdout[-2000:]}{r.stderr[-2000:]}")
+    return float(line.split()[1])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("-o", "--output", default=None,
@@ -563,7 +714,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--update-manifest", action="store_true",
                     help="resolve the wheel list from .venv's versions and write it into the manifest")
     ap.add_argument("--check", nargs="+", metavar="ZIP", help="check built zips and exit")
+    ap.add_argument("--time-install", nargs="+", metavar="ZIP",
+                    help="time Blender's installer on each zip, in turns (--rounds), and exit")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of --time-install (default 2)")
     args = ap.parse_args(argv)
+    if args.time_install:
+        times: dict[str, list[float]] = {p: [] for p in args.time_install}
+        for _ in range(args.rounds):
+            for path in args.time_install:  # in turns, so a change of load hits each zip alike
+                times[path].append(time_install(path))
+                print(f"{path}: {times[path][-1]:.1f} s (load {os.getloadavg()[0]:.1f})", flush=True)
+        for path, ts in times.items():
+            print(f"{path}: {os.path.getsize(path) / 1e6:.1f} MB, install min {min(ts):.1f} s of {len(ts)}")
+        return 0
     if args.check:
         bad = 0
         for path in args.check:

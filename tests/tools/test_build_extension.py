@@ -144,20 +144,13 @@ def test_blender_versions_and_pythons_agree():
     assert problems and "blender_version_max" in problems[0]
 
 
+def _third_party_module_paths() -> set[str]:
+    return build_extension.addon_imports()
+
+
 def _third_party_imports() -> set[str]:
     """Top-level modules the add-on's own code imports (the packaged sources), stdlib left out."""
-    found = set()
-    for top in ("addon", "operators", "cli.py", "__init__.py", "__main__.py"):
-        path = os.path.join(REPO_ROOT, top)
-        files = [path] if path.endswith(".py") else [os.path.join(d, f) for d, _, fs in os.walk(path)
-                                                     for f in fs if f.endswith(".py")]
-        for f in files:
-            for node in ast.walk(ast.parse(open(f, encoding="utf-8").read())):
-                if isinstance(node, ast.Import):
-                    found |= {a.name.split(".")[0] for a in node.names}
-                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                    found.add(node.module.split(".")[0])
-    return {m for m in found if m not in sys.stdlib_module_names and m != "__future__"}
+    return {m.split(":")[0].split(".")[0] for m in _third_party_module_paths()}
 
 
 def test_the_wheels_cover_every_import_of_the_add_on():
@@ -193,27 +186,44 @@ def test_fuse_wheels_ships_shared_bytes_once_for_both_pythons(tmp_path, monkeypa
     src, out = tmp_path / "wheels", tmp_path / "fused"
     src.mkdir()
     monkeypatch.setattr(build_extension, "WHEEL_DIR", str(src))
-    lib = "a big shared library" * 100
+    lib = "".join(f"symbol_{i} " for i in range(20000))  # over LZMA_MIN_BYTES: stored LZMA-compressed
+    assert len(lib) >= build_extension.LZMA_MIN_BYTES
     for py in ("cp311", "cp313"):
         _wheel(src, f"open3d-1.0-{py}-{py}-win_amd64.whl",
                {"open3d/lib.dll": lib, f"open3d/pybind.{py}-win_amd64.pyd": py, "open3d/__init__.pyi": py,
                 "open3d/resources/gui.ktx": "gui", "open3d/__init__.py": "x = 1\n"})
         _wheel(src, f"other-1.0-{py}-{py}-win_amd64.whl", {"other/__init__.py": f"v = '{py}'\n"})
-    _wheel(src, "pure-1.0-py3-none-any.whl", {"pure/__init__.py": ""})
-    _wheel(src, "scipy-1.0-cp311-cp311-win_amd64.whl", {"scipy/__init__.py": "", "scipy/special/tests/t.py": ""})
+        # scipy's build information differs per Python, the rest is the same: fused
+        _wheel(src, f"scipy-1.0-{py}-{py}-win_amd64.whl",
+               {"scipy/__init__.py": "", "scipy/__config__.py": f"python = '{py}'\n", "scipy/special/tests/t.py": "",
+                "scipy/odr/__init__.py": "", f"scipy/_lib/_x.{py}-win_amd64.pyd": py})
+    _wheel(src, "pure-1.0-py2.py3-none-any.whl", {"pure/__init__.py": ""})
+    _wheel(src, "dash-1.0-py3-none-any.whl", {"dash/__init__.py": "", "dash/dcc/bundle.js": "js", "dash/dcc/b.js.map": "m",
+                                              "dash/dcc/package-info.json": "{}"})
     names = sorted(os.listdir(src))
     got = sorted(os.path.basename(p) for p in build_extension.fuse_wheels(names, str(out)))
-    # open3d fused (stubs may differ, GUI resources dropped); `other` differs in loaded code: kept apart
-    assert got == ["open3d-1.0-cp311.cp313-cp311.cp313-win_amd64.whl", "other-1.0-cp311-cp311-win_amd64.whl",
-                   "other-1.0-cp313-cp313-win_amd64.whl", "pure-1.0-py3-none-any.whl",
-                   "scipy-1.0-cp311-cp311-win_amd64.whl"]
-    with zipfile.ZipFile(out / "scipy-1.0-cp311-cp311-win_amd64.whl") as z:  # its test suite left out
-        assert "scipy/__init__.py" in z.namelist() and not any("/tests/" in n for n in z.namelist())
-    with zipfile.ZipFile(out / got[0]) as z:
+    # open3d and scipy fused (stubs and scipy's __config__.py may differ, GUI resources dropped);
+    # `other` differs in loaded code: kept apart; single wheels keep their names
+    assert got == ["dash-1.0-py3-none-any.whl", "open3d-1.0-cp311.cp313-cp311.cp313-win_amd64.whl",
+                   "other-1.0-cp311-cp311-win_amd64.whl", "other-1.0-cp313-cp313-win_amd64.whl",
+                   "pure-1.0-py2.py3-none-any.whl", "scipy-1.0-cp311.cp313-cp311.cp313-win_amd64.whl"]
+    with zipfile.ZipFile(out / "scipy-1.0-cp311.cp313-cp311.cp313-win_amd64.whl") as z:  # tests, unused subpackages out
+        assert set(z.namelist()) >= {"scipy/__init__.py", "scipy/_lib/_x.cp311-win_amd64.pyd",
+                                     "scipy/_lib/_x.cp313-win_amd64.pyd"}
+        assert not any("/tests/" in n or n.startswith("scipy/odr/") for n in z.namelist())
+        assert z.read("scipy/__config__.py") == b"python = 'cp311'\n"  # the first one's
+    with zipfile.ZipFile(out / "dash-1.0-py3-none-any.whl") as z:  # JavaScript bundles out, the rest kept
+        assert sorted(n for n in z.namelist() if n.startswith("dash/")) == ["dash/__init__.py",
+                                                                            "dash/dcc/package-info.json"]
+    with zipfile.ZipFile(out / "pure-1.0-py2.py3-none-any.whl") as z:
+        assert "Tag: py2.py3-none-any" in z.read("pure-1.0.dist-info/WHEEL").decode()
+    with zipfile.ZipFile(out / got[1]) as z:
         files = set(z.namelist())
         assert {"open3d/lib.dll", "open3d/pybind.cp311-win_amd64.pyd", "open3d/pybind.cp313-win_amd64.pyd"} <= files
         assert not any(n.startswith("open3d/resources/") for n in files)
         assert z.read("open3d/lib.dll").decode() == lib
+        kinds = {i.filename: i.compress_type for i in z.infolist()}
+        assert kinds["open3d/lib.dll"] == zipfile.ZIP_LZMA and kinds["open3d/__init__.py"] == zipfile.ZIP_DEFLATED
         wheel = z.read("open3d-1.0.dist-info/WHEEL").decode()
         assert "Tag: cp311-cp311-win_amd64" in wheel and "Tag: cp313-cp313-win_amd64" in wheel
         rows = dict(r.split(",", 1) for r in z.read("open3d-1.0.dist-info/RECORD").decode().splitlines())
@@ -224,3 +234,102 @@ def test_fuse_wheels_ships_shared_bytes_once_for_both_pythons(tmp_path, monkeypa
             assert rows[name] == f"sha256={digest},{len(data)}"
     for py in ("3.11", "3.13"):
         assert build_extension.wheel_runs_on_python("cp311.cp313", "cp311.cp313", py)
+
+
+def test_strip_debug_keeps_a_library_that_loads():
+    import ctypes
+    import glob
+
+    import pye57
+
+    (path,) = glob.glob(os.path.join(os.path.dirname(os.path.dirname(pye57.__file__)), "pye57.libs", "libxerces-c*.so"))
+    data = open(path, "rb").read()
+    assert build_extension.elf_debug_bytes(data) > len(data) // 2  # pye57's Linux libraries ship their DWARF
+    stripped = build_extension.strip_debug(data)
+    assert build_extension.elf_debug_bytes(stripped) == 0 and len(stripped) < len(data) // 3
+    assert build_extension.elf_debug_bytes(b"MZ not an ELF file" * 10) == 0
+    lib = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"s2c-stripped-{os.getpid()}.so")
+    try:
+        with open(lib, "wb") as f:
+            f.write(stripped)
+        ctypes.CDLL(lib)  # still a library the loader takes
+    finally:
+        os.remove(lib)
+
+
+def _scipy_references(folder: str) -> dict[str, set[str]]:
+    """{scipy subpackage: the subpackages its modules import anywhere (functions too, relative
+    imports resolved) or its compiled modules name}, of an installed scipy."""
+    import re
+
+    from_import = re.compile(r"^[ \t]*from[ \t]+([\w.]+)[ \t]+import[ \t]+(\([^)]*\)|[^#\n]+)", re.M)
+    plain_import = re.compile(r"^[ \t]*import[ \t]+([^#\n]+)", re.M)
+    refs: dict[str, set[str]] = {}
+    for d, _, fs in os.walk(folder):
+        rel = os.path.relpath(d, os.path.dirname(folder)).split(os.sep)
+        if len(rel) < 2 or "tests" in rel:
+            continue
+        mine = refs.setdefault(rel[1], set())
+        for f in fs:
+            path = os.path.join(d, f)
+            if f.endswith(".py"):
+                text = open(path, encoding="utf-8", errors="replace").read()
+                mods = [m.strip().split()[0] for line in plain_import.findall(text) for m in line.split(",") if m.strip()]
+                for module, names in from_import.findall(text):
+                    dots = len(module) - len(module.lstrip("."))
+                    if not dots:
+                        mods.append(module)
+                        continue
+                    base = rel[:len(rel) - dots + 1]
+                    names = [n.strip().split()[0] for n in names.strip("()").split(",") if n.strip()]
+                    mods += [".".join(base + [module.lstrip(".") or n]) for n in names]
+                mine |= {m.split(".")[1] for m in mods if m.startswith("scipy.")}
+            elif f.endswith((".so", ".pyd")):
+                mine |= {m.decode() for m in re.findall(rb"scipy\.([A-Za-z_]+)", open(path, "rb").read())}
+    return refs
+
+
+def test_the_scipy_subpackages_left_out_are_imported_by_none_we_keep():
+    import scipy
+
+    folder = os.path.dirname(scipy.__file__)
+    refs = _scipy_references(folder)
+    unused = set(build_extension.SCIPY_UNUSED)
+    assert unused < set(refs) and not unused & {"ndimage", "spatial", "sparse", "optimize", "linalg", "special"}
+    used = {m.replace(":", ".").split(".")[1] for m in _third_party_module_paths() if m.startswith("scipy")}
+    assert {"ndimage", "spatial", "sparse", "optimize"} <= used
+    assert used and not used & unused
+    # every subpackage reachable from the add-on's (and scipy/__init__'s), even through lazy imports, is kept
+    reach, todo = set(), sorted(used | {"_lib", "__init__.py"})
+    while todo:
+        sub = todo.pop()
+        if sub not in reach:
+            reach.add(sub)
+            todo += sorted(refs.get(sub, ()))
+    assert not reach & unused, reach & unused
+    for sub in unused:  # the regular expression SLIM drops them with
+        assert build_extension._slimmed(f"scipy/{sub}/__init__.py", "scipy")
+    assert not build_extension._slimmed("scipy/optimize/__init__.py", "scipy")
+
+
+def test_onnxruntimes_python_module_does_not_load_its_c_api_library():
+    """The C-API library SLIM leaves out is not named by the Python module of any platform's
+    wheel (the cached ones; this Python's own where none is cached)."""
+    import glob
+    import re
+
+    import onnxruntime
+
+    capi = os.path.join(os.path.dirname(onnxruntime.__file__), "capi")
+    modules = {p: open(p, "rb").read() for p in glob.glob(os.path.join(capi, "onnxruntime_pybind11_state*"))}
+    names = [os.path.basename(p) for p in glob.glob(os.path.join(capi, "*onnxruntime.*"))]
+    for wheel in glob.glob(os.path.join(build_extension.WHEEL_DIR, "onnxruntime-*.whl")):
+        with zipfile.ZipFile(wheel) as z:
+            names += [os.path.basename(n) for n in z.namelist() if re.search(r"capi/(lib)?onnxruntime\.", n)]
+            modules.update({f"{wheel}:{n}": z.read(n) for n in z.namelist() if "onnxruntime_pybind11_state" in n})
+    assert modules and names
+    for lib in set(names):
+        assert build_extension._slimmed(f"onnxruntime/capi/{lib}", "onnxruntime"), lib
+        for where, data in modules.items():
+            assert lib.encode() not in data, (lib, where)
+    assert not build_extension._slimmed("onnxruntime/capi/libonnxruntime_providers_shared.so", "onnxruntime")
