@@ -117,7 +117,7 @@ def reconstruct_to_files(scan_path: str, files: ReconstructFiles, settings=None,
     fitted objects, JSON report, preview .png). Everything that can be checked is checked
     before the scan is read; the outputs are replaced together at the end or not at all."""
     from ..addon.reconstruct.settings import ReconstructSettings
-    from . import export, jobs, properties
+    from . import jobs, properties
 
     settings = settings or ReconstructSettings()
     settings.validate()
@@ -150,6 +150,8 @@ def reconstruct_to_files(scan_path: str, files: ReconstructFiles, settings=None,
             save_blend(out.temp(blend))
         if glb:
             if job.objects:
+                from . import export  # the .glb writer: only where one is asked for
+
                 export.export_glb(out.temp(glb), job.objects, scan)
             else:
                 older = os.path.lexists(glb)
@@ -164,6 +166,8 @@ def reconstruct_to_files(scan_path: str, files: ReconstructFiles, settings=None,
             export_ops.write_deviations(out.temp(deviations), *export_ops.deviation_table(scan))
         res.timings["write"] = time.perf_counter() - t0
         if render:
+            from . import export  # the renderer: only where a preview is asked for
+
             t0 = time.perf_counter()
             with _quiet_stdout():
                 export.render_preview(out.temp(render), scan, job.objects, resolution=render_size)

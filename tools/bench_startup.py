@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shlex
+import signal
 import statistics
 import subprocess
 import sys
@@ -31,21 +33,22 @@ SECTION = "bench_startup"
 #: The steps reconstruct_to_files takes before its first stage line, in its order (--profile).
 PHASES = r"""
 import sys, time
-t = [time.perf_counter()]
+t, c = [time.perf_counter()], [time.process_time()]
 import bpy  # noqa: F401
-t.append(time.perf_counter())
+t.append(time.perf_counter()); c.append(time.process_time())
 from scan_to_cad import cli
 cli.build_parser()
 from scan_to_cad.operators import files_job, jobs, properties
 from scan_to_cad.addon.reconstruct.settings import ReconstructSettings
-t.append(time.perf_counter())
+t.append(time.perf_counter()); c.append(time.process_time())
 jobs.find_models(ReconstructSettings().model, None)
-t.append(time.perf_counter())
+t.append(time.perf_counter()); c.append(time.process_time())
 files_job.reset_blender()
-t.append(time.perf_counter())
+t.append(time.perf_counter()); c.append(time.process_time())
 properties.ensure_properties()
-t.append(time.perf_counter())
+t.append(time.perf_counter()); c.append(time.process_time())
 print("PHASES " + " ".join(f"{b - a:.4f}" for a, b in zip(t, t[1:])), flush=True)
+print("CPU " + " ".join(f"{b - a:.4f}" for a, b in zip(c, c[1:])), flush=True)
 """
 PHASE_NAMES = ("import bpy", "our modules and the parser", "the models (find_models)",
                "factory reset (reset_blender)", "scene properties")
@@ -56,24 +59,32 @@ def command(out: str) -> list[str]:
 
 
 def first_stage_seconds(out: str, env: dict | None = None, cwd: str | None = None,
-                        flags: tuple[str, ...] = ()) -> tuple[float, list[str]]:
-    """Run the command and return (seconds to its first progress line, the lines before it);
-    the run is stopped there. flags: interpreter options (stderr joins stdout with them)."""
+                        flags: tuple[str, ...] = ()) -> tuple[float, list[str], float]:
+    """Run the command and return (seconds to its first progress line, the lines before it,
+    the CPU seconds it used: user + system, stopped at that line); the run is stopped there.
+    flags: interpreter options (stderr joins stdout with them)."""
     cmd = command(out)
     cmd[1:1] = list(flags)
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT if flags else subprocess.DEVNULL,
                          text=True, bufsize=1, env=env, cwd=cwd)
     before: list[str] = []
+    wall = None
     try:
         for line in p.stdout:
             if line.startswith("["):
-                return time.perf_counter() - t0, before
+                wall = time.perf_counter() - t0
+                break
             before.append(line)
-        raise SystemExit(f"no stage line; exit {p.wait()}: {''.join(before[-5:])}")
     finally:
-        p.terminate()
+        p.send_signal(signal.SIGSTOP)  # no more CPU once the line is read; then stopped for good
+        p.kill()
         p.wait()
+    if wall is None:
+        raise SystemExit(f"no stage line; exit {p.returncode}: {''.join(before[-5:])}")
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, before, (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
 
 
 def baseline_tree(rev: str, tmp: str) -> str:
@@ -93,20 +104,19 @@ def paired(runs: int, tmp: str, rev: str) -> dict:
     top = baseline_tree(rev, tmp)
     env_old = dict(os.environ, PYTHONPATH=top + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = os.path.join(tmp, "x.blend")
-    new = lambda: first_stage_seconds(out)[0]  # noqa: E731
-    old = lambda: first_stage_seconds(out, env_old, cwd=top)[0]  # noqa: E731
-    new(), old()
-    times: dict[str, list[float]] = {"new": [], "old": []}
+    run = {"new": lambda: first_stage_seconds(out), "old": lambda: first_stage_seconds(out, env_old, cwd=top)}
+    run["new"](), run["old"]()
+    times: dict[str, list[tuple[float, float]]] = {"new": [], "old": []}
     for i in range(runs):
-        order = ("new", "old") if i % 2 == 0 else ("old", "new")
-        for k in order:
-            times[k].append(new() if k == "new" else old())
+        for k in (("new", "old") if i % 2 == 0 else ("old", "new")):
+            wall, _, cpu = run[k]()
+            times[k].append((wall, cpu))
     return times
 
 
 def import_profile(tmp: str) -> tuple[float, list[tuple[float, str]]]:
     """(seconds of the top-level imports before the first stage line, the largest (s, module))."""
-    _, lines = first_stage_seconds(os.path.join(tmp, "x.blend"), flags=("-X", "importtime"))
+    _, lines, _ = first_stage_seconds(os.path.join(tmp, "x.blend"), flags=("-X", "importtime"))
     top = []
     for ln in lines:
         if ln.startswith("import time:") and ln.count("|") == 2:
@@ -116,12 +126,14 @@ def import_profile(tmp: str) -> tuple[float, list[tuple[float, str]]]:
     return sum(s for s, _ in top), sorted(top, reverse=True)[:8]
 
 
-def phase_times() -> list[float]:
+def phase_times() -> tuple[list[float], list[float]]:
+    """(wall s, CPU s) of each of PHASES' steps, in one fresh process."""
     p = subprocess.run([sys.executable, "-c", PHASES], capture_output=True, text=True, check=False)
-    line = next((ln for ln in p.stdout.splitlines() if ln.startswith("PHASES ")), None)
-    if line is None:
+    found = {ln.split()[0]: [float(v) for v in ln.split()[1:]] for ln in p.stdout.splitlines()
+             if ln.startswith(("PHASES ", "CPU "))}
+    if len(found) != 2:
         raise SystemExit(f"the phases did not run: {p.stderr[-500:]}")
-    return [float(v) for v in line.split()[1:]]
+    return found["PHASES"], found["CPU"]
 
 
 def _commit() -> str:
@@ -148,17 +160,22 @@ def main(argv=None) -> int:
         if a.baseline:
             times = paired(a.runs, tmp, a.baseline)
         else:
-            times = {"new": [first_stage_seconds(os.path.join(tmp, "x.blend"))[0] for _ in range(a.runs)]}
+            times = {"new": [first_stage_seconds(os.path.join(tmp, "x.blend"))[::2] for _ in range(a.runs)]}
         imports = import_profile(tmp) if a.profile else None
         phases = phase_times() if a.profile else None
     load1, speed1 = os.getloadavg()[0], speed_note()
-    med = {k: statistics.median(v) for k, v in times.items()}
-    lines = [f"this tree ({_commit()}): " + ", ".join(f"{x:.2f}" for x in times["new"])
-             + f" s; median {med['new']:.2f} s"]
+    med = {k: statistics.median(w for w, _ in v) for k, v in times.items()}
+    cpu = {k: statistics.median(c for _, c in v) for k, v in times.items()}
+
+    def runs(k: str) -> str:
+        return ", ".join(f"{w:.2f}" for w, _ in times[k]) + f" s; median {med[k]:.2f} s (CPU: median {cpu[k]:.2f} s)"
+
+    lines = [f"this tree ({_commit()}): {runs('new')}"]
     if "old" in times:
-        diff = statistics.median(o - n for o, n in zip(times["old"], times["new"]))
-        lines.append(f"{a.baseline}: " + ", ".join(f"{x:.2f}" for x in times["old"]) + f" s; median {med['old']:.2f} s;"
-                     f" median paired difference (baseline - this tree) {diff:+.3f} s")
+        diff = statistics.median(o[0] - n[0] for o, n in zip(times["old"], times["new"]))
+        dcpu = statistics.median(o[1] - n[1] for o, n in zip(times["old"], times["new"]))
+        lines.append(f"{a.baseline}: {runs('old')}; median paired difference (baseline - this tree) {diff:+.3f} s, "
+                     f"CPU {dcpu:+.3f} s")
     lines.append(f"load {load0:.1f} before, {load1:.1f} after; {speed1} after")
     where = []
     if imports:
@@ -166,8 +183,10 @@ def main(argv=None) -> int:
         where.append(f"imports before the first stage (-X importtime, top level): {total:.2f} s; largest: "
                      + ", ".join(f"{n} {s:.3f}" for s, n in top))
     if phases:
-        where.append("steps before the first stage, in order (s): "
-                     + ", ".join(f"{n} {s:.3f}" for n, s in zip(PHASE_NAMES, phases)) + f"; sum {sum(phases):.2f}")
+        wall, cpu_s = phases
+        where.append("steps before the first stage, in order (wall / CPU s): "
+                     + ", ".join(f"{n} {w:.3f} / {c:.3f}" for n, w, c in zip(PHASE_NAMES, wall, cpu_s))
+                     + f"; sum {sum(wall):.2f} / {sum(cpu_s):.2f}")
     print("\n".join(lines + where))
     if a.markdown:
         from scan_to_cad.tools.results_doc import update_section
