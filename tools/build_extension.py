@@ -686,14 +686,16 @@ _INSTALL_TIMER = r"""
 import sys, time
 import bpy
 t = time.perf_counter()
-ok = bpy.ops.extensions.package_install_files(repo="user_default", filepath=sys.argv[1], enable_on_install=False)
-print("SECONDS", time.perf_counter() - t, sorted(ok))
+ok = bpy.ops.extensions.package_install_files(repo="user_default", filepath=sys.argv[1], enable_on_install=True)
+print("SECONDS", time.perf_counter() - t, time.process_time(), sorted(ok))
 """
 
 
-def time_install(path: str) -> float:
-    """Seconds Blender's own installer (package_install_files, the zip and the wheels for this
-    Python unpacked) takes on `path`, into a fresh temporary user repository."""
+def time_install(path: str) -> tuple[float, float]:
+    """Seconds Blender's own installer takes on `path` (package_install_files with
+    enable_on_install: the zip unpacked, the wheels for this Python unpacked, the add-on
+    enabled), into a fresh temporary user repository, and the CPU seconds of that Blender
+    process (its start included: a figure less hit by the machine's load)."""
     with tempfile.TemporaryDirectory() as user:
         env = dict(os.environ, BLENDER_USER_RESOURCES=user)
         r = subprocess.run([sys.executable, "-c", _INSTALL_TIMER, os.path.abspath(path)], capture_output=True,
@@ -701,7 +703,7 @@ def time_install(path: str) -> float:
     line = next((ln for ln in r.stdout.splitlines() if ln.startswith("SECONDS ")), None)
     if r.returncode != 0 or line is None or not line.endswith("['FINISHED']"):
         raise SystemExit(f"installing {path} failed:\n{r.stdout[-2000:]}{r.stderr[-2000:]}")
-    return float(line.split()[1])
+    return float(line.split()[1]), float(line.split()[2])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -719,13 +721,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=2, help="rounds of --time-install (default 2)")
     args = ap.parse_args(argv)
     if args.time_install:
-        times: dict[str, list[float]] = {p: [] for p in args.time_install}
+        times: dict[str, list[tuple[float, float]]] = {p: [] for p in args.time_install}
         for _ in range(args.rounds):
             for path in args.time_install:  # in turns, so a change of load hits each zip alike
                 times[path].append(time_install(path))
-                print(f"{path}: {times[path][-1]:.1f} s (load {os.getloadavg()[0]:.1f})", flush=True)
+                wall, cpu = times[path][-1]
+                print(f"{path}: {wall:.1f} s, CPU {cpu:.1f} s (load {os.getloadavg()[0]:.1f})", flush=True)
         for path, ts in times.items():
-            print(f"{path}: {os.path.getsize(path) / 1e6:.1f} MB, install min {min(ts):.1f} s of {len(ts)}")
+            print(f"{path}: {os.path.getsize(path) / 1e6:.1f} MB, install min {min(t[0] for t in ts):.1f} s, "
+                  f"CPU min {min(t[1] for t in ts):.1f} s of {len(ts)}")
         return 0
     if args.check:
         bad = 0
