@@ -74,8 +74,8 @@ NEVER_LOADED_DIRS = (".dist-info/sboms/",)
 MAY_DIFFER = {"scipy": (r"scipy/__config__\.py$",)}
 #: Members of at least this many bytes are stored LZMA-compressed in the wheels we write
 #: (Blender extracts wheels with Python's zipfile, which reads ZIP_LZMA; RECORD's hashes are
-#: of the uncompressed files, so they stay valid): 30-45 % smaller than deflate on the
-#: shared libraries (docs/tuning.md, "Zip size").
+#: of the uncompressed files, so they stay valid): 25-28 % smaller than deflate on those
+#: members (docs/tuning.md, "Zip size"); installing costs about 5 s more CPU.
 LZMA_MIN_BYTES = 64 * 1024
 #: xz's preset of those members: 1 compresses about 5x faster than the default 6 for some 10 %
 #: more bytes (onnxruntime's library, 12 MB: deflate 4.39 MB, preset 1 3.52 MB in 2.5 s,
