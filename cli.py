@@ -351,7 +351,8 @@ def add_batch(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="set a pipeline setting (as for reconstruct); repeatable")
     p.add_argument("--model-file", action="append", default=None, metavar="ONNX",
                    help="use this .onnx model (its .json beside it) instead of onnx/*.onnx; repeatable")
-    p.add_argument("--cpus-per-worker", type=int, default=1, help="CPUs (threads) per worker (default 1)")
+    p.add_argument("--cpus-per-worker", type=int, default=None,
+                   help="CPUs (threads) per worker (default: this machine's CPUs / workers; 1 per Ray cluster worker)")
     p.add_argument("--worker-memory", type=float, default=None, metavar="GB",
                    help="memory declared per Ray worker (default: one worker's measured need, docs/batch.md)")
     p.set_defaults(blender=False)  # the parent never loads Blender; its workers do

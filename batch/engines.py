@@ -7,6 +7,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import time
 from multiprocessing.connection import wait as wait_ready
 
 from ..addon.errors import ScanToCADError
@@ -38,7 +39,10 @@ class LocalEngine:
         self.config, self.log_dir, self.serve = config, log_dir, serve or worker.serve  # serve: shards.serve too
         os.makedirs(log_dir, exist_ok=True)
         self.procs: dict[int, tuple] = {}
-        self.startups: list[float] = []
+        self.startups: list[float] = []  # each worker's own start-up s (bpy, open3d, models), in ready order
+        self.started_at = time.perf_counter()
+        self.ready_after: list[float] = []  # s from the engine's start to each "ready"
+        self.startup_cpu: list[float | None] = []  # each worker's start-up CPU s
         self.slots = list(range(n))
         for slot in self.slots:
             self._start(slot)
@@ -81,6 +85,8 @@ class LocalEngine:
                     raise ScanToCADError(msg[1])
                 if msg[0] == "ready":
                     self.startups.append(msg[2])
+                    self.startup_cpu.append(msg[3] if len(msg) > 3 else None)
+                    self.ready_after.append(time.perf_counter() - self.started_at)
                 else:
                     events.append((slot, "row", msg[1]))
             if not p.is_alive() and not any(e[0] == slot for e in events):
@@ -124,8 +130,8 @@ class RayWorker:
 
         self.worker = worker.Worker(config)
 
-    def ready(self) -> tuple[int, float]:
-        return os.getpid(), self.worker.startup_s
+    def ready(self) -> tuple[int, float, float]:
+        return os.getpid(), self.worker.startup_s, self.worker.startup_cpu_s
 
     def run(self, task: dict) -> dict:
         return self.worker.run(task)
@@ -163,12 +169,17 @@ class RayEngine:
         n = min(n, cap)
         self.config = config
         self.slots = list(range(n))
+        self.started_at = time.perf_counter()
         self.actors = {slot: self.actor.remote(config) for slot in self.slots}
         self.refs: dict = {}
         self.startups: list[float] = []
+        self.ready_after: list[float] = []
+        self.startup_cpu: list[float | None] = []
         try:
-            for _pid, s in ray.get([a.ready.remote() for a in self.actors.values()]):
+            for _pid, s, *cpu in ray.get([a.ready.remote() for a in self.actors.values()]):
                 self.startups.append(s)
+                self.startup_cpu.append(cpu[0] if cpu else None)
+                self.ready_after.append(time.perf_counter() - self.started_at)  # all at once: ray.get waits for all
         except ray.exceptions.RayActorError as exc:
             self.close(stop=True)
             raise ScanToCADError(f"A batch worker could not start: {worker.one_line(exc)}") from None

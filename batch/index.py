@@ -16,8 +16,9 @@ from ..addon.outputs import OutputSet
 FORMAT = "scan_to_cad.batch/1"
 NOT_RUN = "not run: the batch stopped before this scan"
 CSV_COLUMNS = ("name", "status", "message", "objects", "classes", "unidentified", "seconds_total",
-               "seconds_import", "seconds_reconstruct", "seconds_write", "seconds_render", "attempts",
+               "seconds_import", "seconds_reconstruct", "seconds_write", "seconds_render", "seconds_cpu", "attempts",
                "peak_memory_mb", "size_bytes", "sha256", "settings_hash", "input")
+SECONDS = ("total", "import", "reconstruct", "write", "render", "cpu")  # a row's seconds, csv's seconds_<k>
 OUTPUT_KINDS = {"blend": ".blend", "glb": ".glb", "report": ".json", "preview": ".png"}
 
 
@@ -70,7 +71,7 @@ def csv_text(rows: list[dict]) -> str:
     for r in rows:
         sec = r.get("seconds", {})
         flat = {**r, "classes": " ".join(f"{k}={v}" for k, v in sorted(r["classes"].items())),
-                **{f"seconds_{k}": sec.get(k, "") for k in ("total", "import", "reconstruct", "write", "render")}}
+                **{f"seconds_{k}": sec.get(k, "") for k in SECONDS}}
         w.writerow([flat.get(c, "") for c in CSV_COLUMNS])
     return buf.getvalue()
 

@@ -31,7 +31,7 @@ class BatchOptions:
     unit: str = "m"
     settings: dict = field(default_factory=dict)  # NAME -> VALUE text (--setting)
     model_files: list[str] | None = None
-    cpus_per_worker: int = 1
+    cpus_per_worker: int | None = None  # None: this machine's CPUs / local workers (1 per Ray worker at --address)
     worker_memory: int | None = None  # bytes declared per Ray worker
 
 
@@ -74,10 +74,29 @@ def plan_batch(opt: BatchOptions) -> Plan:
     return Plan(scans, rows, todo, kept, header)
 
 
-def _worker_config(opt: BatchOptions, out_dir: str) -> dict:
+def machine_cpus() -> int:
+    """The CPUs this process may run on (its affinity: a container's or taskset's share)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def worker_cpus(opt: BatchOptions, n: int | None) -> int:
+    """Each worker's CPUs, also its libraries' thread counts: --cpus-per-worker, by default this
+    machine's CPUs shared among its n workers (1 per worker of a Ray cluster at --address), so
+    that n workers never run more threads than there are cores."""
+    if opt.cpus_per_worker:
+        return opt.cpus_per_worker
+    if n is None or (opt.engine == "ray" and opt.address):
+        return 1
+    return max(1, machine_cpus() // n)
+
+
+def _worker_config(opt: BatchOptions, out_dir: str, cpus: int) -> dict:
     return {"settings": dict(opt.settings), "unit": opt.unit, "glb": opt.glb, "render": opt.render,
             "render_size": list(opt.render_size), "model_files": opt.model_files, "out_dir": out_dir,
-            "cpus": opt.cpus_per_worker}
+            "cpus": cpus}
 
 
 def make_engine(opt: BatchOptions, n_scans: int, out_dir: str):
@@ -85,12 +104,14 @@ def make_engine(opt: BatchOptions, n_scans: int, out_dir: str):
     of the Ray cluster at --address), never more than there are scans."""
     from . import engines
 
-    config = _worker_config(opt, out_dir)
-    n = opt.workers or (None if opt.engine == "ray" and opt.address else os.cpu_count() or 1)
+    n = opt.workers or (None if opt.engine == "ray" and opt.address else machine_cpus())
+    n = min(n, n_scans) if n else None
+    cpus = worker_cpus(opt, n)
+    config = _worker_config(opt, out_dir, cpus)
     if opt.engine == "ray":
         memory = opt.worker_memory or engines.WORKER_MEMORY_BYTES
-        return engines.RayEngine(n, config, opt.address, opt.cpus_per_worker, memory, cap=n_scans)
-    return engines.LocalEngine(min(n, n_scans), config, os.path.join(out_dir, "logs"))
+        return engines.RayEngine(n, config, opt.address, cpus, memory, cap=n_scans)
+    return engines.LocalEngine(n, config, os.path.join(out_dir, "logs"))
 
 
 def _finished_line(k: int, total: int, row: dict) -> str:
@@ -108,13 +129,19 @@ class Scheduler:
 
     def __init__(self, engine, plan: Plan, out_dir: str, echo):
         self.engine, self.plan, self.out_dir, self.echo = engine, plan, out_dir, echo
+        # In input order: largest file first gained nothing, as a file's bytes do not tell its seconds
+        # (tools/bench_batch.py's schedule line; docs/batch.md)
         self.queue = deque(plan.todo)
+        self.index_s = 0.0  # time spent rewriting the index
+        self.first_scans: dict[int, float] = {}  # worker pid -> its first scan's seconds (start-up left to it)
         self.in_flight: dict[int, Scan] = {}
         self.attempts: dict[str, int] = {}
         self.finished = 0
 
     def write(self) -> None:
+        t0 = time.perf_counter()
         index.write_index(self.out_dir, [self.plan.rows[s.name] for s in self.plan.scans], self.plan.header)
+        self.index_s += time.perf_counter() - t0
 
     def _give(self, slot: int) -> None:
         if self.queue and slot not in self.in_flight:
@@ -123,17 +150,16 @@ class Scheduler:
             self.in_flight[slot] = scan
             self.engine.submit(slot, {"name": scan.name, "path": scan.path})
 
-    def _finish(self, scan: Scan, result: dict) -> None:
+    def _record(self, scan: Scan, result: dict) -> dict:
         row = self.plan.rows[scan.name]
         row.update(result, attempts=self.attempts[scan.name])
-        self.finished += 1
-        self.write()
-        self.echo(_finished_line(self.finished, len(self.plan.todo), row), row)
+        return row
 
     def run(self) -> None:
         for slot in self.engine.slots:
             self._give(slot)
         while self.in_flight:
+            finished = []
             for slot, kind, payload in self.engine.wait(WAIT_S):
                 scan = self.in_flight.pop(slot, None)
                 if kind == "died":
@@ -141,11 +167,29 @@ class Scheduler:
                     if scan is not None and self.attempts[scan.name] < 2:
                         self.queue.appendleft(scan)
                     elif scan is not None:
-                        self._finish(scan, {"status": "failed", "message": f"The worker died twice on this scan: "
-                                                                           f"{payload}."})
+                        why = f"The worker died twice on this scan: {payload}."
+                        finished.append(self._record(scan, {"status": "failed", "message": why}))
                 elif scan is not None:
-                    self._finish(scan, payload)
-                self._give(slot)
+                    self.first_scans.setdefault(payload.get("worker"), payload.get("seconds", {}).get("total", 0.0))
+                    finished.append(self._record(scan, payload))
+                self._give(slot)  # its next scan before the index: the rewrite (fsyncs, 50-120 ms) need not idle it
+            if finished:
+                self.write()  # before the lines: a line printed is a row in the index
+                for row in finished:
+                    self.finished += 1
+                    self.echo(_finished_line(self.finished, len(self.plan.todo), row), row)
+
+
+def _run_timings(engine, sched: Scheduler, plan_s: float, until_close_s: float, close_s: float) -> dict:
+    """index.json's "run": where this run's wall time went (this run's only: --resume replaces it)."""
+    r = lambda v: round(v, 3)  # noqa: E731
+    return {"workers": len(engine.slots), "cpus_per_worker": engine.config["cpus"],
+            "seconds": {"plan": r(plan_s), "workers_ready": [r(v) for v in engine.ready_after],
+                        "worker_startup": [r(v) for v in engine.startups],
+                        "worker_startup_cpu": [r(v) for v in engine.startup_cpu if v is not None],
+                        "index_writes": r(sched.index_s),
+                        "first_scans": [r(v) for v in sched.first_scans.values()],
+                        "until_last_scan": r(until_close_s), "close": r(close_s)}}
 
 
 def run_batch(opt: BatchOptions, out=sys.stdout) -> int:
@@ -170,6 +214,7 @@ def run_batch(opt: BatchOptions, out=sys.stdout) -> int:
         sched = Scheduler(None, plan, out_dir, echo)
         sched.write()
         if plan.todo:
+            t_plan = time.perf_counter() - t0
             engine = make_engine(opt, len(plan.todo), out_dir)
             n = len(engine.slots)
             sched.engine = engine
@@ -178,7 +223,10 @@ def run_batch(opt: BatchOptions, out=sys.stdout) -> int:
             except BaseException:
                 engine.close(stop=True)
                 raise
+            t_close = time.perf_counter()
             engine.close()
+            plan.header["run"] = _run_timings(engine, sched, t_plan, t_close - t0, time.perf_counter() - t_close)
+            sched.write()
     except KeyboardInterrupt:
         if sched is not None:
             sched.write()  # again: a signal during a write left the previous index

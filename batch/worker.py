@@ -17,6 +17,20 @@ def thread_env(cpus: int) -> dict[str, str]:
     return {v: str(max(1, int(cpus))) for v in THREAD_VARIABLES}
 
 
+def limit_threads(cpus: int) -> None:
+    """The thread pools of the libraries already loaded (open3d's, the BLAS and OpenMP ones
+    threadpoolctl sees) to `cpus` threads; thread_env covers those loaded later."""
+    n = max(1, int(cpus))
+    import open3d
+
+    open3d.utility.set_max_threads(n)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: only speed depends on it
+        return
+    threadpool_limits(limits=n)
+
+
 def one_line(exc: BaseException) -> str:
     """The first line of an exception's message (its type where it is not the user-facing error)."""
     from ..addon.errors import ScanToCADError
@@ -30,9 +44,9 @@ class Worker:
     render_size, model_files, out_dir."""
 
     def __init__(self, config: dict):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         from ..addon.reconstruct.settings import ReconstructSettings, override_settings
-        from ..addon import reconstruct  # noqa: F401 - open3d and the pipeline, loaded once
+        from ..addon.reconstruct import pipeline  # noqa: F401 - open3d, scipy and the pipeline, loaded once here
         from ..operators import files_job, jobs  # imports bpy
 
         self.files_job = files_job
@@ -42,7 +56,9 @@ class Worker:
         if config.get("render"):
             files_job.check_render_size(config["render_size"])  # a bad size stops the batch (exit 2)
         self.models = jobs.find_models(self.settings.model, config.get("model_files"), threads=config.get("cpus", 1))
+        limit_threads(config.get("cpus", 1))
         self.startup_s = time.perf_counter() - t0
+        self.startup_cpu_s = time.process_time() - c0
         self.served = 0
 
     def run(self, task: dict) -> dict:
@@ -57,7 +73,7 @@ class Worker:
                                                 render=paths.get("preview"), render_size=tuple(c["render_size"]))
         row = {"status": "failed", "message": "", "objects": 0, "classes": {}, "unidentified": 0,
                "seconds": {}, "outputs": {}, "warnings": [], "worker": os.getpid()}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             res = self.files_job.reconstruct_to_files(task["path"], files, self.settings, models=self.models,
                                                       unit=c["unit"])
@@ -76,6 +92,7 @@ class Worker:
             row["seconds"] = {"import": res.timings.get("import", 0.0), "reconstruct": r.timings.get("total", 0.0),
                               "write": res.timings.get("write", 0.0), "render": res.timings.get("render", 0.0)}
         row["seconds"]["total"] = time.perf_counter() - t0
+        row["seconds"]["cpu"] = time.process_time() - c0  # all the worker's threads: > total where they overlap
         row["peak_memory_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # the worker's so far
         row["seconds"] = {k: round(v, 3) for k, v in row["seconds"].items()}
         self.served += 1
@@ -109,13 +126,29 @@ def serve(conn, config: dict, log_path: str, make=None, what: str = "A batch wor
         conn.send(("fatal", f"{what} could not start: {one_line(exc)}"))
         return
     _quiet_signals()  # Blender may have replaced the handlers
-    conn.send(("ready", os.getpid(), worker.startup_s))
+    conn.send(("ready", os.getpid(), worker.startup_s, getattr(worker, "startup_cpu_s", None)))
     while True:
         try:
             task = conn.recv()
         except (EOFError, OSError):
             return
         if task is None:
-            return
+            _exit_now()
         conn.send(("row", worker.run(task)))
         sys.stdout.flush()
+
+
+def _exit_now() -> None:
+    """The end of a worker told to stop, whose outputs are all committed: Blender's session
+    folder removed and the process ended without Blender's and Python's teardown (freeing
+    what the system frees anyway: 0.2 s instead of about 1.8 s on a loaded 2-core machine,
+    time the batch waits for)."""
+    import shutil
+
+    bpy = sys.modules.get("bpy")
+    session = bpy.app.tempdir if bpy is not None else ""
+    if os.path.basename(os.path.normpath(session or "/")).startswith("blender_"):  # this process's own
+        shutil.rmtree(session, ignore_errors=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

@@ -100,6 +100,14 @@ def test_local_batch_rows_outputs_and_exit_status(scans, local_run):
                                                                                      "skipped": 0}
     assert re.search(r"\[\d/3\] failed broken", r.stdout) and "Batch of 3: 2 done, 1 failed" in r.stdout
     assert _temporaries(out) == []
+    from scan_to_cad.batch.run import machine_cpus
+
+    run = _index(out)["run"]  # where this run's time went
+    assert run["workers"] == 2 and run["cpus_per_worker"] == max(1, machine_cpus() // 2)
+    sec = run["seconds"]
+    assert len(sec["worker_startup"]) == len(sec["worker_startup_cpu"]) == len(sec["workers_ready"]) == 2
+    assert len(sec["first_scans"]) == 2 and 0 < sec["index_writes"] < sec["until_last_scan"]
+    assert all(0 < c["seconds"][k] for k in ("cpu", "total")) and float(table["chairs"]["seconds_cpu"]) > 0
 
 
 def test_resume_keeps_the_done_scans_and_redoes_a_changed_one(scans, local_run, tmp_path):
@@ -233,3 +241,41 @@ def test_ray_engine_gives_the_reports_of_the_local_engine(scans, local_run):
                                        [ob["parameters"][k] for k in oa["parameters"]], atol=1e-6)
             np.testing.assert_allclose(oa["position"], ob["position"], atol=1e-6)
         assert len(a["unidentified"]) == len(b["unidentified"])
+
+
+def test_default_cpus_share_this_machine_among_the_workers():
+    from scan_to_cad.batch.run import BatchOptions, machine_cpus, worker_cpus
+
+    cores = machine_cpus()
+    assert worker_cpus(BatchOptions([], "o"), 1) == cores
+    assert worker_cpus(BatchOptions([], "o"), cores) == 1 and worker_cpus(BatchOptions([], "o"), 4 * cores) == 1
+    assert worker_cpus(BatchOptions([], "o", cpus_per_worker=3), 2) == 3
+    assert worker_cpus(BatchOptions([], "o", engine="ray", address="auto"), None) == 1
+
+
+WORKER_PROBE = """
+import json, os, sys
+from scan_to_cad.batch import worker
+os.environ.update(worker.thread_env(1))
+w = worker.Worker({"settings": {}, "unit": "m", "glb": False, "render": False, "render_size": [480, 360],
+                   "model_files": None, "out_dir": sys.argv[1], "cpus": 1})
+import bpy, open3d
+from threadpoolctl import threadpool_info
+print(json.dumps({"onnx": [m.session.get_session_options().intra_op_num_threads for m in w.models.values()],
+                  "open3d": open3d.utility.get_max_threads(), "pools": [p["num_threads"] for p in threadpool_info()],
+                  "session": bpy.app.tempdir, "pipeline": "scan_to_cad.addon.reconstruct.pipeline" in sys.modules}),
+      flush=True)
+worker._exit_now()
+"""
+
+
+@pytest.mark.slow
+def test_a_worker_of_one_cpu_runs_one_thread_and_exits_without_leaving_its_session(tmp_path):
+    r = subprocess.run([sys.executable, "-c", WORKER_PROBE, str(tmp_path)], capture_output=True, text=True,
+                       timeout=300, cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["onnx"] and set(got["onnx"]) == {1} and got["open3d"] == 1 and set(got["pools"]) <= {1}
+    assert got["pipeline"]  # loaded at start-up, not by the first scan
+    assert os.path.basename(os.path.normpath(got["session"])).startswith("blender_")
+    assert not os.path.exists(got["session"])  # _exit_now removed Blender's session folder
