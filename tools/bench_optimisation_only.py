@@ -7,7 +7,9 @@ paper): per isolated as-scanned object, side by side in one run, time and deviat
 The clouds: the first --per-class samples of each class of training.evaluate's as-scanned test
 set (addon.datagen.make_object_sample with the same per-sample seeds: sample_seed(seed, class
 index, sample index), as-scanned, kinect, 2048 points, template space), made here in Blender,
-or read from a cached set (--test-dir, training.evaluate's --cache-dir folder). Per cloud:
+or read from a cached set (--test-dir, training.evaluate's --cache-dir folder). Each cloud
+loses what the pipeline's clustering calls noise (the sensor's flying pixels and scattered
+outliers: without_noise), untimed, as a room's cluster would; then, on the same points:
 
 - network: the pipeline's path on one cluster: Model.predict with the pipeline's test-time
   variants (the network's class and parameters), the template placed at them by
@@ -54,6 +56,7 @@ SENSOR = "kinect"
 TARGET_SPEEDUP = 20.0
 SECTION = "bench_optimisation_only"
 NETWORK = "network + refinement"
+ALONE = "network alone (placed, not refined)"
 
 
 @dataclass
@@ -129,12 +132,23 @@ def read_clouds(directory: str, classes: list[str], per_class: int) -> list[Clou
     return out
 
 
+def without_noise(points: np.ndarray, s: ReconstructSettings) -> np.ndarray:
+    """The cloud without what the pipeline's clustering calls noise (clusters.cluster_points'
+    label -1): the sensor's sparse flying pixels and scattered outliers, which a room's
+    clusters do not carry and which would pull the placement's start away."""
+    from scan_to_cad.addon.reconstruct.clusters import cluster_points
+
+    keep = cluster_points(points, s) >= 0
+    return points[keep] if keep.sum() >= 10 else points
+
+
 # --------------------------------------------------------------------------- the two methods
 
 def place_and_refine(cloud: np.ndarray, tc, params0: np.ndarray, evaluate, s: ReconstructSettings,
-                     budget: int, pipeline: bool) -> tuple[np.ndarray, float, int, bool, bool]:
+                     budget: int, pipeline: bool, placed: dict | None = None) -> tuple[np.ndarray, float, int, bool, bool]:
     """The template at params0 placed on the cloud and refined: (params, mean deviation m,
-    refine_fit's evaluation count, refined, gave up). pipeline: the pipeline's refinement
+    refine_fit's evaluation count, refined, gave up); `placed`, where given, gets the placement's
+    mean deviation ("dev") and the clocks at its end ("wall", "cpu"). pipeline: the pipeline's refinement
     (rounds.Round._refine_and_judge's arguments); else every parameter free, no plateau, no
     give-up, until least_squares converges or `budget` is spent."""
     from scan_to_cad.addon.fitting import MeshDistance, check_mesh, coarse_placement, refine_fit, to_template
@@ -143,6 +157,8 @@ def place_and_refine(cloud: np.ndarray, tc, params0: np.ndarray, evaluate, s: Re
     place = coarse_placement(cloud, V, F, tc.yaw_symmetry, s.icp_yaw_starts, inlier_distance=s.icp_inlier_distance,
                              seed=s.seed).polish()
     d = MeshDistance(V, F)(to_template(cloud, place.pose))
+    if placed is not None:
+        placed.update(dev=float(d.mean()), wall=time.perf_counter(), cpu=time.process_time())
     if pipeline and (not s.refine or float(np.mean(d < s.reject_distance)) < s.min_fitness_to_refine):
         return params0, float(d.mean()), 0, False, False  # the pipeline does not refine a hopeless fit
     kw = dict(fixed=fixed_indices(tc, s), give_up=s.refine_give_up, plateau=tuple(s.refine_plateau) or None,
@@ -157,15 +173,21 @@ def pipeline_budget(tc, s: ReconstructSettings) -> int:
     return int(s.refine_evaluations_by_group.get(tc.group, s.refine_evaluations))
 
 
-def network_fit(c: Cloud, model, evaluate: CountingEvaluate, reg: Registry, s: ReconstructSettings) -> Fit:
-    """The network's class and parameters, placed and refined as the pipeline does."""
+def network_fit(c: Cloud, model, evaluate: CountingEvaluate, reg: Registry, s: ReconstructSettings
+                ) -> tuple[Fit, Fit]:
+    """The network's class and parameters, placed and refined as the pipeline does: (the
+    refined fit, the network alone: its estimate at the placement, timed to the placement's end)."""
     n0, w0, c0 = evaluate.n, time.perf_counter(), time.process_time()
     pred = model.predict([c.points], s.test_time_variants, subsets="furniture" in s.subset_models)[0]
     tc = reg.get(pred.class_name)
-    params, dev, used, refined, gave_up = place_and_refine(c.points, tc, tc.clip(pred.params), evaluate, s,
-                                                           pipeline_budget(tc, s), True)
-    return Fit(NETWORK, tc.name, [float(v) for v in params], time.perf_counter() - w0, time.process_time() - c0,
-               evaluate.n - n0, used, pipeline_budget(tc, s), dev, refined, gave_up)
+    start, placed = tc.clip(pred.params), {}
+    params, dev, used, refined, gave_up = place_and_refine(c.points, tc, start, evaluate, s, pipeline_budget(tc, s),
+                                                           True, placed)
+    fit = Fit(NETWORK, tc.name, [float(v) for v in params], time.perf_counter() - w0, time.process_time() - c0,
+              evaluate.n - n0, used, pipeline_budget(tc, s), dev, refined, gave_up)
+    alone = Fit(ALONE, tc.name, [float(v) for v in start], placed["wall"] - w0, placed["cpu"] - c0, 1, 0, 0,
+                placed["dev"], False)
+    return fit, alone
 
 
 def optimisation_fit(c: Cloud, factor: float, evaluate: CountingEvaluate, reg: Registry,
@@ -196,10 +218,11 @@ def collect(clouds: list[Cloud], model, evaluate, reg: Registry, s: ReconstructS
     ev = CountingEvaluate(evaluate)
     warm_up(clouds, model, evaluate, reg, s)
     rows = []
-    for k, c in enumerate(clouds):
-        fits = [network_fit(c, model, ev, reg, s)] + [optimisation_fit(c, f, ev, reg, s) for f in factors]
+    for k, raw in enumerate(clouds):
+        c = Cloud(raw.class_name, raw.index, raw.seed, without_noise(raw.points, s), raw.truth)
+        fits = [*network_fit(c, model, ev, reg, s)] + [optimisation_fit(c, f, ev, reg, s) for f in factors]
         rows.append({"class": c.class_name, "index": c.index, "seed": c.seed, "truth": [float(v) for v in c.truth],
-                     "fits": [asdict(f) for f in fits]})
+                     "points": len(raw.points), "kept": len(c.points), "fits": [asdict(f) for f in fits]})
         log(f"{k + 1}/{len(clouds)} {c.class_name} #{c.index}: " + "; ".join(
             f"{f.method} {f.class_name} {f.wall_s:.2f} s {f.evaluations} ev {f.mean_dev * 1000:.2f} mm" for f in fits),
             flush=True)
@@ -248,7 +271,7 @@ def summary(rows: list[dict], reg: Registry) -> dict:
             cell = {"n": len(f), "wall_s": sum(x["wall_s"] for x in f), "cpu_s": sum(x["cpu_s"] for x in f),
                     "evaluations": float(np.mean([x["evaluations"] for x in f])),
                     "mean_dev_mm": float(np.mean([x["mean_dev"] for x in f])) * 1000, "Er": er,
-                    "spent": sum(x["budget_used"] >= x["budget"] for x in f), "gave_up": sum(x["gave_up"] for x in f)}
+                    "spent": sum(x["budget"] > 0 and x["budget_used"] >= x["budget"] for x in f), "gave_up": sum(x["gave_up"] for x in f)}
             if mi:
                 cell["speedup"] = cell["wall_s"] / max(net_wall, 1e-12)
                 # over the objects where the network's deviation is equal or better (0.01 mm)
@@ -264,11 +287,11 @@ def verdicts(sm: dict) -> list[tuple[str, str, bool]]:
     """(method, measured, met) of the target per optimisation-only method."""
     net = sm["cells"][f"all|{NETWORK}"]
     out = []
-    for m in sm["methods"][1:]:
+    for m in sm["methods"][2:]:  # the optimisation-only ones
         cell = sm["cells"][f"all|{m}"]
         met = cell["speedup"] >= TARGET_SPEEDUP and net["mean_dev_mm"] <= cell["mean_dev_mm"]
-        out.append((m, f"{cell['speedup']:.1f}x faster; mean deviation {net['mean_dev_mm']:.2f} vs "
-                       f"{cell['mean_dev_mm']:.2f} mm", met))
+        out.append((m, f"{cell['speedup']:.1f}x faster (CPU seconds {cell['cpu_s'] / max(net['cpu_s'], 1e-12):.1f}x); "
+                       f"mean deviation {net['mean_dev_mm']:.2f} vs {cell['mean_dev_mm']:.2f} mm", met))
     return out
 
 
@@ -282,7 +305,7 @@ def table(sm: dict) -> list[str]:
             name = f"**{c}**" if c == "all" else c
             acc = f" (class accuracy {sm['accuracy'][c]:.2f})" if mi == 0 else ""
             ratio = f"{x['speedup']:.1f}x" if mi else "1"
-            eq = f"{x['equal_or_better']}, {x['speedup_equal_or_better']:.1f}x" if mi else ""
+            eq = f"{x['equal_or_better']}, {x['speedup_equal_or_better']:.1f}x" if mi and m != ALONE else ""
             lines.append(f"| {name} | {m}{acc} | {x['n']} | {x['wall_s']:.2f} | {x['cpu_s']:.2f} | "
                          f"{x['evaluations']:.0f} | {x['mean_dev_mm']:.2f} | {x['Er']:.4f} | {ratio} | {eq} | "
                          f"{x['spent']} / {x['gave_up']} |")
@@ -298,13 +321,16 @@ def markdown(sm: dict, rows: list[dict], header: dict) -> str:
            f"{header['load_before']} before, {header['load_after']} after; {header['speed_before']} before, "
            f"{header['speed_after']} after; {header['minutes']:.1f} min). "
            f"{len(rows)} isolated as-scanned clouds: the first {header['per_class']} per class of "
-           f"training.evaluate's test set (seed {header['seed']}, {N_POINTS} points, kinect){header['source']}. "
+           f"training.evaluate's test set (seed {header['seed']}, {N_POINTS} points, kinect){header['source']}, "
+           f"without what the pipeline's DBSCAN calls noise (flying pixels, scattered outliers; "
+           f"{sum(r['kept'] for r in rows) / max(sum(r['points'] for r in rows), 1):.1%} of the points kept). "
            "Per cloud, side by side: the network (Model.predict with the pipeline's test-time variants), the "
            "template placed at its class and parameters (fitting.coarse_placement + polish) and refined as the "
            "pipeline refines (fitting.refine_fit with ReconstructSettings' budget, plateau, give-up and fixed "
            "parameters); and optimisation-only: the true class given, its registry defaults as the start, the "
            "same placement, refine_fit on the same objective with every parameter free, no plateau and no give-up, "
-           "N x the pipeline's budget (it stops where least_squares converges or the budget is spent). Times are "
+           "N x the pipeline's budget (it stops where least_squares converges or the budget is spent). The network "
+           "alone: its estimate where the placement put it, timed to the placement's end. Times are "
            "whole paths (inference, placement, refinement; Blender's template evaluation included), summed over "
            "the class; evaluations are template evaluations in Blender per object; mean deviation is the "
            "cloud's mean point-to-mesh distance (mm); Er (training.metrics, Eq. 13-14) over the objects the "

@@ -18,14 +18,16 @@ def test_both_methods_fit_each_cloud_and_the_table_and_section_are_written(tmp_p
     rows = run["rows"]
     assert [r["class"] for r in rows] == ["Table_3", "Table_6"]
     for r in rows:
-        net, opt = r["fits"]
-        assert net["method"] == bench.NETWORK and opt["method"] == "optimisation only x1"
+        net, alone, opt = r["fits"]
+        assert (net["method"], alone["method"], opt["method"]) == (bench.NETWORK, bench.ALONE, "optimisation only x1")
         assert opt["class_name"] == r["class"]  # the true class given
-        for f in (net, opt):
+        assert alone["class_name"] == net["class_name"] and alone["wall_s"] < net["wall_s"]
+        for f in (net, alone, opt):
             assert math.isfinite(f["mean_dev"]) and 0 < f["mean_dev"] < 0.05
             # refine_fit's count adds the start's deviation to the budget's evaluations
             assert f["wall_s"] > 0 and f["evaluations"] >= 1 and f["budget_used"] <= f["budget"] + 1
         assert opt["budget"] == net["budget"] == 80  # x1: the pipeline's furniture budget
+        assert net["mean_dev"] <= alone["mean_dev"]  # the refinement keeps the better of start and result
         assert opt["evaluations"] > 1  # it did refine from the defaults
     out = capsys.readouterr().out
     assert "| **all** | optimisation only x1 |" in out and "target >= 20x" in out
