@@ -313,13 +313,17 @@ def table(sm: dict) -> list[str]:
 
 
 def markdown(sm: dict, rows: list[dict], header: dict) -> str:
+    argv = [a for a in header.get("argv", []) if a != "--markdown"]
+    for flag in ("--json", "--results"):  # where this run kept its files: not part of the measurement
+        while flag in argv and argv.index(flag) + 1 < len(argv):
+            del argv[argv.index(flag):argv.index(flag) + 2]
     cmd = ".venv/bin/python -m scan_to_cad.tools.bench_optimisation_only " + \
-        " ".join(shlex.quote(a) for a in header.get("argv", []) if a != "--markdown")
+        " ".join(shlex.quote(a) for a in argv + ["--markdown"])
     net = sm["cells"][f"all|{NETWORK}"]
     out = ["## Network + refinement against optimisation-only fitting (issue 28)", "",
            f"`{cmd.strip()}` ({header['date']}, {header['machine']}; {header['commit']}; load average "
-           f"{header['load_before']} before, {header['load_after']} after; {header['speed_before']} before, "
-           f"{header['speed_after']} after; {header['minutes']:.1f} min). "
+           f"{header['load_before']} before, {header['load_after']} after; {_probe(header['speed_before'])} before, "
+           f"{_probe(header['speed_after'])} after; {header['minutes']:.1f} min). "
            f"{len(rows)} isolated as-scanned clouds: the first {header['per_class']} per class of "
            f"training.evaluate's test set (seed {header['seed']}, {N_POINTS} points, kinect){header['source']}, "
            f"without what the pipeline's DBSCAN calls noise (flying pixels, scattered outliers; "
@@ -340,8 +344,22 @@ def markdown(sm: dict, rows: list[dict], header: dict) -> str:
     for m, text, met in verdicts(sm):
         out.append(f"| network + refinement >= {TARGET_SPEEDUP:g}x faster than {m} at no worse mean deviation | "
                    f"{text} | {'**met**' if met else '**missed**'} |")
-    out += [""] + table(sm)
+    out += [""] + reading(sm) + [""] + table(sm)
     return "\n".join(out)
+
+
+def reading(sm: dict) -> list[str]:
+    """What the overall rows say, in words (figures from the table)."""
+    net = sm["cells"][f"all|{NETWORK}"]
+    out = []
+    for m in sm["methods"][2:]:
+        x = sm["cells"][f"all|{m}"]
+        out.append(f"- {m}: {x['evaluations']:.0f} template evaluations per object against the network's "
+                   f"{net['evaluations']:.0f}; the budget spent on {x['spent']} of {x['n']} (elsewhere least_squares "
+                   f"converged); mean deviation {x['mean_dev_mm']:.2f} mm against {net['mean_dev_mm']:.2f} mm "
+                   f"(the network's equal or better on {x['equal_or_better']} of {x['n']}); Erm {x['Er']:.4f} "
+                   f"against {net['Er']:.4f}.")
+    return out
 
 
 def machine_header(argv: list[str], argv_seed: int, per_class: int, source: str) -> dict:
@@ -357,6 +375,11 @@ def machine_header(argv: list[str], argv_seed: int, per_class: int, source: str)
     return {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": machine_info(),
             "commit": f"HEAD {commit}" if commit else "", "load_before": _load(), "speed_before": speed_note(),
             "seed": argv_seed, "per_class": per_class, "source": source, "argv": argv}
+
+
+def _probe(note: str) -> str:
+    """'speed probe N ms' of a results_doc.speed_note (its explanation said once in the docs)."""
+    return note.split(" (")[0]
 
 
 def _load() -> str:
