@@ -1,10 +1,11 @@
 """Start-up of the command line: seconds from process start to the first stage line of
 ``python -m scan_to_cad reconstruct samples/room.ply`` (issue 28's target: 2 s).
 
-    .venv/bin/python -m scan_to_cad.tools.bench_startup --runs 5 [--baseline REV] [--profile] [--markdown]
+    .venv/bin/python -m scan_to_cad.tools.bench_startup --runs 5 [--baseline REV ...] [--profile] [--markdown]
 
 --baseline REV: the same command from the code of git revision REV (git archive into a
-temporary folder, found first on the path), run alternately with this tree's (ABBA order,
+temporary folder, found first on the path), run alternately with this tree's (copied the
+same way; ABBA order,
 one untimed run of each first: its .pyc files and the disk cache), so both see the same load;
 the medians and the median paired difference are printed. --profile: where the time before
 the first stage goes: one run under ``-X importtime`` (the imports before the first stage
@@ -18,6 +19,7 @@ import argparse
 import os
 import resource
 import shlex
+import shutil
 import signal
 import statistics
 import subprocess
@@ -99,16 +101,42 @@ def baseline_tree(rev: str, tmp: str) -> str:
     return top
 
 
-def paired(runs: int, tmp: str, rev: str) -> dict:
-    """This tree's and rev's start-up, alternately (ABBA), after one untimed run of each."""
-    top = baseline_tree(rev, tmp)
-    env_old = dict(os.environ, PYTHONPATH=top + os.pathsep + os.environ.get("PYTHONPATH", ""))
+def tree_copy(tmp: str) -> str:
+    """A folder holding scan_to_cad/ as this working tree has it (tracked and not ignored
+    files, changes included): the new side runs from a copy too, so both sides are found
+    the same way (from the repository itself, the old copy measured 0.17 s more CPU than
+    the same code run in place)."""
+    top = os.path.join(tmp, "tree")
+    dest = os.path.join(top, "scan_to_cad")
+    os.makedirs(dest)
+    names = subprocess.run(["git", "-C", ROOT, "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+                           capture_output=True, check=True).stdout.split(b"\0")
+    for name in filter(None, names):
+        src = os.path.join(ROOT, os.fsdecode(name))
+        if os.path.isfile(src):
+            os.makedirs(os.path.dirname(os.path.join(dest, os.fsdecode(name))), exist_ok=True)
+            shutil.copy2(src, os.path.join(dest, os.fsdecode(name)))
+    return top
+
+
+def paired(runs: int, tmp: str, revs: list[str]) -> dict:
+    """This tree's and each rev's start-up in turn (the order rotated and reversed from run to
+    run), after one untimed run of each; all from copies put first on the path. rev "." is
+    this tree again (a second copy: how far two runs of the same code differ)."""
     out = os.path.join(tmp, "x.blend")
-    run = {"new": lambda: first_stage_seconds(out), "old": lambda: first_stage_seconds(out, env_old, cwd=top)}
-    run["new"](), run["old"]()
-    times: dict[str, list[tuple[float, float]]] = {"new": [], "old": []}
+    run = {}
+    for k in ["new"] + revs:
+        top = tree_copy(os.path.join(tmp, f"side{len(run)}")) if k in ("new", ".") else \
+            baseline_tree(k, os.path.join(tmp, f"side{len(run)}"))
+        env = dict(os.environ, PYTHONPATH=top + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        run[k] = (lambda env=env, top=top: first_stage_seconds(out, env, cwd=top))
+    for k in run:
+        run[k]()
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in run}
+    keys = list(run)
     for i in range(runs):
-        for k in (("new", "old") if i % 2 == 0 else ("old", "new")):
+        order = keys[i % len(keys):] + keys[:i % len(keys)]
+        for k in (order if i % 2 == 0 else order[::-1]):
             wall, _, cpu = run[k]()
             times[k].append((wall, cpu))
     return times
@@ -148,7 +176,8 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--baseline", metavar="REV", help="also time git revision REV, alternately with this tree")
+    ap.add_argument("--baseline", metavar="REV", action="append", default=[],
+                    help="also time git revision REV, in turn with this tree (repeatable; '.': this tree again)")
     ap.add_argument("--profile", action="store_true", help="also where the time goes (module docstring)")
     ap.add_argument("--markdown", action="store_true", help="write the docs/results.md section")
     a = ap.parse_args(argv)
@@ -171,10 +200,11 @@ def main(argv=None) -> int:
         return ", ".join(f"{w:.2f}" for w, _ in times[k]) + f" s; median {med[k]:.2f} s (CPU: median {cpu[k]:.2f} s)"
 
     lines = [f"this tree ({_commit()}): {runs('new')}"]
-    if "old" in times:
-        diff = statistics.median(o[0] - n[0] for o, n in zip(times["old"], times["new"]))
-        dcpu = statistics.median(o[1] - n[1] for o, n in zip(times["old"], times["new"]))
-        lines.append(f"{a.baseline}: {runs('old')}; median paired difference (baseline - this tree) {diff:+.3f} s, "
+    for rev in a.baseline:
+        diff = statistics.median(o[0] - n[0] for o, n in zip(times[rev], times["new"]))
+        dcpu = statistics.median(o[1] - n[1] for o, n in zip(times[rev], times["new"]))
+        name = "this tree again (a second copy)" if rev == "." else rev
+        lines.append(f"{name}: {runs(rev)}; median paired difference (it - this tree) {diff:+.3f} s, "
                      f"CPU {dcpu:+.3f} s")
     lines.append(f"load {load0:.1f} before, {load1:.1f} after; {speed1} after")
     where = []
