@@ -133,7 +133,7 @@ class Scheduler:
         # (tools/bench_batch.py's schedule line; docs/batch.md)
         self.queue = deque(plan.todo)
         self.index_s = 0.0  # time spent rewriting the index
-        self.first_scans: dict[int, float] = {}  # worker pid -> its first scan's seconds (start-up left to it)
+        self.first_scans: dict[int, str] = {}  # worker pid -> its first scan's name (what start-up left to it)
         self.in_flight: dict[int, Scan] = {}
         self.attempts: dict[str, int] = {}
         self.finished = 0
@@ -170,7 +170,7 @@ class Scheduler:
                         why = f"The worker died twice on this scan: {payload}."
                         finished.append(self._record(scan, {"status": "failed", "message": why}))
                 elif scan is not None:
-                    self.first_scans.setdefault(payload.get("worker"), payload.get("seconds", {}).get("total", 0.0))
+                    self.first_scans.setdefault(payload.get("worker"), scan.name)
                     finished.append(self._record(scan, payload))
                 self._give(slot)  # its next scan before the index: the rewrite (fsyncs, 50-120 ms) need not idle it
             if finished:
@@ -184,11 +184,11 @@ def _run_timings(engine, sched: Scheduler, plan_s: float, until_close_s: float, 
     """index.json's "run": where this run's wall time went (this run's only: --resume replaces it)."""
     r = lambda v: round(v, 3)  # noqa: E731
     return {"workers": len(engine.slots), "cpus_per_worker": engine.config["cpus"],
+            "first_scans": list(sched.first_scans.values()),
             "seconds": {"plan": r(plan_s), "workers_ready": [r(v) for v in engine.ready_after],
                         "worker_startup": [r(v) for v in engine.startups],
                         "worker_startup_cpu": [r(v) for v in engine.startup_cpu if v is not None],
                         "index_writes": r(sched.index_s),
-                        "first_scans": [r(v) for v in sched.first_scans.values()],
                         "until_last_scan": r(until_close_s), "close": r(close_s)}}
 
 

@@ -106,7 +106,8 @@ def test_local_batch_rows_outputs_and_exit_status(scans, local_run):
     assert run["workers"] == 2 and run["cpus_per_worker"] == max(1, machine_cpus() // 2)
     sec = run["seconds"]
     assert len(sec["worker_startup"]) == len(sec["worker_startup_cpu"]) == len(sec["workers_ready"]) == 2
-    assert len(sec["first_scans"]) == 2 and 0 < sec["index_writes"] < sec["until_last_scan"]
+    assert len(run["first_scans"]) == 2 and set(run["first_scans"]) <= set(rows)
+    assert 0 < sec["index_writes"] < sec["until_last_scan"]
     assert all(0 < c["seconds"][k] for k in ("cpu", "total")) and float(table["chairs"]["seconds_cpu"]) > 0
 
 

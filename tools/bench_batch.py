@@ -10,8 +10,9 @@ each with its neighbours and the floor; copies until N). Prints wall times, thro
 per-scan overhead (wall time per scan minus the pipeline's own seconds from the reports), the
 peak memory of one worker, and where each batch's time went (the index's "run" and rows):
 the workers' start-up, per-scan wall and CPU seconds (all threads), a worker's first scan against
-its others, the workers' idle time, the index rewrites, the shutdown, the CPU seconds of the run
-(ours, and the other processes' on this shared machine from /proc/stat) and the cores it got.
+the later copies of the same file, the workers' idle time, the index rewrites, the shutdown, the
+CPU seconds of the run (ours, and the other processes' on this shared machine from /proc/stat) and
+the cores it got.
 Beside each figure: the load average, the speed probe and the pair probe (two processes at once
 against one: the most a second worker can gain at that moment) before and after.
 One more scan, a truncated file, in the 2-worker run checks the failure target (N done, 1 failed,
@@ -122,14 +123,19 @@ def breakdown(doc: dict, rows: list[dict]) -> dict:
     """Where a batch's time went, from its index ("run", the rows' seconds)."""
     ran = [x for x in rows if x.get("seconds", {}).get("total")]
     run_s = doc.get("run", {}).get("seconds", {})
-    ready, first = run_s.get("workers_ready", []), run_s.get("first_scans", [])
+    ready, first = run_s.get("workers_ready", []), set(doc["run"].get("first_scans", []))
     n = len(first)
     until = run_s.get("until_last_scan", 0.0)
     busy = sum(x["seconds"]["total"] for x in ran)
+    extra = []  # a worker's first scan against the later copies of the same file (same bytes)
+    for x in ran:
+        same = [y["seconds"]["total"] for y in ran if y["sha256"] == x["sha256"] and y["name"] not in first]
+        if x["name"] in first and same:
+            extra.append(x["seconds"]["total"] - float(np.mean(same)))
     return {"startup": float(np.mean(run_s.get("worker_startup") or [0.0])), "ready": max(ready or [0.0]),
             "scan_wall": busy / max(1, len(ran)),
             "scan_cpu": sum(x["seconds"].get("cpu", 0.0) for x in ran) / max(1, len(ran)),
-            "first_extra": float(np.mean(first)) - (busy - sum(first)) / max(1, len(ran) - n) if len(ran) > n else 0.0,
+            "first_extra": float(np.mean(extra)) if extra else float("nan"),
             "idle": max(0.0, n * until - sum(ready[:n]) - busy), "index": run_s.get("index_writes", 0.0),
             "close": run_s.get("close", 0.0), "until": until}
 
@@ -274,10 +280,11 @@ def main(argv=None) -> int:
             "second worker could gain then).")
     notes = ("Second table, from each batch's index.json (`run` and the rows' `seconds`): start-up is a worker's "
              "own (Blender, open3d, scipy, the pipeline, the models), the first scan's extra is its wall time over "
-             "the worker's other scans (what the start-up leaves to it), idle is the workers' time neither starting "
-             "nor scanning before the last scan ended (waiting for work at the end), shutdown the workers' exit "
-             "after it. CPU s: user + system of the run's processes (ours) and of every other process on the "
-             "machine meanwhile (others', /proc/stat; steal: the hypervisor's); cores used: ours / wall.")
+             "the later copies of the same file (what the start-up leaves to it), idle is the workers' time "
+             "neither starting nor scanning before the last scan ended (waiting for work at the end), shutdown "
+             "the workers' exit after it. CPU s: user + system of the run's processes (ours) and of every other "
+             "process on the machine meanwhile (others', /proc/stat; steal: the hypervisor's); cores used: "
+             "ours / wall.")
     print("\n".join([head, "", *lines, "", notes, "", summary]))
     if args.markdown:
         update_section("bench_batch", "\n".join([
