@@ -21,7 +21,8 @@ outliers: without_noise), untimed, as a room's cluster would; then, on the same 
   the same placement, then refine_fit on the same objective with N x the pipeline's budget,
   every parameter free, no plateau and no give-up: it runs until least_squares converges or
   the budget is spent (the table counts how many spent it). x1: the same budget; x10: the
-  large one.
+  large one. --starts K: also from K - 1 random parameter sets, the best fit kept (a search
+  that may leave the defaults' local minimum, at K times the cost).
 
 Each class's template and the network are run once before the timing starts. Printed per
 class and overall: wall and CPU seconds (the whole path: inference, placement, refinement), template evaluations in Blender, the mean point-to-mesh deviation over the cloud
@@ -191,18 +192,26 @@ def network_fit(c: Cloud, model, evaluate: CountingEvaluate, reg: Registry, s: R
 
 
 def optimisation_fit(c: Cloud, factor: float, evaluate: CountingEvaluate, reg: Registry,
-                     s: ReconstructSettings) -> Fit:
-    """The true class from its registry defaults, factor x the pipeline's budget."""
+                     s: ReconstructSettings, starts: int = 1) -> Fit:
+    """The true class from its registry defaults, factor x the pipeline's budget; with starts > 1
+    also from starts - 1 random parameter sets (seeded by the cloud), each placed and refined
+    alike, the lowest mean deviation kept (the times and evaluations of all of them counted)."""
     n0, w0, c0 = evaluate.n, time.perf_counter(), time.process_time()
     tc = reg.get(c.class_name)
     budget = max(1, int(round(factor * pipeline_budget(tc, s))))
-    params, dev, used, refined, _ = place_and_refine(c.points, tc, tc.defaults, evaluate, s, budget, False)
-    return Fit(optimisation_name(factor), tc.name, [float(v) for v in params], time.perf_counter() - w0,
-               time.process_time() - c0, evaluate.n - n0, used, budget, dev, refined)
+    rng = np.random.default_rng([max(c.seed, 0), c.index, 2])
+    best, used, refined = None, 0, False
+    for start in [tc.defaults] + [tc.sample(rng) for _ in range(starts - 1)]:
+        params, dev, n, ok, _ = place_and_refine(c.points, tc, start, evaluate, s, budget, False)
+        used, refined = used + n, refined or ok
+        if best is None or dev < best[1]:
+            best = (params, dev)
+    return Fit(optimisation_name(factor, starts), tc.name, [float(v) for v in best[0]], time.perf_counter() - w0,
+               time.process_time() - c0, evaluate.n - n0, used, budget * starts, best[1], refined)
 
 
-def optimisation_name(factor: float) -> str:
-    return f"optimisation only x{factor:g}"
+def optimisation_name(factor: float, starts: int = 1) -> str:
+    return f"optimisation only x{factor:g}" + (f", {starts} starts" if starts > 1 else "")
 
 
 def warm_up(clouds: list[Cloud], model, evaluate, reg: Registry, s: ReconstructSettings) -> None:
@@ -213,14 +222,15 @@ def warm_up(clouds: list[Cloud], model, evaluate, reg: Registry, s: ReconstructS
 
 
 def collect(clouds: list[Cloud], model, evaluate, reg: Registry, s: ReconstructSettings,
-            factors=(1.0, 10.0), log=print) -> list[dict]:
+            factors=(1.0, 10.0), log=print, starts=(1,)) -> list[dict]:
     """Per cloud: {"class", "index", "seed", "truth", "fits": [Fit as dict, ...]} (network first)."""
     ev = CountingEvaluate(evaluate)
     warm_up(clouds, model, evaluate, reg, s)
     rows = []
     for k, raw in enumerate(clouds):
         c = Cloud(raw.class_name, raw.index, raw.seed, without_noise(raw.points, s), raw.truth)
-        fits = [*network_fit(c, model, ev, reg, s)] + [optimisation_fit(c, f, ev, reg, s) for f in factors]
+        fits = [*network_fit(c, model, ev, reg, s)] + [optimisation_fit(c, f, ev, reg, s, k)
+                                                       for f in factors for k in starts]
         rows.append({"class": c.class_name, "index": c.index, "seed": c.seed, "truth": [float(v) for v in c.truth],
                      "points": len(raw.points), "kept": len(c.points), "fits": [asdict(f) for f in fits]})
         log(f"{k + 1}/{len(clouds)} {c.class_name} #{c.index}: " + "; ".join(
@@ -395,6 +405,8 @@ def main(argv=None) -> int:
     ap.add_argument("--classes", default="furniture", help="'furniture' or a comma-separated list of classes")
     ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 10.0],
                     help="optimisation-only budgets as multiples of the pipeline's (default 1 10)")
+    ap.add_argument("--starts", type=int, nargs="+", default=[1],
+                    help="optimisation-only starts: the defaults, then random parameter sets (default 1)")
     ap.add_argument("--setting", action="append", default=[], metavar="NAME=VALUE",
                     help="a ReconstructSettings knob for both methods (repeatable)")
     ap.add_argument("--test-dir", help="read the clouds from a cached test set (training.evaluate's) instead")
@@ -414,8 +426,8 @@ def main(argv=None) -> int:
         names = [c.name for c in resolve_classes(a.classes, reg)]
         if a.seed < MIN_SEED:
             raise ScanToCADError(f"Test seeds must be >= {MIN_SEED} (never used in training); got {a.seed}")
-        if a.per_class < 1 or any(f <= 0 for f in a.factors):
-            raise ScanToCADError("--per-class and --factors must be positive")
+        if a.per_class < 1 or any(f <= 0 for f in a.factors) or any(k < 1 for k in a.starts):
+            raise ScanToCADError("--per-class, --factors and --starts must be positive")
         bad = [n for n in names if reg.get(n).group not in ("chairs", "tables")]
         if bad:
             raise ScanToCADError(f"Only furniture classes have a test set here; not {', '.join(bad)}")
@@ -429,7 +441,7 @@ def main(argv=None) -> int:
         with Evaluator(reg) as ev:
             clouds = read_clouds(a.test_dir, names, a.per_class) if a.test_dir else \
                 make_clouds(ev, names, a.per_class, a.seed, reg)
-            rows = collect(clouds, model, ev, reg, s, tuple(a.factors))
+            rows = collect(clouds, model, ev, reg, s, tuple(a.factors), starts=tuple(a.starts))
         from scan_to_cad.tools.results_doc import speed_note
 
         header.update(load_after=_load(), speed_after=speed_note(), minutes=(time.perf_counter() - t0) / 60)
