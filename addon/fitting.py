@@ -395,7 +395,7 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                plateau: tuple[float, float] | None = None, held_jacobian: bool = False,
                vertex_jacobian_age: int = 1, jacobian_step: float | None = None,
                search: Sequence[int] = (), search_values: int = 5, search_evaluations: int = 0,
-               search_starts: int = 1) -> RefineResult:
+               search_starts: int = 1, search_margin: float = 0.0) -> RefineResult:
     """Adjust template parameters and pose to minimise the point-to-mesh distance.
 
     Objective (robust least squares, soft-L1 at `robust_scale` m): distances of
@@ -423,8 +423,10 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
     across each one's range, the others and the pose at the start, each point scored by this
     objective (prior included), until `search_evaluations` are spent or a pass changes nothing;
     the `search_starts` best points found (the start among them) are each refined locally with
-    the full budget and the lowest objective wins. Off (the start only) where search is empty
-    or search_evaluations is 0.
+    the full budget and the lowest objective wins. A point moves the search (or becomes a start)
+    only where its objective is below (1 - search_margin) x the point it would replace (the start:
+    many parameter sets fit a scan about as well, the network's is kept unless clearly worse).
+    Off (the start only) where search is empty or search_evaluations is 0.
     cluster: (N, 3) levelled points. Returns the better of start and result.
     """
     rng = np.random.default_rng(seed)
@@ -544,10 +546,12 @@ def refine_fit(cluster: np.ndarray, class_name: str, lows: np.ndarray, highs: np
                     y[a] = v
                     if y.tobytes() not in scored and state["searched"] < search_evaluations:
                         score(y)
-                best = min(scored.values(), key=lambda t: t[:2])[2]
-                if not np.array_equal(best, cur):
+                c_best, _, best = min(scored.values(), key=lambda t: t[:2])
+                if not np.array_equal(best, cur) and c_best < (1.0 - search_margin) * scored[cur.tobytes()][0]:
                     cur, moved = best.copy(), True
-        return [t[2] for t in sorted(scored.values(), key=lambda t: t[:2])[:int(search_starts)]]
+        bar = (1.0 - search_margin) * scored[x0.tobytes()][0]
+        ranked = sorted((t for t in scored.values() if t[1] == 0 or t[0] < bar), key=lambda t: t[:2])
+        return [t[2] for t in ranked[:int(search_starts)]]
 
     def jacobian(x):
         # Columns by forward differences of the distances linearised about this point's closest

@@ -95,4 +95,19 @@ def test_a_setting_naming_an_unknown_parameter_fails_clearly():
     s = ReconstructSettings(refine_search={"Chair_1": ["no_such_parameter"]})
     with pytest.raises(ScanToCADError, match="refine_search names"):
         fixed_indices(REG.get("Chair_1"), s, "refine_search")
-    assert fixed_indices(REG.get("Chair_1"), ReconstructSettings(), "refine_search") == [2, 3]
+    assert fixed_indices(REG.get("Chair_3"), ReconstructSettings(), "refine_search") == [5]
+    assert fixed_indices(REG.get("Chair_1"), ReconstructSettings(), "refine_search") == []
+
+
+def test_a_margin_keeps_the_start_unless_a_searched_point_is_clearly_better(ev):
+    tc, j, true, cloud, start = _far_case(ev, "Table_5", "radius")
+    kw = dict(max_evaluations=40, n_points=2000, plateau=(2, 0.003), search=[j], search_evaluations=12)
+    local = refine_fit(cloud, "Table_5", tc.lows, tc.highs, ev, start, POSE, max_evaluations=40, n_points=2000,
+                       plateau=(2, 0.003))
+    # the start's objective is far above the truth's: a 50% margin still moves, a 99.9% one does not
+    moved = refine_fit(cloud, "Table_5", tc.lows, tc.highs, ev, start, POSE, search_margin=0.5, **kw)
+    kept = refine_fit(cloud, "Table_5", tc.lows, tc.highs, ev, start, POSE, search_margin=0.999, **kw)
+    span = tc.highs[j] - tc.lows[j]
+    assert abs(moved.params[j] - true[j]) < 0.1 * span
+    assert np.array_equal(kept.params, local.params) and kept.pose == local.pose
+    assert kept.n_searched == moved.n_searched == 5

@@ -308,7 +308,8 @@ class Round:
                              plateau=tuple(s.refine_plateau) or None, give_up_distance=s.reject_distance,
                              held_jacobian=s.refine_linearised,
                              search=fixed_indices(tc, s, "refine_search"), search_values=s.refine_search_values,
-                             search_evaluations=s.refine_search_evaluations, search_starts=s.refine_search_starts)
+                             search_evaluations=s.refine_search_evaluations, search_starts=s.refine_search_starts,
+                             search_margin=s.refine_search_margin)
             if ref.improved:  # its mean deviation over `sub` is below d_before
                 params, pose, V_fit, F_fit, refined = ref.params, ref.pose, ref.V, ref.F, True
             self.st.done("refine")

@@ -27,14 +27,12 @@ REFINE_FIXED = {
     "Table_1": ("rail_high",),
 }
 
-# Parameters the network estimates worst, searched over their range before the refinement
-# where refine_search_evaluations > 0 (docs/tuning.md, refine_search).
+# Parameters searched over their range before the refinement (docs/tuning.md, refine_search):
+# of the network's worst, those the search brought closer on tuning rooms.
 REFINE_SEARCH = {
-    "Chair_4": ("fillet_seat",),
-    "Chair_1": ("u_loc", "leg_loc"),
     "Chair_3": ("back_leg_angle",),
     "Table_5": ("radius",),
-    "Table_1": ("back_railgap", "side_railgap"),
+    "Table_1": ("side_railgap",),
 }
 
 _MODELS = (("auto", "Auto", "Every installed model: furniture first, the robot where no furniture fits; "
@@ -232,12 +230,14 @@ class ReconstructSettings:
     refine_search: dict = knob({k: list(v) for k, v in REFINE_SEARCH.items()}, check=parameter_lists,
                                label="Searched Parameters", group=REF,
                                doc="Parameters searched over their range before the refinement, by class")
-    refine_search_evaluations: int = knob(0, 0, 10000, label="Search Evaluations", group=REF,
+    refine_search_evaluations: int = knob(20, 0, 10000, label="Search Evaluations", group=REF,
                                           doc="Objective evaluations of that global search per object (0: off)")
-    refine_search_values: int = knob(5, 2, 101, label="Search Values", group=REF,
+    refine_search_values: int = knob(9, 2, 101, label="Search Values", group=REF,
                                      doc="Values tried across each searched parameter's range")
     refine_search_starts: int = knob(1, 1, 10, label="Search Starts", group=REF,
                                      doc="The best points of the search each refined; the lowest objective wins")
+    refine_search_margin: float = knob(0.0, 0, 1, open_hi=True, unit=SHARE, label="Search Margin", group=REF,
+                                       doc="A searched point replaces the start only with this much lower objective")
     compare_points: int = knob(20000, 1, 10 ** 7, label="Compare Points", group=REF,
                                doc="Points for the before/after mean deviation")
     seed: int = knob(0, 0, 2 ** 63 - 2, label="Seed", group=SEG, doc="Every random draw of the pipeline")
