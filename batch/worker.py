@@ -101,6 +101,16 @@ class Worker:
         return row
 
 
+def _own_session() -> None:
+    """A session of its own: where Linux shares the CPU between sessions (autogroup, on here and on
+    many desktops), the workers of one batch would share one session's share, so a second worker
+    gained nothing while other sessions ran (docs/batch.md). The parent still stops it (SIGTERM)."""
+    try:
+        os.setsid()
+    except (OSError, AttributeError):  # already a session leader, or not on a POSIX system
+        pass
+
+
 def _quiet_signals() -> None:
     """Ctrl-C reaches the whole process group: the parent alone decides, so a worker ignores
     SIGINT; SIGTERM (the parent stopping it) removes its temporary files and exits."""
@@ -114,6 +124,7 @@ def serve(conn, config: dict, log_path: str, make=None, what: str = "A batch wor
     """A local worker process: messages to the parent ("ready", pid, startup s), ("row", row),
     ("fatal", message); tasks from it until None or the pipe closes. `make(config)` builds the
     worker (default Worker: scans; batch.shards passes its SeedWorker), `what` names it in errors."""
+    _own_session()
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)  # Blender's messages and a crash's trace go to the worker's log
     os.dup2(fd, 2)

@@ -73,8 +73,9 @@ def _sorts(_k: int = 0) -> float:
 
 
 def pair_probe() -> float:
-    """Work done by two processes at once over one alone (2.0 on two free cores, 1.0 on one)."""
-    with mp.get_context("fork").Pool(2) as pool:
+    """Work done by two processes at once over one alone (2.0 on two free cores, 1.0 on one), each
+    in a session of its own as the batch's workers (Linux's autogroup shares the CPU by session)."""
+    with mp.get_context("fork").Pool(2, initializer=os.setsid) as pool:
         one = pool.apply(_sorts)
         two = max(pool.map(_sorts, [0, 1], chunksize=1))
     return 2 * one / two
@@ -276,8 +277,8 @@ def main(argv=None) -> int:
             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; the `batch --workers 2` run also has a "
             f"truncated scan ({n + 1} in all: exit 1). Per-scan overhead: wall time x workers / scans minus the "
             "pipeline's own seconds per scan (reports' timings). Moment: load average (1 min), speed probe "
-            "(results_doc.speed_probe, lower is faster), pair probe (two processes at once over one: the most a "
-            "second worker could gain then).")
+            "(results_doc.speed_probe, lower is faster), pair probe (two processes at once over one, each in its "
+            "own session as the workers: the most a second worker could gain then).")
     notes = ("Second table, from each batch's index.json (`run` and the rows' `seconds`): start-up is a worker's "
              "own (Blender, open3d, scipy, the pipeline, the models), the first scan's extra is its wall time over "
              "the later copies of the same file (what the start-up leaves to it), idle is the workers' time "
