@@ -280,3 +280,11 @@ def test_a_worker_of_one_cpu_runs_one_thread_and_exits_without_leaving_its_sessi
     assert got["pipeline"]  # loaded at start-up, not by the first scan
     assert os.path.basename(os.path.normpath(got["session"])).startswith("blender_")
     assert not os.path.exists(got["session"])  # _exit_now removed Blender's session folder
+
+
+def test_a_local_worker_starts_a_session_of_its_own():
+    """Linux's autogroup shares the CPU by session: workers in the command's session would share one share."""
+    code = "import os; from scan_to_cad.batch import worker; worker._own_session(); print(os.getsid(0), os.getpid())"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO_ROOT)
+    sid, pid = map(int, r.stdout.split())
+    assert r.returncode == 0 and sid == pid != os.getsid(0)
