@@ -423,10 +423,15 @@ def _copy_raw(src: zipfile.ZipFile, info: zipfile.ZipInfo, dst: zipfile.ZipFile)
     zi = copy.copy(info)
     zi.flag_bits &= ~0x08  # sizes and CRC go into the local header, no data descriptor
     zi.extra = b""
+    _append_member(dst, zi, raw)
+
+
+def _append_member(dst: zipfile.ZipFile, zi: zipfile.ZipInfo, payload: bytes) -> None:
+    """Write member `zi` (its sizes and CRC set) with its already compressed `payload` at the end of `dst`."""
     dst.fp.seek(dst.start_dir)
     zi.header_offset = dst.fp.tell()
     dst.fp.write(zi.FileHeader())
-    dst.fp.write(raw)
+    dst.fp.write(payload)
     dst.start_dir = dst.fp.tell()
     dst.filelist.append(zi)
     dst.NameToInfo[zi.filename] = zi
@@ -448,14 +453,7 @@ def _write_lzma(dst: zipfile.ZipFile, info: zipfile.ZipInfo, data: bytes, preset
     zi.compress_type = zipfile.ZIP_LZMA
     zi.flag_bits |= 0x02  # the stream ends with an end-of-payload marker (as zipfile writes it)
     zi.CRC, zi.file_size, zi.compress_size = zlib.crc32(data), len(data), len(payload)
-    dst.fp.seek(dst.start_dir)
-    zi.header_offset = dst.fp.tell()
-    dst.fp.write(zi.FileHeader())
-    dst.fp.write(payload)
-    dst.start_dir = dst.fp.tell()
-    dst.filelist.append(zi)
-    dst.NameToInfo[zi.filename] = zi
-    dst._didModify = True
+    _append_member(dst, zi, payload)
 
 
 def _hash_row(data: bytes) -> str:
