@@ -17,6 +17,9 @@ gen data/furn_real_val --count 60 --mode as-scanned --variation 0.5 --realism al
 for i in $(seq 0 $((CHUNKS - 1))); do
   gen "data/furn_real_train_$(printf %02d "$i")" --count 100 --mode mixed --variation 0.5 --realism all --seed $((7100 + i))
 done
+for i in $(seq 0 5); do  # the templates' own world beside it (the plain test set must not lose)
+  gen "data/furn_plain_train_$(printf %02d "$i")" --count 100 --mode mixed --seed $((7400 + i))
+done
 for i in 0 1; do  # fused meshes last: 50x slower to make
   gen "data/furn_real_fused_$(printf %02d "$i")" --count 100 --mode fused --variation 0.5 --seed $((7200 + i))
 done
