@@ -27,8 +27,8 @@ REFINE_FIXED = {
     "Table_1": ("rail_high",),
 }
 
-# Parameters searched over their range before the refinement (docs/tuning.md, refine_search):
-# of the network's worst, those the search brought closer on tuning rooms.
+# Parameters searched over their range before the refinement where refine_search_evaluations > 0
+# (docs/tuning.md, refine_search): of the network's worst, those the search brought closer on tuning rooms.
 REFINE_SEARCH = {
     "Chair_3": ("back_leg_angle",),
     "Table_5": ("radius",),
@@ -230,7 +230,7 @@ class ReconstructSettings:
     refine_search: dict = knob({k: list(v) for k, v in REFINE_SEARCH.items()}, check=parameter_lists,
                                label="Searched Parameters", group=REF,
                                doc="Parameters searched over their range before the refinement, by class")
-    refine_search_evaluations: int = knob(20, 0, 10000, label="Search Evaluations", group=REF,
+    refine_search_evaluations: int = knob(0, 0, 10000, label="Search Evaluations", group=REF,
                                           doc="Objective evaluations of that global search per object (0: off)")
     refine_search_values: int = knob(9, 2, 101, label="Search Values", group=REF,
                                      doc="Values tried across each searched parameter's range")
