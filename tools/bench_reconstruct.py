@@ -590,7 +590,8 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
                           f"(import {one['import_s']:.2f} s, " + ", ".join(f"{k} {v:.2f} s" for k, v in bt.items())
                           + f", core {jc.get('total', float('nan')):.2f} s: " + ", ".join(
                               f"{k} {v:.2f}" for k, v in jc.items() if k != "total")
-                          + f"); target <= 10 s: {mark(one['end_to_end_s'] <= 10)}."]
+                          + f"); target <= 10 s (issue 6): {mark(one['end_to_end_s'] <= 10)}; "
+                          f"<= 5 s (issue 28): {mark(one['end_to_end_s'] <= 5)}."]
                 runs = one.get("end_to_end_runs_s", [])
                 if len(runs) > 1:
                     L += ["", f"That is the median of {len(runs)} runs of the job in a row "
