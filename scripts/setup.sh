@@ -35,6 +35,11 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   log "installing libusb-1.0-0"
   apt_install libusb-1.0-0
 fi
+# the extension build strips debug sections from the Linux wheels (tools/build_extension.py)
+if ! command -v objcopy >/dev/null; then
+  log "installing binutils (objcopy)"
+  apt_install binutils || true
+fi
 
 make_env() {  # make_env <dir> <requirements file>
   local dir="$1" req="$2" stamp="$1/.s2c-requirements.sha256" want
