@@ -13,7 +13,9 @@ by point-to-plane ICP from several yaw starts, the best fit kept -> parameter
 + pose refinement inside the registry ranges (kept when it lowers the mean
 deviation) -> rejection of poor fits (reported as unidentified, with the
 reason), except where the furniture gate takes the cluster for furniture: an
-approximate fit -> per-point deviations for every input point of each fitted cluster.
+approximate fit; where the gate's group says chairs against a table fit (a stool), the
+chair classes are fitted instead -> per-point deviations for every input point of each
+fitted cluster.
 
 Frames: *scan* = the input points' own frame; *levelled* = ``R @ p + t``,
 floor at z = 0, z up. Matrices reported map template space to the scan frame.
@@ -102,6 +104,7 @@ def _reconstruct(points, models, evaluate, settings, progress, cancel, registry)
     objects, unidentified = run.split_furniture(objects, unidentified)
     objects, unidentified = run.split_poor_fits(objects, unidentified)
     objects, unidentified = run.retry_every_class(objects, unidentified)
+    objects, unidentified = run.regroup(objects, unidentified)
     # The verdicts over all fitted objects, then the result.
     objects, unidentified = drop_duplicates(objects, unidentified, run.fit_info, settings)
     objects, unidentified = drop_doubtful(objects, unidentified, run.fit_info, settings)
@@ -148,6 +151,12 @@ class Reconstruction:
     def judge(self, c: Cluster) -> tuple[float, str]:
         """(P(furniture), its group: the gate's P(chairs) where the gate has one, else the
         network's group vote) of a cluster, from the gate's model."""
+        p, _, vote = self.gate_view(c)
+        return p, vote
+
+    def gate_view(self, c: Cluster) -> tuple[float, float | None, str]:
+        """(P(furniture), the gate's P(chairs) or None without group trees, the group vote)
+        of a cluster, from the gate's model (furniture_gate must have found one)."""
         name, model, gate = self._gate
         local = self.entries[id(c)][1]
         lev = self.seg.pts[local] @ self.seg.R.T + self.seg.t
@@ -157,10 +166,10 @@ class Reconstruction:
         try:
             X, gp = cluster_features(lev, probs, groups, c.touches_floor, self.settings.seed)
         except ScanToCADError:  # too few points left to measure: not taken for furniture
-            return 0.0, GROUPS[int(np.argmax(group_probabilities(probs, groups)[:len(GROUPS)]))]
+            return 0.0, None, GROUPS[int(np.argmax(group_probabilities(probs, groups)[:len(GROUPS)]))]
         chairs = gate.chair_probability(X)  # the gate's own group where it has one, else the network's
         vote = GROUPS[int(np.argmax(gp[:len(GROUPS)]))] if chairs is None else GROUPS[int(chairs[0] < 0.5)]
-        return float(gate.probability(X)[0]), vote
+        return float(gate.probability(X)[0]), None if chairs is None else float(chairs[0]), vote
 
     def _frame_bound_bases(self) -> dict[str, list[np.ndarray]]:
         """The bases of the frame-bound models' templates (the robot's does not depend on its
@@ -181,10 +190,10 @@ class Reconstruction:
                                      self.settings.footprint_size_tolerance, base=b) for b in self.bases[name])
 
     def identify_and_fit(self, built: list, f0: float, f1: float, every: bool = False,
-                         prior: dict | None = None, known: list | None = None
+                         prior: dict | None = None, known: list | None = None, group: str | None = None
                          ) -> tuple[list[FittedObject], list[Cluster]]:
         """One Round over clusters `built`: (objects, unidentified)."""
-        return Round(self, built, f0, f1, every, prior, known).run_round()
+        return Round(self, built, f0, f1, every, prior, known, group).run_round()
 
     def split_furniture(self, objects: list, unidentified: list) -> tuple[list, list]:
         """A poor fit of a cluster wider than split_furniture_extent may be touching pieces
@@ -287,6 +296,8 @@ class Reconstruction:
         if not again:
             return objects, unidentified
         fresh = [self.seg.make_cluster(*self.entries[id(c)]) for c in again]
+        for pc, vidx, local in fresh:
+            self.entries[id(pc)] = (vidx, local)
         prior: dict[int, dict[str, float]] = {}  # the best score of each class placed on it
         for c, (pc, _, _) in zip(again, fresh):
             scores = prior.setdefault(id(pc), {})
@@ -300,3 +311,55 @@ class Reconstruction:
         fitted = {id(o.point_indices) for o in objs2}
         solved = {id(c) for c, (pc, _, _) in zip(again, fresh) if id(pc.point_indices) in fitted}
         return objects + objs2, [c for c in unidentified if id(c) not in solved]
+
+    def regroup(self, objects: list, unidentified: list) -> tuple[list, list]:
+        """Where the furniture gate names the other group than the fit, the cluster is fitted
+        again with the classes of the gate's group only (every class of it, the predictions
+        reused): a close table fit whose gate P(chairs) is at least regroup_chair_probability
+        (a stool fits a small table's top closely), and, where regroup_poor_fits, a poor or
+        doubtful fit that the gate takes for furniture of the other group (an armchair
+        whose best fit is a table). The new fit replaces the old one, close where it meets
+        the close-fit rules, else as the cluster's approximate fit (keep_approximate judges
+        it); where no class of the group fits at all, the old fit stays. Never from chairs
+        to tables: a sofa's pieces must not become tables."""
+        s = self.settings
+        if s.regroup_chair_probability > 1.0 and not s.regroup_poor_fits or self.furniture_gate([]) is None:
+            return objects, unidentified
+        todo = []  # (cluster, the close object it may replace or None)
+        for o in objects:
+            if o.group != "tables" or s.regroup_chair_probability > 1.0:
+                continue
+            c = self.fit_info[id(o)][0]
+            p, chairs, _ = self.gate_view(c)
+            if chairs is not None and chairs >= s.regroup_chair_probability and p >= s.furniture_threshold:
+                todo.append((c, o))
+        for c in unidentified if s.regroup_poor_fits else []:
+            o = c.approximate
+            if o is None or c.reason not in ("poor fit", "doubtful fit") or o.group != "tables":
+                continue
+            p, _, group = self.gate_view(c)
+            if p >= s.furniture_threshold and group == "chairs":
+                todo.append((c, None))
+        todo = [(c, o) for c, o in todo if self.predictions_of.get(id(c))]
+        if not todo:
+            return objects, unidentified
+        fresh = [self.seg.make_cluster(*self.entries[id(c)]) for c, _ in todo]
+        for pc, vidx, local in fresh:
+            self.entries[id(pc)] = (vidx, local)
+        objs2, unid2 = self.identify_and_fit(fresh, 0.99, 0.995, every=True, group="chairs",
+                                             known=[self.predictions_of[id(c)] for c, _ in todo])
+        new_close = {id(o.point_indices): o for o in objs2}
+        new_approx = {id(u.point_indices): u for u in unid2 if u.approximate is not None}
+        drop_objects, drop_clusters = set(), set()
+        for (c, old), (pc, _, _) in zip(todo, fresh):
+            close, approx = new_close.get(id(pc.point_indices)), new_approx.get(id(pc.point_indices))
+            if close is None and approx is None:
+                continue  # no chair fits it at all: the old fit stays
+            (drop_objects if old is not None else drop_clusters).add(id(old) if old is not None else id(c))
+            if close is not None:
+                objects = objects + [close]
+            else:
+                approx.reason = "poor fit"
+                unidentified = unidentified + [approx]
+        return [o for o in objects if id(o) not in drop_objects], \
+            [c for c in unidentified if id(c) not in drop_clusters]

@@ -78,12 +78,13 @@ class Round:
     class of each model is tried on every cluster (as on a floating one); prior:
     {id(cluster): {class: ICP score}} of classes placed on it before, not placed again (a
     new class must rank ahead of them to win); known: per cluster, its predictions from
-    an earlier round on the same points (no network runs). f0, f1: the progress span."""
+    an earlier round on the same points (no network runs); group: only the classes of
+    that registry group are tried (the furniture gate named it). f0, f1: the progress span."""
 
     def __init__(self, run: Reconstruction, built: list, f0: float, f1: float, every: bool = False,
-                 prior: dict | None = None, known: list | None = None):
+                 prior: dict | None = None, known: list | None = None, group: str | None = None):
         self.run, self.built, self.f0, self.f1 = run, built, f0, f1
-        self.every, self.prior, self.known = every, prior or {}, known
+        self.every, self.prior, self.known, self.group = every, prior or {}, known, group
         self.settings, self.st, self.registry = run.settings, run.st, run.registry
         self.clouds: list = []
         self.big: list = []  # the clusters with more points, for subset_models (made when one runs)
@@ -179,6 +180,10 @@ class Round:
         try_cands = [class_candidates(pr, self.run.every_class, registry) for pr, _, _ in per_model] \
             if self.every or not c.touches_floor else per_model_cands
         cands = [Candidate(n, p, v, m, hint) for (_, m, hint), cc in zip(per_model, try_cands) for n, p, v in cc]
+        if self.group is not None:
+            cands = [cd for cd in cands if cd.name in registry.by_name and registry.get(cd.name).group == self.group]
+            if not cands:
+                return f"no class of the group {self.group}", cands
         if c.best_class not in registry.by_name:
             return "unknown class", cands
         if max(sum(p for _, p, _ in cc) for cc in per_model_cands) < s.confidence_threshold:
