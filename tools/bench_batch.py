@@ -40,7 +40,7 @@ import time
 import numpy as np
 
 from scan_to_cad.addon import io_scan
-from scan_to_cad.tools.results_doc import machine_info, speed_probe, update_section
+from scan_to_cad.tools.results_doc import RESULTS, detail_link, machine_info, speed_probe, update_with_detail
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROOM = os.path.join(ROOT, "samples", "room.ply")
@@ -219,10 +219,57 @@ def parts_table(res: dict, labels: dict) -> list[str]:
     return lines
 
 
+def report(res: dict, labels: dict, n: int, room: dict, stamp: str) -> tuple[str, str, str]:
+    """(what is printed, docs/results.md's Batch section, the detail page's) of the measured runs
+    `res` (by key of `labels`) and the whole-room batch `room`; `stamp`: machine and time."""
+    runs, parts = table(res, labels, n), parts_table(res, labels)
+    t1 = res["w1t1"]
+    s_cpu = float(np.mean(t1.get("startup_cpu") or [0.0]))
+    w_cpu = t1["parts"]["scan_cpu"] * t1["done"]
+    bound = (f"on two free cores, from the 1-thread worker's CPU seconds (start-up {s_cpu:.2f} s, {n} scans "
+             f"{w_cpu:.1f} s), 2 workers could be at most {(s_cpu + w_cpu) / (s_cpu + w_cpu / 2):.2f}x one worker "
+             "(the start-up is paid once by each, at the same time)")
+    summary = (f"2 workers / 1 worker throughput {res['w1']['wall'] / res['w2']['wall']:.2f}x (target >= 1.7; "
+               f"{res['w1t1']['wall'] / res['w2']['wall']:.2f}x over 1 worker of 1 thread); "
+               f"2 workers / {n} separate runs {res['separate']['wall'] / res['w2']['wall']:.2f}x (target >= 1.5); "
+               f"peak memory of one worker {res['w1']['memory_mb']} MB on these scans, {room['memory_mb']} MB on "
+               f"the whole room (220k points); the broken scan: "
+               f"{res['w2']['done']} done, {res['w2']['failed']} failed ('{res['w2']['message']}'), "
+               f"exit {res['w2']['rc']}; {res['w2']['schedules']}; {bound}")
+    head = (f"{n} scans of {len(CENTRES)} kinds cut from samples/room.ply (1.4 m squares, about 30k points, "
+            f"{res['w1']['objects'] / n:.1f} objects found per scan); {stamp}; the `batch --workers 2` run "
+            f"also has a truncated scan ({n + 1} in all: exit 1). Per-scan overhead: wall time x workers / scans "
+            "minus the pipeline's own seconds per scan (reports' timings). Moment: load average (1 min), speed probe "
+            "(results_doc.speed_probe, lower is faster), pair probe (two processes at once over one, each in its "
+            "own session as the workers: the most a second worker could gain then).")
+    notes = ("The table, from each batch's index.json (`run` and the rows' `seconds`): start-up is a worker's "
+             "own (Blender, open3d, scipy, the pipeline, the models), the first scan's extra is its wall time over "
+             "the later copies of the same file (what the start-up leaves to it), idle is the workers' time "
+             "neither starting nor scanning before the last scan ended (waiting for work at the end), shutdown "
+             "the workers' exit after it. CPU s: user + system of the run's processes (ours) and of every other "
+             "process on the machine meanwhile (others', /proc/stat; steal: the hypervisor's); cores used: "
+             "ours / wall.")
+    printed = "\n".join([head, "", *runs, "", *parts, "", notes, "", summary])
+    return printed, *sections(head, runs, parts, notes, summary, stamp)
+
+
+def sections(head: str, runs: list[str], parts: list[str], notes: str, summary: str, stamp: str) -> tuple[str, str]:
+    """The summary (the runs' table and the targets' line) and the detail (where the time went)."""
+    cmd = "`.venv/bin/python tools/bench_batch.py --markdown` (all runs in one invocation, side by side)."
+    heading = "## Batch: where the time went (issue 29)"
+    return ("\n".join(["## Batch (issue 29)", "", cmd, "", head, "", *runs, "", summary, "",
+                       f"Where each batch's time went: {detail_link(heading)}."]),
+            "\n".join([heading, "", f"{cmd} {stamp}; the runs of docs/results.md's Batch section.", "",
+                       *parts, "", notes]))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scans", type=int, default=20)
-    ap.add_argument("--markdown", action="store_true", help="write the Batch section of docs/results.md")
+    ap.add_argument("--markdown", action="store_true",
+                    help="write the Batch section of docs/results.md (where the time went: docs/results_detail.md)")
+    ap.add_argument("--results", default=RESULTS,
+                    help="the summary page (default docs/results.md; its detail page beside it)")
     ap.add_argument("--baseline", metavar="DIR", help="also run each batch with the package at DIR/scan_to_cad")
     ap.add_argument("--no-separate", action="store_true", help="leave out the separate runs (development)")
     args = ap.parse_args(argv)
@@ -258,39 +305,11 @@ def main(argv=None) -> int:
     labels = {k: labels[k] for k in sorted(labels, key=lambda k: (k.replace("old ", ""), k))}
     if "separate" not in res:
         res["separate"] = {"wall": float("nan")}
-    lines = [*table(res, labels, n), "", *parts_table(res, labels)]
-    t1 = res["w1t1"]
-    s_cpu = float(np.mean(t1.get("startup_cpu") or [0.0]))
-    w_cpu = t1["parts"]["scan_cpu"] * t1["done"]
-    bound = (f"on two free cores, from the 1-thread worker's CPU seconds (start-up {s_cpu:.2f} s, {n} scans "
-             f"{w_cpu:.1f} s), 2 workers could be at most {(s_cpu + w_cpu) / (s_cpu + w_cpu / 2):.2f}x one worker "
-             "(the start-up is paid once by each, at the same time)")
-    summary = (f"2 workers / 1 worker throughput {res['w1']['wall'] / res['w2']['wall']:.2f}x (target >= 1.7; "
-               f"{res['w1t1']['wall'] / res['w2']['wall']:.2f}x over 1 worker of 1 thread); "
-               f"2 workers / {n} separate runs {res['separate']['wall'] / res['w2']['wall']:.2f}x (target >= 1.5); "
-               f"peak memory of one worker {res['w1']['memory_mb']} MB on these scans, {room['memory_mb']} MB on "
-               f"the whole room (220k points); the broken scan: "
-               f"{res['w2']['done']} done, {res['w2']['failed']} failed ('{res['w2']['message']}'), "
-               f"exit {res['w2']['rc']}; {res['w2']['schedules']}; {bound}")
-    head = (f"{n} scans of {len(CENTRES)} kinds cut from samples/room.ply (1.4 m squares, about 30k points, "
-            f"{res['w1']['objects'] / n:.1f} objects found per scan); {machine_info()}; "
-            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; the `batch --workers 2` run also has a "
-            f"truncated scan ({n + 1} in all: exit 1). Per-scan overhead: wall time x workers / scans minus the "
-            "pipeline's own seconds per scan (reports' timings). Moment: load average (1 min), speed probe "
-            "(results_doc.speed_probe, lower is faster), pair probe (two processes at once over one, each in its "
-            "own session as the workers: the most a second worker could gain then).")
-    notes = ("Second table, from each batch's index.json (`run` and the rows' `seconds`): start-up is a worker's "
-             "own (Blender, open3d, scipy, the pipeline, the models), the first scan's extra is its wall time over "
-             "the later copies of the same file (what the start-up leaves to it), idle is the workers' time "
-             "neither starting nor scanning before the last scan ended (waiting for work at the end), shutdown "
-             "the workers' exit after it. CPU s: user + system of the run's processes (ours) and of every other "
-             "process on the machine meanwhile (others', /proc/stat; steal: the hypervisor's); cores used: "
-             "ours / wall.")
-    print("\n".join([head, "", *lines, "", notes, "", summary]))
+    stamp = f"{machine_info()}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+    printed, summary, detail = report(res, labels, n, room, stamp)
+    print(printed)
     if args.markdown:
-        update_section("bench_batch", "\n".join([
-            "## Batch (issue 29)", "", "`.venv/bin/python tools/bench_batch.py --markdown` "
-            "(all runs in one invocation, side by side).", "", head, "", *lines, "", notes, "", summary]))
+        print("wrote", *update_with_detail("bench_batch", summary, detail, args.results))
     return 0
 
 

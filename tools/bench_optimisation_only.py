@@ -30,7 +30,8 @@ class and overall: wall and CPU seconds (the whole path: inference, placement, r
 classed rightly, so both methods are compared on the same objects), and the speed ratio
 (optimisation-only time / network time), also over the objects where the network's deviation
 is equal or better. Target (issue 28): network + refinement >= 20x faster at no worse mean
-deviation. --markdown writes the docs/results.md section bench_optimisation_only.
+deviation. --markdown writes the docs/results.md section bench_optimisation_only (the per-class
+table in the same section of docs/results_detail.md).
 """
 from __future__ import annotations
 
@@ -305,11 +306,12 @@ def verdicts(sm: dict) -> list[tuple[str, str, bool]]:
     return out
 
 
-def table(sm: dict) -> list[str]:
+def table(sm: dict, classes: list[str] | None = None) -> list[str]:
+    """The table of `sm`'s cells, of `classes` (default all of them, "all" last)."""
     lines = ["| class | method | n | wall s | CPU s | evaluations (mean) | mean deviation mm | Er | "
              "speed ratio | network equal or better: n, speed ratio | budget spent / gave up |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for c in sm["classes"]:
+    for c in sm["classes"] if classes is None else classes:
         for mi, m in enumerate(sm["methods"]):
             x = sm["cells"][f"{c}|{m}"]
             name = f"**{c}**" if c == "all" else c
@@ -322,7 +324,8 @@ def table(sm: dict) -> list[str]:
     return lines
 
 
-def markdown(sm: dict, rows: list[dict], header: dict) -> str:
+def markdown(sm: dict, rows: list[dict], header: dict) -> tuple[str, str]:
+    """(docs/results.md's section, the detail page's) of a run: `sm` its summary(), `rows` its clouds."""
     argv = [a for a in header.get("argv", []) if a != "--markdown"]
     for flag in ("--json", "--results"):  # where this run kept its files: not part of the measurement
         while flag in argv and argv.index(flag) + 1 < len(argv):
@@ -330,32 +333,43 @@ def markdown(sm: dict, rows: list[dict], header: dict) -> str:
     cmd = ".venv/bin/python -m scan_to_cad.tools.bench_optimisation_only " + \
         " ".join(shlex.quote(a) for a in argv + ["--markdown"])
     net = sm["cells"][f"all|{NETWORK}"]
-    out = ["## Network + refinement against optimisation-only fitting (issue 28)", "",
-           f"`{cmd.strip()}` ({header['date']}, {header['machine']}; {header['commit']}; load average "
+    run = (f"`{cmd.strip()}` ({header['date']}, {header['machine']}; {header['commit']}; load average "
            f"{header['load_before']} before, {header['load_after']} after; {_probe(header['speed_before'])} before, "
-           f"{_probe(header['speed_after'])} after; {header['minutes']:.1f} min). "
-           f"{len(rows)} isolated as-scanned clouds: the first {header['per_class']} per class of "
-           f"training.evaluate's test set (seed {header['seed']}, {N_POINTS} points, kinect){header['source']}, "
-           f"without what the pipeline's DBSCAN calls noise (flying pixels, scattered outliers; "
-           f"{sum(r['kept'] for r in rows) / max(sum(r['points'] for r in rows), 1):.1%} of the points kept). "
-           "Per cloud, side by side: the network (Model.predict with the pipeline's test-time variants), the "
-           "template placed at its class and parameters (fitting.coarse_placement + polish) and refined as the "
-           "pipeline refines (fitting.refine_fit with ReconstructSettings' budget, plateau, give-up and fixed "
-           "parameters); and optimisation-only: the true class given, its registry defaults as the start, the "
-           "same placement, refine_fit on the same objective with every parameter free, no plateau and no give-up, "
-           "N x the pipeline's budget (it stops where least_squares converges or the budget is spent). The network "
-           "alone: its estimate where the placement put it, timed to the placement's end. Times are "
-           "whole paths (inference, placement, refinement; Blender's template evaluation included), summed over "
-           "the class; evaluations are template evaluations in Blender per object; mean deviation is the "
-           "cloud's mean point-to-mesh distance (mm); Er (training.metrics, Eq. 13-14) over the objects the "
-           f"network classed rightly ({sum(r['fits'][0]['class_name'] == r['class'] for r in rows)} of {net['n']}); "
-           "speed ratio = optimisation-only time / network time.", ""]
-    out += ["| target | measured | |", "|---|---|---|"]
+           f"{_probe(header['speed_after'])} after; {header['minutes']:.1f} min).")
+    clouds = (f"{len(rows)} isolated as-scanned clouds: the first {header['per_class']} per class of "
+              f"training.evaluate's test set (seed {header['seed']}, {N_POINTS} points, kinect){header['source']}, "
+              f"without what the pipeline's DBSCAN calls noise (flying pixels, scattered outliers; "
+              f"{sum(r['kept'] for r in rows) / max(sum(r['points'] for r in rows), 1):.1%} of the points kept).")
+    method = ("Per cloud, side by side: the network (Model.predict with the pipeline's test-time variants), the "
+              "template placed at its class and parameters (fitting.coarse_placement + polish) and refined as the "
+              "pipeline refines (fitting.refine_fit with ReconstructSettings' budget, plateau, give-up and fixed "
+              "parameters); and optimisation-only: the true class given, its registry defaults as the start, the "
+              "same placement, refine_fit on the same objective with every parameter free, no plateau and no give-up, "
+              "N x the pipeline's budget (it stops where least_squares converges or the budget is spent). The network "
+              "alone: its estimate where the placement put it, timed to the placement's end. Times are "
+              "whole paths (inference, placement, refinement; Blender's template evaluation included), summed over "
+              "the class; evaluations are template evaluations in Blender per object; mean deviation is the "
+              "cloud's mean point-to-mesh distance (mm); Er (training.metrics, Eq. 13-14) over the objects the "
+              f"network classed rightly ({sum(r['fits'][0]['class_name'] == r['class'] for r in rows)} of {net['n']}); "
+              "speed ratio = optimisation-only time / network time.")
+    targets = ["| target | measured | |", "|---|---|---|"]
     for m, text, met in verdicts(sm):
-        out.append(f"| network + refinement >= {TARGET_SPEEDUP:g}x faster than {m} at no worse mean deviation | "
-                   f"{text} | {'**met**' if met else '**missed**'} |")
-    out += [""] + reading(sm) + [""] + table(sm)
-    return "\n".join(out)
+        targets.append(f"| network + refinement >= {TARGET_SPEEDUP:g}x faster than {m} at no worse mean deviation | "
+                       f"{text} | {'**met**' if met else '**missed**'} |")
+    return sections(run, clouds, method, targets, reading(sm), table(sm, ["all"]), table(sm))
+
+
+def sections(run: str, clouds: str, method: str, targets: list[str], reading_lines: list[str],
+             overall: list[str], per_class: list[str]) -> tuple[str, str]:
+    """The summary (targets, what the overall rows say, the overall rows) and the detail (how
+    each method runs, the table per class): markdown()'s layout of its parts."""
+    from scan_to_cad.tools.results_doc import detail_link
+
+    heading = "## Network + refinement against optimisation-only fitting, per class (issue 28)"
+    return ("\n".join(["## Network + refinement against optimisation-only fitting (issue 28)", "",
+                       f"{run} {clouds}", "", *targets, "", *reading_lines, "", *overall, "",
+                       f"Per class, and how each method is run and timed: {detail_link(heading)}."]),
+            "\n".join([heading, "", f"{run} {clouds} {method}", "", *per_class]))
 
 
 def reading(sm: dict) -> list[str]:
@@ -412,8 +426,10 @@ def main(argv=None) -> int:
     ap.add_argument("--test-dir", help="read the clouds from a cached test set (training.evaluate's) instead")
     ap.add_argument("--json", help="also write every cloud's fits here")
     ap.add_argument("--from-json", help="no run: the tables of an earlier run's --json")
-    ap.add_argument("--markdown", action="store_true", help="write the docs/results.md section")
-    ap.add_argument("--results", default=None, help="the markdown file (default docs/results.md)")
+    ap.add_argument("--markdown", action="store_true",
+                    help="write the docs/results.md section (the per-class table: docs/results_detail.md)")
+    ap.add_argument("--results", default=None,
+                    help="the summary page (default docs/results.md; its detail page beside it)")
     a = ap.parse_args(argv)
     try:
         from scan_to_cad.addon.inference import load_model
@@ -463,9 +479,10 @@ def main(argv=None) -> int:
 
 
 def write_markdown(sm: dict, rows: list[dict], header: dict, path: str | None) -> None:
-    from scan_to_cad.tools.results_doc import RESULTS, update_section
+    """The section of `path` (default docs/results.md) and its detail on the page beside it."""
+    from scan_to_cad.tools.results_doc import RESULTS, update_with_detail
 
-    print(f"wrote {update_section(SECTION, markdown(sm, rows, header), path or RESULTS)}")
+    print("wrote", *update_with_detail(SECTION, *markdown(sm, rows, header), path or RESULTS))
 
 
 def report_saved(path: str, reg: Registry, write: bool, results: str | None) -> int:

@@ -17,8 +17,9 @@ Test sets: addon.datagen.generate_dataset, mode as-scanned, kinect, 2048 points,
 --test-count per class, furniture seed --seed, robot seed --seed + 1 (both must be
 >= 777000; the per-sample seeds are checked to be disjoint from every training and
 validation set the checkpoints name). Cached in --cache-dir and reused when the
-settings match. Writes docs/results.md between <!-- evaluate:start/end --> and the
-"evaluation" entry of each evaluated model's metadata JSON.
+settings match. Writes docs/results.md between <!-- evaluate:start/end --> (targets and
+headline figures; the confusion matrices and per-parameter tables in the same section of
+docs/results_detail.md) and the "evaluation" entry of each evaluated model's metadata JSON.
 """
 from __future__ import annotations
 
@@ -43,8 +44,7 @@ from scan_to_cad.addon.registry import load_registry
 from . import export as export_mod
 from .data import Layout, Samples, dataset_is_current, layout_for, load_dataset, make_inputs
 from .metrics import compute_metrics, relative_floor
-from .results_doc import RESULTS as RESULTS_MD, machine_info
-from .results_doc import update_section as write_section
+from .results_doc import RESULTS as RESULTS_MD, detail_link, machine_info, update_with_detail
 from .room_clusters import ROOM_MODES
 from .train import build_model, load_checkpoint, predict
 
@@ -296,7 +296,9 @@ def erm_unfloored(m: dict, layout: Layout) -> float:
     return float(np.mean(means)) if means else float("nan")
 
 
-def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: dict | None) -> list[str]:
+def furniture_md(sma: dict | None, base: dict | None, layout: Layout,
+                 sma_meta: dict | None) -> tuple[list[str], list[str]]:
+    """(the headline table, the rest: confusion matrices, stages, per-parameter tables)."""
     out = []
     cols = [("SMA-Net (ONNX)", sma), ("PointNet baseline", base)]
     cols = [(n, m) for n, m in cols if m is not None]
@@ -320,7 +322,7 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
         out.append(f"| {label} | " + " | ".join(f(m) for _, m in cols) + " |")
     trained = [training_summary(sma_meta) if m is sma and sma_meta else m.get("training", "?") for _, m in cols]
     out.append("| training | " + " | ".join(trained) + " |")
-    out.append("")
+    headline, out = out, []
     for name, m in cols:
         out += [f"Confusion matrix, {name} (rows: true class, columns: predicted; C = Chair_, T = Table_):", "",
                 confusion_md(m["confusion"], layout.names), ""]
@@ -354,7 +356,7 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
                 f"\"{tt['variants']} variants Er\").", ""]
     floors = relative_floor(layout)
     out.append("Per class: accuracy and, per parameter, Er_avg / Ea_avg (Eq. 13; Ea in mm, or deg for angles). "
-               "Parameters marked * can be 0, so their Er denominator is floored (see below).")
+               "Parameters marked * can be 0, so their Er denominator is floored (Er's definition in results.md).")
     out.append("")
     hdr = "| class | parameter | " + " | ".join(f"{n} Er / Ea" for n, _ in cols) + (
         " | network Er" if net_er else "") + (f" | {tt['variants']} variants Er" if tt_er else "") + " |"
@@ -389,8 +391,7 @@ def furniture_md(sma: dict | None, base: dict | None, layout: Layout, sma_meta: 
             ok = pc is not None and pname in pc["Er_avg"]
             cells.append(f"{pc['Er_avg'][pname]:.3f} / {pc['Ea_avg'][pname]:.2f}" if ok else "n/a")
         out.append(f"| {cname} | {pname} | {pe:.3f} / {pa:.2f} | {se:.3f} / {sa:.2f} | " + " | ".join(cells) + " |")
-    out.append("")
-    return out
+    return headline, out
 
 
 def robot_summary(m: dict, layout: Layout) -> dict:
@@ -440,13 +441,14 @@ def robot_md(r: dict, meta: dict | None) -> list[str]:
 
 
 def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: dict | None,
-           furn_meta, robot_meta, layout_f: Layout, elapsed: float) -> str:
+           furn_meta, robot_meta, layout_f: Layout, elapsed: float) -> tuple[str, str]:
+    """(docs/results.md's section: targets and headline figures; the detail page's: the rest)."""
     cmd = ".venv-train/bin/python -m training.evaluate " + " ".join(shlex.quote(a) for a in argv)
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    out = ["## SMA-Net evaluation (paper Tables 1-3 on our data)", "",
-           f"Written by `{cmd.strip()}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
-           f"({elapsed / 60:.1f} min; {machine_info()}, load average {load} "
-           f"at the end: speeds are measured on a shared machine).", ""]
+    written = (f"Written by `{cmd.strip()}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
+               f"({elapsed / 60:.1f} min; {machine_info()}, load average {load} "
+               f"at the end: speeds are measured on a shared machine).")
+    out = []
     for which, info in sets.items():
         out.append(f"- Test set {which}: {info['n']} as-scanned clouds ({info['per_class']} per class, "
                    f"kinect, {N_POINTS} points, seed {info['seed']}, `{info['dir']}`); per-sample seeds "
@@ -498,12 +500,23 @@ def report(args, argv, sets: dict, furn: dict | None, base: dict | None, robot: 
             tgt.append(f"| (robot with {robot['test_time']['variants']} test-time variants) | "
                        f"{robot['test_time']['mean_mae_deg']:.2f} deg | "
                        f"{_met(robot['test_time']['mean_mae_deg'] <= TARGETS['robot_mae_deg'])} |")
-    out += tgt + [""]
-    if furn or base:
-        out += ["### Furniture", ""] + furniture_md(furn, base, layout_f, furn_meta)
+    headline, detail = furniture_md(furn, base, layout_f, furn_meta) if furn or base else ([], [])
+    return sections(written, out + tgt, headline, detail, robot_md(robot, robot_meta) if robot else [])
+
+
+def sections(written: str, intro: list[str], headline: list[str], detail: list[str],
+             robot: list[str]) -> tuple[str, str]:
+    """report()'s layout of its parts: the summary (what was measured, the targets, the furniture's
+    headline table, the robot's) and the detail (the rest of the furniture's)."""
+    heading = "## SMA-Net evaluation: confusion matrices and per-parameter errors"
+    out = ["## SMA-Net evaluation (paper Tables 1-3 on our data)", "", written, "", *intro, ""]
+    if headline:
+        out += ["### Furniture", "", *headline, "",
+                f"Confusion matrices, the pair and parameter stages, the test-time variants and the error per "
+                f"class and parameter (beside the paper's): {detail_link(heading)}.", ""]
     if robot:
-        out += ["### Robot (SMA-Net, ONNX)", ""] + robot_md(robot, robot_meta)
-    return "\n".join(out)
+        out += ["### Robot (SMA-Net, ONNX)", "", *robot]
+    return "\n".join(out).rstrip() + "\n", "\n".join([heading, "", written, "", *detail]).rstrip() + "\n"
 
 
 def evaluation_entry(m: dict, sets_info: dict, base: dict | None = None) -> dict:
@@ -565,7 +578,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=MIN_SEED, help="furniture test seed; robot uses seed + 1")
     ap.add_argument("--cache-dir", default=os.path.join(REPO, "out", "testsets"))
     ap.add_argument("--workers", type=int, default=1, help="processes for test-set generation")
-    ap.add_argument("--results", default=RESULTS_MD, help="markdown file to write the section into")
+    ap.add_argument("--results", default=RESULTS_MD,
+                    help="markdown file to write the section into (its detail: results_detail.md beside it)")
     ap.add_argument("--no-write", action="store_true", help="print only; leave results.md and metadata alone")
     args = ap.parse_args(argv)
     torch.set_num_threads(THREADS)
@@ -629,12 +643,11 @@ def main(argv=None) -> int:
             robot["metrics"] = m
             log("SMA-Net robot: MAE " + ", ".join(f"{k} {v:.2f}" for k, v in robot["mae_deg"].items())
                 + f" deg; mean {robot['mean_mae_deg']:.2f} deg")
-        text = report(args, argv, sets, furn, base, robot, furn_meta, robot_meta, layout_f,
-                      time.perf_counter() - t0)
-        print(text)
+        summary, detail = report(args, argv, sets, furn, base, robot, furn_meta, robot_meta, layout_f,
+                                 time.perf_counter() - t0)
+        print(summary + "\n" + detail)
         if not args.no_write:
-            write_section("evaluate", text, args.results)
-            log(f"wrote {args.results}")
+            log("wrote " + " and ".join(update_with_detail("evaluate", summary, detail, args.results)))
             if furn:
                 write_evaluation(os.path.splitext(paths["furniture"])[0] + ".json",
                                  evaluation_entry(furn, sets["furniture"], base))

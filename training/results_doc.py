@@ -4,6 +4,11 @@ section between ``<!-- NAME:start -->`` and ``<!-- NAME:end -->`` and replaces o
     from scan_to_cad.training.results_doc import update_section
     update_section("bench_import", markdown_text)
 
+A tool with long tables writes its summary there and the rest under the same name on the
+detail page beside it (docs/results_detail.md), with a link between the two:
+
+    update_with_detail("bench_batch", summary_text + "\n\n" + detail_link(heading), detail_text)
+
 It lives in training/ because training must not import tools/ (tools import training);
 tools/results_doc.py re-exports it for the benchmarks.
 """
@@ -17,6 +22,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "docs", "results.md")
 HEADER = ("# Scan to CAD: measured results\n\n"
           "Every figure here is written by the script named in its section; rerun it to reproduce.\n")
+DETAIL_NAME = "results_detail.md"
+DETAIL = os.path.join(ROOT, "docs", DETAIL_NAME)
+DETAIL_HEADER = ("# Results in detail\n\n"
+                 "The long tables behind the summaries of [results.md](results.md), written by the same scripts "
+                 "(`tools/results_doc.update_with_detail`) between the same marker comments, `NAME:start` and "
+                 "`NAME:end`: do not edit between them by hand; rerun the command named in the section.\n")
 
 
 def machine_info() -> str:
@@ -69,14 +80,15 @@ def read_section(name: str, path: str = RESULTS) -> str | None:
     return m.group(1) if m else None
 
 
-def update_section(name: str, body: str, path: str = RESULTS) -> str:
-    """Replace (or append) the section `name` of docs/results.md with `body`."""
+def update_section(name: str, body: str, path: str = RESULTS, header: str = HEADER) -> str:
+    """Replace (or append) the section `name` of docs/results.md (or `path`, started with
+    `header` where it does not exist yet) with `body`."""
     start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
     try:
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
     except FileNotFoundError:
-        text = HEADER
+        text = header
     block = f"{start}\n{body.rstrip()}\n{end}"
     pat = _pattern(name)
     text = pat.sub(lambda _m: block, text) if pat.search(text) else text.rstrip() + "\n\n" + block + "\n"
@@ -86,3 +98,25 @@ def update_section(name: str, body: str, path: str = RESULTS) -> str:
         fh.write(text)
     os.replace(tmp, path)  # readers never see a half-written file
     return path
+
+
+def detail_path(path: str = RESULTS) -> str:
+    """The detail page beside the summary page `path` (docs/results_detail.md for docs/results.md)."""
+    return os.path.join(os.path.dirname(os.path.abspath(path)), DETAIL_NAME)
+
+
+def anchor(heading: str) -> str:
+    """GitHub's link anchor of a markdown heading: "## A + b (c)" -> "a--b-c"."""
+    return re.sub(r"[^\w\- ]", "", heading.lstrip("#").strip().lower()).replace(" ", "-")
+
+
+def detail_link(heading: str) -> str:
+    """A markdown link from the summary page to the detail page's section under `heading`."""
+    title = heading.lstrip("#").strip()
+    return f"[{title}]({DETAIL_NAME}#{anchor(title)})"
+
+
+def update_with_detail(name: str, summary: str, detail: str, path: str = RESULTS) -> tuple[str, str]:
+    """Section `name` of `path` becomes `summary`, section `name` of the detail page beside it
+    `detail` (each replaced, never appended twice); returns both paths."""
+    return update_section(name, summary, path), update_section(name, detail, detail_path(path), DETAIL_HEADER)

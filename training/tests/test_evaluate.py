@@ -6,9 +6,11 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
 import pytest
 
 from scan_to_cad.addon.inference import load_model
+from scan_to_cad.training.results_doc import detail_path, update_with_detail
 from scan_to_cad.training.results_doc import update_section as write_section
 
 from training import evaluate, train
@@ -43,6 +45,50 @@ def test_write_section_replaces_only_its_own(tmp_path):
     assert text.count("<!-- a:start -->") == 1 and text.index("<!-- a:end -->") < text.index("<!-- b:start -->")
 
 
+def test_update_with_detail_writes_each_page_and_replaces_on_a_rerun(tmp_path):
+    path = str(tmp_path / "results.md")
+    write_section("other", "keep me", path)
+    assert update_with_detail("a", "summary 1", "detail 1", path) == (path, str(tmp_path / "results_detail.md"))
+    update_with_detail("a", "summary 2", "detail 2", path)
+    text, detail = open(path).read(), open(detail_path(path)).read()
+    assert "keep me" in text and text.count("<!-- a:start -->") == 1 and detail.count("<!-- a:start -->") == 1
+    assert "summary 2" in text and "summary 1" not in text and "detail" not in text
+    assert "detail 2" in detail and "detail 1" not in detail and "summary" not in detail
+    assert detail.startswith("# Results in detail")
+
+
+def _measured(layout, er: float) -> dict:
+    """A furniture evaluation as evaluate_onnx returns it: every class right, Er `er` everywhere."""
+    per_class = {c.name: {"accuracy": 1.0, "n": 3, "Er_avg": {p.name: er for p in c.params},
+                          "Ea_avg": {p.name: 2.5 for p in c.params}} for c in layout.classes}
+    return {"accuracy": 0.995, "Erm": er, "Eam": 2.5, "speed": {"batch1_hz": 70.0, "batch16_hz": 80.0},
+            "per_class": per_class, "confusion": (3 * np.eye(len(layout.names), dtype=int)).tolist(),
+            "training": "1 epochs"}
+
+
+def test_report_puts_targets_and_headline_in_results_and_per_parameter_tables_in_the_detail(tmp_path):
+    layout = layout_for("furniture")
+    sets = {"furniture": {"n": 30, "per_class": 3, "seed": 777000, "dir": "out/x", "checked": [], "absent": []}}
+    robot = {"mae_deg": {"A1": 1.0, "A2": 1.5}, "p95_deg": {"A1": 2.0, "A2": 3.0}, "mean_mae_deg": 1.25,
+             "speed": {"batch1_hz": 140.0, "batch16_hz": 150.0}}
+    path = str(tmp_path / "results.md")
+    for er in (0.0123, 0.0456):  # a rerun replaces both sections
+        summary, detail = evaluate.report(None, ["--workers", "2"], sets, _measured(layout, er), None, robot,
+                                          None, None, layout, 60.0)
+        update_with_detail("evaluate", summary, detail, path)
+    text, detail = open(path).read(), open(detail_path(path)).read()
+    for page in (text, detail):
+        assert page.count("<!-- evaluate:start -->") == 1 and "0.0123" not in page
+    for needle in ("### Targets", "| furniture Erm <= 0.02 | 0.0456 | **missed** |", "| classification accuracy | 99.50% |",
+                   "| mean absolute error (deg) | 1.00 | 1.50 | **1.25** |", "Speed: 140 Hz at batch 1",
+                   "(results_detail.md#sma-net-evaluation-confusion-matrices-and-per-parameter-errors)"):
+        assert needle in text, needle
+    for needle in ("Confusion matrix, SMA-Net (ONNX)", "| | p_seat (mm) | 0.046 / 2.50 |", "paper PointNet2",
+                   "## SMA-Net evaluation: confusion matrices and per-parameter errors"):
+        assert needle in detail and needle not in text, needle
+    assert "### Targets" not in detail
+
+
 @pytest.mark.slow
 def test_evaluate_end_to_end(ckpts, tmp_path):
     onnx_dir, cache, results = tmp_path / "onnx", tmp_path / "cache", tmp_path / "results.md"
@@ -51,13 +97,14 @@ def test_evaluate_end_to_end(ckpts, tmp_path):
             "--robot", ckpts["robot_smanet"], "--onnx-dir", str(onnx_dir), "--test-count", "2",
             "--cache-dir", str(cache), "--results", str(results)]
     assert evaluate.main(args) == 0
-    text = results.read_text()
+    text, detail = results.read_text(), (tmp_path / "results_detail.md").read_text()
     assert "keep me" in text and text.count("<!-- evaluate:start -->") == 1
-    for needle in ("classification accuracy", "Erm (Eq. 14)", "Confusion matrix, SMA-Net",
-                   "Confusion matrix, PointNet baseline", "| | p_seat (mm) |", "robot mean absolute angle error",
+    for needle in ("classification accuracy", "Erm (Eq. 14)", "robot mean absolute angle error",
                    "speed, batch 1 (Hz)", "seed 777000", "seed 777001",
                    f"with {evaluate.TEST_TIME_VARIANTS} test-time variants, as Reconstruct Scene runs it"):
         assert needle in text, needle
+    for needle in ("Confusion matrix, SMA-Net", "Confusion matrix, PointNet baseline", "| | p_seat (mm) |"):
+        assert needle in detail and needle not in text, needle
     meta = json.load(open(onnx_dir / "furniture.json"))
     ev = meta["evaluation"]
     assert ev["test_set"]["seed"] == 777000 and ev["metrics"]["n"] == 20
