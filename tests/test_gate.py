@@ -157,19 +157,28 @@ def test_gate_cache_is_refused_for_another_model(tmp_path):
         tg._check_cache(str(tmp_path / "rows"), str(other))
 
 
-@pytest.mark.parametrize("kind, seed, path", [("bar_stool", 0, "close table fit"), ("stool", 0, "poor table fit")])
-def test_a_stool_the_gate_calls_a_chair_is_fitted_with_a_chair_template(ev, model, kind, seed, path):
+@pytest.mark.parametrize("kind, seed, path", [("bar_stool", 0, "close table fit"), ("stool", 0, "poor table fit"),
+                                              ("coffee_table", 6, "poor chair fit")])
+def test_a_piece_the_gate_puts_in_the_other_group_is_fitted_with_that_groups_templates(ev, model, kind, seed, path):
     """A stool fits a small table's top (closely, or poorly) and the network calls it a table;
     the gate's group says chairs: the cluster is fitted again with the chair classes only
-    (Reconstruction.regroup), through either rule alone; with both rules off it is no chair."""
+    (Reconstruction.regroup). A coffee table lower than any table template fits a swivel
+    chair poorly; the gate is sure it is a table: it gets its nearest table. Each through its
+    rule alone (a group's threshold; the poor fits' switch); with the rules off it gets the
+    other group or nothing."""
     V, F = variation.gate_piece(kind, np.random.default_rng(seed))
     pts = _scan(np.asarray(V, float), np.asarray(F), 5000 + seed)
-    only = dict(regroup_poor_fits=False) if path == "close table fit" else dict(regroup_chair_probability=1.01)
+    want = "tables" if path == "poor chair fit" else "chairs"
+    only = {"close table fit": dict(regroup_poor_fits=False, regroup_table_probability=1.01),
+            "poor table fit": dict(regroup_table_probability=1.01),
+            "poor chair fit": dict(regroup_chair_probability=1.01)}[path]
+    off = dict(regroup_chair_probability=1.01, regroup_table_probability=1.01, regroup_poor_fits=False)
 
     def fitted(**kw):
         res = reconstruct(pts, {"furniture": model}, ev, ReconstructSettings(**kw))
         return [(o.group, o.fit) for o in res.objects if np.hypot(*o.position[:2]) < 0.25]
 
-    assert fitted(**only) == [("chairs", "approximate")]
-    off = fitted(regroup_chair_probability=1.01, regroup_poor_fits=False)
-    assert ("chairs", "approximate") not in off and off == ([("tables", "close")] if path == "close table fit" else [])
+    assert fitted(**only) == [(want, "approximate")]
+    assert fitted(**off) == ([("tables", "close")] if path == "close table fit" else [])
+    if path.startswith("poor"):  # the rule for poor fits is what fits it
+        assert fitted(**dict(only, regroup_poor_fits=False)) == []

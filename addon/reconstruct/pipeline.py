@@ -315,51 +315,54 @@ class Reconstruction:
     def regroup(self, objects: list, unidentified: list) -> tuple[list, list]:
         """Where the furniture gate names the other group than the fit, the cluster is fitted
         again with the classes of the gate's group only (every class of it, the predictions
-        reused): a close table fit whose gate P(chairs) is at least regroup_chair_probability
-        (a stool fits a small table's top closely), and, where regroup_poor_fits, a poor or
-        doubtful fit that the gate takes for furniture of the other group (an armchair
-        whose best fit is a table). The new fit replaces the old one, close where it meets
-        the close-fit rules, else as the cluster's approximate fit (keep_approximate judges
-        it); where no class of the group fits at all, the old fit stays. Never from chairs
-        to tables: a sofa's pieces must not become tables."""
+        reused), where the gate takes it for furniture: a table fit whose gate P(chairs) is at
+        least regroup_chair_probability (a stool fits a small table's top), a chair fit whose
+        gate P(tables) is at least regroup_table_probability (a pedestal side table fits a
+        swivel chair's base; strict: a sofa's pieces must not become tables). Close fits, and
+        where regroup_poor_fits the poor fits kept aside as approximate. The new fit replaces
+        the old one, close where it meets the close-fit rules, else as the cluster's
+        approximate fit (keep_approximate judges it); where no class of the group fits at
+        all, the old fit stays."""
         s = self.settings
-        if s.regroup_chair_probability > 1.0 and not s.regroup_poor_fits or self.furniture_gate([]) is None:
+        to = {"tables": ("chairs", s.regroup_chair_probability), "chairs": ("tables", s.regroup_table_probability)}
+        if all(t > 1.0 for _, t in to.values()) and not s.regroup_poor_fits or self.furniture_gate([]) is None:
             return objects, unidentified
-        todo = []  # (cluster, the close object it may replace or None)
-        for o in objects:
-            if o.group != "tables" or s.regroup_chair_probability > 1.0:
-                continue
-            c = self.fit_info[id(o)][0]
+        def other_group(c, fit) -> str | None:
+            """The group the gate names against the fit's, where it is sure enough."""
+            group, threshold = to.get(fit.group, (None, math.inf))
+            if threshold > 1.0 or not self.predictions_of.get(id(c)):
+                return None
             p, chairs, _ = self.gate_view(c)
-            if chairs is not None and chairs >= s.regroup_chair_probability and p >= s.furniture_threshold:
-                todo.append((c, o))
+            sure = chairs is not None and (chairs if group == "chairs" else 1.0 - chairs) >= threshold
+            return group if sure and p >= s.furniture_threshold else None
+
+        todo = []  # (cluster, the close object it may replace or None, the gate's group)
+        for o in objects:
+            c = self.fit_info[id(o)][0]
+            todo.append((c, o, other_group(c, o)))
         for c in unidentified if s.regroup_poor_fits else []:
-            o = c.approximate
-            if o is None or c.reason not in ("poor fit", "doubtful fit") or o.group != "tables":
+            if c.approximate is not None and c.reason == "poor fit":
+                todo.append((c, None, other_group(c, c.approximate)))
+        todo = [t for t in todo if t[2] is not None]
+        drop = set()  # the objects and clusters that a new fit replaces
+        for group in GROUPS:
+            mine = [(c, o) for c, o, g in todo if g == group]
+            if not mine:
                 continue
-            p, _, group = self.gate_view(c)
-            if p >= s.furniture_threshold and group == "chairs":
-                todo.append((c, None))
-        todo = [(c, o) for c, o in todo if self.predictions_of.get(id(c))]
-        if not todo:
-            return objects, unidentified
-        fresh = [self.seg.make_cluster(*self.entries[id(c)]) for c, _ in todo]
-        for pc, vidx, local in fresh:
-            self.entries[id(pc)] = (vidx, local)
-        objs2, unid2 = self.identify_and_fit(fresh, 0.99, 0.995, every=True, group="chairs",
-                                             known=[self.predictions_of[id(c)] for c, _ in todo])
-        new_close = {id(o.point_indices): o for o in objs2}
-        new_approx = {id(u.point_indices): u for u in unid2 if u.approximate is not None}
-        drop_objects, drop_clusters = set(), set()
-        for (c, old), (pc, _, _) in zip(todo, fresh):
-            close, approx = new_close.get(id(pc.point_indices)), new_approx.get(id(pc.point_indices))
-            if close is None and approx is None:
-                continue  # no chair fits it at all: the old fit stays
-            (drop_objects if old is not None else drop_clusters).add(id(old) if old is not None else id(c))
-            if close is not None:
-                objects = objects + [close]
-            else:
-                approx.reason = "poor fit"
-                unidentified = unidentified + [approx]
-        return [o for o in objects if id(o) not in drop_objects], \
-            [c for c in unidentified if id(c) not in drop_clusters]
+            fresh = [self.seg.make_cluster(*self.entries[id(c)]) for c, _ in mine]
+            for pc, vidx, local in fresh:
+                self.entries[id(pc)] = (vidx, local)
+            objs2, unid2 = self.identify_and_fit(fresh, 0.99, 0.995, every=True, group=group,
+                                                 known=[self.predictions_of[id(c)] for c, _ in mine])
+            close = {id(o.point_indices): o for o in objs2}
+            approx = {id(u.point_indices): u for u in unid2 if u.approximate is not None}
+            for (c, old), (pc, _, _) in zip(mine, fresh):
+                key = id(pc.point_indices)
+                if key not in close and key not in approx:
+                    continue  # no class of the group fits it at all: the old fit stays
+                drop.add(id(old) if old is not None else id(c))
+                if key in close:
+                    objects = objects + [close[key]]
+                else:
+                    unidentified = unidentified + [approx[key]]
+        return [o for o in objects if id(o) not in drop], [c for c in unidentified if id(c) not in drop]
