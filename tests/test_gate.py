@@ -182,3 +182,19 @@ def test_a_piece_the_gate_puts_in_the_other_group_is_fitted_with_that_groups_tem
     assert fitted(**off) == ([("tables", "close")] if path == "close table fit" else [])
     if path.startswith("poor"):  # the rule for poor fits is what fits it
         assert fitted(**dict(only, regroup_poor_fits=False)) == []
+
+
+def test_cut_scenes_give_the_pieces_split_furniture_cuts(model):
+    """train_gate.cut_scene / cut_rows: a pure function of the seed; a sofa's wide cluster cut at
+    its seats gives pieces labelled furniture of the chairs group, a wide block's pieces are not."""
+    from scan_to_cad.training import train_gate as tg
+
+    sofa, block = tg.CUT_SEED + 2, tg.CUT_SEED + 1
+    a, b = tg.cut_scene(sofa), tg.cut_scene(sofa)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] is True
+    assert tg.cut_scene(block)[2] is False
+    rows = tg.cut_rows(sofa, model, ReconstructSettings())
+    assert rows["X"].shape == (len(rows["y"]), len(gate_mod.FEATURE_NAMES)) and np.isfinite(rows["X"]).all()
+    assert (rows["y"] == 1).sum() >= 2 and set(rows["group"][rows["y"] == 1]) == {"chairs"}
+    assert set(rows["kind"][rows["y"] == 1]) == {"cut"}
+    assert not tg.cut_rows(block, model, ReconstructSettings())["y"].any()

@@ -636,6 +636,12 @@ def test_a_sliver_does_not_cover_its_template():
     assert not covers_template(turned.max(0) - turned.min(0), sliver, mesh_ext, s)
     low = body * np.array([1, 1, 0.3])                  # a third of its height
     assert not covers_template(low.max(0) - low.min(0), low, mesh_ext, s)
+    # An approximate fit's own height share (a stool under a chair's back): low covers, a sliver still not.
+    stool = body * np.array([1, 1, 0.4])                # 0.37 of its height
+    assert not covers_template(stool.max(0) - stool.min(0), stool, mesh_ext, s)
+    assert covers_template(stool.max(0) - stool.min(0), stool, mesh_ext, s, height_ratio=s.approximate_min_height_ratio)
+    assert not covers_template(low.max(0) - low.min(0), low, mesh_ext, s, height_ratio=s.approximate_min_height_ratio)
+    assert not covers_template(sliver.max(0) - sliver.min(0), sliver, mesh_ext, s, height_ratio=0.0)
 
 
 def test_split_of_a_joined_cluster_keeps_a_floating_seat_with_its_base():

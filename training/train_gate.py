@@ -16,7 +16,8 @@ LABEL_SHARE of its points lie on one template or varied instance, not furniture 
 least LABEL_SHARE lie on clutter, walls or an "other" instance, and left out otherwise.
 Isolated scanned objects add what rooms lack: object_scene (upholstered armchairs and sofas
 against other shapes and boxes) and piece_scene (stools, bar and step stools, coffee and side
-tables, boxy armchairs, templates at children's scale, against boxes and bins of their sizes).
+tables, boxy armchairs, templates at children's scale, against boxes and bins of their sizes),
+and cut_scene (the pieces that the cut at tops and seats makes of sofas and of wide blocks).
 Per-scene rows are cached (--cache, a folder per model: it is stamped with the model's
 sha256), so an interrupted run resumes.
 """
@@ -170,6 +171,61 @@ def piece_scene(seed: int, evaluate, registry):
     return (*_scanned(V, F, rng), True, group, kind)
 
 
+CUT_SEED = 397000
+
+
+def cut_scene(seed: int):
+    """An upholstered sofa or armchair (furniture of the chairs group), or half of the time a wide
+    box, cabinet or bench-like block (not furniture), scanned as object_scene scans: the scenes
+    whose wide clusters the pipeline cuts at tops and seats (split_furniture), so that the gate
+    also learns the pieces it is asked about there. (points, labels, is furniture)."""
+    from scan_to_cad.addon import variation
+
+    rng = np.random.default_rng(seed)
+    if rng.random() < 0.5:
+        return (*_scanned(*variation.upholstered_chair(rng, sofa=rng.random() < 0.7), rng), True)
+    s = rng.uniform([0.8, 0.35, 0.35], [2.0, 0.8, 1.2])
+    V, F = variation._box([-s[0] / 2, -s[1] / 2, 0.0], [s[0] / 2, s[1] / 2, s[2]])
+    if rng.random() < 0.5:  # a bench or sideboard on a plinth: a top over a narrower block
+        V2, F2 = variation._box([-s[0] / 2 + 0.05, -s[1] / 2 + 0.05, 0.0], [s[0] / 2 - 0.05, s[1] / 2 - 0.05, s[2] * 0.6])
+        V, F = variation._merge([variation._box([-s[0] / 2, -s[1] / 2, s[2] * 0.6], [s[0] / 2, s[1] / 2, s[2]]), (V2, F2)])
+    return (*_scanned(V, F, rng), False)
+
+
+def cut_rows(seed: int, model, settings: ReconstructSettings) -> dict:
+    """The pieces that furniture_pieces cuts of the wide clusters of one cut_scene (as
+    Reconstruction.split_furniture cuts them), labelled as scene_rows labels (kind 'cut')."""
+    from scan_to_cad.addon.reconstruct.clusters import furniture_pieces
+    from scan_to_cad.addon.reconstruct.verdicts import size_verdict
+
+    pts, on_object, furniture = cut_scene(seed)
+    seg = segment(pts, settings)
+    X, y = [], []
+    pieces = []
+    for c, vidx, _ in seg.built:
+        if c.size[:2].max() < settings.split_furniture_extent:
+            continue
+        labels = furniture_pieces(seg.lev[vidx], settings)
+        for g in np.unique(labels) if len(np.unique(labels)) > 1 else []:
+            members = vidx[labels == g]
+            if size_verdict(seg.lev[members], settings) is None:
+                pieces.append(seg.make_cluster(members))
+    if pieces:
+        clouds, _ = network_clouds(seg, pieces, np.random.default_rng(settings.seed))
+        preds = identify_all(clouds, {"furniture": model}, "auto", variants=settings.test_time_variants)
+        groups = [tc.group for tc in model.classes]
+        for (c, _, local), per_model in zip(pieces, preds):
+            share = float(on_object[seg.valid_idx[local]].mean())
+            if LABEL_SHARE > share > 1 - LABEL_SHARE:
+                continue
+            X.append(gate_mod.cluster_features(seg.pts[local] @ seg.R.T + seg.t, per_model[0][0].probabilities,
+                                               groups, c.touches_floor, settings.seed)[0])
+            y.append(int(furniture and share >= LABEL_SHARE))
+    return {"X": np.asarray(X, np.float64).reshape(-1, len(gate_mod.FEATURE_NAMES)), "y": np.asarray(y, np.int8),
+            "kind": np.asarray(["cut" if v else "object" for v in y], dtype="U13"),
+            "group": np.asarray(["chairs" if v else "" for v in y], dtype="U8"), "seed": np.full(len(y), seed, np.int64)}
+
+
 def object_rows(seed: int, model, settings: ReconstructSettings) -> dict:
     """The clusters of one object_scene, labelled as room_rows labels them (kind 'upholstered'
     for furniture, 'object' for the rest)."""
@@ -225,7 +281,7 @@ def rows_for(seeds, cache: str | None, log=print, objects: bool | str = False, m
     registry = load_registry()
     model = evaluate = None
     settings = ReconstructSettings()
-    prefix = {False: "room", True: "object", "pieces": "piece"}[objects]
+    prefix = {False: "room", True: "object", "pieces": "piece", "cut": "cut"}[objects]
     if cache:
         _check_cache(cache, model_path)
     parts = []
@@ -241,6 +297,8 @@ def rows_for(seeds, cache: str | None, log=print, objects: bool | str = False, m
             evaluate = Evaluator(registry)
         if objects == "pieces":
             part = piece_rows(seed, evaluate, registry, model, settings)
+        elif objects == "cut":
+            part = cut_rows(seed, model, settings)
         elif objects:
             part = object_rows(seed, model, settings)
         else:
@@ -278,6 +336,8 @@ def main(argv=None) -> int:
     ap.add_argument("--objects", type=int, default=240, help="isolated object scenes (OBJECT_SEED..)")
     ap.add_argument("--pieces", type=int, default=0,
                     help="isolated stools, low tables, boxy armchairs, child-scale templates (PIECE_SEED..)")
+    ap.add_argument("--cut", type=int, default=0,
+                    help="scenes of sofas against wide blocks whose clusters are cut at tops and seats (CUT_SEED..)")
     ap.add_argument("--model", default=MODEL, help="the furniture network whose probabilities the gate reads")
     ap.add_argument("--out", default=None, help="gate file (default: beside --model)")
     args = ap.parse_args(argv)
@@ -288,7 +348,8 @@ def main(argv=None) -> int:
     model_path = os.path.abspath(args.model)
     train = rows_for(range(args.seed, args.seed + args.rooms), args.cache, model_path=model_path)
     val = rows_for(range(args.val_seed, args.val_seed + args.val_rooms), args.cache, model_path=model_path)
-    for n, first, objects in ((args.objects, OBJECT_SEED, True), (args.pieces, PIECE_SEED, "pieces")):
+    for n, first, objects in ((args.objects, OBJECT_SEED, True), (args.pieces, PIECE_SEED, "pieces"),
+                              (args.cut, CUT_SEED, "cut")):
         if n:  # isolated objects, three quarters for training
             n_train = n * 3 // 4
             o_train = rows_for(range(first, first + n_train), args.cache, objects=objects, model_path=model_path)

@@ -345,7 +345,10 @@ class Round:
             # kept aside: the furniture gate may yet take it as an approximate fit.
             c.reason = "poor fit" if poor else "smaller than the template"
             c.fit_share = share
-            if poor and covers and share >= s.approximate_min_share:
+            # Lower than the template (a stool under a chair's back) may still be approximate.
+            low = not covers and c.touches_floor and s.approximate_min_height_ratio < s.min_extent_ratio and \
+                covers_template(c.size, p_tpl, ext, s, None, s.approximate_min_height_ratio)
+            if (covers or low) and share >= s.approximate_min_share:
                 obj.fit, c.approximate = "approximate", obj
                 run.fit_info[id(obj)] = (c, V_fit, F_fit, pose, sub[::max(1, len(sub) // 2000)])
             return None

@@ -173,6 +173,9 @@ class ReconstructSettings:
                                                 "again as a table (above 1: never)")
     regroup_poor_fits: bool = knob(True, label="Regroup Poor Fits", group=FILT,
                                    doc="The regroup rules apply to poor fits too (kept as approximate where they fit)")
+    approximate_min_height_ratio: float = knob(0.3, 0, 10, label="Approximate Min Height Ratio", group=FILT,
+                                               doc="A standing cluster this share of its template's height "
+                                                   "may be an approximate fit of it")
     furniture_threshold: float = knob(0.5, 0, 1, unit=SHARE, label="Furniture Threshold", group=FILT,
                                       doc="The furniture gate's P(furniture) an approximate fit needs")
     model: str = knob("auto", options=_MODELS, user=1, cli="--model", label="Model", group=ID,

@@ -12,7 +12,8 @@ from .settings import ReconstructSettings
 
 
 def covers_template(cluster_size: np.ndarray, local: np.ndarray, mesh_extent: np.ndarray,
-                    settings: ReconstructSettings, mesh_top: float | None = None) -> bool:
+                    settings: ReconstructSettings, mesh_top: float | None = None,
+                    height_ratio: float | None = None) -> bool:
     """Is the cluster big enough for its fitted template? Its box at least
     min_extent_ratio of the template's height and largest width, and in the template's
     own axes (local: the cluster's points in template space) at least min_depth_ratio
@@ -20,10 +21,12 @@ def covers_template(cluster_size: np.ndarray, local: np.ndarray, mesh_extent: np
     part of a template fits spans it one way only. A floating cluster (mesh_top given:
     the fitted template's highest point, template space) is the template's upper part:
     instead of the height, its top must lie within float_top_tolerance of the
-    template's."""
+    template's. height_ratio: another share of the template's height for a standing cluster
+    (an approximate fit: a stool under a chair template's back)."""
     span = np.percentile(local, 99, axis=0) - np.percentile(local, 1, axis=0)
     if mesh_top is None:
-        tall = cluster_size[2] >= settings.min_extent_ratio * mesh_extent[2]
+        ratio = settings.min_extent_ratio if height_ratio is None else height_ratio
+        tall = cluster_size[2] >= ratio * mesh_extent[2]
     else:
         tall = abs(float(np.percentile(local[:, 2], 99)) - mesh_top) <= settings.float_top_tolerance
     return bool(tall and cluster_size[:2].max() >= settings.min_extent_ratio * mesh_extent[:2].max()
@@ -144,7 +147,7 @@ def keep_approximate(objects: list, unidentified: list, fit_info: dict, gate, se
     kept, rest = [], []
     for c in unidentified:
         o = c.approximate
-        if o is None or c.reason not in ("poor fit", "doubtful fit"):
+        if o is None or c.reason not in ("poor fit", "doubtful fit", "smaller than the template"):
             rest.append(c)
             continue
         p, group = gate.judge(c)
