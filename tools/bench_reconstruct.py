@@ -311,6 +311,14 @@ def blender_job():
     return getattr(jobs, "reconstruct_scene", None)
 
 
+def peak_rss_gb() -> float:
+    """The process's peak resident memory so far (GB): after the sizes in rising order, each
+    row's figure bounds that size's own peak (the process holds the room and the models too)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2  # Linux: KiB
+
+
 def bench_speed(ev, models, registry, settings, sizes, repeats: int = 3) -> dict:
     """Core time per size; at 1M points also the end-to-end Blender job, `repeats` times
     (this machine's timings spread by 10-20% from run to run): the median is reported
@@ -329,7 +337,7 @@ def bench_speed(ev, models, registry, settings, sizes, repeats: int = 3) -> dict
         pts = resize_cloud(room.points, n, rng)
         res = reconstruct(pts, models, ev, settings, registry=registry)
         row = {"n": n, "core": dict(res.timings), "objects": len(res.objects),
-               "unidentified": len(res.unidentified)}
+               "unidentified": len(res.unidentified), "peak_rss_gb": peak_rss_gb()}
         if n == 1_000_000:
             # The same points through a PLY file, imported and reconstructed in Blender.
             with tempfile.TemporaryDirectory() as tmp:
@@ -571,14 +579,20 @@ def markdown(args, paths, notes, a, b, c, d, settings, cmd, started, load_before
     if c:
         L += [f"### (c) Speed (room seed {SPEED_SEED}, {c['instances']} objects, {c['room_points']} points "
               "scanned; other sizes are random subsets or 1 mm-jittered copies of it)", "",
-              "| points | core total (s) | preprocess | floor | planes | cluster | identify | place | refine | deviations | import PLY -> Blender (s) | Blender job (s) | end to end (s) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| points | core total (s) | preprocess | floor | planes | cluster | identify | place | refine | deviations | import PLY -> Blender (s) | Blender job (s) | end to end (s) | process peak memory so far (GB) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in c["sizes"]:
             t = r["core"]
             L.append(f"| {r['n']:,} | {t['total']:.2f} | " + " | ".join(
                 f"{t.get(k, 0.0):.2f}" for k in ("preprocess", "floor", "planes", "cluster", "identify", "place",
                                                  "refine", "deviations"))
-                + f" | {fmt(r.get('import_s'), 2)} | {fmt(r.get('blender_s'), 2)} | {fmt(r.get('end_to_end_s'), 2)} |")
+                + f" | {fmt(r.get('import_s'), 2)} | {fmt(r.get('blender_s'), 2)} | {fmt(r.get('end_to_end_s'), 2)}"
+                + f" | {fmt(r.get('peak_rss_gb'), 2)} |")
+        ten = next((r for r in c["sizes"] if r["n"] == 10_000_000), None)
+        if ten is not None:
+            L += ["", f"10M points, core: {ten['core']['total']:.2f} s, target <= 40 s (issue 28): "
+                      f"{mark(ten['core']['total'] <= 40)}; process peak memory {ten['peak_rss_gb']:.2f} GB, "
+                      f"target <= 6 GB: {mark(ten['peak_rss_gb'] <= 6)}."]
         one = next((r for r in c["sizes"] if r["n"] == 1_000_000), None)
         if one is not None:
             if "end_to_end_s" in one:
@@ -664,6 +678,7 @@ def main(argv=None) -> int:
     ap.add_argument("--robot-model")
     ap.add_argument("--parts", default="abcdef", help="which parts to run (letters of a, b, c, d, e, f)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
+    ap.add_argument("--sizes", default=None, help="(c): point counts, comma-separated (default 100000,1000000,5000000)")
     ap.add_argument("--speed-repeats", type=int, default=3,
                     help="(c): runs of the 1M end-to-end job; the median is reported (default 3)")
     ap.add_argument("--furniture-only", action="store_true",
@@ -674,7 +689,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     n_rooms = 4 if args.quick and args.rooms == 20 else args.rooms
     n_robot = args.robot_rooms if args.robot_rooms is not None else (2 if args.quick else 10)
-    sizes = [100_000, 1_000_000] if args.quick else [100_000, 1_000_000, 5_000_000]
+    sizes = [int(v) for v in args.sizes.split(",")] if args.sizes else \
+        [100_000, 1_000_000] if args.quick else [100_000, 1_000_000, 5_000_000]
     started = time.strftime("%Y-%m-%d %H:%M", time.gmtime())
     load_before = cpu_load()
     cmd = "python tools/bench_reconstruct.py " + " ".join(argv if argv is not None else sys.argv[1:])
