@@ -44,11 +44,13 @@ HPARAMS = {"max_iter": 250, "learning_rate": 0.05, "max_leaf_nodes": 15, "l2_reg
 MARGINS = (0.3, 0.12, 0.04)
 
 
-def cluster_rows(seg, model, settings: ReconstructSettings):
-    """(cluster, its rows of seg.pts, features()) of every cluster of a segmentation, the
-    network run as the pipeline runs it (identify_all, its test-time variants) and the gate
-    features measured as the pipeline measures them, when features() is called."""
-    clouds, _ = network_clouds(seg, seg.built, np.random.default_rng(settings.seed))
+def cluster_rows(seg, model, settings: ReconstructSettings, built: list | None = None):
+    """(cluster, its rows of seg.pts, features()) of every cluster of a segmentation (or of
+    `built`, clusters made from it), the network run as the pipeline runs it (identify_all,
+    its test-time variants) and the gate features measured as the pipeline measures them,
+    when features() is called."""
+    built = seg.built if built is None else built
+    clouds, _ = network_clouds(seg, built, np.random.default_rng(settings.seed))
     preds = identify_all(clouds, {"furniture": model}, "auto", variants=settings.test_time_variants)
     groups = [c.group for c in model.classes]
 
@@ -56,7 +58,7 @@ def cluster_rows(seg, model, settings: ReconstructSettings):
         return lambda: gate_mod.cluster_features(seg.pts[local] @ seg.R.T + seg.t, probabilities, groups,
                                                  c.touches_floor, settings.seed)[0]
 
-    for (c, _, local), per_model in zip(seg.built, preds):
+    for (c, _, local), per_model in zip(built, preds):
         yield c, local, measured(c, local, per_model[0][0].probabilities)
 
 
@@ -192,15 +194,12 @@ def cut_scene(seed: int):
     return (*_scanned(V, F, rng), False)
 
 
-def cut_rows(seed: int, model, settings: ReconstructSettings) -> dict:
-    """The pieces that furniture_pieces cuts of the wide clusters of one cut_scene (as
-    Reconstruction.split_furniture cuts them), labelled as scene_rows labels (kind 'cut')."""
+def cut_pieces(seg, settings: ReconstructSettings) -> list:
+    """The pieces that furniture_pieces cuts of a segmentation's wide clusters, as
+    Reconstruction.split_furniture cuts them: [(Cluster, voxel indices, rows of pts)]."""
     from scan_to_cad.addon.reconstruct.clusters import furniture_pieces
     from scan_to_cad.addon.reconstruct.verdicts import size_verdict
 
-    pts, on_object, furniture = cut_scene(seed)
-    seg = segment(pts, settings)
-    X, y = [], []
     pieces = []
     for c, vidx, _ in seg.built:
         if c.size[:2].max() < settings.split_furniture_extent:
@@ -210,20 +209,12 @@ def cut_rows(seed: int, model, settings: ReconstructSettings) -> dict:
             members = vidx[labels == g]
             if size_verdict(seg.lev[members], settings) is None:
                 pieces.append(seg.make_cluster(members))
-    if pieces:
-        clouds, _ = network_clouds(seg, pieces, np.random.default_rng(settings.seed))
-        preds = identify_all(clouds, {"furniture": model}, "auto", variants=settings.test_time_variants)
-        groups = [tc.group for tc in model.classes]
-        for (c, _, local), per_model in zip(pieces, preds):
-            share = float(on_object[seg.valid_idx[local]].mean())
-            if LABEL_SHARE > share > 1 - LABEL_SHARE:
-                continue
-            X.append(gate_mod.cluster_features(seg.pts[local] @ seg.R.T + seg.t, per_model[0][0].probabilities,
-                                               groups, c.touches_floor, settings.seed)[0])
-            y.append(int(furniture and share >= LABEL_SHARE))
-    return {"X": np.asarray(X, np.float64).reshape(-1, len(gate_mod.FEATURE_NAMES)), "y": np.asarray(y, np.int8),
-            "kind": np.asarray(["cut" if v else "object" for v in y], dtype="U13"),
-            "group": np.asarray(["chairs" if v else "" for v in y], dtype="U8"), "seed": np.full(len(y), seed, np.int64)}
+    return pieces
+
+
+def cut_rows(seed: int, model, settings: ReconstructSettings) -> dict:
+    """The cut pieces of one cut_scene, labelled as scene_rows labels (kind 'cut')."""
+    return scene_rows(seed, *cut_scene(seed), "chairs", "cut", model, settings, cut=True)
 
 
 def object_rows(seed: int, model, settings: ReconstructSettings) -> dict:
@@ -239,14 +230,16 @@ def piece_rows(seed: int, evaluate, registry, model, settings: ReconstructSettin
 
 
 def scene_rows(seed: int, pts, on_object, furniture: bool, group: str, kind_name: str, model,
-               settings: ReconstructSettings) -> dict:
+               settings: ReconstructSettings, cut: bool = False) -> dict:
     """The clusters of one scanned isolated object: furniture (of `group`, kind `kind_name`)
     where at least LABEL_SHARE of a cluster's points lie on the object and it is furniture,
-    not furniture where the object is not or LABEL_SHARE lie off it, left out between."""
+    not furniture where the object is not or LABEL_SHARE lie off it, left out between.
+    cut: the pieces that the cut at tops and seats makes of the wide clusters (cut_pieces)."""
     seg = segment(pts, settings)
+    built = cut_pieces(seg, settings) if cut else seg.built
     X, y, kind = [], [], []
-    if seg.built:
-        for c, local, features in cluster_rows(seg, model, settings):
+    if built:
+        for c, local, features in cluster_rows(seg, model, settings, built):
             share = float(on_object[seg.valid_idx[local]].mean())
             if LABEL_SHARE > share > 1 - LABEL_SHARE:
                 continue

@@ -13,8 +13,8 @@ by point-to-plane ICP from several yaw starts, the best fit kept -> parameter
 + pose refinement inside the registry ranges (kept when it lowers the mean
 deviation) -> rejection of poor fits (reported as unidentified, with the
 reason), except where the furniture gate takes the cluster for furniture: an
-approximate fit; where the gate's group says chairs against a table fit (a stool), the
-chair classes are fitted instead -> per-point deviations for every input point of each
+approximate fit; where the gate's group contradicts a fit's (a stool fitted as a small
+table), that group's classes are fitted instead -> per-point deviations for every input point of each
 fitted cluster.
 
 Frames: *scan* = the input points' own frame; *levelled* = ``R @ p + t``,
@@ -135,6 +135,14 @@ class Reconstruction:
         self.every_class = replace(settings, candidate_probability=0.0, max_class_candidates=1 << 30)
         self.predictions_of: dict = {}  # id(cluster): its predictions [(prediction, model name, frame hint)]
         self.entries = {id(c): (vidx, local) for c, vidx, local in seg.built}  # every cluster made
+        self.gate_views: dict = {}  # id(cluster): its gate_view, asked by regroup and keep_approximate
+
+    def make_cluster(self, vidx: np.ndarray, local: np.ndarray | None = None):
+        """seg.make_cluster, the new cluster entered in `entries` (the retries, the gate find its points)."""
+        built = self.seg.make_cluster(vidx, local)
+        self.entries[id(built[0])] = built[1:]
+        self.gate_views.pop(id(built[0]), None)  # an id of a cluster gone may come back
+        return built
 
     def furniture_gate(self, messages: list) -> "Reconstruction | None":
         """self as the gate keep_approximate asks (judge), where a model has a furniture gate
@@ -157,6 +165,11 @@ class Reconstruction:
     def gate_view(self, c: Cluster) -> tuple[float, float | None, str]:
         """(P(furniture), the gate's P(chairs) or None without group trees, the group vote)
         of a cluster, from the gate's model (furniture_gate must have found one)."""
+        if id(c) not in self.gate_views:
+            self.gate_views[id(c)] = self._gate_view(c)
+        return self.gate_views[id(c)]
+
+    def _gate_view(self, c: Cluster) -> tuple[float, float | None, str]:
         name, model, gate = self._gate
         local = self.entries[id(c)][1]
         lev = self.seg.pts[local] @ self.seg.R.T + self.seg.t
@@ -214,9 +227,8 @@ class Reconstruction:
                 continue
             for members in groups.values():
                 if size_verdict(lev[vidx[members]], s) is None:
-                    pieces.append(self.seg.make_cluster(vidx[members]))
+                    pieces.append(self.make_cluster(vidx[members]))
                     owner.append(id(c))
-                    self.entries[id(pieces[-1][0])] = pieces[-1][1:]
         if not pieces:
             return objects, unidentified
         self.st.report(0.9, f"Cutting {len(set(owner))} cluster(s) into tops and seats")
@@ -271,9 +283,8 @@ class Reconstruction:
                         continue  # the cluster again, whole
                     piece = vidx[members]
                     if size_verdict(lev[piece], s) is None:
-                        pieces.append(self.seg.make_cluster(piece))
+                        pieces.append(self.make_cluster(piece))
                         owner.append(id(c))
-                        self.entries[id(pieces[-1][0])] = pieces[-1][1:]
             st.done("cluster")
             if not pieces:
                 continue
@@ -295,9 +306,7 @@ class Reconstruction:
             if self.settings.poor_fit_every_class else []
         if not again:
             return objects, unidentified
-        fresh = [self.seg.make_cluster(*self.entries[id(c)]) for c in again]
-        for pc, vidx, local in fresh:
-            self.entries[id(pc)] = (vidx, local)
+        fresh = [self.make_cluster(*self.entries[id(c)]) for c in again]
         prior: dict[int, dict[str, float]] = {}  # the best score of each class placed on it
         for c, (pc, _, _) in zip(again, fresh):
             scores = prior.setdefault(id(pc), {})
@@ -325,7 +334,7 @@ class Reconstruction:
         all, the old fit stays."""
         s = self.settings
         to = {"tables": ("chairs", s.regroup_chair_probability), "chairs": ("tables", s.regroup_table_probability)}
-        if all(t > 1.0 for _, t in to.values()) and not s.regroup_poor_fits or self.furniture_gate([]) is None:
+        if all(t > 1.0 for _, t in to.values()) or self.furniture_gate([]) is None:
             return objects, unidentified
         def other_group(c, fit) -> str | None:
             """The group the gate names against the fit's, where it is sure enough."""
@@ -349,9 +358,7 @@ class Reconstruction:
             mine = [(c, o) for c, o, g in todo if g == group]
             if not mine:
                 continue
-            fresh = [self.seg.make_cluster(*self.entries[id(c)]) for c, _ in mine]
-            for pc, vidx, local in fresh:
-                self.entries[id(pc)] = (vidx, local)
+            fresh = [self.make_cluster(*self.entries[id(c)]) for c, _ in mine]
             objs2, unid2 = self.identify_and_fit(fresh, 0.99, 0.995, every=True, group=group,
                                                  known=[self.predictions_of[id(c)] for c, _ in mine])
             close = {id(o.point_indices): o for o in objs2}

@@ -166,10 +166,10 @@ class ReconstructSettings:
     approximate_min_share: float = knob(0.15, 0, 1, unit=SHARE, label="Approximate Min Share", group=FILT,
                                         doc="Share of the points an approximate fit has within reject_distance")
     regroup_chair_probability: float = knob(0.6, 0, 1.01, label="Regroup Chair Probability", group=FILT,
-                                            doc="A close table fit whose gate P(chairs) is this high is fitted "
+                                            doc="A table fit whose gate P(chairs) is this high is fitted "
                                                 "again as a chair (above 1: never)")
     regroup_table_probability: float = knob(0.95, 0, 1.01, label="Regroup Table Probability", group=FILT,
-                                            doc="A close chair fit whose gate P(tables) is this high is fitted "
+                                            doc="A chair fit whose gate P(tables) is this high is fitted "
                                                 "again as a table (above 1: never)")
     regroup_poor_fits: bool = knob(True, label="Regroup Poor Fits", group=FILT,
                                    doc="The regroup rules apply to poor fits too (kept as approximate where they fit)")
